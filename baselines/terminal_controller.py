@@ -1,0 +1,131 @@
+"""The terminal controller (28) of Lemma 1, alone, as an SB3-style policy.
+
+The law makes the kinematic error controller (5) equal ``u_e = (-k1 x_e, -k2 y_e)``, so with ``eta = u_c`` the
+position error decays like ``g' = -(k1 x_e^2 + k2 y_e^2)``. Inside the terminal region of Lemma 1 it satisfies the
+diamond (25) by itself; outside it may not, so the command is projected onto the diamond. The MPC uses the same
+function as its fallback.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from wmr_gym.model import RobotParams, project_onto_diamond, velocity_to_diamond
+from wmr_gym.observation import ObservationLayout
+
+#: The paper's gains ``k1 = k2 = 1.5`` (section 5).
+PAPER_GAINS: tuple[float, float] = (1.5, 1.5)
+
+
+def terminal_control(
+    x_e: Any, y_e: Any, theta_e: Any, v_r: Any, w_r: Any, d: float, k1: float = 1.5, k2: float = 1.5,
+) -> tuple[Any, Any]:
+    """Terminal controller (28) of Lemma 1 (floats or numpy arrays):
+
+    ``v_c^L = k1 x_e + v_r cos th_e - d w_r sin th_e``,
+    ``w_c^L = (k2 y_e + v_r sin th_e + d w_r cos th_e) / d``.
+
+    Not projected: the command may leave the diamond (25) outside Lemma 1's terminal region; see
+    :func:`terminal_action`.
+
+    :param x_e: position error ``x_e`` (2) [m], robot frame.
+    :param y_e: position error ``y_e`` (2) [m], robot frame.
+    :param theta_e: heading error ``theta_e = theta_r - theta`` (3) [rad].
+    :param v_r: reference linear velocity ``v_r`` [m/s].
+    :param w_r: reference angular velocity ``omega_r`` [rad/s].
+    :param d: offset ``d`` of the mass centre [m].
+    :param k1: gain ``k_1`` (Lemma 1 asks ``k_1`` in its interval around ``1/r_1``).
+    :param k2: gain ``k_2``.
+    :return: ``(v_c^L, w_c^L)`` [m/s, rad/s].
+    """
+    c, s = np.cos(theta_e), np.sin(theta_e)
+    v_c = k1 * x_e + v_r * c - d * w_r * s
+    w_c = (k2 * y_e + v_r * s + d * w_r * c) / d
+    return v_c, w_c
+
+
+def terminal_action(
+    x_e: Any, y_e: Any, theta_e: Any, v_r: Any, w_r: Any, robot: RobotParams, k1: float = 1.5, k2: float = 1.5,
+) -> np.ndarray:
+    """Law (28) projected onto the diamond (25) (Euclidean, in ``(v, w)`` units) and mapped to the env's
+    normalized action ``s = (v/a + w/b, v/a - w/b)``.
+
+    :return: float64 array of shape ``(..., 2)``, inside ``[-1, 1]^2``.
+    """
+    v_c, w_c = terminal_control(x_e, y_e, theta_e, v_r, w_r, robot.d, k1, k2)
+    v_c, w_c = project_onto_diamond(v_c, w_c, robot)
+    s1, s2 = velocity_to_diamond(np.asarray(v_c, dtype=float), np.asarray(w_c, dtype=float), robot)
+    # The projection lands on the diamond's edge; rounding may put it 1 ulp outside the square.
+    return np.clip(np.stack([s1, s2], axis=-1), -1.0, 1.0)
+
+
+def check_observation(observation: Any, layout: ObservationLayout) -> tuple[np.ndarray, bool]:
+    """Validate an observation (``(dim,)`` or ``(n, dim)``) against ``layout``.
+
+    :return: the observations as a float64 ``(n, dim)`` array, and whether the input was a single observation.
+    :raises ValueError: wrong rank or size, or non-finite entries.
+    """
+    obs = np.asarray(observation, dtype=np.float64)
+    single = obs.ndim == 1
+    if single:
+        obs = obs[None, :]
+    if obs.ndim != 2 or obs.shape[1] != layout.size:
+        raise ValueError(
+            f"observation must have shape ({layout.size},) or (n_envs, {layout.size}) for this policy's layout "
+            f"(8 + 2 x preview_steps={layout.preview_steps}); got shape {np.shape(observation)}")
+    if not np.all(np.isfinite(obs)):
+        raise ValueError("observation has non-finite entries")
+    return obs, single
+
+
+class TerminalControllerPolicy:
+    """Law (28) with the paper's gains, projected onto the diamond (25), behind SB3's ``predict``.
+
+    A cheap baseline and a base for residual learning. It reads ``x_e, y_e, theta_e`` and ``v_r, w_r`` (now) from
+    the observation; the preview is not used.
+
+    :param robot: the robot (``d``, and ``a``, ``b`` of the diamond).
+    :param layout: the env's observation layout.
+    :param k1: gain ``k_1`` of (28).
+    :param k2: gain ``k_2`` of (28).
+    """
+
+    def __init__(self, robot: RobotParams, layout: ObservationLayout, k1: float = 1.5, k2: float = 1.5) -> None:
+        if not isinstance(robot, RobotParams):
+            raise ValueError(f"robot must be a wmr_gym.RobotParams, got {robot!r}")
+        if not isinstance(layout, ObservationLayout):
+            raise ValueError(f"layout must be a wmr_gym.ObservationLayout, got {layout!r}")
+        for name, k in (("k1", k1), ("k2", k2)):
+            if not (isinstance(k, (int, float)) and np.isfinite(k) and k > 0):
+                raise ValueError(f"{name} must be a finite positive gain, got {k!r}")
+        self.robot = robot
+        self.layout = layout
+        self.k1 = float(k1)
+        self.k2 = float(k2)
+
+    @classmethod
+    def from_env(cls, env: Any, k1: float = 1.5, k2: float = 1.5) -> "TerminalControllerPolicy":
+        """Build from a ``WMRTrack-v0`` env (wrapped or not): reads ``robot`` and ``observation_layout``."""
+        base = getattr(env, "unwrapped", env)
+        return cls(base.robot, base.observation_layout, k1, k2)
+
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True,
+    ) -> tuple[np.ndarray, Any]:
+        """SB3-style ``predict``: ``(dim,)`` gives ``(2,)``, ``(n, dim)`` gives ``(n, 2)``, float32, in the env's
+        normalized action space. ``state``, ``episode_start`` and ``deterministic`` are accepted for SB3
+        compatibility; the law is memoryless and deterministic.
+
+        :return: ``(action, state)`` with ``state`` passed through.
+        """
+        obs, single = check_observation(observation, self.layout)
+        lay = self.layout
+        x_e, y_e = obs[:, 0], obs[:, 1]
+        theta_e = np.arctan2(obs[:, lay.heading_error.start], obs[:, lay.heading_error.start + 1])
+        v_r, w_r = obs[:, lay.reference_velocity.start], obs[:, lay.reference_velocity.start + 1]
+        action = terminal_action(x_e, y_e, theta_e, v_r, w_r, self.robot, self.k1, self.k2).astype(np.float32)
+        # float32 rounding of a value at +-1 stays at +-1; the clip is only a guard.
+        action = np.clip(action, -1.0, 1.0)
+        return (action[0] if single else action), state

@@ -1,0 +1,254 @@
+"""The env's API: registration, the checkers, spaces, info, bad input, determinism, rendering."""
+
+import math
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import wmr_gym
+from wmr_gym import SCENARIOS, SERVOS, WMRTrackEnv
+from wmr_gym.model import RobotParams, velocity_to_diamond
+
+INFO_KEYS = {"t", "pose", "reference_pose", "tracking_error", "command", "constraint_value", "velocity",
+             "wheel_torques", "disturbance"}
+
+
+def test_registered_with_and_without_import():
+    env = gym.make("WMRTrack-v0")
+    assert isinstance(env.unwrapped, WMRTrackEnv)
+    env = gym.make("wmr_gym:WMRTrack-v0", scenario="regulation")
+    assert env.unwrapped.scenario.name == "regulation"
+
+
+@pytest.mark.parametrize("scenario", list(SCENARIOS))
+@pytest.mark.parametrize("inner_loop", list(SERVOS))
+def test_checkers_pass_without_warnings(scenario, inner_loop):
+    from gymnasium.utils.env_checker import check_env as gym_check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        gym_check_env(WMRTrackEnv(scenario=scenario, inner_loop=inner_loop), skip_render_check=True)
+    sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sb3_checker.check_env(WMRTrackEnv(scenario=scenario, inner_loop=inner_loop), warn=True)
+
+
+def test_checker_passes_in_velocity_mode():
+    """Physical units are not a normalized Box, which the checker recommends; nothing else may warn."""
+    from gymnasium.utils.env_checker import check_env as gym_check_env
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        gym_check_env(WMRTrackEnv(action_mode="velocity"), skip_render_check=True)
+    assert [str(w.message) for w in caught if "symmetric and normalized" not in str(w.message)] == []
+
+
+def test_spaces_and_observation_layout():
+    env = WMRTrackEnv(preview_steps=5, preview_dt=0.2)
+    assert env.action_space == gym.spaces.Box(-1, 1, (2,), np.float32)
+    layout = env.observation_layout
+    assert env.observation_space.shape == (layout.size,) == (18,)
+    obs, info = env.reset(seed=0)
+    fields = layout.unpack(obs)
+    assert fields["tracking_error"] == pytest.approx(info["tracking_error"][:2], abs=1e-6)
+    assert fields["theta_e"] == pytest.approx(info["tracking_error"][2], abs=1e-6)
+    assert fields["reference_velocity"] == pytest.approx([1.0, 0.75])
+    assert fields["preview"].shape == (5, 2)
+    # The circle's w_r ramps down over [17, 18] s: check the preview against the formula at t + k * 0.2.
+    for _ in range(1650):
+        obs, *_ = env.step(np.zeros(2, np.float32))
+    preview = layout.unpack(obs)["preview"]
+    t = 16.5 + 0.2 * np.arange(1, 6)
+    assert preview[:, 1] == pytest.approx(0.75 * np.clip(18 - t, 0, 1), abs=1e-6)
+    assert layout.field_names()[:8] == ["x_e", "y_e", "sin_theta_e", "cos_theta_e", "v", "w", "v_r", "w_r"]
+
+
+def test_info_has_every_key_with_physical_units():
+    env = WMRTrackEnv()
+    _, info = env.reset(seed=0)
+    assert INFO_KEYS | {"disturbance_estimate"} <= set(info)
+    a = np.array(velocity_to_diamond(1.0, 2.0, env.robot), np.float32)
+    _, _, _, _, info = env.step(a)
+    assert info["t"] == pytest.approx(0.01)
+    assert info["command"] == pytest.approx([1.0, 2.0], abs=1e-6)
+    assert info["constraint_value"] == pytest.approx(1 / 3 + 2 / 12, abs=1e-6)
+    assert info["pose"].shape == info["reference_pose"].shape == info["tracking_error"].shape == (3,)
+    assert not info["action_clipped"]
+    assert "disturbance_estimate" not in WMRTrackEnv(inner_loop="pi").reset(seed=0)[1]
+
+
+def test_reward_is_minus_the_integrated_stage_cost():
+    env = WMRTrackEnv(scenario="regulation", disturbance="none", inner_loop="ideal", initial_pose=(1.0, 0.0, 0.0))
+    env.reset(seed=0)
+    _, reward, *_ = env.step(np.zeros(2, np.float32))
+    # Zero command, zero reference velocity: u_e = 0, xi_e = (-1, 0) throughout the step.
+    assert reward == pytest.approx(-0.01 * 0.1 * 1.0)
+
+
+def test_out_of_range_actions_are_clipped_and_flagged():
+    env = WMRTrackEnv()
+    env.reset(seed=0)
+    *_, info = env.step(np.array([1.5, -3.0], np.float32))
+    assert info["action_clipped"]
+    assert info["constraint_value"] == pytest.approx(1.0)
+
+
+def test_velocity_mode_projects_onto_the_diamond_and_flags_it():
+    env = WMRTrackEnv(action_mode="velocity")
+    env.reset(seed=0)
+    *_, info = env.step(np.array([1.0, 2.0], np.float32))
+    assert not info["command_projected"]
+    assert info["command"] == pytest.approx([1.0, 2.0], abs=1e-6)
+    *_, info = env.step(np.array([3.0, 12.0], np.float32))
+    assert info["command_projected"]
+    assert info["constraint_value"] == pytest.approx(1.0)
+    # Nearest point of the edge v/3 + w/12 = 1, along its normal (4, 1): (3, 12) - 12/17 (4, 1).
+    assert info["command"] == pytest.approx([3 / 17, 192 / 17], abs=1e-5)
+
+
+def test_truncated_at_the_duration():
+    env = WMRTrackEnv(scenario="regulation", duration=0.05)
+    env.reset(seed=0)
+    flags = [env.step(np.zeros(2, np.float32))[2:4] for _ in range(5)]
+    assert flags == [(False, False)] * 4 + [(False, True)]
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros(2, np.float32))
+
+
+def test_terminated_beyond_the_error_bound_with_a_penalty_for_the_time_left():
+    env = WMRTrackEnv(scenario="regulation", inner_loop="ideal", disturbance="none", initial_pose=(0, 0, 0),
+                      max_tracking_error=0.05, duration=10.0)
+    env.reset(seed=0)
+    for k in range(1, 100):
+        _, reward, terminated, truncated, info = env.step(np.array([1.0, 1.0], np.float32))
+        if terminated:
+            break
+    assert terminated and not truncated
+    assert np.hypot(*info["tracking_error"][:2]) > 0.05
+    left = 10.0 - info["t"]
+    assert reward < -0.1 * 0.05**2 * left
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"scenario": "mars"}, "scenario='mars' is not known; valid choices: .*circle"),
+    ({"disturbance": "wind"}, "disturbance='wind' is not known; valid choices: .*paper"),
+    ({"disturbance": 3}, "disturbance must be one of"),
+    ({"inner_loop": "pid"}, "inner_loop='pid' is not known; valid choices: .*adrc"),
+    ({"action_mode": "torque"}, "action_mode='torque' is not known"),
+    ({"render_mode": "ascii"}, "render_mode='ascii' is not known"),
+    ({"inner_dt": 0.003}, "inner_dt=0.003 must divide control_dt=0.01"),
+    ({"control_dt": -0.01}, "control_dt must be a finite positive number"),
+    ({"inner_dt": float("nan")}, "inner_dt must be a finite positive number"),
+    ({"preview_dt": 0.015}, "control_dt=0.01 must divide preview_dt=0.015"),
+    ({"preview_dt": 0.001}, "preview_dt=0.001 must be at least control_dt"),
+    ({"preview_steps": 0}, "preview_steps must be a whole number >= 1"),
+    ({"preview_steps": 2.5}, "preview_steps must be a whole number >= 1"),
+    ({"duration": 0}, "duration must be a finite positive number"),
+    ({"initial_pose": (1, 2)}, "initial_pose must be three finite numbers"),
+    ({"initial_pose": (1, 2, np.inf)}, "initial_pose must be three finite numbers"),
+    ({"initial_pose_noise": -1}, "initial_pose_noise must be"),
+    ({"initial_velocity": (1, 2, 3)}, "initial_velocity must be two finite numbers"),
+    ({"robot": {"m": 4}}, "robot must be a wmr_gym.RobotParams"),
+    ({"reward_weights": (0.1, 0.2)}, "reward_weights must be a wmr_gym.CostWeights"),
+    ({"max_tracking_error": 0}, "max_tracking_error must be a finite positive number"),
+])
+def test_bad_arguments_raise_clear_errors(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        WMRTrackEnv(**kwargs)
+
+
+@pytest.mark.parametrize("action, match", [
+    (np.array([np.nan, 0.0]), "action must be finite"),
+    (np.array([0.0, np.inf]), "action must be finite"),
+    (np.zeros(3), r"action must have shape \(2,\)"),
+    (np.zeros((2, 2)), r"action must have shape \(2,\)"),
+])
+def test_bad_actions_raise_clear_errors(action, match):
+    env = WMRTrackEnv()
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=match):
+        env.step(action)
+
+
+def _rollout(env, seed, steps=300):
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(123)
+    out = [obs]
+    for _ in range(steps):
+        obs, reward, terminated, truncated, info = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+        out.append(np.concatenate([obs, [reward], info["pose"], info["disturbance"]]))
+        if terminated or truncated:
+            break
+    return np.concatenate(out)
+
+
+def test_same_seed_same_trajectory_to_the_last_bit():
+    kwargs = dict(scenario="random", disturbance="random", initial_pose_noise=0.3)
+    a = _rollout(WMRTrackEnv(**kwargs), seed=7)
+    b = _rollout(WMRTrackEnv(**kwargs), seed=7)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, _rollout(WMRTrackEnv(**kwargs), seed=8))
+
+
+def test_reset_re_initialises_everything():
+    env = WMRTrackEnv(scenario="random", disturbance="random", initial_pose_noise=0.3)
+    first = _rollout(env, seed=3)
+    _rollout(env, seed=4)
+    assert np.array_equal(_rollout(env, seed=3), first)
+    # An unseeded reset after a seeded one continues the generator: a new draw, not a replay.
+    assert not np.array_equal(_rollout(env, seed=None), first)
+
+
+def test_servo_state_does_not_leak_between_episodes():
+    env = WMRTrackEnv(scenario="regulation")
+    _, info = env.reset(seed=0)
+    for _ in range(500):
+        env.step(np.array([0.5, 0.2], np.float32))
+    _, info_again = env.reset(seed=0)
+    assert np.array_equal(info_again["disturbance_estimate"], info["disturbance_estimate"])
+    assert np.array_equal(info_again["pose"], info["pose"])
+
+
+def test_rgb_array_render_draws_the_scene():
+    env = gym.make("WMRTrack-v0", render_mode="rgb_array")
+    env.reset(seed=0)
+    first = env.render()
+    for _ in range(20):
+        env.step(np.array([0.5, 0.0], np.float32))
+    frame = env.render()
+    assert frame.shape == (480, 480, 3) and frame.dtype == np.uint8
+    assert frame.std() > 0 and not np.array_equal(first, frame)
+    env.close()
+
+
+def test_non_rendering_env_keeps_no_trail():
+    env = WMRTrackEnv()
+    env.reset(seed=0)
+    for _ in range(10):
+        env.step(np.zeros(2, np.float32))
+    assert env._trail == [] and env._renderer is None
+
+
+def test_custom_robot_changes_the_diamond():
+    env = WMRTrackEnv(robot=RobotParams(a=2.0, d=0.5))
+    env.reset(seed=0)
+    *_, info = env.step(np.array([1.0, -1.0], np.float32))
+    assert info["command"] == pytest.approx([0.0, 4.0])
+
+
+def test_user_disturbance_object():
+    class Push:
+        def sample_parameters(self, np_random):
+            return np.array([np_random.uniform(1.0, 2.0)])
+
+        def force(self, t, theta, v_c, w_c, params, ops):
+            return params[0], 0.0 * t, 0.0 * t
+
+    env = WMRTrackEnv(scenario="regulation", disturbance=Push(), initial_pose=(0, 0, 0))
+    _, info = env.reset(seed=0)
+    *_, info = env.step(np.zeros(2, np.float32))
+    assert info["disturbance"][0] < -0.25  # a push along +x decelerates in (6)'s sign convention
+    assert math.isfinite(info["disturbance"][1])

@@ -1,0 +1,132 @@
+"""External disturbances: the generalized force ``g = F(q') + tau_d`` on the left of (6).
+
+A disturbance is any object with two methods (``PaperDisturbance`` is the smallest example):
+
+- ``sample_parameters(np_random) -> np.ndarray``: the episode's random draws as a flat float array (empty when
+  there are none). Called on every ``reset`` with the env's ``np_random``, so a seed fixes them.
+- ``force(t, theta, v_c, w_c, params, ops) -> (g1, g2, g3)``: the three components of ``F + tau_d`` (world
+  ``x``, ``y`` and ``theta`` rows of (6)) at time ``t``, heading ``theta`` and command ``(v_c, w_c)``.
+  ``params`` indexes like the sampled array (``params[i]`` is a float for one robot or an array for many);
+  ``ops`` has ``cos`` and ``sin``.
+
+The env maps ``g`` to the disturbance acceleration ``varpi`` of (7) with
+:func:`wmr_gym.model.disturbance_acceleration`.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+_EMPTY = np.zeros(0)
+
+
+@runtime_checkable
+class Disturbance(Protocol):
+    """The interface every disturbance follows; see the module docstring."""
+
+    def sample_parameters(self, np_random: np.random.Generator) -> np.ndarray: ...
+
+    def force(self, t: Any, theta: Any, v_c: Any, w_c: Any, params: Any, ops: Any) -> tuple[Any, Any, Any]: ...
+
+
+class NoDisturbance:
+    """``F = tau_d = 0``: the nominal robot."""
+
+    def sample_parameters(self, np_random: np.random.Generator) -> np.ndarray:
+        return _EMPTY
+
+    def force(self, t: Any, theta: Any, v_c: Any, w_c: Any, params: Any, ops: Any) -> tuple[Any, Any, Any]:
+        zero = t * 0.0
+        return zero, zero, zero
+
+
+class PaperDisturbance:
+    """Section 5's disturbance: ``f1 = f2 = f3 = v_c + w_c + 0.2`` (the commanded velocities, as printed) and
+    ``tau_d1 = tau_d2 = tau_d3 = sin t + cos t``, plus 3 from ``t = 10 s`` on."""
+
+    step_time = 10.0
+    step_size = 3.0
+
+    def sample_parameters(self, np_random: np.random.Generator) -> np.ndarray:
+        return _EMPTY
+
+    def force(self, t: Any, theta: Any, v_c: Any, w_c: Any, params: Any, ops: Any) -> tuple[Any, Any, Any]:
+        g = v_c + w_c + 0.2 + ops.sin(t) + ops.cos(t) + self.step_size * (t >= self.step_time)
+        return g, g, g
+
+
+class RandomDisturbance:
+    """A new disturbance every episode, for training robust agents. Per component ``i = 1, 2, 3``:
+
+    ``f_i = c_v,i v_c + c_w,i w_c + c_0,i`` and ``tau_d,i = A_i sin(omega_i t + phi_i) + S_i [t >= t_s,i]``,
+
+    each parameter drawn uniformly from the ranges below (the paper's disturbance has ``c_v = c_w = 1``,
+    ``c_0 = 0.2``, amplitude ``sqrt(2)`` at 1 rad/s and a step of 3 at 10 s, inside them).
+
+    ============  ======================  =====================================
+    parameter     default range           meaning
+    ============  ======================  =====================================
+    ``c_v``       [0, 1.5]                friction per commanded m/s
+    ``c_w``       [0, 1.5]                friction per commanded rad/s
+    ``c_0``       [-0.5, 0.5]             constant friction
+    ``A``         [0, 2]                  sinusoid amplitude
+    ``omega``     [0.2, 3] rad/s          sinusoid frequency
+    ``phi``       [0, 2 pi)               sinusoid phase
+    ``S``         [-3, 3]                 step size
+    ``t_s``       [0, 30] s               step time
+    ============  ======================  =====================================
+
+    :param scale: multiplies every amplitude (``c_v``, ``c_w``, ``c_0``, ``A``, ``S``); 0 gives no disturbance.
+    """
+
+    #: (low, high) of each parameter, in the order they are stored per component.
+    RANGES: dict[str, tuple[float, float]] = {
+        "c_v": (0.0, 1.5),
+        "c_w": (0.0, 1.5),
+        "c_0": (-0.5, 0.5),
+        "A": (0.0, 2.0),
+        "omega": (0.2, 3.0),
+        "phi": (0.0, 2.0 * np.pi),
+        "S": (-3.0, 3.0),
+        "t_s": (0.0, 30.0),
+    }
+    _SCALED = ("c_v", "c_w", "c_0", "A", "S")
+
+    def __init__(self, scale: float = 1.0) -> None:
+        if not (np.isfinite(scale) and scale >= 0):
+            raise ValueError(f"RandomDisturbance scale must be a finite number >= 0, got {scale!r}")
+        self.scale = float(scale)
+        low = np.array([lo for lo, _ in self.RANGES.values()])
+        high = np.array([hi for _, hi in self.RANGES.values()])
+        gain = np.array([self.scale if k in self._SCALED else 1.0 for k in self.RANGES])
+        self._low, self._high, self._gain = low, high, gain
+
+    def sample_parameters(self, np_random: np.random.Generator) -> np.ndarray:
+        draws = np_random.uniform(self._low, self._high, size=(3, len(self.RANGES))) * self._gain
+        return draws.ravel()
+
+    def force(self, t: Any, theta: Any, v_c: Any, w_c: Any, params: Any, ops: Any) -> tuple[Any, Any, Any]:
+        n = len(self.RANGES)
+        out = []
+        for i in range(3):
+            c_v, c_w, c_0, amp, omega, phi, step, t_s = (params[i * n + j] for j in range(n))
+            out.append(c_v * v_c + c_w * w_c + c_0 + amp * ops.sin(omega * t + phi) + step * (t >= t_s))
+        return out[0], out[1], out[2]
+
+
+DISTURBANCES = {"paper": PaperDisturbance, "none": NoDisturbance, "random": RandomDisturbance}
+
+
+def make_disturbance(spec: Any) -> Any:
+    """A disturbance from a name in :data:`DISTURBANCES` or a user object with the :class:`Disturbance` methods."""
+    if isinstance(spec, str):
+        if spec not in DISTURBANCES:
+            raise ValueError(f"disturbance={spec!r} is not known; valid choices: {sorted(DISTURBANCES)} or an object "
+                             "with sample_parameters(np_random) and force(t, theta, v_c, w_c, params, ops)")
+        return DISTURBANCES[spec]()
+    if isinstance(spec, Disturbance):
+        return spec
+    raise ValueError(f"disturbance must be one of {sorted(DISTURBANCES)} or an object with "
+                     f"sample_parameters(np_random) and force(t, theta, v_c, w_c, params, ops); got {spec!r}")

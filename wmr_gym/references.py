@@ -1,0 +1,260 @@
+"""Reference trajectories ``q_r(t)``, ``u_r(t) = (v_r, w_r)`` of the virtual robot, and the test scenarios.
+
+Every reference is defined by its velocities ``u_r(t)`` (from the paper's formulas where it gives them) and a
+start pose; the poses are integrated from them through kinematics (1), so ``q_r' = S(q_r) u_r`` holds exactly
+up to quadrature error (about 1e-7 m on the default 1 ms grid). Since ``theta_r' = w_r``, the offset term of
+(1) integrates in closed form: ``int -d w_r sin(theta_r) dt = d (cos theta_r - cos theta_r(0))``; only
+``int v_r (cos, sin)(theta_r) dt`` needs quadrature.
+
+With ``d != 0`` a path given by formulas is the path of the axle centre ``p``, not of the mass centre ``o``: the
+reference's ``o`` starts at the formula's start and runs ``d (cos theta_r - cos theta_r(0), sin theta_r -
+sin theta_r(0))`` away from the formula's path (at most about 5 cm in the double lane change; zero at the end of
+the parallel parking, which starts and ends at ``theta_r = pi``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+VelocityProfile = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+@dataclass(frozen=True)
+class ReferenceTrajectory:
+    """A reference tabulated on a uniform time grid.
+
+    :param dt: grid step [s]; ``times[k] = k dt``.
+    :param pose: ``(n, 3)`` reference poses ``q_r = (x_r, y_r, theta_r)`` (``theta_r`` continuous, not wrapped).
+    :param velocity: ``(n, 2)`` reference velocities ``u_r = (v_r, w_r)``.
+    """
+
+    dt: float
+    pose: np.ndarray
+    velocity: np.ndarray
+
+    @property
+    def times(self) -> np.ndarray:
+        return np.arange(len(self.pose)) * self.dt
+
+
+def integrate_reference(
+    profile: VelocityProfile, initial_pose: tuple[float, float, float], t_end: float, dt: float, d: float,
+    refine: int = 10,
+) -> ReferenceTrajectory:
+    """Tabulate ``q_r`` and ``u_r`` on ``[0, t_end]`` with step ``dt`` by integrating kinematics (1).
+
+    The quadrature (trapezoid) runs on a grid ``refine`` times finer than ``dt``.
+    """
+    n = int(math.ceil(t_end / dt - 1e-9)) + 1
+    fine_t = np.arange((n - 1) * refine + 1) * (dt / refine)
+    v_r, w_r = (np.broadcast_to(np.asarray(c, dtype=float), fine_t.shape) for c in profile(fine_t))
+    h = dt / refine
+    x0, y0, th0 = initial_pose
+    theta = th0 + np.concatenate(([0.0], np.cumsum(0.5 * h * (w_r[1:] + w_r[:-1]))))
+    vx, vy = v_r * np.cos(theta), v_r * np.sin(theta)
+    x = x0 + np.concatenate(([0.0], np.cumsum(0.5 * h * (vx[1:] + vx[:-1])))) + d * (np.cos(theta) - math.cos(th0))
+    y = y0 + np.concatenate(([0.0], np.cumsum(0.5 * h * (vy[1:] + vy[:-1])))) + d * (np.sin(theta) - math.sin(th0))
+    pose = np.stack([x, y, theta], axis=1)[::refine]
+    velocity = np.stack([v_r, w_r], axis=1)[::refine]
+    return ReferenceTrajectory(dt=dt, pose=np.ascontiguousarray(pose), velocity=np.ascontiguousarray(velocity))
+
+
+# --- velocity profiles of the scenarios -----------------------------------------------------------------------
+
+
+def circle_velocity(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Section 5.1: ``v_r = 1``, ``w_r = 0.75`` before 17 s, ``0.75 (18 - t)`` on [17, 18] s, 0 after."""
+    return np.ones_like(t), 0.75 * np.clip(18.0 - t, 0.0, 1.0)
+
+
+#: Speed along ``x`` of the double lane change; the paper gives none (DESIGN.md).
+LANE_CHANGE_SPEED = 1.0
+
+
+def lane_change_path(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Section 5.2: ``y_r(x)`` and its first two derivatives in ``x`` (``theta_r(x) = arctan y_r'(x)``)."""
+    k1, k2 = 2.4 / 25.0, 2.4 / 21.95
+    z1 = k1 * (x - 27.19) - 1.2
+    z2 = k2 * (x - 56.46) - 1.2
+    t1, t2 = np.tanh(z1), np.tanh(z2)
+    s1, s2 = 1.0 - t1**2, 1.0 - t2**2  # sech^2
+    y = 4.05 / 2 * (1 + t1) - 5.7 / 2 * (1 + t2)
+    dy = 4.05 / 2 * k1 * s1 - 5.7 / 2 * k2 * s2
+    ddy = -4.05 * k1**2 * s1 * t1 + 5.7 * k2**2 * s2 * t2
+    return y, dy, ddy
+
+
+def lane_change_velocity(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Velocities that move along the double lane change at ``x' = LANE_CHANGE_SPEED`` from ``x = 0``."""
+    _, dy, ddy = lane_change_path(LANE_CHANGE_SPEED * t)
+    return LANE_CHANGE_SPEED * np.sqrt(1 + dy**2), LANE_CHANGE_SPEED * ddy / (1 + dy**2)
+
+
+PARKING_A0, PARKING_B0, PARKING_C0 = 2.0, 2.0, 0.1
+PARKING_END = math.pi / (2 * PARKING_C0)
+
+
+def parking_path(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Section 5.3: ``x_r(t), y_r(t), theta_r(t)`` during the manoeuvre (``0 <= t <= pi / (2 c0)``)."""
+    a0, b0, c0 = PARKING_A0, PARKING_B0, PARKING_C0
+    phi = c0 * t + math.pi / 4
+    x = 2 * a0 * np.cos(phi) + a0 * math.sqrt(2)
+    y = b0 * np.sin(2 * phi) + b0
+    theta = math.pi - np.arctan(b0 * np.cos(2 * phi) / (a0 * np.sin(phi)))
+    return x, y, theta
+
+
+def parking_velocity(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Section 5.3's ``v_r``, ``w_r`` with two misprints mended (DESIGN.md): 0 (not ``pi``) after the end, and
+    ``b0 cos(2 c0 (t + pi/(4 c0)))`` in ``w_r``'s denominator, as differentiating ``theta_r`` gives."""
+    a0, b0, c0 = PARKING_A0, PARKING_B0, PARKING_C0
+    phi = c0 * t + math.pi / 4
+    moving = t <= PARKING_END
+    v = 2 * c0 * np.sqrt(a0**2 * np.sin(phi) ** 2 + b0**2 * np.cos(2 * phi) ** 2)
+    w = a0 * b0 * c0 * (np.cos(phi) * np.cos(2 * phi) + 2 * np.sin(phi) * np.sin(2 * phi)) / (
+        (a0 * np.sin(phi)) ** 2 + (b0 * np.cos(2 * phi)) ** 2
+    )
+    return np.where(moving, v, 0.0), np.where(moving, w, 0.0)
+
+
+FIGURE_EIGHT_SIZE, FIGURE_EIGHT_PERIOD = 3.0, 30.0
+
+
+def figure_eight_path(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Lemniscate of Gerono ``(A sin wt, A sin wt cos wt)`` and its derivatives ``x', y', x'', y''``."""
+    a, om = FIGURE_EIGHT_SIZE, 2 * math.pi / FIGURE_EIGHT_PERIOD
+    ph = om * t
+    x = a * np.sin(ph)
+    dx, dy = a * om * np.cos(ph), a * om * np.cos(2 * ph)
+    ddx, ddy = -a * om**2 * np.sin(ph), -2 * a * om**2 * np.sin(2 * ph)
+    return x, dx, dy, ddx, ddy
+
+
+def figure_eight_velocity(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Speed and turn rate along the figure eight (its speed never vanishes: ``cos`` and ``cos 2`` share no zero)."""
+    _, dx, dy, ddx, ddy = figure_eight_path(t)
+    speed2 = dx**2 + dy**2
+    return np.sqrt(speed2), (dx * ddy - dy * ddx) / speed2
+
+
+@dataclass(frozen=True)
+class RandomProfile:
+    """A smooth random ``u_r``: ``v_r = v0 + sum A_k sin(omega_k t + phi_k)``, ``w_r = sum B_k sin(nu_k t + psi_k)``.
+
+    Drawn by :func:`sample_random_profile` so that ``0 <= v_r <= 1.5 < a / sqrt(2)`` and ``|w_r| <= 1.2``: with the
+    paper's robot ``|v_r|/a + |w_r|/b <= 0.6``, well inside the diamond.
+    """
+
+    v0: float
+    v_amp: np.ndarray
+    v_freq: np.ndarray
+    v_phase: np.ndarray
+    w_amp: np.ndarray
+    w_freq: np.ndarray
+    w_phase: np.ndarray
+
+    def __call__(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        t = np.asarray(t)[..., None]
+        v = self.v0 + np.sum(self.v_amp * np.sin(self.v_freq * t + self.v_phase), axis=-1)
+        w = np.sum(self.w_amp * np.sin(self.w_freq * t + self.w_phase), axis=-1)
+        return v, w
+
+
+def sample_random_profile(np_random: np.random.Generator, components: int = 3) -> RandomProfile:
+    """Draw a :class:`RandomProfile`: ``v0`` in [0.3, 1.2], ``sum |A_k| <= min(v0, 1.5 - v0)``,
+    ``sum |B_k|`` in [0, 1.2], frequencies in [0.1, 0.8] rad/s."""
+    v0 = np_random.uniform(0.3, 1.2)
+    v_share = np_random.dirichlet(np.ones(components)) * np_random.uniform(0.0, min(v0, 1.5 - v0))
+    w_share = np_random.dirichlet(np.ones(components)) * np_random.uniform(0.0, 1.2)
+    return RandomProfile(
+        v0=v0,
+        v_amp=v_share,
+        v_freq=np_random.uniform(0.1, 0.8, components),
+        v_phase=np_random.uniform(0.0, 2 * np.pi, components),
+        w_amp=w_share * np_random.choice([-1.0, 1.0], components),
+        w_freq=np_random.uniform(0.1, 0.8, components),
+        w_phase=np_random.uniform(0.0, 2 * np.pi, components),
+    )
+
+
+# --- scenarios ------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Episode:
+    """What a scenario draws at reset: the reference's velocity profile and start, and the robot's start."""
+
+    profile: VelocityProfile
+    reference_start: tuple[float, float, float]
+    robot_pose: tuple[float, float, float]
+    robot_velocity: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A test case: a reference, a default duration and a default start of the robot.
+
+    :param name: the ``scenario=`` name.
+    :param duration: default episode length [s].
+    :param draw: ``draw(np_random) -> Episode``; deterministic scenarios ignore ``np_random``.
+    :param description: one line for docs and tables.
+    """
+
+    name: str
+    duration: float
+    draw: Callable[[np.random.Generator], Episode]
+    description: str
+
+
+def _fixed(profile: VelocityProfile, reference_start, robot_pose, start_moving: bool):
+    def draw(np_random: np.random.Generator) -> Episode:
+        v0, w0 = (float(np.asarray(c).reshape(-1)[0]) for c in profile(np.zeros(1)))
+        velocity = (v0, w0) if start_moving else (0.0, 0.0)
+        return Episode(profile, tuple(reference_start), tuple(robot_pose), velocity)
+
+    return draw
+
+
+def _zero_velocity(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return np.zeros_like(t), np.zeros_like(t)
+
+
+def _draw_random(np_random: np.random.Generator) -> Episode:
+    profile = sample_random_profile(np_random)
+    start = (0.0, 0.0, float(np_random.uniform(-np.pi, np.pi)))
+    offset = np_random.uniform([-2.0, -2.0, -np.pi / 2], [2.0, 2.0, np.pi / 2])
+    robot = tuple(float(s + o) for s, o in zip(start, offset))
+    return Episode(profile, start, robot, (0.0, 0.0))
+
+
+_parking_start = tuple(float(c[0]) for c in parking_path(np.zeros(1)))
+
+SCENARIOS: dict[str, Scenario] = {
+    s.name: s
+    for s in (
+        Scenario("circle", 30.0, _fixed(circle_velocity, (0.0, 0.0, math.pi / 4), (3.0, -2.0, math.pi), False),
+                 "5.1: v_r = 1, w_r = 0.75 then ramped to 0 at 18 s; start (3, -2, pi) against (0, 0, pi/4)"),
+        Scenario("double_lane_change", 100.0,
+                 _fixed(lane_change_velocity, (0.0, float(lane_change_path(np.zeros(1))[0][0]),
+                                               float(np.arctan(lane_change_path(np.zeros(1))[1][0]))),
+                        (0.0, float(lane_change_path(np.zeros(1))[0][0]),
+                         float(np.arctan(lane_change_path(np.zeros(1))[1][0]))), True),
+                 "5.2: y_r(x), theta_r(x) at x' = 1 m/s for x in [0, 100] m; starts on the reference, moving"),
+        Scenario("parallel_parking", 25.0, _fixed(parking_velocity, _parking_start, (5.0, 3.0, 3 * math.pi / 4), False),
+                 "5.3: a0 = b0 = 2, c0 = 0.1, ends at 15.7 s at (0, 0, pi); start (5, 3, 3pi/4)"),
+        Scenario("regulation", 20.0, _fixed(_zero_velocity, (0.0, 0.0, 0.0), (0.0, 3.0, 3 * math.pi / 4), False),
+                 "5.3: constant reference (0, 0, 0); start (0, 3, 3pi/4)"),
+        Scenario("figure_eight", FIGURE_EIGHT_PERIOD,
+                 _fixed(figure_eight_velocity, (0.0, 0.0, math.pi / 4), (0.0, 0.0, math.pi / 4), True),
+                 "lemniscate of Gerono, 3 m, one lap in 30 s; starts on the reference, moving"),
+        Scenario("random", 20.0, _draw_random,
+                 "a new smooth reference each reset (|v_r| <= 1.5, |w_r| <= 1.2); start up to 2 m, pi/2 off"),
+    )
+}
+
+#: The four scenarios of the paper's section 5.
+PAPER_SCENARIOS = ("circle", "double_lane_change", "parallel_parking", "regulation")
