@@ -305,7 +305,8 @@ class ADRCMPCPolicy:
             x_prev = x_k1
         cost += weights.terminal * ca.sumsqr(x_prev[:2]) + cfg.slack_weight * sigma + sigma**2
         g.append(ca.sumsqr(x_prev[:2]) - sigma)
-        nlp = {"x": w, "p": ca.vertcat(x0, ur), "f": cost, "g": ca.vertcat(*g)}
+        g_all = ca.vertcat(*g)
+        nlp = {"x": w, "p": ca.vertcat(x0, ur), "f": cost, "g": g_all}
 
         ng = 4 * n + 1
         lbg, ubg = np.zeros(ng), np.zeros(ng)

@@ -74,7 +74,8 @@ def test_parallel_parking_reference_matches_the_papers_formulas():
     assert ref.pose[:, 0] == pytest.approx(ox, abs=1e-5)
     assert ref.pose[:, 1] == pytest.approx(oy, abs=1e-5)
     # Ends at the origin facing pi (theta_r kept continuous), and v_r jumps to 0 after.
-    assert ref.pose[-1] == pytest.approx([0.0, 0.0, math.pi], abs=1e-4)
+    at_end = integrate_reference(episode.profile, episode.reference_start, PARKING_END, PARKING_END / 1000, ROBOT.d)
+    assert at_end.pose[-1] == pytest.approx([0.0, 0.0, math.pi], abs=1e-6)
     assert parking_velocity(np.array([PARKING_END + 0.1]))[0][0] == 0.0
 
 

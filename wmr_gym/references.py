@@ -1,14 +1,13 @@
 """Reference trajectories ``q_r(t)``, ``u_r(t) = (v_r, w_r)`` of the virtual robot, and the test scenarios.
 
 Every reference is defined by its velocities ``u_r(t)`` (from the paper's formulas where it gives them) and a
-start pose; the poses are integrated from them through kinematics (1), so ``q_r' = S(q_r) u_r`` holds exactly
-up to quadrature error (about 1e-7 m on the default 1 ms grid). Since ``theta_r' = w_r``, the offset term of
-(1) integrates in closed form: ``int -d w_r sin(theta_r) dt = d (cos theta_r - cos theta_r(0))``; only
-``int v_r (cos, sin)(theta_r) dt`` needs quadrature.
+start pose; the poses are integrated from them through kinematics (1) (:func:`integrate_reference`), so
+``q_r' = S(q_r) u_r`` holds up to the integration error (about 1e-9 m on the default 1 ms grid).
 
-With ``d != 0`` a path given by formulas is the path of the axle centre ``p``, not of the mass centre ``o``: the
-reference's ``o`` starts at the formula's start and runs ``d (cos theta_r - cos theta_r(0), sin theta_r -
-sin theta_r(0))`` away from the formula's path (at most about 5 cm in the double lane change; zero at the end of
+With ``d != 0`` a path given by formulas is the path of the axle centre ``p``, not of the mass centre ``o``
+(``p' = v (cos theta, sin theta)`` by (1)). Since ``theta_r' = w_r``, the offset term of (1) integrates in closed
+form, ``int d w_r (-sin, cos)(theta_r) dt = d (cos theta_r - cos theta_r(0), sin theta_r - sin theta_r(0))``: the
+reference's ``o`` starts at the formula's start and runs that far from the formula's path (at most about 5 cm in the double lane change; zero at the end of
 the parallel parking, which starts and ends at ``theta_r = pi``).
 """
 
@@ -19,6 +18,8 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
+
+from wmr_gym.model import kinematics, sinc
 
 VelocityProfile = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
@@ -45,21 +46,28 @@ def integrate_reference(
     profile: VelocityProfile, initial_pose: tuple[float, float, float], t_end: float, dt: float, d: float,
     refine: int = 10,
 ) -> ReferenceTrajectory:
-    """Tabulate ``q_r`` and ``u_r`` on ``[0, t_end]`` with step ``dt`` by integrating kinematics (1).
+    """Tabulate ``q_r`` and ``u_r`` on ``[0, t_end]`` (rounded up to whole steps ``dt``) through kinematics (1).
 
-    The quadrature (trapezoid) runs on a grid ``refine`` times finer than ``dt``.
+    On a grid ``refine`` times finer than ``dt``, ``u_r`` is sampled at each interval's middle and held, and the
+    pose moves by the exact constant-velocity step of (1) (:func:`~wmr_gym.model.pose_step`'s arc, here
+    vectorized over the intervals: the heading is a cumulative sum, so each arc is known up front). Smooth
+    profiles come out second-order accurate (about 1e-9 m at 1 ms); a jump of ``u_r`` on a fine grid point
+    is exact.
     """
     n = int(math.ceil(t_end / dt - 1e-9)) + 1
-    fine_t = np.arange((n - 1) * refine + 1) * (dt / refine)
-    v_r, w_r = (np.broadcast_to(np.asarray(c, dtype=float), fine_t.shape) for c in profile(fine_t))
     h = dt / refine
+    mid_t = (np.arange((n - 1) * refine) + 0.5) * h
+    v_mid, w_mid = (np.broadcast_to(np.asarray(c, dtype=float), mid_t.shape) for c in profile(mid_t))
     x0, y0, th0 = initial_pose
-    theta = th0 + np.concatenate(([0.0], np.cumsum(0.5 * h * (w_r[1:] + w_r[:-1]))))
-    vx, vy = v_r * np.cos(theta), v_r * np.sin(theta)
-    x = x0 + np.concatenate(([0.0], np.cumsum(0.5 * h * (vx[1:] + vx[:-1])))) + d * (np.cos(theta) - math.cos(th0))
-    y = y0 + np.concatenate(([0.0], np.cumsum(0.5 * h * (vy[1:] + vy[:-1])))) + d * (np.sin(theta) - math.sin(th0))
+    theta = th0 + np.concatenate(([0.0], np.cumsum(h * w_mid)))
+    half_turn = 0.5 * h * w_mid
+    dx, dy, _ = kinematics(theta[:-1] + half_turn, v_mid, w_mid, d, np)
+    shrink = h * sinc(half_turn, np)
+    x = x0 + np.concatenate(([0.0], np.cumsum(shrink * dx)))
+    y = y0 + np.concatenate(([0.0], np.cumsum(shrink * dy)))
     pose = np.stack([x, y, theta], axis=1)[::refine]
-    velocity = np.stack([v_r, w_r], axis=1)[::refine]
+    grid_t = np.arange(n) * dt
+    velocity = np.stack([np.broadcast_to(np.asarray(c, dtype=float), grid_t.shape) for c in profile(grid_t)], axis=1)
     return ReferenceTrajectory(dt=dt, pose=np.ascontiguousarray(pose), velocity=np.ascontiguousarray(velocity))
 
 
