@@ -1,0 +1,53 @@
+"""Env steps per second: WMRTrack-v0 (ADRC servo, paper disturbances, full observation, no rendering).
+
+Prints medians over repeats, and Gymnasium's Pendulum-v1 measured in the same run for a machine-independent
+ratio. Usage: ``python benchmarks/env_throughput.py [--steps N] [--repeats R]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import numpy as np
+
+import wmr_gym  # noqa: F401  (registers WMRTrack-v0)
+
+
+def steps_per_second(env: gym.Env, steps: int, repeats: int, seed: int = 0) -> float:
+    """Median steps/s of ``repeats`` runs of ``steps`` random actions, resets included where episodes end."""
+    rng = np.random.default_rng(seed)
+    actions = rng.uniform(-0.3, 0.3, (steps,) + env.action_space.shape).astype(np.float32)
+    rates = []
+    for _ in range(repeats):
+        env.reset(seed=seed)
+        start = time.perf_counter()
+        for action in actions:
+            _, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                env.reset()
+        rates.append(steps / (time.perf_counter() - start))
+    return float(np.median(rates))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=5000)
+    parser.add_argument("--repeats", type=int, default=7)
+    args = parser.parse_args()
+    # A long episode so that the figure is the step's cost, not the reset's.
+    kwargs = dict(scenario="circle", disturbance="paper", inner_loop="adrc", duration=1000.0, max_tracking_error=1e6)
+    rows = [
+        ("WMRTrack-v0 via gym.make (checker + order wrappers)", gym.make("WMRTrack-v0", **kwargs)),
+        ("WMRTrack-v0 unwrapped", wmr_gym.WMRTrackEnv(**kwargs)),
+        ("Pendulum-v1 via gym.make (no inner loop)", gym.make("Pendulum-v1", max_episode_steps=10**9)),
+    ]
+    figures = {name: steps_per_second(env, args.steps, args.repeats) for name, env in rows}
+    pendulum = figures[rows[2][0]]
+    for name, rate in figures.items():
+        print(f"{name:55s} {rate:10,.0f} steps/s  ({1e6 / rate:6.1f} us/step, {rate / pendulum:4.2f}x Pendulum)")
+
+
+if __name__ == "__main__":
+    main()
