@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Callable, Protocol
 
 import gymnasium as gym
 import numpy as np
@@ -42,7 +42,8 @@ class Trajectory:
     :param fallback: ``(n,)`` whether the policy fell back to its safe law (``False`` for policies without one).
     :param solver_iterations: ``(n,)`` solver iterations (-1 where the policy reports none).
     :param terminated: whether the episode ended by termination (not truncation).
-    :param predictions: the MPC's predicted error trajectories, when recorded (``record_predictions=True``).
+    :param predictions: per step, the MPC's plan ``{"times", "states", "commands"}`` (predicted error states and
+        commands over the horizon), when recorded (``record_predictions=True``).
     """
 
     t: np.ndarray
@@ -78,21 +79,25 @@ class Trajectory:
 _STATE_KEYS = ("pose", "reference_pose", "tracking_error", "velocity", "wheel_torques", "disturbance")
 
 
-def _step_stats(policy: Any) -> tuple[bool, int, Any]:
-    """Fallback flag, iterations and predicted trajectory of the policy's last call, where it reports them."""
+def _step_stats(policy: Any, with_prediction: bool) -> tuple[bool, int, Any]:
+    """Fallback flag, iterations and (if asked) the predicted plan of the policy's last call, where it reports
+    them in ``last_stats`` (one entry per env, as :class:`~baselines.mpc.ADRCMPCPolicy` does)."""
     stats = getattr(policy, "last_stats", None)
     if isinstance(stats, (list, tuple)):
         stats = stats[0] if stats else None
     if stats is None:
         return False, -1, None
-    get = stats.get if isinstance(stats, dict) else (lambda k, default=None: getattr(stats, k, default))
-    iterations = get("iterations", -1)
-    return bool(get("fallback", False)), int(-1 if iterations is None else iterations), get("prediction", None)
+    iterations = getattr(stats, "iterations", -1)
+    prediction = None
+    if with_prediction and hasattr(stats, "states"):
+        prediction = {"times": stats.times, "states": stats.states, "commands": stats.commands}
+    return bool(getattr(stats, "fallback", False)), int(-1 if iterations is None else iterations), prediction
 
 
 def rollout(
     policy: Policy, env: gym.Env, seed: int | None = None, deterministic: bool = True,
     record_predictions: bool = False, policy_name: str | None = None, max_steps: int | None = None,
+    on_step: Callable[[], Any] | None = None,
 ) -> Trajectory:
     """Run ``policy`` on ``env`` for one episode from ``env.reset(seed=seed)``.
 
@@ -103,6 +108,7 @@ def rollout(
     :param record_predictions: keep the policy's predicted trajectory of every step (MPC policies).
     :param policy_name: the name recorded in the trajectory (default: the policy's class name).
     :param max_steps: stop after this many steps even if the episode goes on.
+    :param on_step: called after every step (a progress bar's ``update``, for example).
     :return: the recorded :class:`Trajectory`.
     """
     if not hasattr(policy, "predict"):
@@ -127,7 +133,7 @@ def rollout(
                                               deterministic=deterministic)
         steps["compute_time"].append(time.perf_counter() - start)
         episode_start = np.zeros(1, dtype=bool)
-        fallback, iterations, prediction = _step_stats(policy)
+        fallback, iterations, prediction = _step_stats(policy, record_predictions)
         obs, reward, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32).reshape(2))
         steps["fallback"].append(fallback)
         steps["solver_iterations"].append(iterations)
@@ -140,6 +146,8 @@ def rollout(
             states[k].append(info[k])
         t.append(info["t"])
         estimate.append(info.get("disturbance_estimate", np.full(2, np.nan)))
+        if on_step is not None:
+            on_step()
         if max_steps is not None and len(t) > max_steps:
             break
     base = env.unwrapped

@@ -1,0 +1,21 @@
+"""Baselines for WMRTrack: the paper's ADRC+MPC outer loop and its terminal controller (28), as policies with
+SB3's ``predict``; and the rollout and metrics that measure every policy the same way.
+
+Nothing here imports torch or SB3.
+"""
+
+from baselines.metrics import PAPER_LANE_CHANGE_SSE, episode_metrics, summarize, sum_squared_error
+from baselines.rollout import Trajectory, rollout
+from baselines.terminal_controller import TerminalControllerPolicy, terminal_control
+
+__all__ = [
+    "PAPER_LANE_CHANGE_SSE", "TerminalControllerPolicy", "Trajectory", "episode_metrics", "rollout", "summarize",
+    "sum_squared_error", "terminal_control",
+]
+
+try:  # the MPC policy, once present
+    from baselines.mpc import ADRCMPCPolicy, MPCConfig  # noqa: F401
+
+    __all__ += ["ADRCMPCPolicy", "MPCConfig"]
+except ImportError:  # pragma: no cover
+    pass
