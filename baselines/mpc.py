@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import casadi as ca
@@ -59,8 +59,11 @@ class MPCConfig:
         the paper-faithful grid is 300 x 0.01 s (``dt = h``), see :meth:`paper`.
     :param solver: ``"sqp"`` (CasADi ``sqpmethod`` + ``qrqp``, exact Hessian, iteration cap ``max_iter``: the fast
         default) or ``"ipopt"`` (interior point, full primal-dual warm start: the robust setting).
-    :param max_iter: iteration cap of the solver (SQP: a small cap makes it RTI-like; the capped iterate is used
+    :param max_iter: iteration cap of a warm-started solve; ``None``: 1 for SQP (real-time iteration: one SQP step
+        per control step from the shifted plan), 100 for IPOPT. The capped iterate is used
         when its primal infeasibility is below ``max_infeasibility``).
+    :param cold_max_iter: iteration cap of a cold solve (first step of an episode, or after a failure), which
+        starts from law (28) rolled out over the horizon; ``None``: 50.
     :param tol: optimality/feasibility tolerance passed to the solver.
     :param max_infeasibility: largest primal infeasibility (inf-norm of the shooting defects and constraint
         violations) of an accepted plan; above it the fallback is used.
@@ -80,8 +83,9 @@ class MPCConfig:
     horizon_dt: float = 0.1
     solver: str = "sqp"
     max_iter: int | None = None
+    cold_max_iter: int | None = None
     tol: float = 1e-6
-    max_infeasibility: float = 1e-3
+    max_infeasibility: float = 1e-2
     time_budget: float | None = None
     terminal_constraint: str = "soft"
     slack_weight: float = 1e3
@@ -100,9 +104,11 @@ class MPCConfig:
         if self.terminal_constraint not in TERMINAL_CONSTRAINTS:
             raise ValueError(f"MPCConfig.terminal_constraint={self.terminal_constraint!r} is not known; valid "
                              f"choices: {list(TERMINAL_CONSTRAINTS)}")
-        if self.max_iter is not None and (isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int)
-                                          or self.max_iter < 1):
-            raise ValueError(f"MPCConfig.max_iter must be None or a whole number >= 1, got {self.max_iter!r}")
+        for name in ("max_iter", "cold_max_iter"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer))
+                                      or value < 1):
+                raise ValueError(f"MPCConfig.{name} must be None or a whole number >= 1, got {value!r}")
         for name in ("tol", "max_infeasibility", "slack_weight", "k1", "k2"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -123,45 +129,70 @@ class MPCConfig:
         return cls(**{"horizon_steps": 300, "horizon_dt": 0.01, **overrides})
 
 
-@dataclass
 class SolveStats:
-    """Statistics of one env's last call.
+    """Statistics of one env's last call (the plan is decoded from the solver's output only when read).
 
-    :param wall_time: wall time of the solver call [s] (0 when no solve was attempted).
-    :param iterations: solver iterations.
-    :param status: solver return status, or why the fallback was used.
-    :param success: the plan was accepted (``fallback`` is its negation).
-    :param fallback: the returned command is law (28) projected onto the diamond.
-    :param cost: optimal cost ``J`` of (26) (with the slack's penalty); ``nan`` on fallback.
-    :param slack: the slack ``sigma`` of (32)-(33) [m^2]; > 0 means the constraints could not be met.
-    :param infeasibility: primal infeasibility of the returned iterate.
-    :param times: ``(N + 1,)`` prediction times relative to now [s].
-    :param states: ``(N + 1, 3)`` predicted ``(x_e, y_e, theta_e)``.
-    :param commands: ``(N, 2)`` planned ``(v_c, w_c)`` per stage [m/s, rad/s].
+    :ivar wall_time: wall time of the solver call, warm-start shift included [s].
+    :ivar iterations: solver iterations.
+    :ivar status: solver return status; ``"fallback: <why>"`` when the fallback was used.
+    :ivar success: the plan was accepted (``fallback`` is its negation).
+    :ivar fallback: the returned command is law (28) projected onto the diamond.
+    :ivar cost: optimal cost ``J`` of (26) (with the slack's penalty); ``nan`` on fallback.
+    :ivar slack: the slack ``sigma`` of (32)-(33) [m^2]; > 0 means they could not be met.
+    :ivar infeasibility: primal infeasibility of the solver's iterate (shooting defects, violated rows).
+    :ivar cold_start: the solve started from the rolled-out law (28) instead of the shifted previous plan.
     """
 
-    wall_time: float = 0.0
-    iterations: int = 0
-    status: str = "not solved"
-    success: bool = False
-    fallback: bool = False
-    cost: float = math.nan
-    slack: float = 0.0
-    infeasibility: float = math.nan
-    times: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    states: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    commands: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    __slots__ = ("wall_time", "iterations", "status", "success", "fallback", "cost", "slack", "infeasibility",
+                 "cold_start", "_plan", "_x0", "_robot", "_times")
+
+    def __init__(self, wall_time: float = 0.0, iterations: int = 0, status: str = "not solved",
+                 success: bool = False, fallback: bool = False, cost: float = math.nan, slack: float = 0.0,
+                 infeasibility: float = math.nan, cold_start: bool = False, plan: Any = None,
+                 x0: np.ndarray | None = None, robot: RobotParams | None = None,
+                 times: np.ndarray | None = None) -> None:
+        self.wall_time, self.iterations, self.status = wall_time, iterations, status
+        self.success, self.fallback, self.cost, self.slack = success, fallback, cost, slack
+        self.infeasibility, self.cold_start = infeasibility, cold_start
+        self._plan, self._x0, self._robot, self._times = plan, x0, robot, times
+
+    @property
+    def times(self) -> np.ndarray:
+        """``(N + 1,)`` prediction times relative to now [s]."""
+        return np.zeros(0) if self._times is None else self._times
+
+    def _blocks(self) -> np.ndarray:
+        return np.asarray(self._plan).ravel()[:-1].reshape(-1, 5)
+
+    @property
+    def states(self) -> np.ndarray:
+        """``(N + 1, 3)`` predicted error states ``(x_e, y_e, theta_e)``, the measured one first."""
+        if self._plan is None:
+            return np.zeros((0, 3))
+        return np.vstack((self._x0, self._blocks()[:, 2:]))
+
+    @property
+    def commands(self) -> np.ndarray:
+        """``(N, 2)`` planned commands ``(v_c, w_c)`` per stage [m/s, rad/s] (the solver's, even on fallback)."""
+        if self._plan is None:
+            return np.zeros((0, 2))
+        blocks = self._blocks()
+        return np.column_stack(diamond_to_velocity(blocks[:, 0], blocks[:, 1], self._robot))
+
+    def __repr__(self) -> str:
+        return (f"SolveStats(wall_time={self.wall_time:.3g}, iterations={self.iterations}, status={self.status!r}, "
+                f"fallback={self.fallback}, cost={self.cost:.6g}, slack={self.slack:.3g}, "
+                f"infeasibility={self.infeasibility:.3g}, cold_start={self.cold_start})")
 
 
 class _WarmStart:
-    """One env's solver memory: the last accepted primal-dual solution (``None`` means cold start)."""
+    """One env's solver memory: the last accepted primal-dual solution as CasADi DMs (no conversions per call)."""
 
-    __slots__ = ("w", "lam_x", "lam_g")
+    __slots__ = ("w", "lam_x", "lam_g", "cold")
 
-    def __init__(self) -> None:
-        self.w: np.ndarray | None = None
-        self.lam_x: np.ndarray | None = None
-        self.lam_g: np.ndarray | None = None
+    def __init__(self, nw: int, ng: int) -> None:
+        self.w, self.lam_x, self.lam_g = ca.DM.zeros(nw), ca.DM.zeros(nw), ca.DM.zeros(ng)
+        self.cold = True
 
 
 def _interpolation_matrix(src_times: np.ndarray, dst_times: np.ndarray) -> np.ndarray:
@@ -233,8 +264,9 @@ class ADRCMPCPolicy:
         else:
             self._interp = _interpolation_matrix(preview_times, self._times)
         self._ur_slice = slice(layout.reference_velocity.start, layout.preview.stop)
-        self._build_nlp()
+        # The warm start moves forward by h = control_dt, a fraction of a stage on the default grid.
         self._shift = _interpolation_matrix(np.arange(n, dtype=float), np.arange(n) + self.control_dt / dt)
+        self._build_nlp()
         self._warm: list[_WarmStart] = []
         self.last_stats: list[SolveStats] = []
         self.solves = 0
@@ -325,35 +357,14 @@ class ADRCMPCPolicy:
         self._lbx, self._ubx, self._lbg, self._ubg = lbx, ubx, lbg, ubg
         self._nw, self._ng = 5 * n + 1, ng
 
+        warm_iter = cfg.max_iter if cfg.max_iter is not None else (100 if cfg.solver == "ipopt" else 1)
+        cold_iter = cfg.cold_max_iter if cfg.cold_max_iter is not None else 50
         if cfg.solver == "ipopt":
-            ipopt = {
-                "print_level": 0, "sb": "yes", "tol": cfg.tol, "acceptable_tol": 1e-4,
-                "max_iter": cfg.max_iter if cfg.max_iter is not None else 100,
-                # The full warm start: without these IPOPT pushes the shifted solution away from the bounds and
-                # restarts mu at 0.1, which costs it most of the warm start's gain.
-                "warm_start_init_point": "yes", "mu_init": 1e-3,
-                "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
-                "warm_start_slack_bound_push": 1e-6, "warm_start_bound_frac": 1e-6,
-                "warm_start_slack_bound_frac": 1e-6,
-            }
-            if cfg.time_budget is not None:
-                ipopt["max_wall_time"] = cfg.time_budget
-            opts = {"expand": True, "print_time": False, "ipopt": ipopt}
             self._accepted = _IPOPT_ACCEPTED
         else:
-            opts = {
-                "expand": True, "print_time": False, "print_header": False, "print_iteration": False,
-                "print_status": False, "qpsol": "qrqp",
-                "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False,
-                                  "error_on_fail": False},
-                "hessian_approximation": "exact",
-                # The exact Hessian of the Lagrangian is indefinite away from the optimum (the rotation terms of (4)).
-                "convexify_strategy": "regularize",
-                "max_iter": cfg.max_iter if cfg.max_iter is not None else 10,
-                "tol_pr": cfg.tol, "tol_du": cfg.tol, "error_on_fail": False,
-            }
             self._accepted = _SQP_ACCEPTED
-        self._solver = ca.nlpsol("adrc_mpc", cfg.solver if cfg.solver == "ipopt" else "sqpmethod", nlp, opts)
+        self._solver = self._make_solver(nlp, warm_iter, "adrc_mpc")
+        cold_solver = self._make_solver(nlp, cold_iter, "adrc_mpc_cold")
 
         # Cold-start guess: roll law (28) forward (scaled radially into the square; only an initial guess).
         x_cur = x0
@@ -367,14 +378,86 @@ class ADRCMPCPolicy:
             x_cur, _ = stage(x_cur, s_l, ur_k, ur[2 * k + 2:2 * k + 4])
             guess += [s_l, x_cur]
         guess.append(ca.DM(0.0))
-        self._cold_guess = ca.Function("cold_guess", [x0, ur], [ca.vertcat(*guess)]).expand()
+        cold_guess = ca.Function("cold_guess", [x0, ur], [ca.vertcat(*guess)]).expand()
+        n_par = ca.vertcat(x0, ur).numel()
+        self._step_warm = self._wrap_solver(self._solver, None, n_par)
+        self._step_cold = self._wrap_solver(cold_solver, cold_guess, n_par)
+
+    def _make_solver(self, nlp: dict, max_iter: int, name: str) -> ca.Function:
+        cfg = self.config
+        if cfg.solver == "ipopt":
+            ipopt = {
+                "print_level": 0, "sb": "yes", "tol": cfg.tol, "acceptable_tol": 1e-4, "max_iter": max_iter,
+                # The full warm start: without these IPOPT pushes the shifted solution away from the bounds and
+                # restarts mu at 0.1, which costs it most of the warm start's gain.
+                "warm_start_init_point": "yes", "mu_init": 1e-3,
+                "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
+                "warm_start_slack_bound_push": 1e-6, "warm_start_bound_frac": 1e-6,
+                "warm_start_slack_bound_frac": 1e-6,
+            }
+            if cfg.time_budget is not None:
+                ipopt["max_wall_time"] = cfg.time_budget
+            return ca.nlpsol(name, "ipopt", nlp, {"expand": True, "print_time": False, "ipopt": ipopt})
+        opts = {
+            "expand": True, "print_time": False, "print_header": False, "print_iteration": False,
+            "print_status": False, "qpsol": "qrqp",
+            "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False},
+            "hessian_approximation": "exact",
+            # The exact Hessian of the Lagrangian is indefinite away from the optimum (the rotation terms of (4)).
+            "convexify_strategy": "regularize",
+            "max_iter": max_iter, "tol_pr": cfg.tol, "tol_du": cfg.tol, "error_on_fail": False,
+        }
+        return ca.nlpsol(name, "sqpmethod", nlp, opts)
+
+    def _wrap_solver(self, solver: ca.Function, cold_guess: ca.Function | None, n_par: int) -> ca.Function:
+        """One CasADi call per control step: warm-start shift, solve, infeasibility, first command.
+
+        Converting numpy arrays to DMs costs ~20 us each, so the warm start stays in DMs from call to call and
+        the shift happens inside the graph.
+        """
+        n, nw, ng = self._n, self._nw, self._ng
+        w_prev, lx_prev, lg_prev = ca.MX.sym("w_prev", nw), ca.MX.sym("lam_x_prev", nw), ca.MX.sym("lam_g_prev", ng)
+        p = ca.MX.sym("p", n_par)
+        shift = ca.sparsify(ca.DM(self._shift))  # new stage k = sum_j shift[k, j] old stage j
+
+        def shifted(vec: ca.MX, width: int, rows: int) -> ca.MX:
+            blocks = ca.reshape(vec[:rows * width], width, rows)  # column k = stage k
+            return ca.vertcat(ca.vec(ca.mtimes(blocks, shift.T)), vec[rows * width:])
+
+        w_s = shifted(w_prev, 5, n)
+        # theta_e is wrapped in the observation but continuous in the plan: keep the plan on the measured branch.
+        turn = 2 * math.pi * ca.floor((w_s[4] - p[2]) / (2 * math.pi) + 0.5)
+        theta_mask = np.zeros(nw)
+        theta_mask[4:5 * n:5] = 1.0
+        w_s = w_s - turn * ca.DM(theta_mask)
+        if cold_guess is None:
+            x_init, lx_init, lg_init = w_s, shifted(lx_prev, 5, n), shifted(lg_prev, 4, n)
+        else:
+            x_init, lx_init, lg_init = cold_guess(p[:3], p[3:]), ca.DM.zeros(nw), ca.DM.zeros(ng)
+        sol = solver(x0=x_init, p=p, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg,
+                     lam_x0=lx_init, lam_g0=lg_init)
+        w, g = sol["x"], sol["g"]
+        defects = ca.vertcat(*[g[4 * k:4 * k + 3] for k in range(n)])
+        rows = ca.vertcat(*[g[4 * k + 3] for k in range(n)], g[4 * n])
+        row_bounds = np.concatenate((self._ubg[3:4 * n:4], [self._ubg[-1]]))
+        finite = np.isfinite(row_bounds)
+        violation = [ca.mmax(ca.fabs(defects))]
+        if finite.any():
+            violation.append(ca.mmax(rows[np.flatnonzero(finite).tolist()] - ca.DM(row_bounds[finite])))
+        s_all = ca.vertcat(*[w[5 * k:5 * k + 2] for k in range(n)])
+        violation += [ca.mmax(ca.fabs(s_all)) - 1.0, -w[-1], 0]
+        infeasibility = ca.mmax(ca.vertcat(*violation))
+        return ca.Function("mpc_step", [w_prev, lx_prev, lg_prev, p],
+                           [w, sol["lam_x"], sol["lam_g"], sol["f"], infeasibility, w[:2], w[-1]],
+                           ["w_prev", "lam_x_prev", "lam_g_prev", "p"],
+                           ["w", "lam_x", "lam_g", "f", "infeasibility", "s0", "sigma"])
 
     # --- the policy ---------------------------------------------------------------------------------------
 
     def reset(self, n_envs: int | None = None) -> None:
         """Forget every warm start (and set the number of envs, if given). The counters are kept."""
         count = len(self._warm) if n_envs is None else n_envs
-        self._warm = [_WarmStart() for _ in range(count)]
+        self._warm = [_WarmStart(self._nw, self._ng) for _ in range(count)]
         self.last_stats = [SolveStats() for _ in range(count)]
 
     def predict(
@@ -398,7 +481,7 @@ class ADRCMPCPolicy:
             if starts.size != n_envs:
                 raise ValueError(f"episode_start must have one entry per observation ({n_envs}), got {starts.size}")
             for i in np.flatnonzero(starts):
-                self._warm[i] = _WarmStart()
+                self._warm[i] = _WarmStart(self._nw, self._ng)
         actions = np.empty((n_envs, 2), dtype=np.float32)
         for i in range(n_envs):
             actions[i] = self._solve_one(obs[i], i)
@@ -407,77 +490,51 @@ class ADRCMPCPolicy:
         return (actions[0] if single else actions), state
 
     def _solve_one(self, obs: np.ndarray, i: int) -> np.ndarray:
-        lay = self.layout
-        x_e, y_e = obs[0], obs[1]
-        h0 = lay.heading_error.start
+        h0 = self.layout.heading_error.start
         theta_e = math.atan2(obs[h0], obs[h0 + 1])
         ur = obs[self._ur_slice]
         if self._interp is not None:
             ur = (self._interp @ ur.reshape(-1, 2)).ravel()
-        p = np.concatenate(((x_e, y_e, theta_e), ur))
+        p = np.concatenate(((obs[0], obs[1], theta_e), ur))
         warm = self._warm[i]
-        if warm.w is None:
-            w0 = np.asarray(self._cold_guess(p[:3], p[3:])).ravel()
-            lam_x0, lam_g0 = np.zeros(self._nw), np.zeros(self._ng)
-        else:
-            w0, lam_x0, lam_g0 = self._shifted(warm, theta_e)
+        cold = warm.cold
 
+        step = self._step_cold if cold else self._step_warm
         t0 = time.perf_counter()
-        sol = self._solver(x0=w0, p=p, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg,
-                           lam_x0=lam_x0, lam_g0=lam_g0)
+        w, lam_x, lam_g, f, infeasibility, s0, sigma = step.call([warm.w, warm.lam_x, warm.lam_g, ca.DM(p)])
         wall = time.perf_counter() - t0
-        stats = self._solver.stats()
+        stats = step.stats()
         self.solves += 1
 
-        w = np.asarray(sol["x"]).ravel()
         status = str(stats.get("return_status", "unknown"))
-        iterations = int(stats.get("iter_count", 0))
-        infeasibility = math.inf
-        if np.all(np.isfinite(w)):
-            g = np.asarray(sol["g"]).ravel()
-            infeasibility = float(max(np.max(self._lbg - g), np.max(g - self._ubg),
-                                      np.max(self._lbx - w), np.max(w - self._ubx), 0.0))
+        infeasibility = float(infeasibility)
         reason = None
-        if status not in self._accepted:
+        usable = status in self._accepted and math.isfinite(infeasibility)
+        if not usable:
             reason = status
         elif not infeasibility <= self.config.max_infeasibility:
             reason = f"infeasible iterate ({infeasibility:.2e} > max_infeasibility) after {status}"
         elif self.config.time_budget is not None and wall > self.config.time_budget:
             reason = f"time budget overrun ({wall * 1e3:.2f} ms > {self.config.time_budget * 1e3:.2f} ms)"
-
-        blocks = w[:5 * self._n].reshape(self._n, 5)
-        states = np.vstack((p[:3], blocks[:, 2:]))
-        v_c, w_c = diamond_to_velocity(blocks[:, 0], blocks[:, 1], self.robot)
-        st = SolveStats(wall_time=wall, iterations=iterations, status=status, success=reason is None,
-                        fallback=reason is not None, cost=float(sol["f"]), slack=float(w[-1]),
-                        infeasibility=infeasibility, times=self._times, states=states,
-                        commands=np.column_stack((v_c, w_c)))
+        st = SolveStats(wall_time=wall, iterations=int(stats.get("iter_count", 0)), status=status,
+                        success=reason is None, fallback=reason is not None, cost=float(f), slack=float(sigma),
+                        infeasibility=infeasibility, cold_start=cold, plan=w, x0=p[:3], robot=self.robot,
+                        times=self._times)
         self.last_stats[i] = st
         if reason is None:
-            warm.w, warm.lam_x, warm.lam_g = w, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
+            warm.w, warm.lam_x, warm.lam_g, warm.cold = w, lam_x, lam_g, False
             if st.slack > 1e-9:
                 self.slack_active += 1
-            return blocks[0, :2]
-        # A failed solve leaves nothing trustworthy to warm-start from: the next call starts cold.
+            return np.array(s0.nonzeros())
         self.fallbacks += 1
-        self._warm[i] = _WarmStart()
+        if usable:
+            # A capped iterate that is not yet feasible is still the best guess: the next SQP step continues from it.
+            warm.w, warm.lam_x, warm.lam_g, warm.cold = w, lam_x, lam_g, False
+        else:
+            # A failed solve leaves nothing trustworthy to warm-start from: the next call starts cold.
+            warm.cold = True
         st.status, st.cost = f"fallback: {reason}", math.nan
-        return terminal_action(x_e, y_e, theta_e, ur[0], ur[1], self.robot, self.config.k1, self.config.k2)
-
-    def _shifted(self, warm: _WarmStart, theta_e: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The previous solution moved forward by ``h`` along the grid (linear interpolation between stages)."""
-        n, shift = self._n, self._shift
-        w = warm.w.copy()
-        w[:5 * n] = (shift @ warm.w[:5 * n].reshape(n, 5)).ravel()
-        # theta_e is wrapped in the observation but continuous in the plan: keep the plan on the measured branch.
-        turn = round((w[4] - theta_e) / (2.0 * math.pi)) * 2.0 * math.pi
-        if turn:
-            w[4:5 * n:5] -= turn
-        lam_x = warm.lam_x.copy()
-        lam_x[:5 * n] = (shift @ warm.lam_x[:5 * n].reshape(n, 5)).ravel()
-        lam_g = warm.lam_g.copy()
-        lam_g[:4 * n] = (shift @ warm.lam_g[:4 * n].reshape(n, 4)).ravel()
-        return w, lam_x, lam_g
+        return terminal_action(obs[0], obs[1], theta_e, ur[0], ur[1], self.robot, self.config.k1, self.config.k2)
 
     # --- statistics ---------------------------------------------------------------------------------------
 

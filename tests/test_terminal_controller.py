@@ -1,0 +1,88 @@
+"""Terminal controller (28) as a policy: the law by hand, the projection onto the diamond, the predict surface."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import wmr_gym  # noqa: F401  (registers WMRTrack-v0)
+from baselines.terminal_controller import TerminalControllerPolicy, terminal_action, terminal_control
+from wmr_gym.model import RobotParams, constraint_value, diamond_to_velocity, project_onto_diamond
+from wmr_gym.observation import ObservationLayout
+
+ROBOT = RobotParams()
+LAYOUT = ObservationLayout(preview_steps=3, preview_dt=0.1)
+
+
+def observation(x_e: float, y_e: float, theta_e: float, v_r: float, w_r: float) -> np.ndarray:
+    obs = np.zeros(LAYOUT.size, dtype=np.float32)
+    obs[:8] = (x_e, y_e, math.sin(theta_e), math.cos(theta_e), 0.0, 0.0, v_r, w_r)
+    obs[LAYOUT.preview] = np.tile((v_r, w_r), LAYOUT.preview_steps)
+    return obs
+
+
+def test_law_28_by_hand() -> None:
+    x_e, y_e, th, v_r, w_r, d = 0.2, -0.1, 0.3, 1.0, 0.5, 0.25
+    v, w = terminal_control(x_e, y_e, th, v_r, w_r, d)
+    assert v == pytest.approx(1.5 * 0.2 + 1.0 * math.cos(0.3) - 0.25 * 0.5 * math.sin(0.3), abs=1e-15)
+    assert w == pytest.approx((1.5 * -0.1 + 1.0 * math.sin(0.3) + 0.25 * 0.5 * math.cos(0.3)) / 0.25, abs=1e-14)
+
+
+def test_policy_inside_the_diamond_is_the_law() -> None:
+    policy = TerminalControllerPolicy(ROBOT, LAYOUT)
+    action, state = policy.predict(observation(0.2, -0.1, 0.3, 1.0, 0.5))
+    assert action.shape == (2,) and action.dtype == np.float32 and state is None
+    v, w = diamond_to_velocity(float(action[0]), float(action[1]), ROBOT)
+    v_hand = 1.5 * 0.2 + math.cos(0.3) - 0.25 * 0.5 * math.sin(0.3)
+    w_hand = (1.5 * -0.1 + math.sin(0.3) + 0.25 * 0.5 * math.cos(0.3)) / 0.25
+    assert (v, w) == pytest.approx((v_hand, w_hand), abs=1e-5)  # float32 action
+
+
+def test_policy_outside_the_diamond_is_projected() -> None:
+    policy = TerminalControllerPolicy(ROBOT, LAYOUT)
+    action, _ = policy.predict(observation(3.0, 2.0, 1.0, 1.0, 0.75))
+    v, w = diamond_to_velocity(float(action[0]), float(action[1]), ROBOT)
+    raw = terminal_control(3.0, 2.0, 1.0, 1.0, 0.75, ROBOT.d)
+    assert constraint_value(*raw, ROBOT) > 1.0
+    assert constraint_value(v, w, ROBOT) <= 1.0 + 1e-9
+    assert (v, w) == pytest.approx(project_onto_diamond(*raw, ROBOT), abs=1e-5)
+
+
+def test_batch_matches_single_and_stays_in_the_square() -> None:
+    rng = np.random.default_rng(1)
+    obs = np.stack([observation(*rng.uniform(-4, 4, 2), rng.uniform(-3, 3), *rng.uniform(-1.5, 1.5, 2))
+                    for _ in range(16)])
+    policy = TerminalControllerPolicy(ROBOT, LAYOUT)
+    batch, _ = policy.predict(obs)
+    assert batch.shape == (16, 2) and batch.dtype == np.float32
+    assert np.all(np.abs(batch) <= 1.0)
+    for i in range(16):
+        np.testing.assert_array_equal(policy.predict(obs[i])[0], batch[i])
+    np.testing.assert_allclose(terminal_action(obs[:, 0], obs[:, 1], np.arctan2(obs[:, 2], obs[:, 3]), obs[:, 6],
+                                               obs[:, 7], ROBOT), batch, atol=1e-6)
+
+
+def test_bad_inputs() -> None:
+    policy = TerminalControllerPolicy(ROBOT, LAYOUT)
+    with pytest.raises(ValueError, match="observation must have shape"):
+        policy.predict(np.zeros(LAYOUT.size + 1))
+    with pytest.raises(ValueError, match="k1"):
+        TerminalControllerPolicy(ROBOT, LAYOUT, k1=-1.0)
+    with pytest.raises(ValueError, match="layout"):
+        TerminalControllerPolicy(ROBOT, "layout")  # type: ignore[arg-type]
+
+
+def test_from_env_and_a_short_rollout() -> None:
+    env = gym.make("WMRTrack-v0", scenario="circle", duration=1.0)
+    policy = TerminalControllerPolicy.from_env(env)
+    obs, _ = env.reset(seed=0)
+    done = False
+    while not done:
+        action, _ = policy.predict(obs)
+        obs, _, terminated, truncated, info = env.step(action)
+        assert info["constraint_value"] <= 1.0 + 1e-9
+        done = terminated or truncated
+    env.close()
