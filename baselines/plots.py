@@ -24,6 +24,14 @@ def _pyplot():
     return plt
 
 
+def _equal_aspect_if_compact(ax, points: np.ndarray) -> None:
+    """Equal axes for a compact path; a long thin one (the double lane change, 100 m by 6 m) keeps free axes,
+    as the paper plots it, or its lateral motion would vanish."""
+    span = np.ptp(points, axis=0)
+    if max(span) <= 4 * max(min(span), 1e-9):
+        ax.set_aspect("equal", adjustable="datalim")
+
+
 def plot_episode(traj: Trajectory, path: str | Path, title: str | None = None) -> Path:
     """One figure with the panels of the paper's Figures 3-6 for one episode; written to ``path``.
 
@@ -39,7 +47,7 @@ def plot_episode(traj: Trajectory, path: str | Path, title: str | None = None) -
     ax.plot(traj.pose[:, 0], traj.pose[:, 1], color="tab:blue", label="robot $q$")
     ax.plot(*traj.pose[0, :2], "o", color="tab:blue", ms=5)
     ax.set(xlabel="x [m]", ylabel="y [m]", title="(A) trajectory")
-    ax.set_aspect("equal", adjustable="datalim")
+    _equal_aspect_if_compact(ax, np.vstack([traj.pose[:, :2], traj.reference_pose[:, :2]]))
     ax.legend(fontsize=8)
     ax = axes[0, 1]
     for i, (name, unit) in enumerate([("x_e", "m"), ("y_e", "m"), ("\\theta_e", "rad")]):
@@ -93,7 +101,7 @@ def plot_comparison(trajectories: Sequence[Trajectory], path: str | Path, title:
                          lw=1.0, label=label)
         axes[2].semilogy(traj.t, np.maximum(np.abs(traj.tracking_error[:, 2]), 1e-6), lw=1.0, label=label)
     axes[0].set(xlabel="x [m]", ylabel="y [m]", title="trajectories")
-    axes[0].set_aspect("equal", adjustable="datalim")
+    _equal_aspect_if_compact(axes[0], np.vstack([t.pose[:, :2] for t in trajectories]))
     axes[1].set(xlabel="t [s]", ylabel="m", title="position error $\\|\\xi_e\\|$")
     axes[2].set(xlabel="t [s]", ylabel="rad", title="heading error $|\\theta_e|$")
     for ax in axes:
