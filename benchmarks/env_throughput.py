@@ -1,7 +1,9 @@
 """Env steps per second: WMRTrack-v0 (ADRC servo, paper disturbances, full observation, no rendering).
 
 Prints medians over repeats, and Gymnasium's Pendulum-v1 measured in the same run for a machine-independent
-ratio. Usage: ``python benchmarks/env_throughput.py [--steps N] [--repeats R]``.
+ratio; then the native vector env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``) with
+``--num-envs`` robots (256 by default), in total env-steps/s, beside the single env's figure.
+Usage: ``python benchmarks/env_throughput.py [--steps N] [--repeats R] [--num-envs N ...]``.
 """
 
 from __future__ import annotations
@@ -31,10 +33,27 @@ def steps_per_second(env: gym.Env, steps: int, repeats: int, seed: int = 0) -> f
     return float(np.median(rates))
 
 
+def vector_steps_per_second(env: gym.vector.VectorEnv, steps: int, repeats: int, seed: int = 0) -> float:
+    """Median total env-steps/s (``num_envs`` x vector steps/s) of ``repeats`` runs of ``steps`` random batched
+    actions; the env autoresets lanes that end."""
+    rng = np.random.default_rng(seed)
+    actions = rng.uniform(-0.3, 0.3, (steps,) + env.action_space.shape).astype(np.float32)
+    rates = []
+    for _ in range(repeats):
+        env.reset(seed=seed)
+        start = time.perf_counter()
+        for action in actions:
+            env.step(action)
+        rates.append(steps * env.num_envs / (time.perf_counter() - start))
+    return float(np.median(rates))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=5000)
     parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--num-envs", type=int, nargs="+", default=[256], help="vector env sizes to measure")
+    parser.add_argument("--vector-steps", type=int, default=400, help="vector steps per repeat")
     args = parser.parse_args()
     # A long episode so that the figure is the step's cost, not the reset's.
     kwargs = dict(scenario="circle", disturbance="paper", inner_loop="adrc", duration=1000.0, max_tracking_error=1e6)
@@ -47,6 +66,13 @@ def main() -> None:
     pendulum = figures[rows[2][0]]
     for name, rate in figures.items():
         print(f"{name:55s} {rate:10,.0f} steps/s  ({1e6 / rate:6.1f} us/step, {rate / pendulum:4.2f}x Pendulum)")
+    single = figures[rows[1][0]]
+    for n in args.num_envs:
+        env = gym.make_vec("WMRTrack-v0", num_envs=n, vectorization_mode="vector_entry_point", **kwargs)
+        rate = vector_steps_per_second(env, args.vector_steps, args.repeats)
+        name = f"WMRTrack-v0 native vector env, {n} robots (total)"
+        print(f"{name:55s} {rate:10,.0f} steps/s  ({1e6 * n / rate:6.1f} us/vector step, "
+              f"{rate / single:4.1f}x unwrapped single env)")
 
 
 if __name__ == "__main__":

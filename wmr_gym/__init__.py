@@ -22,4 +22,5 @@ __all__ = [
 
 if "WMRTrack-v0" not in registry:
     # The env truncates at the scenario's duration itself, so no TimeLimit wrapper (max_episode_steps) is set.
-    register(id="WMRTrack-v0", entry_point="wmr_gym.env:WMRTrackEnv")
+    register(id="WMRTrack-v0", entry_point="wmr_gym.env:WMRTrackEnv",
+             vector_entry_point="wmr_gym.vector:WMRTrackVectorEnv")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any, Sequence
 
 import gymnasium as gym
@@ -25,7 +26,7 @@ from wmr_gym.model import (
 )
 from wmr_gym.observation import ObservationLayout
 from wmr_gym.plant import PlantState, advance
-from wmr_gym.references import SCENARIOS, Scenario, integrate_reference
+from wmr_gym.references import SCENARIOS, Episode, ReferenceTrajectory, Scenario, integrate_reference
 from wmr_gym.servo import SERVOS, ADRCServo
 
 ACTION_MODES = ("normalized", "velocity")
@@ -55,6 +56,190 @@ def _pose_argument(name: str, value: Any) -> tuple[float, float, float]:
     if pose.shape != (3,) or not np.all(np.isfinite(pose)):
         raise ValueError(f"{name} must be three finite numbers (x [m], y [m], theta [rad]), got {value!r}")
     return float(pose[0]), float(pose[1]), float(pose[2])
+
+
+@dataclass(frozen=True)
+class EnvSettings:
+    """The validated keyword arguments of ``WMRTrack-v0``, shared by :class:`WMRTrackEnv` and
+    :class:`~wmr_gym.vector.WMRTrackVectorEnv` so that both accept and reject exactly the same input.
+
+    Built by :func:`make_settings`; the fields are the constructor's arguments after checking, plus what follows
+    from them (``substeps`` inner steps a control step, ``preview_stride`` control steps between preview points,
+    ``max_steps`` control steps an episode).
+    """
+
+    scenario: Scenario
+    disturbance: Any
+    inner_loop: str
+    robot: RobotParams
+    weights: CostWeights
+    control_dt: float
+    inner_dt: float
+    substeps: int
+    preview_stride: int
+    duration: float
+    max_steps: int
+    initial_pose: tuple[float, float, float] | None
+    initial_pose_noise: np.ndarray
+    initial_velocity: tuple[float, float] | None
+    max_tracking_error: float
+    action_mode: str
+    render_mode: str | None
+    observation_layout: ObservationLayout
+
+    @property
+    def termination_cost_rate(self) -> float:
+        """Reward lost per second left when an episode terminates early: ``max(P) max_tracking_error^2``."""
+        return max(self.weights.P) * self.max_tracking_error**2
+
+    @property
+    def reference_steps(self) -> int:
+        """Control steps the reference table spans: the episode plus the preview beyond its last step."""
+        return self.max_steps + self.observation_layout.preview_steps * self.preview_stride
+
+    def observation_bound(self) -> np.ndarray:
+        a, b = self.robot.a, self.robot.b
+        # The error norm grows at most (|v| + |v_r| + d |w| + d |w_r|) <= 22 a within the velocity bounds, so
+        # even the step that ends an episode stays inside the box.
+        error = self.max_tracking_error + 22.0 * a * self.control_dt
+        head = [error, error, 1.0, 1.0, VELOCITY_BOUND * a, VELOCITY_BOUND * b, a, b]
+        return np.array(head + [a, b] * self.observation_layout.preview_steps, dtype=np.float32)
+
+    def observation_space(self) -> spaces.Box:
+        """The observation space of one robot."""
+        bound = self.observation_bound()
+        return spaces.Box(-bound, bound, dtype=np.float32)
+
+    def action_space(self) -> spaces.Box:
+        """The action space of one robot."""
+        if self.action_mode == "normalized":
+            return spaces.Box(-1.0, 1.0, (2,), np.float32)
+        bound = np.array([self.robot.a, self.robot.b], dtype=np.float32)
+        return spaces.Box(-bound, bound, (2,), np.float32)
+
+
+def make_settings(
+    render_modes: Sequence[str],
+    scenario: str | Scenario = "circle",
+    disturbance: Any = "paper",
+    inner_loop: str = "adrc",
+    control_dt: float = 0.01,
+    inner_dt: float = 0.001,
+    preview_steps: int = 30,
+    preview_dt: float = 0.1,
+    duration: float | None = None,
+    initial_pose: Sequence[float] | None = None,
+    initial_pose_noise: float | Sequence[float] = 0.0,
+    initial_velocity: Sequence[float] | None = None,
+    robot: RobotParams | None = None,
+    reward_weights: CostWeights | None = None,
+    max_tracking_error: float = 10.0,
+    action_mode: str = "normalized",
+    render_mode: str | None = None,
+) -> EnvSettings:
+    """Check the keyword arguments of ``WMRTrack-v0`` (see :class:`WMRTrackEnv`) and derive the step counts.
+
+    :param render_modes: the render modes the calling env supports.
+    :raises ValueError: naming the argument and its valid choices, for any bad argument.
+    """
+    if isinstance(scenario, Scenario):
+        pass
+    elif isinstance(scenario, str) and scenario in SCENARIOS:
+        scenario = SCENARIOS[scenario]
+    else:
+        raise ValueError(f"scenario={scenario!r} is not known; valid choices: {list(SCENARIOS)} "
+                         "or a wmr_gym.references.Scenario")
+    disturbance = make_disturbance(disturbance)
+    if inner_loop not in SERVOS:
+        raise ValueError(f"inner_loop={inner_loop!r} is not known; valid choices: {list(SERVOS)}")
+    robot_params = robot if robot is not None else RobotParams()
+    if not isinstance(robot_params, RobotParams):
+        raise ValueError(f"robot must be a wmr_gym.RobotParams, got {robot!r}")
+    weights = reward_weights if reward_weights is not None else CostWeights()
+    if not isinstance(weights, CostWeights):
+        raise ValueError(f"reward_weights must be a wmr_gym.CostWeights(P=..., R=...), got {reward_weights!r}")
+    if action_mode not in ACTION_MODES:
+        raise ValueError(f"action_mode={action_mode!r} is not known; valid choices: {list(ACTION_MODES)}")
+    if render_mode is not None and render_mode not in render_modes:
+        raise ValueError(f"render_mode={render_mode!r} is not known; valid choices: {list(render_modes) + [None]}")
+    control_dt = _check_positive("control_dt", control_dt)
+    inner_dt = _check_positive("inner_dt", inner_dt)
+    substeps = _steps_per("inner_dt", control_dt, "control_dt", inner_dt)
+    if isinstance(preview_steps, bool) or not isinstance(preview_steps, (int, np.integer)) or preview_steps < 1:
+        raise ValueError(f"preview_steps must be a whole number >= 1, got {preview_steps!r}")
+    preview_dt = _check_positive("preview_dt", preview_dt)
+    if preview_dt < control_dt - 1e-12:
+        raise ValueError(f"preview_dt={preview_dt} must be at least control_dt={control_dt}")
+    preview_stride = _steps_per("control_dt", preview_dt, "preview_dt", control_dt)
+    duration = _check_positive("duration", duration) if duration is not None else scenario.duration
+    pose = _pose_argument("initial_pose", initial_pose) if initial_pose is not None else None
+    noise = np.broadcast_to(np.asarray(initial_pose_noise, dtype=float), (3,)) if np.ndim(initial_pose_noise) < 2 \
+        else np.asarray(initial_pose_noise)
+    if noise.shape != (3,) or not np.all(np.isfinite(noise)) or np.any(noise < 0):
+        raise ValueError("initial_pose_noise must be one number >= 0 or three (x [m], y [m], theta [rad]), "
+                         f"got {initial_pose_noise!r}")
+    velocity = None
+    if initial_velocity is not None:
+        vel = np.asarray(initial_velocity, dtype=float)
+        if vel.shape != (2,) or not np.all(np.isfinite(vel)):
+            raise ValueError(f"initial_velocity must be two finite numbers (v [m/s], w [rad/s]), got "
+                             f"{initial_velocity!r}")
+        velocity = (float(vel[0]), float(vel[1]))
+    return EnvSettings(
+        scenario=scenario, disturbance=disturbance, inner_loop=inner_loop, robot=robot_params, weights=weights,
+        control_dt=control_dt, inner_dt=inner_dt, substeps=substeps, preview_stride=preview_stride,
+        duration=duration, max_steps=max(1, round(duration / control_dt)), initial_pose=pose,
+        initial_pose_noise=noise.copy(), initial_velocity=velocity,
+        max_tracking_error=_check_positive("max_tracking_error", max_tracking_error), action_mode=action_mode,
+        render_mode=render_mode, observation_layout=ObservationLayout(int(preview_steps), preview_dt),
+    )
+
+
+@dataclass(frozen=True)
+class EpisodeStart:
+    """One robot's episode as drawn at reset (see :func:`draw_episode`): the scenario's draw, the disturbance's
+    parameters and the robot's start pose and velocity."""
+
+    episode: Episode
+    disturbance_params: np.ndarray
+    pose: tuple[float, float, float]
+    velocity: tuple[float, float]
+
+
+def draw_episode(settings: EnvSettings, rng: np.random.Generator) -> EpisodeStart:
+    """Draw one robot's episode from its own generator.
+
+    Both envs call this, so the draws come in one order (scenario, disturbance, start noise) and a seed gives
+    the same episode in the single env and in any lane of the vector env.
+    """
+    episode = settings.scenario.draw(rng)
+    params = np.asarray(settings.disturbance.sample_parameters(rng), dtype=float)
+    pose = np.asarray(settings.initial_pose if settings.initial_pose is not None else episode.robot_pose, dtype=float)
+    if np.any(settings.initial_pose_noise > 0):
+        pose = pose + rng.uniform(-settings.initial_pose_noise, settings.initial_pose_noise)
+    velocity = settings.initial_velocity if settings.initial_velocity is not None else episode.robot_velocity
+    return EpisodeStart(episode, params, (float(pose[0]), float(pose[1]), float(pose[2])),
+                        (float(velocity[0]), float(velocity[1])))
+
+
+def episode_reference(settings: EnvSettings, episode: Episode) -> ReferenceTrajectory:
+    """Tabulate the episode's reference at ``control_dt`` over the episode and the preview beyond it
+    (``settings.reference_steps + 1`` rows), after checking it stays within the robot's velocity limits."""
+    reference = integrate_reference(episode.profile, episode.reference_start,
+                                    settings.reference_steps * settings.control_dt, settings.control_dt,
+                                    settings.robot.d)
+    robot = settings.robot
+    if np.any(np.abs(reference.velocity) / (robot.a, robot.b) > 1.0):
+        raise ValueError(f"scenario {settings.scenario.name!r} has reference velocities beyond the robot's limits "
+                         f"|v_r| <= a={robot.a}, |w_r| <= b={robot.b}; slow the reference or raise a")
+    return reference
+
+
+def step_stage_cost(x_e: Any, y_e: Any, theta_e: Any, v_r: Any, w_r: Any, v_c: Any, w_c: Any, robot: RobotParams,
+                    weights: CostWeights, ops: Any) -> Any:
+    """The stage cost ``L`` of (26) at one instant, ``u_e`` of (5) from the command (floats or arrays)."""
+    u1, u2 = kinematic_error_control(theta_e, v_c, w_c, v_r, w_r, robot.d, ops)
+    return stage_cost(x_e, y_e, u1, u2, weights.P, weights.R)
 
 
 class WMRTrackEnv(gym.Env):
@@ -159,102 +344,46 @@ class WMRTrackEnv(gym.Env):
         action_mode: str = "normalized",
         render_mode: str | None = None,
     ) -> None:
-        if isinstance(scenario, Scenario):
-            self.scenario = scenario
-        elif isinstance(scenario, str) and scenario in SCENARIOS:
-            self.scenario = SCENARIOS[scenario]
-        else:
-            raise ValueError(f"scenario={scenario!r} is not known; valid choices: {list(SCENARIOS)} "
-                             "or a wmr_gym.references.Scenario")
-        self.disturbance = make_disturbance(disturbance)
-        if inner_loop not in SERVOS:
-            raise ValueError(f"inner_loop={inner_loop!r} is not known; valid choices: {list(SERVOS)}")
-        self.robot = robot if robot is not None else RobotParams()
-        if not isinstance(self.robot, RobotParams):
-            raise ValueError(f"robot must be a wmr_gym.RobotParams, got {robot!r}")
-        self.weights = reward_weights if reward_weights is not None else CostWeights()
-        if not isinstance(self.weights, CostWeights):
-            raise ValueError(f"reward_weights must be a wmr_gym.CostWeights(P=..., R=...), got {reward_weights!r}")
-        if action_mode not in ACTION_MODES:
-            raise ValueError(f"action_mode={action_mode!r} is not known; valid choices: {list(ACTION_MODES)}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode={render_mode!r} is not known; valid choices: "
-                             f"{self.metadata['render_modes'] + [None]}")
-        self.control_dt = _check_positive("control_dt", control_dt)
-        self.inner_dt = _check_positive("inner_dt", inner_dt)
-        self.substeps = _steps_per("inner_dt", self.control_dt, "control_dt", self.inner_dt)
-        if isinstance(preview_steps, bool) or not isinstance(preview_steps, (int, np.integer)) or preview_steps < 1:
-            raise ValueError(f"preview_steps must be a whole number >= 1, got {preview_steps!r}")
-        preview_dt = _check_positive("preview_dt", preview_dt)
-        if preview_dt < self.control_dt - 1e-12:
-            raise ValueError(f"preview_dt={preview_dt} must be at least control_dt={self.control_dt}")
-        self.preview_stride = _steps_per("control_dt", preview_dt, "preview_dt", self.control_dt)
-        self.duration = _check_positive("duration", duration) if duration is not None else self.scenario.duration
-        self.max_steps = max(1, round(self.duration / self.control_dt))
-        self.initial_pose = _pose_argument("initial_pose", initial_pose) if initial_pose is not None else None
-        noise = np.broadcast_to(np.asarray(initial_pose_noise, dtype=float), (3,)) if np.ndim(initial_pose_noise) < 2 \
-            else np.asarray(initial_pose_noise)
-        if noise.shape != (3,) or not np.all(np.isfinite(noise)) or np.any(noise < 0):
-            raise ValueError("initial_pose_noise must be one number >= 0 or three (x [m], y [m], theta [rad]), "
-                             f"got {initial_pose_noise!r}")
-        self.initial_pose_noise = noise.copy()
-        if initial_velocity is not None:
-            vel = np.asarray(initial_velocity, dtype=float)
-            if vel.shape != (2,) or not np.all(np.isfinite(vel)):
-                raise ValueError(f"initial_velocity must be two finite numbers (v [m/s], w [rad/s]), got "
-                                 f"{initial_velocity!r}")
-            self.initial_velocity: tuple[float, float] | None = (float(vel[0]), float(vel[1]))
-        else:
-            self.initial_velocity = None
-        self.max_tracking_error = _check_positive("max_tracking_error", max_tracking_error)
-        self.action_mode = action_mode
+        settings = make_settings(
+            self.metadata["render_modes"], scenario=scenario, disturbance=disturbance, inner_loop=inner_loop,
+            control_dt=control_dt, inner_dt=inner_dt, preview_steps=preview_steps, preview_dt=preview_dt,
+            duration=duration, initial_pose=initial_pose, initial_pose_noise=initial_pose_noise,
+            initial_velocity=initial_velocity, robot=robot, reward_weights=reward_weights,
+            max_tracking_error=max_tracking_error, action_mode=action_mode, render_mode=render_mode,
+        )
+        self.settings = settings
+        # Flat attributes as well: the renderer, the baselines and users read them off the env.
+        self.scenario, self.disturbance, self.inner_loop = settings.scenario, settings.disturbance, inner_loop
+        self.robot, self.weights = settings.robot, settings.weights
+        self.control_dt, self.inner_dt, self.substeps = settings.control_dt, settings.inner_dt, settings.substeps
+        self.preview_stride, self.duration, self.max_steps = (settings.preview_stride, settings.duration,
+                                                               settings.max_steps)
+        self.initial_pose, self.initial_pose_noise = settings.initial_pose, settings.initial_pose_noise
+        self.initial_velocity = settings.initial_velocity
+        self.max_tracking_error, self.action_mode = settings.max_tracking_error, action_mode
         self.render_mode = render_mode
-        self.inner_loop = inner_loop
         self.servo = SERVOS[inner_loop](self.robot, ops=SCALAR_OPS)
 
-        self.observation_layout = ObservationLayout(int(preview_steps), preview_dt)
-        self.observation_space = spaces.Box(-self._observation_bound(), self._observation_bound(), dtype=np.float32)
-        if action_mode == "normalized":
-            self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
-        else:
-            bound = np.array([self.robot.a, self.robot.b], dtype=np.float32)
-            self.action_space = spaces.Box(-bound, bound, (2,), np.float32)
+        self.observation_layout = settings.observation_layout
+        self.observation_space = settings.observation_space()
+        self.action_space = settings.action_space()
 
         self._p, self._r = self.weights.P, self.weights.R
-        self._termination_cost_rate = max(self._p) * self.max_tracking_error**2
+        self._termination_cost_rate = settings.termination_cost_rate
         self.state = PlantState()
         self._renderer: Any = None
         self._trail: list[tuple[float, float]] = []
         self._step = 0
         self._episode_ready = False
 
-    def _observation_bound(self) -> np.ndarray:
-        a, b = self.robot.a, self.robot.b
-        # The error norm grows at most (|v| + |v_r| + d |w| + d |w_r|) <= 22 a within the velocity bounds, so
-        # even the step that ends an episode stays inside the box.
-        error = self.max_tracking_error + 22.0 * a * self.control_dt
-        head = [error, error, 1.0, 1.0, VELOCITY_BOUND * a, VELOCITY_BOUND * b, a, b]
-        return np.array(head + [a, b] * self.observation_layout.preview_steps, dtype=np.float32)
-
     # --- reset ---------------------------------------------------------------------------------------------
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
-        rng = self.np_random
-        episode = self.scenario.draw(rng)
-        self._disturbance_params = tuple(float(p) for p in self.disturbance.sample_parameters(rng))
-        pose = np.asarray(self.initial_pose if self.initial_pose is not None else episode.robot_pose, dtype=float)
-        if np.any(self.initial_pose_noise > 0):
-            pose = pose + rng.uniform(-self.initial_pose_noise, self.initial_pose_noise)
-        velocity = self.initial_velocity if self.initial_velocity is not None else episode.robot_velocity
-
-        horizon_steps = self.max_steps + self.observation_layout.preview_steps * self.preview_stride
-        reference = integrate_reference(episode.profile, episode.reference_start, horizon_steps * self.control_dt,
-                                        self.control_dt, self.robot.d)
-        limits = np.abs(reference.velocity) / (self.robot.a, self.robot.b)
-        if np.any(limits > 1.0):
-            raise ValueError(f"scenario {self.scenario.name!r} has reference velocities beyond the robot's limits "
-                             f"|v_r| <= a={self.robot.a}, |w_r| <= b={self.robot.b}; slow the reference or raise a")
+        start = draw_episode(self.settings, self.np_random)
+        self._disturbance_params = tuple(float(p) for p in start.disturbance_params)
+        pose, velocity = start.pose, start.velocity
+        reference = episode_reference(self.settings, start.episode)
         self.reference = reference
         self._ref_pose = reference.pose.tolist()
         self._ref_velocity = reference.velocity.tolist()
@@ -341,10 +470,8 @@ class WMRTrackEnv(gym.Env):
         return x_e, y_e, wrap_angle_scalar(th_e)
 
     def _stage_cost(self, error: tuple[float, float, float], k: int, v_c: float, w_c: float) -> float:
-        x_e, y_e, th_e = error
         v_r, w_r = self._ref_velocity[k]
-        u1, u2 = kinematic_error_control(th_e, v_c, w_c, v_r, w_r, self.robot.d, SCALAR_OPS)
-        return stage_cost(x_e, y_e, u1, u2, self._p, self._r)
+        return step_stage_cost(error[0], error[1], error[2], v_r, w_r, v_c, w_c, self.robot, self.weights, SCALAR_OPS)
 
     def _observation(self) -> np.ndarray:
         obs = np.empty(self.observation_layout.size, dtype=np.float32)

@@ -1,0 +1,511 @@
+"""``WMRTrack-v0`` as a native :class:`gymnasium.vector.VectorEnv`: N robots stepped together with numpy.
+
+``gym.make_vec("WMRTrack-v0", num_envs=N, vectorization_mode="vector_entry_point", **kwargs)`` builds it. The
+physics is the single env's: :func:`wmr_gym.plant.advance` and the servos of :mod:`wmr_gym.servo` run once per
+control step on arrays of shape ``(N,)`` with ``ops=numpy``; this module only batches the bookkeeping around
+them (references, observation, reward, info, resets).
+"""
+
+from __future__ import annotations
+
+import types
+from typing import Any, Sequence
+
+import numpy as np
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from wmr_gym.env import (
+    VELOCITY_BOUND,
+    EnvSettings,
+    draw_episode,
+    episode_reference,
+    make_settings,
+    step_stage_cost,
+)
+from wmr_gym.model import (
+    constraint_value,
+    diamond_to_velocity,
+    project_onto_diamond,
+    tracking_error,
+    wheel_torques,
+    wrap_angle,
+)
+from wmr_gym.plant import PlantState, advance
+from wmr_gym.references import ReferenceTrajectory
+from wmr_gym.servo import SERVOS, ADRCServo, PIServo
+
+#: Info fields of the single env held in one float block per step: name -> number of columns (1 = a scalar).
+_INFO_COLUMNS = (
+    ("t", 1), ("pose", 3), ("reference_pose", 3), ("reference_velocity", 2), ("tracking_error", 3),
+    ("command", 2), ("constraint_value", 1), ("velocity", 2), ("wheel_torques", 2), ("disturbance", 2),
+)
+
+
+def _servo_state(servo: Any) -> list[tuple[Any, Any]]:
+    """``(container, key)`` of every state array of a built-in servo, so that a reset can overwrite some lanes
+    with the state a fresh servo's own ``reset`` gives (no copy of the reset's equations here)."""
+    if isinstance(servo, ADRCServo):
+        return [(vars(observer), key) for observer in servo.observers for key in ("z1", "z2")]
+    if isinstance(servo, PIServo):
+        return [(servo.integral, 0), (servo.integral, 1)]
+    return []
+
+
+def _only(info: dict[str, Any], lanes: np.ndarray) -> dict[str, Any]:
+    """The info of the masked lanes alone, laid out as SyncVectorEnv lays out the infos of some envs: zeros and
+    a False mask elsewhere."""
+    out = {}
+    for key, value in info.items():
+        if key.startswith("_"):
+            out[key] = lanes.copy()
+        else:
+            kept = np.zeros_like(value)
+            kept[lanes] = value[lanes]
+            out[key] = kept
+    return out
+
+
+class WMRTrackVectorEnv(VectorEnv):
+    """
+    ## Description
+
+    ``num_envs`` independent copies of :class:`~wmr_gym.env.WMRTrackEnv` (``WMRTrack-v0``) stepped together: each
+    lane has its own time, reference table, disturbance parameters, servo state and random generator, and for
+    the same seeds produces the single env's trajectory to floating-point tolerance (the single env computes
+    with ``math`` on floats, this one with numpy on arrays; both through the same
+    :func:`wmr_gym.plant.advance`). See :class:`~wmr_gym.env.WMRTrackEnv` for the task, the reward and the
+    episode's end.
+
+    ## Action Space
+
+    ``Box(-1, 1, (num_envs, 2), float32)`` (``action_mode="normalized"``) or ``Box([-a, -b], [a, b])`` per row
+    (``action_mode="velocity"``), as ``single_action_space`` batched. Out-of-range rows are clipped (or projected
+    onto the diamond) and flagged per lane, as in the single env.
+
+    ## Observation Space
+
+    ``Box(-high, high, (num_envs, 8 + 2 N), float32)``: ``single_observation_space`` (the single env's
+    observation space) batched; ``observation_layout`` names the columns.
+
+    ## Autoreset
+
+    ``autoreset_mode`` is Gymnasium's :class:`~gymnasium.vector.AutoresetMode` and is also in
+    ``metadata["autoreset_mode"]``:
+
+    * ``NEXT_STEP`` (default, Gymnasium's): the step after a lane terminates or truncates resets that lane and
+      ignores its action; that step returns the reset observation and info, reward 0 and no termination.
+    * ``SAME_STEP`` (what SB3 expects): a lane that ends is reset in the same step; the step returns the reset
+      observation and info, and the last observation and info of the ended episode under ``info["final_obs"]``
+      (an object array) and ``info["final_info"]``, masked by ``info["_final_obs"]`` and ``info["_final_info"]``.
+    * ``DISABLED``: nothing resets by itself; reset ended lanes with ``reset(options={"reset_mask": mask})``
+      before stepping them again (stepping an ended lane raises).
+
+    Resets draw from the lane's own generator, in the single env's order, so a lane's episodes after an
+    autoreset are those of a single env reset without a seed.
+
+    ## Info
+
+    Gymnasium's vector convention: a dict of arrays with a leading ``num_envs`` axis and a boolean mask
+    ``info["_key"]`` per key, holding the single env's keys (``t``, ``pose``, ``reference_pose``,
+    ``reference_velocity``, ``tracking_error``, ``command``, ``constraint_value``, ``velocity``,
+    ``wheel_torques``, ``disturbance``, ``action_clipped`` or ``command_projected``, and with the ADRC servo
+    ``disturbance_estimate``). Every lane has every key; the arrays are new every step.
+
+    ## Arguments
+
+    * ``num_envs``: number of robots (>= 1).
+    * ``autoreset_mode``: ``"next_step"`` (default), ``"same_step"`` or ``"disabled"`` (Gymnasium's spellings
+      ``"NextStep"``, ``"SameStep"``, ``"Disabled"`` too), or an :class:`~gymnasium.vector.AutoresetMode`.
+    * every keyword argument of :class:`~wmr_gym.env.WMRTrackEnv`, with the same defaults and the same checks
+      (``render_mode`` may only be ``"rgb_array"`` here: ``render()`` returns one frame per lane).
+
+    ## Version History
+
+    * v0: initial version.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50, "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(self, num_envs: int = 1, autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
+                 **kwargs: Any) -> None:
+        """:param num_envs: number of robots.
+        :param autoreset_mode: Gymnasium's autoreset mode (see the class docstring).
+        :param kwargs: the keyword arguments of :class:`~wmr_gym.env.WMRTrackEnv`.
+        :raises ValueError: for a bad ``num_envs``, ``autoreset_mode`` or any argument the single env rejects.
+        """
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs must be a whole number >= 1, got {num_envs!r}")
+        # Gymnasium's own values ("NextStep") and their snake-case spellings ("next_step") both name a mode.
+        modes = {m.value.lower(): m for m in AutoresetMode}
+        name = autoreset_mode.replace("_", "").lower() if isinstance(autoreset_mode, str) else None
+        mode = autoreset_mode if isinstance(autoreset_mode, AutoresetMode) else modes.get(name)
+        if mode is None:
+            raise ValueError(f"autoreset_mode={autoreset_mode!r} is not known; valid choices: 'next_step', "
+                             "'same_step', 'disabled' (or Gymnasium's 'NextStep', 'SameStep', 'Disabled') or a "
+                             "gymnasium.vector.AutoresetMode")
+        settings = make_settings(self.metadata["render_modes"], **kwargs)
+        self.settings: EnvSettings = settings
+        self.num_envs = n = int(num_envs)
+        self.autoreset_mode = mode
+        self.metadata = {**type(self).metadata, "autoreset_mode": mode}
+        self.render_mode = settings.render_mode
+        self.robot = settings.robot
+        self.max_steps = settings.max_steps
+        self.observation_layout = settings.observation_layout
+        self.single_observation_space = settings.observation_space()
+        self.single_action_space = settings.action_space()
+        self.observation_space = batch_space(self.single_observation_space, n)
+        self.action_space = batch_space(self.single_action_space, n)
+
+        self.servo = SERVOS[settings.inner_loop](self.robot, ops=np)
+        self._servo_class = SERVOS[settings.inner_loop]
+        self._has_estimate = isinstance(self.servo, ADRCServo)
+        self._flag_key = "action_clipped" if settings.action_mode == "normalized" else "command_projected"
+        self._lanes = np.arange(n)
+        self._rngs: list[np.random.Generator | None] = [None] * n
+        self._seeds: list[int | None] = [None] * n
+        self._ready = False
+        self._renderers: list[Any] = []
+        self._trails: list[list[tuple[float, float]]] = [[] for _ in range(n)]
+
+        # Reference tables, one slot per distinct reference: lanes of a deterministic scenario share one slot
+        # (256 lanes x a long episode would not fit otherwise), a random scenario's lanes get one each.
+        self._rows = settings.reference_steps + 1
+        self._capacity = 0
+        self._slot = np.full(n, -1, dtype=np.intp)
+        self._slot_users = np.zeros(0, dtype=np.intp)
+        self._slot_key: list[Any] = []
+        self._slot_reference: list[ReferenceTrajectory | None] = []
+        self._grow_slots(1)
+
+    # --- reference slots -----------------------------------------------------------------------------------
+
+    def _grow_slots(self, capacity: int) -> None:
+        old = self._capacity
+        table = np.zeros((capacity, self._rows, 5))
+        # Each slot's preview rows as the single env tabulates them: one row gather a step fills every lane's
+        # preview (a strided gather of the 2 N points costs ten times more at N = 256).
+        preview = np.zeros((capacity * (self.max_steps + 1), 2 * self.observation_layout.preview_steps),
+                           dtype=np.float32)
+        if old:
+            table[:old], preview[:len(self._preview)] = self._table, self._preview
+        self._table, self._preview = table, preview
+        self._slot_users = np.concatenate([self._slot_users, np.zeros(capacity - old, dtype=np.intp)])
+        self._slot_key += [None] * (capacity - old)
+        self._slot_reference += [None] * (capacity - old)
+        self._capacity = capacity
+
+    def _assign_reference(self, lane: int, start: Any) -> None:
+        episode = start.episode
+        # A plain function of t with the same start tabulates to the same table, so lanes share it; any other
+        # callable (a random scenario's RandomProfile) may carry state and gets a slot of its own.
+        key = (episode.profile, episode.reference_start) if isinstance(episode.profile, types.FunctionType) \
+            else object()
+        if self._slot[lane] >= 0:
+            self._slot_users[self._slot[lane]] -= 1
+        if key in self._slot_key:
+            slot = self._slot_key.index(key)
+        else:
+            free = np.flatnonzero(self._slot_users == 0)
+            if len(free) == 0:
+                self._grow_slots(min(self.num_envs, 2 * self._capacity))
+                free = np.flatnonzero(self._slot_users == 0)
+            slot = int(free[0])
+            reference = episode_reference(self.settings, episode)
+            if reference.pose.shape[0] != self._rows:
+                raise RuntimeError(f"reference table has {reference.pose.shape[0]} rows, expected {self._rows}")
+            self._table[slot, :, :3] = reference.pose
+            self._table[slot, :, 3:] = reference.velocity
+            n = self.max_steps + 1
+            index = np.arange(n)[:, None] + self.settings.preview_stride * np.arange(
+                1, self.observation_layout.preview_steps + 1)
+            self._preview[slot * n:(slot + 1) * n] = reference.velocity[index].reshape(n, -1)
+            self._slot_key[slot] = key
+            self._slot_reference[slot] = reference
+        self._slot[lane] = slot
+        self._slot_users[slot] += 1
+
+    def reference(self, lane: int) -> ReferenceTrajectory:
+        """The reference of lane ``lane``'s current episode (as the single env's ``env.reference``)."""
+        return self._slot_reference[self._slot[lane]]
+
+    # --- reset ---------------------------------------------------------------------------------------------
+
+    @property
+    def np_random(self) -> tuple[np.random.Generator, ...]:
+        """Each lane's generator, as :class:`~gymnasium.vector.SyncVectorEnv` returns its envs'."""
+        for i, rng in enumerate(self._rngs):
+            if rng is None:
+                self._rngs[i], self._seeds[i] = seeding.np_random()
+        return tuple(self._rngs)
+
+    @np_random.setter
+    def np_random(self, value: Sequence[np.random.Generator]) -> None:
+        if len(value) != self.num_envs:
+            raise ValueError(f"np_random needs one generator per env (num_envs={self.num_envs}), got {len(value)}")
+        self._rngs, self._seeds = list(value), [-1] * self.num_envs
+
+    @property
+    def np_random_seed(self) -> tuple[int, ...]:
+        self.np_random  # noqa: B018  (creates the unseeded generators)
+        return tuple(self._seeds)
+
+    def reset(self, *, seed: int | Sequence[int | None] | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset every lane, or the lanes of ``options["reset_mask"]``, and return the batched observation and info.
+
+        :param seed: ``None`` (continue each lane's generator, or seed it randomly on the first reset), an int
+            ``s`` (lane ``i`` seeded with ``s + i``, Gymnasium's convention) or one seed (or ``None``) per lane.
+        :param options: ``{"reset_mask": bool array of shape (num_envs,)}`` resets only those lanes; the info then
+            holds those lanes only (masks False elsewhere), as in :class:`~gymnasium.vector.SyncVectorEnv`.
+        """
+        n = self.num_envs
+        if seed is None:
+            seeds: list[int | None] = [None] * n
+        elif isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+            seeds = [int(seed) + i for i in range(n)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != n:
+                raise ValueError(f"seed must be None, an int or one seed per env (num_envs={n}); got {len(seeds)}")
+        mask = None if options is None else options.get("reset_mask")
+        if mask is not None:
+            mask = np.asarray(mask)
+            if mask.shape != (n,) or mask.dtype != np.bool_ or not mask.any():
+                raise ValueError(f"options['reset_mask'] must be a bool array of shape ({n},) with at least one "
+                                 f"True, got {options['reset_mask']!r}")
+            if not self._ready:
+                raise RuntimeError("call reset() without a reset_mask first")
+            lanes = np.flatnonzero(mask)
+        else:
+            lanes = self._lanes
+        for i in lanes:
+            if seeds[i] is not None:
+                self._rngs[i], self._seeds[i] = seeding.np_random(seeds[i])
+        if not self._ready:
+            self._start_state()
+        self._reset_lanes(lanes)
+        self._ready = True
+        self._measure()
+        obs, info = self._observe()
+        if mask is not None:
+            info = _only(info, mask)
+        return obs, info
+
+    def _start_state(self) -> None:
+        n = self.num_envs
+        self.state = PlantState(*(np.zeros(n) for _ in range(9)))
+        self.servo.reset(self.state.v, self.state.w)
+        self._step = np.zeros(n, dtype=np.intp)
+        self._t = np.zeros(n)
+        self._command = (np.zeros(n), np.zeros(n))
+        self._flag = np.zeros(n, dtype=bool)
+        self._done = np.zeros(n, dtype=bool)
+        self._params_array = np.zeros((0, n))
+        self._params: tuple[np.ndarray, ...] = ()
+        # Lanes hold no slot until their reset; the tables stay, so a deterministic reference is not re-tabulated.
+        self._slot[:] = -1
+        self._slot_users[:] = 0
+
+    def _reset_lanes(self, lanes: np.ndarray) -> None:
+        """Start a new episode in each of ``lanes``: draws one lane at a time from its generator (a reset is rare;
+        the step has no loop over lanes), then writes the lanes' state with array operations."""
+        rngs = self.np_random
+        starts = [draw_episode(self.settings, rngs[i]) for i in lanes]
+        for i, start in zip(lanes, starts):
+            self._assign_reference(int(i), start)
+        count = len(starts[0].disturbance_params) if starts else 0
+        if self._params_array.shape[0] != count:
+            self._params_array = np.zeros((count, self.num_envs))
+        if count:
+            self._params_array[:, lanes] = np.stack([s.disturbance_params for s in starts], axis=1)
+        # Rows of one array, in a tuple: a disturbance indexes params[i] 10 times a step, and a tuple index is cheap.
+        self._params = tuple(self._params_array)
+        s = self.state
+        pose = np.array([st.pose for st in starts])
+        velocity = np.array([st.velocity for st in starts])
+        s.x[lanes], s.y[lanes], s.theta[lanes] = pose.T
+        s.v[lanes], s.w[lanes] = velocity.T
+        for name in ("tau1", "tau2", "varpi1", "varpi2"):
+            getattr(s, name)[lanes] = 0.0
+        fresh = self._servo_class(self.robot, ops=np)
+        fresh.reset(velocity[:, 0].copy(), velocity[:, 1].copy())
+        for (container, key), (new, new_key) in zip(_servo_state(self.servo), _servo_state(fresh)):
+            container[key][lanes] = new[new_key]
+        self._step[lanes] = 0
+        self._t[lanes] = 0.0
+        self._command[0][lanes] = 0.0
+        self._command[1][lanes] = 0.0
+        self._flag[lanes] = False
+        self._done[lanes] = False
+        if self.render_mode is not None:
+            for i in lanes:
+                self._trails[i] = [(float(s.x[i]), float(s.y[i]))]
+
+    # --- step ----------------------------------------------------------------------------------------------
+
+    def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        if not self._ready:
+            raise RuntimeError("call reset() before step()")
+        any_pending = bool(self._done.any())
+        pending = self._done.copy() if any_pending else self._done  # the reset below clears self._done
+        if any_pending and self.autoreset_mode == AutoresetMode.DISABLED:
+            raise RuntimeError(f"envs {np.flatnonzero(pending).tolist()} have ended; with autoreset_mode=DISABLED "
+                               "reset them with reset(options={'reset_mask': mask}) before stepping")
+        v_c, w_c, flag = self._commands(actions)
+        settings = self.settings
+        x_e, y_e, th_e = self._error
+        ref = self._ref
+        cost_start = step_stage_cost(x_e, y_e, th_e, ref[:, 3], ref[:, 4], v_c, w_c, self.robot, settings.weights,
+                                     np)
+        advance(self.state, self.servo, settings.disturbance, self._params, v_c, w_c, self._t, settings.inner_dt,
+                settings.substeps, self.robot, np)
+        self._step += 1
+        np.multiply(self._step, settings.control_dt, out=self._t)
+        self._command, self._flag = (v_c, w_c), flag
+        if any_pending:  # NEXT_STEP: these lanes were stepped for nothing; their reset overwrites them
+            self._reset_lanes(np.flatnonzero(pending))
+        x_e, y_e, th_e = self._measure()
+        ref = self._ref
+        cost_end = step_stage_cost(x_e, y_e, th_e, ref[:, 3], ref[:, 4], v_c, w_c, self.robot, settings.weights, np)
+        reward = cost_start
+        reward += cost_end
+        reward *= -0.5 * settings.control_dt
+
+        s = self.state
+        finite = np.isfinite(x_e + y_e + s.theta + s.v + s.w)
+        a, b = self.robot.a, self.robot.b
+        terminated = ~finite
+        terminated |= np.hypot(x_e, y_e) > settings.max_tracking_error
+        terminated |= np.abs(s.v) > VELOCITY_BOUND * a
+        terminated |= np.abs(s.w) > VELOCITY_BOUND * b
+        truncated = self._step >= self.max_steps
+        if any_pending:
+            terminated[pending] = False
+            truncated[pending] = False
+            reward[pending] = 0.0
+        if terminated.any():
+            truncated &= ~terminated
+            remaining = (self.max_steps - self._step[terminated]) * settings.control_dt
+            rate = settings.termination_cost_rate
+            lost = reward[terminated]
+            reward[terminated] = -rate * remaining + np.where(np.isfinite(lost), lost, -rate * settings.control_dt)
+        self._done = terminated | truncated
+        if self.render_mode is not None:
+            for i in self._lanes:
+                self._trails[i].append((float(s.x[i]), float(s.y[i])))
+        obs, info = self._observe(finite)
+        if self.autoreset_mode == AutoresetMode.SAME_STEP and self._done.any():
+            ended = self._done.copy()
+            final_obs = np.full(self.num_envs, None, dtype=object)
+            for i in np.flatnonzero(ended):
+                final_obs[i] = obs[i]
+            final_info = _only(info, ended)
+            self._reset_lanes(np.flatnonzero(ended))
+            self._measure()
+            obs, info = self._observe()
+            info["final_obs"], info["_final_obs"] = final_obs, ended.copy()
+            info["final_info"], info["_final_info"] = final_info, ended.copy()
+        return obs, reward, terminated, truncated, info
+
+    def _commands(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        a = np.asarray(actions, dtype=np.float64)
+        if a.shape != (self.num_envs, 2):
+            raise ValueError(f"actions must have shape (num_envs, 2) = ({self.num_envs}, 2), got shape {a.shape}")
+        if not np.isfinite(a).all():
+            bad = np.flatnonzero(~np.isfinite(a).all(axis=1)).tolist()
+            raise ValueError(f"actions must be finite, got non-finite rows for envs {bad}")
+        s1, s2 = a[:, 0], a[:, 1]
+        if self.settings.action_mode == "normalized":
+            flag = np.zeros(self.num_envs, dtype=bool)
+            if np.abs(a).max() > 1.0:
+                flag = (np.abs(a) > 1.0).any(axis=1)
+                a = np.clip(a, -1.0, 1.0)
+                s1, s2 = a[:, 0], a[:, 1]
+            v_c, w_c = diamond_to_velocity(s1, s2, self.robot)
+            return v_c, w_c, flag
+        flag = constraint_value(s1, s2, self.robot) > 1.0
+        if flag.any():
+            v_c, w_c = project_onto_diamond(s1, s2, self.robot)
+            return v_c, w_c, flag
+        return s1.copy(), s2.copy(), flag
+
+    # --- observation and info ------------------------------------------------------------------------------
+
+    def _measure(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Look up every lane's reference at its step and compute the tracking error (2)-(3)."""
+        ref = self._ref = self._table[self._slot, self._step]
+        s = self.state
+        x_e, y_e, th_e = tracking_error(s.x, s.y, s.theta, ref[:, 0], ref[:, 1], ref[:, 2], np)
+        self._error = (x_e, y_e, wrap_angle(th_e))
+        return self._error
+
+    def _observe(self, finite: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        n = self.num_envs
+        s, ref = self.state, self._ref
+        x_e, y_e, th_e = self._error
+        obs = np.empty((n, self.observation_layout.size), dtype=np.float32)
+        np.stack((x_e, y_e, np.sin(th_e), np.cos(th_e), s.v, s.w, ref[:, 3], ref[:, 4]), axis=1, out=obs[:, :8],
+                 casting="same_kind")
+        rows = self._slot * (self.max_steps + 1)
+        rows += self._step
+        np.take(self._preview, rows, axis=0, out=obs[:, 8:])
+        if finite is not None and not finite.all():
+            obs[~finite] = np.nan_to_num(obs[~finite], nan=0.0, posinf=0.0, neginf=0.0)
+
+        v_c, w_c = self._command
+        tau_l, tau_r = wheel_torques(s.tau1, s.tau2, self.robot)
+        columns = [self._t, s.x, s.y, s.theta, ref[:, 0], ref[:, 1], ref[:, 2], ref[:, 3], ref[:, 4], x_e, y_e, th_e,
+                   v_c, w_c, constraint_value(v_c, w_c, self.robot), s.v, s.w, tau_l, tau_r, s.varpi1, s.varpi2]
+        if self._has_estimate:
+            columns += list(self.servo.disturbance_estimate())
+        # One new block per step and views into it: cheap, and nothing a caller keeps is overwritten later.
+        block = np.stack(columns, axis=1)
+        # Every lane has every key: one new block of True masks, a row each, so no two masks share memory.
+        masks = iter(np.ones((len(_INFO_COLUMNS) + 2, n), dtype=bool))
+        info: dict[str, Any] = {}
+        column = 0
+        for key, width in _INFO_COLUMNS:
+            info[key] = block[:, column] if width == 1 else block[:, column:column + width]
+            info["_" + key] = next(masks)
+            column += width
+        info[self._flag_key], info["_" + self._flag_key] = self._flag.copy(), next(masks)
+        if self._has_estimate:
+            info["disturbance_estimate"], info["_disturbance_estimate"] = block[:, column:], next(masks)
+        return obs, info
+
+    # --- rendering -----------------------------------------------------------------------------------------
+
+    def render(self) -> tuple[np.ndarray, ...] | None:
+        """One ``rgb_array`` frame per lane (the single env's drawing of each)."""
+        if self.render_mode is None:
+            from gymnasium import logger
+
+            logger.warn("render() called without a render_mode; pass render_mode='rgb_array' to gym.make_vec")
+            return None
+        if not self._ready:
+            raise RuntimeError("call reset() before render()")
+        from wmr_gym.rendering import Renderer
+
+        if not self._renderers:
+            self._renderers = [Renderer(self.render_mode, self.robot) for _ in range(self.num_envs)]
+        return tuple(renderer.draw(self._lane_view(i)) for i, renderer in enumerate(self._renderers))
+
+    def _lane_view(self, i: int) -> Any:
+        """What the single env's renderer reads off an env, for lane ``i``."""
+        s, step = self.state, int(self._step[i])
+        reference = self.reference(i)
+        return types.SimpleNamespace(
+            reference=reference, max_steps=self.max_steps, metadata=self.metadata, _trail=self._trails[i],
+            _step=step, _ref_pose=reference.pose, _t=float(self._t[i]),
+            state=types.SimpleNamespace(x=float(s.x[i]), y=float(s.y[i]), theta=float(s.theta[i])),
+            _error=tuple(float(e[i]) for e in self._error),
+            _command=(float(self._command[0][i]), float(self._command[1][i])),
+        )
+
+    def close_extras(self, **kwargs: Any) -> None:
+        for renderer in self._renderers:
+            renderer.close()
+        self._renderers = []
