@@ -5,7 +5,12 @@ The optimal control problem, transcribed once by multiple shooting on a grid of 
 
 - decision variables: the normalized command ``s_k = (v/a + w/b, v/a - w/b)`` per stage (piecewise constant),
   so the diamond (25) is the box ``-1 <= s <= 1``, i.e. exactly the two two-sided rows
-  ``-1 <= v/a +- w/b <= 1``; the error states ``(x_e, y_e, theta_e)`` at the stage ends; one slack ``sigma``;
+  ``-1 <= v/a +- w/b <= 1``; the error states ``(x_e, y_e, theta_e)`` at the nodes, the first fixed to the
+  measurement by its bounds; the slack ``sigma`` as a fourth state held constant along the horizon. Ordered
+  stage-wise, ``[X_0 s_0 X_1 s_1 ... X_N]`` (see :class:`_PlanLayout`), so every row couples neighbouring stages
+  only: the banded shape structure-exploiting QP solvers (HPIPM) need, and one that gives qrqp's sparse QR
+  little fill-in (at 300 stages the QP took 11.9 ms with the former ``[s_k, x_{k+1}]`` blocks and a trailing slack,
+  1.1 ms now);
 - parameters: the measured error ``(x_e, y_e, theta_e)(t)`` and ``u_r = (v_r, w_r)`` at the ``N + 1`` grid
   nodes, taken from the observation's preview (linearly interpolated when the grids differ);
 - prediction (30): :func:`wmr_gym.model.error_dynamics` (4)-(5) with ``theta_e' = w_r - w_c``, RK4 per stage with
@@ -31,7 +36,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from baselines.terminal_controller import check_observation, terminal_action
+from baselines.terminal_controller import check_observation, terminal_action, terminal_control
 from wmr_gym.model import (
     CostWeights,
     RobotParams,
@@ -39,10 +44,13 @@ from wmr_gym.model import (
     error_dynamics,
     kinematic_error_control,
     stage_cost,
+    velocity_to_diamond,
 )
 from wmr_gym.observation import ObservationLayout
 
 SOLVERS = ("sqp", "ipopt")
+QP_SOLVERS = ("auto", "hpipm", "qrqp")
+BATCH_MODES = ("loop", "map")
 TERMINAL_CONSTRAINTS = ("soft", "hard", "none")
 
 #: sqpmethod return statuses after which the iterate is a usable plan (the iteration cap is the RTI-like budget).
@@ -57,7 +65,7 @@ class MPCConfig:
     :param horizon_steps: number of stages ``N`` of the prediction grid; ``T = N dt``.
     :param horizon_dt: stage length ``dt`` [s]. Default 30 x 0.1 s (T = 3 s, the env's default preview exactly);
         the paper-faithful grid is 300 x 0.01 s (``dt = h``), see :meth:`paper`.
-    :param solver: ``"sqp"`` (CasADi ``sqpmethod`` + ``qrqp``, exact Hessian, iteration cap ``max_iter``: the fast
+    :param solver: ``"sqp"`` (CasADi ``sqpmethod`` + the QP solver ``qpsol``, exact Hessian, iteration cap ``max_iter``: the fast
         default) or ``"ipopt"`` (interior point, full primal-dual warm start: the robust setting).
     :param max_iter: iteration cap of a warm-started solve; ``None``: 1 for SQP (real-time iteration: one SQP step
         per control step from the shifted plan), 100 for IPOPT. The capped iterate is used
@@ -77,6 +85,14 @@ class MPCConfig:
         smallest value Theorem 4's condition ``2 k h >= ln(rho / eps)`` allows.
     :param k1: gain ``k_1`` of the terminal controller (28) (fallback, and ``k`` of Theorem 4).
     :param k2: gain ``k_2`` of (28).
+    :param qpsol: QP solver of the SQP setting: ``"hpipm"`` (Riccati-based interior point on the stage structure),
+        ``"qrqp"`` (CasADi's sparse active-set QP: ~20% faster medians in closed loop on this layout, but its QP
+        fails on far, infeasible starts, e.g. 9 m off with ``epsilon=1e-3``) or ``"auto"`` (default: HPIPM).
+    :param batch: how :meth:`ADRCMPCPolicy.predict` solves a batch: ``"loop"`` (default: one solver call per env,
+        full solver statistics) or ``"map"`` (one call of the step Function mapped over the batch on
+        ``batch_threads`` threads; no Python loop of solver calls, but CasADi reports no solver status from inside a
+        map: plans are accepted on their primal infeasibility and ``SolveStats.iterations`` is -1).
+    :param batch_threads: threads of ``batch="map"``.
     """
 
     horizon_steps: int = 30
@@ -92,6 +108,9 @@ class MPCConfig:
     epsilon: float | None = None
     k1: float = 1.5
     k2: float = 1.5
+    qpsol: str = "auto"
+    batch: str = "loop"
+    batch_threads: int = 2
 
     def __post_init__(self) -> None:
         if isinstance(self.horizon_steps, bool) or not isinstance(self.horizon_steps, (int, np.integer)) \
@@ -101,6 +120,13 @@ class MPCConfig:
             raise ValueError(f"MPCConfig.horizon_dt must be a finite positive number [s], got {self.horizon_dt!r}")
         if self.solver not in SOLVERS:
             raise ValueError(f"MPCConfig.solver={self.solver!r} is not known; valid choices: {list(SOLVERS)}")
+        if self.batch not in BATCH_MODES:
+            raise ValueError(f"MPCConfig.batch={self.batch!r} is not known; valid choices: {list(BATCH_MODES)}")
+        if isinstance(self.batch_threads, bool) or not isinstance(self.batch_threads, (int, np.integer)) \
+                or self.batch_threads < 1:
+            raise ValueError(f"MPCConfig.batch_threads must be a whole number >= 1, got {self.batch_threads!r}")
+        if self.qpsol not in QP_SOLVERS:
+            raise ValueError(f"MPCConfig.qpsol={self.qpsol!r} is not known; valid choices: {list(QP_SOLVERS)}")
         if self.terminal_constraint not in TERMINAL_CONSTRAINTS:
             raise ValueError(f"MPCConfig.terminal_constraint={self.terminal_constraint!r} is not known; valid "
                              f"choices: {list(TERMINAL_CONSTRAINTS)}")
@@ -117,6 +143,11 @@ class MPCConfig:
             value = getattr(self, name)
             if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"MPCConfig.{name} must be None or a finite positive number, got {value!r}")
+
+    @property
+    def resolved_qpsol(self) -> str:
+        """The QP solver of the SQP setting that ``qpsol="auto"`` stands for."""
+        return "hpipm" if self.qpsol == "auto" else self.qpsol
 
     @property
     def horizon(self) -> float:
@@ -144,45 +175,79 @@ class SolveStats:
     """
 
     __slots__ = ("wall_time", "iterations", "status", "success", "fallback", "cost", "slack", "infeasibility",
-                 "cold_start", "_plan", "_x0", "_robot", "_times")
+                 "cold_start", "_plan", "_x0", "_robot", "_times", "_layout")
 
     def __init__(self, wall_time: float = 0.0, iterations: int = 0, status: str = "not solved",
                  success: bool = False, fallback: bool = False, cost: float = math.nan, slack: float = 0.0,
                  infeasibility: float = math.nan, cold_start: bool = False, plan: Any = None,
                  x0: np.ndarray | None = None, robot: RobotParams | None = None,
-                 times: np.ndarray | None = None) -> None:
+                 times: np.ndarray | None = None, layout: "_PlanLayout | None" = None) -> None:
         self.wall_time, self.iterations, self.status = wall_time, iterations, status
         self.success, self.fallback, self.cost, self.slack = success, fallback, cost, slack
         self.infeasibility, self.cold_start = infeasibility, cold_start
         self._plan, self._x0, self._robot, self._times = plan, x0, robot, times
+        self._layout = layout
 
     @property
     def times(self) -> np.ndarray:
         """``(N + 1,)`` prediction times relative to now [s]."""
         return np.zeros(0) if self._times is None else self._times
 
-    def _blocks(self) -> np.ndarray:
-        return np.asarray(self._plan).ravel()[:-1].reshape(-1, 5)
+    def _plan_array(self) -> np.ndarray:
+        return np.asarray(self._plan, dtype=float).ravel()
 
     @property
     def states(self) -> np.ndarray:
         """``(N + 1, 3)`` predicted error states ``(x_e, y_e, theta_e)``, the measured one first."""
         if self._plan is None:
             return np.zeros((0, 3))
-        return np.vstack((self._x0, self._blocks()[:, 2:]))
+        plan = self._plan_array()
+        if self._layout is None:  # the legacy layout [s_k (2), x_{k+1} (3)] per stage, sigma last
+            return np.vstack((self._x0, plan[:-1].reshape(-1, 5)[:, 2:]))
+        return np.vstack((self._x0, plan[self._layout.x[1:, :3]]))
 
     @property
     def commands(self) -> np.ndarray:
         """``(N, 2)`` planned commands ``(v_c, w_c)`` per stage [m/s, rad/s] (the solver's, even on fallback)."""
         if self._plan is None:
             return np.zeros((0, 2))
-        blocks = self._blocks()
-        return np.column_stack(diamond_to_velocity(blocks[:, 0], blocks[:, 1], self._robot))
+        plan = self._plan_array()
+        s = plan[:-1].reshape(-1, 5)[:, :2] if self._layout is None else plan[self._layout.u]
+        return np.column_stack(diamond_to_velocity(s[:, 0], s[:, 1], self._robot))
 
     def __repr__(self) -> str:
         return (f"SolveStats(wall_time={self.wall_time:.3g}, iterations={self.iterations}, status={self.status!r}, "
                 f"fallback={self.fallback}, cost={self.cost:.6g}, slack={self.slack:.3g}, "
                 f"infeasibility={self.infeasibility:.3g}, cold_start={self.cold_start})")
+
+
+class _PlanLayout:
+    """Where each quantity sits in the decision vector ``w`` and the constraint vector ``g`` (stage-wise order).
+
+    ``w = [X_0 s_0 X_1 s_1 ... X_{N-1} s_{N-1} X_N]`` with ``X_k = (x_e, y_e, theta_e, sigma)`` at node ``k`` and
+    ``s_k`` the normalized command of stage ``k``; ``g = [gap_0, gap_1, r_1, gap_2, r_2, ..., gap_{N-1}, r_{N-1},
+    r_N]`` with ``gap_k = F(X_k, s_k) - X_{k+1}`` (4 rows) and ``r_k = ||xi_e(k)||^2 - sigma_k`` ((32), and (33) at
+    ``k = N``).
+
+    :ivar x: ``(N + 1, 4)`` indices of ``X_k`` in ``w``.
+    :ivar u: ``(N, 2)`` indices of ``s_k`` in ``w``.
+    :ivar sigma: ``(N + 1,)`` indices of ``sigma_k`` in ``w``.
+    :ivar gap: ``(N, 4)`` indices of ``gap_k`` in ``g``.
+    :ivar row: ``(N,)`` indices of ``r_1 .. r_N`` in ``g``.
+    """
+
+    __slots__ = ("n", "nw", "ng", "x", "u", "sigma", "gap", "row")
+
+    def __init__(self, n: int) -> None:
+        self.n, self.nw, self.ng = n, 6 * n + 4, 5 * n
+        k = np.arange(n + 1)[:, None]
+        self.x = 6 * k + np.arange(4)
+        self.u = 6 * k[:n] + 4 + np.arange(2)
+        self.sigma = self.x[:, 3]
+        # gap_0 at 0..3; stage k >= 1 occupies 5 rows from 5 k - 1: gap_k, then r_k; r_N last.
+        start = np.concatenate(([0], 5 * np.arange(1, n) - 1))
+        self.gap = start[:, None] + np.arange(4)
+        self.row = np.concatenate((start[1:] + 4, [5 * n - 1])).astype(int)
 
 
 class _WarmStart:
@@ -266,6 +331,8 @@ class ADRCMPCPolicy:
         self._ur_slice = slice(layout.reference_velocity.start, layout.preview.stop)
         # The warm start moves forward by h = control_dt, a fraction of a stage on the default grid.
         self._shift = _interpolation_matrix(np.arange(n, dtype=float), np.arange(n) + self.control_dt / dt)
+        self._layout = _PlanLayout(n)
+        self.qpsol = config.resolved_qpsol
         self._build_nlp()
         self._warm: list[_WarmStart] = []
         self.last_stats: list[SolveStats] = []
@@ -301,6 +368,7 @@ class ADRCMPCPolicy:
     def _build_nlp(self) -> None:
         cfg, robot, weights = self.config, self.robot, self.weights
         n, dt, d = cfg.horizon_steps, cfg.horizon_dt, robot.d
+        lay = self._layout
 
         xs, s = ca.SX.sym("x", 3), ca.SX.sym("s", 2)
         ur0, ur1 = ca.SX.sym("ur0", 2), ca.SX.sym("ur1", 2)
@@ -323,39 +391,47 @@ class ADRCMPCPolicy:
 
         x0 = ca.SX.sym("x0", 3)
         ur = ca.SX.sym("ur", 2 * (n + 1))
-        # Per stage k the variables are [s_k (2), x_{k+1} (3)]: a block layout that makes the shift a matrix.
-        w = ca.SX.sym("w", 5 * n + 1)
-        sigma = w[5 * n]
+        # Stage-wise layout [X_0 s_0 X_1 s_1 ... X_N] with the state X_k = (x_e, y_e, theta_e, sigma): the slack is a
+        # state held constant along the horizon (sigma_{k+1} = sigma_k), so every row couples neighbours only, the
+        # shape a Riccati-based QP solver (HPIPM) needs. X_0's error is fixed to the measurement by its bounds.
+        w = ca.SX.sym("w", lay.nw)
         cost = 0
         g = []
-        x_prev = x0
         for k in range(n):
-            s_k, x_k1 = w[5 * k:5 * k + 2], w[5 * k + 2:5 * k + 5]
-            x_pred, q_k = stage(x_prev, s_k, ur[2 * k:2 * k + 2], ur[2 * k + 2:2 * k + 4])
+            x_k, s_k, x_k1 = w[lay.x[k]], w[lay.u[k]], w[lay.x[k + 1]]
+            x_pred, q_k = stage(x_k[:3], s_k, ur[2 * k:2 * k + 2], ur[2 * k + 2:2 * k + 4])
             cost += q_k
-            g += [x_pred - x_k1, ca.sumsqr(x_k1[:2]) - sigma]
-            x_prev = x_k1
-        cost += weights.terminal * ca.sumsqr(x_prev[:2]) + cfg.slack_weight * sigma + sigma**2
-        g.append(ca.sumsqr(x_prev[:2]) - sigma)
+            # Stage k's rows: the gap to X_{k+1}, then (32) at node k (none at node 0, the measurement).
+            g.append(ca.vertcat(x_pred, x_k[3]) - x_k1)
+            if k >= 1:
+                g.append(ca.sumsqr(x_k[:2]) - x_k[3])
+        x_end = w[lay.x[n]]
+        # (32) and (33) at the last node share a row: both bound ||xi_e(t+T)||^2 - sigma, and eps < rho.
+        g.append(ca.sumsqr(x_end[:2]) - x_end[3])
+        sigma = x_end[3]
+        cost += weights.terminal * ca.sumsqr(x_end[:2]) + cfg.slack_weight * sigma + sigma**2
         g_all = ca.vertcat(*g)
         nlp = {"x": w, "p": ca.vertcat(x0, ur), "f": cost, "g": g_all}
 
-        ng = 4 * n + 1
+        ng = lay.ng
         lbg, ubg = np.zeros(ng), np.zeros(ng)
         node = np.arange(1, n + 1)
-        # (32) at t + k dt: ||xi_e|| <= rho T / (k dt) = rho N / k; (33) last.
+        # (32) at t + k dt: ||xi_e|| <= rho T / (k dt) = rho N / k; (33) at the last node (eps < rho: it binds).
         state_bound = (self.rho * n / node) ** 2
-        lbg[3::4], ubg[3::4] = -np.inf, state_bound
-        lbg[-1], ubg[-1] = -np.inf, self.epsilon**2
-        if cfg.terminal_constraint == "none":
-            ubg[3::4], ubg[-1] = np.inf, np.inf
-        lbx, ubx = np.full(5 * n + 1, -np.inf), np.full(5 * n + 1, np.inf)
-        for j in (0, 1):
-            lbx[j:5 * n:5], ubx[j:5 * n:5] = -1.0, 1.0
-        lbx[-1] = 0.0
-        ubx[-1] = np.inf if cfg.terminal_constraint == "soft" else 0.0
+        state_bound[-1] = min(state_bound[-1], self.epsilon**2)
+        lbg[lay.row] = -np.inf
+        ubg[lay.row] = np.inf if cfg.terminal_constraint == "none" else state_bound
+        lbx, ubx = np.full(lay.nw, -np.inf), np.full(lay.nw, np.inf)
+        lbx[lay.u], ubx[lay.u] = -1.0, 1.0
+        # sigma >= 0 at every node for the SQP (its QP must not wander through negative slacks while the gaps are
+        # open); IPOPT bounds it once, at the last node (the gaps hold it constant, and an interior point would
+        # otherwise pay N + 1 barrier terms, and relax N + 1 bounds, for one variable).
+        bounded = lay.sigma[-1:] if cfg.solver == "ipopt" else lay.sigma
+        lbx[bounded] = 0.0
+        ubx[bounded] = np.inf if cfg.terminal_constraint == "soft" else 0.0
+        # X_0's error (entries 0..2) is the measurement: its bounds are set per call.
         self._lbx, self._ubx, self._lbg, self._ubg = lbx, ubx, lbg, ubg
-        self._nw, self._ng = 5 * n + 1, ng
+        self._nw, self._ng = lay.nw, ng
 
         warm_iter = cfg.max_iter if cfg.max_iter is not None else (100 if cfg.solver == "ipopt" else 1)
         cold_iter = cfg.cold_max_iter if cfg.cold_max_iter is not None else 50
@@ -368,20 +444,21 @@ class ADRCMPCPolicy:
 
         # Cold-start guess: roll law (28) forward (scaled radially into the square; only an initial guess).
         x_cur = x0
-        guess = []
+        guess = [x_cur, ca.DM(0.0)]
         for k in range(n):
             ur_k = ur[2 * k:2 * k + 2]
-            v_l = cfg.k1 * x_cur[0] + ur_k[0] * ca.cos(x_cur[2]) - d * ur_k[1] * ca.sin(x_cur[2])
-            w_l = (cfg.k2 * x_cur[1] + ur_k[0] * ca.sin(x_cur[2]) + d * ur_k[1] * ca.cos(x_cur[2])) / d
-            s_l = ca.vertcat(v_l / robot.a + w_l / robot.b, v_l / robot.a - w_l / robot.b)
+            v_l, w_l = terminal_control(x_cur[0], x_cur[1], x_cur[2], ur_k[0], ur_k[1], d, cfg.k1, cfg.k2, ca)
+            s_l = ca.vertcat(*velocity_to_diamond(v_l, w_l, robot))
             s_l = s_l / ca.fmax(1.0, ca.mmax(ca.fabs(s_l)))
             x_cur, _ = stage(x_cur, s_l, ur_k, ur[2 * k + 2:2 * k + 4])
-            guess += [s_l, x_cur]
-        guess.append(ca.DM(0.0))
+            guess += [s_l, x_cur, ca.DM(0.0)]
         cold_guess = ca.Function("cold_guess", [x0, ur], [ca.vertcat(*guess)]).expand()
         n_par = ca.vertcat(x0, ur).numel()
         self._step_warm = self._wrap_solver(self._solver, None, n_par)
         self._step_cold = self._wrap_solver(cold_solver, cold_guess, n_par)
+        # The batched path: one Function that runs the warm (0) or the cold (1) step, mapped over the batch.
+        self._step_any = ca.Function.conditional("mpc_step_any", [self._step_warm], self._step_cold)
+        self._mapped: dict[int, ca.Function] = {}
 
     def _make_solver(self, nlp: dict, max_iter: int, name: str) -> ca.Function:
         cfg = self.config
@@ -398,10 +475,18 @@ class ADRCMPCPolicy:
             if cfg.time_budget is not None:
                 ipopt["max_wall_time"] = cfg.time_budget
             return ca.nlpsol(name, "ipopt", nlp, {"expand": True, "print_time": False, "ipopt": ipopt})
+        n = cfg.horizon_steps
+        qpsol = self.qpsol
+        if qpsol == "hpipm":
+            # The OCP structure of the stage-wise layout: N stages, 4 states, 2 commands, one (32)/(33) row per node
+            # from node 1 on.
+            qp_opts = {"N": n, "nx": [4] * (n + 1), "nu": [2] * n + [0], "ng": [0] + [1] * n,
+                       "hpipm": {"mode": "robust", "iter_max": 50}, "error_on_fail": False}
+        else:
+            qp_opts = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
         opts = {
             "expand": True, "print_time": False, "print_header": False, "print_iteration": False,
-            "print_status": False, "qpsol": "qrqp",
-            "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False},
+            "print_status": False, "qpsol": qpsol, "qpsol_options": qp_opts,
             "hessian_approximation": "exact",
             # The exact Hessian of the Lagrangian is indefinite away from the optimum (the rotation terms of (4)).
             "convexify_strategy": "regularize",
@@ -409,46 +494,66 @@ class ADRCMPCPolicy:
         }
         return ca.nlpsol(name, "sqpmethod", nlp, opts)
 
+    def _shift_matrices(self) -> tuple[ca.DM, ca.DM]:
+        """Sparse maps of the previous primal (and bound-multiplier) vector and of the constraint multipliers onto
+        their warm starts one control step ``h`` later: node and stage values interpolated at ``+h``, held at the
+        end."""
+        lay, n, f = self._layout, self._n, self.control_dt / self.config.horizon_dt
+        node_shift = _interpolation_matrix(np.arange(n + 1, dtype=float), np.arange(n + 1) + f)
+        stage_shift = self._shift
+
+        def scatter(matrix: np.ndarray, size: int, blocks: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+            for index, shift in blocks:  # index: (count, width) entries of the vector, one row per node/stage
+                for c in range(index.shape[1]):
+                    matrix[np.ix_(index[:, c], index[:, c])] = shift
+            return matrix
+
+        mw = scatter(np.zeros((lay.nw, lay.nw)), lay.nw,
+                     [(np.array(lay.x), node_shift), (np.array(lay.u), stage_shift)])
+        mg = scatter(np.zeros((lay.ng, lay.ng)), lay.ng,
+                     [(np.array(lay.gap), stage_shift), (lay.row[:, None], node_shift[1:, 1:])])
+        return ca.sparsify(ca.DM(mw)), ca.sparsify(ca.DM(mg))
+
     def _wrap_solver(self, solver: ca.Function, cold_guess: ca.Function | None, n_par: int) -> ca.Function:
         """One CasADi call per control step: warm-start shift, solve, infeasibility, first command.
 
         Converting numpy arrays to DMs costs ~20 us each, so the warm start stays in DMs from call to call and
-        the shift happens inside the graph.
+        the shift happens inside the graph (a sparse matrix product).
         """
-        n, nw, ng = self._n, self._nw, self._ng
+        lay, nw, ng = self._layout, self._nw, self._ng
         w_prev, lx_prev, lg_prev = ca.MX.sym("w_prev", nw), ca.MX.sym("lam_x_prev", nw), ca.MX.sym("lam_g_prev", ng)
         p = ca.MX.sym("p", n_par)
-        shift = ca.sparsify(ca.DM(self._shift))  # new stage k = sum_j shift[k, j] old stage j
-
-        def shifted(vec: ca.MX, width: int, rows: int) -> ca.MX:
-            blocks = ca.reshape(vec[:rows * width], width, rows)  # column k = stage k
-            return ca.vertcat(ca.vec(ca.mtimes(blocks, shift.T)), vec[rows * width:])
-
-        w_s = shifted(w_prev, 5, n)
-        # theta_e is wrapped in the observation but continuous in the plan: keep the plan on the measured branch.
-        turn = 2 * math.pi * ca.floor((w_s[4] - p[2]) / (2 * math.pi) + 0.5)
-        theta_mask = np.zeros(nw)
-        theta_mask[4:5 * n:5] = 1.0
-        w_s = w_s - turn * ca.DM(theta_mask)
+        measured = p[:3]
+        mw, mg = self._shift_matrices()
+        theta = np.array(lay.x)[:, 2]
         if cold_guess is None:
-            x_init, lx_init, lg_init = w_s, shifted(lx_prev, 5, n), shifted(lg_prev, 4, n)
+            w_s = ca.mtimes(mw, w_prev)
+            # theta_e is wrapped in the observation but continuous in the plan: keep the plan on the measured branch.
+            turn = 2 * math.pi * ca.floor((w_s[int(theta[0])] - p[2]) / (2 * math.pi) + 0.5)
+            theta_mask = np.zeros(nw)
+            theta_mask[theta] = 1.0
+            w_s = w_s - turn * ca.DM(theta_mask)
+            x_init = ca.vertcat(measured, w_s[3:])
+            lx_init, lg_init = ca.mtimes(mw, lx_prev), ca.mtimes(mg, lg_prev)
         else:
-            x_init, lx_init, lg_init = cold_guess(p[:3], p[3:]), ca.DM.zeros(nw), ca.DM.zeros(ng)
-        sol = solver(x0=x_init, p=p, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg,
+            x_init, lx_init, lg_init = cold_guess(measured, p[3:]), ca.DM.zeros(nw), ca.DM.zeros(ng)
+        lbx = ca.vertcat(measured, ca.DM(self._lbx[3:]))
+        ubx = ca.vertcat(measured, ca.DM(self._ubx[3:]))
+        sol = solver(x0=x_init, p=p, lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg,
                      lam_x0=lx_init, lam_g0=lg_init)
         w, g = sol["x"], sol["g"]
-        defects = ca.vertcat(*[g[4 * k:4 * k + 3] for k in range(n)])
-        rows = ca.vertcat(*[g[4 * k + 3] for k in range(n)], g[4 * n])
-        row_bounds = np.concatenate((self._ubg[3:4 * n:4], [self._ubg[-1]]))
-        finite = np.isfinite(row_bounds)
-        violation = [ca.mmax(ca.fabs(defects))]
-        if finite.any():
-            violation.append(ca.mmax(rows[np.flatnonzero(finite).tolist()] - ca.DM(row_bounds[finite])))
-        s_all = ca.vertcat(*[w[5 * k:5 * k + 2] for k in range(n)])
-        violation += [ca.mmax(ca.fabs(s_all)) - 1.0, -w[-1], 0]
+        gap = np.array(lay.gap).ravel()
+        violation = [ca.mmax(ca.fabs(g[gap.tolist()])), ca.mmax(ca.fabs(w[:3] - measured))]
+        finite = np.flatnonzero(np.isfinite(self._ubg[lay.row]))
+        if finite.size:
+            violation.append(ca.mmax(g[lay.row[finite].tolist()] - ca.DM(self._ubg[lay.row[finite]])))
+        s_all = w[np.array(lay.u).ravel().tolist()]
+        violation += [ca.mmax(ca.fabs(s_all)) - 1.0, -ca.mmin(w[lay.sigma.tolist()]), 0]
         infeasibility = ca.mmax(ca.vertcat(*violation))
+        u0 = lay.u[0]
         return ca.Function("mpc_step", [w_prev, lx_prev, lg_prev, p],
-                           [w, sol["lam_x"], sol["lam_g"], sol["f"], infeasibility, w[:2], w[-1]],
+                           [w, sol["lam_x"], sol["lam_g"], sol["f"], infeasibility, w[int(u0[0]):int(u0[1]) + 1],
+                            w[int(lay.sigma[-1])]],
                            ["w_prev", "lam_x_prev", "lam_g_prev", "p"],
                            ["w", "lam_x", "lam_g", "f", "infeasibility", "s0", "sigma"])
 
@@ -459,6 +564,9 @@ class ADRCMPCPolicy:
         count = len(self._warm) if n_envs is None else n_envs
         self._warm = [_WarmStart(self._nw, self._ng) for _ in range(count)]
         self.last_stats = [SolveStats() for _ in range(count)]
+        # The mapped path's memory: the warm starts stacked column-wise, and which env starts cold.
+        self._stack = [ca.DM.zeros(self._nw, count), ca.DM.zeros(self._nw, count), ca.DM.zeros(self._ng, count)]
+        self._stack_cold = np.ones(count, dtype=bool)
 
     def predict(
         self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True,
@@ -482,20 +590,88 @@ class ADRCMPCPolicy:
                 raise ValueError(f"episode_start must have one entry per observation ({n_envs}), got {starts.size}")
             for i in np.flatnonzero(starts):
                 self._warm[i] = _WarmStart(self._nw, self._ng)
-        actions = np.empty((n_envs, 2), dtype=np.float32)
-        for i in range(n_envs):
-            actions[i] = self._solve_one(obs[i], i)
+            self._stack_cold[starts] = True
+        if self.config.batch == "map":
+            actions = self._solve_mapped(obs).astype(np.float32)
+        else:
+            actions = np.empty((n_envs, 2), dtype=np.float32)
+            for i in range(n_envs):
+                actions[i] = self._solve_one(obs[i], i)
         # float32 of a value in [-1, 1] stays in [-1, 1]; the clip is a guard against bound relaxation.
         np.clip(actions, -1.0, 1.0, out=actions)
         return (actions[0] if single else actions), state
 
-    def _solve_one(self, obs: np.ndarray, i: int) -> np.ndarray:
+    def _parameters(self, obs: np.ndarray) -> np.ndarray:
+        """The NLP's parameters ``(x_e, y_e, theta_e, u_r at the N + 1 nodes)``, one row per observation."""
         h0 = self.layout.heading_error.start
-        theta_e = math.atan2(obs[h0], obs[h0 + 1])
-        ur = obs[self._ur_slice]
+        theta_e = np.arctan2(obs[:, h0], obs[:, h0 + 1])
+        ur = obs[:, self._ur_slice]
         if self._interp is not None:
-            ur = (self._interp @ ur.reshape(-1, 2)).ravel()
-        p = np.concatenate(((obs[0], obs[1], theta_e), ur))
+            ur = np.matmul(self._interp, ur.reshape(len(obs), -1, 2)).reshape(len(obs), -1)
+        return np.column_stack((obs[:, 0], obs[:, 1], theta_e, ur))
+
+    def _mapped_step(self, n_envs: int) -> ca.Function:
+        """The per-step Function mapped over ``n_envs`` problems on ``batch_threads`` threads (built once per size)."""
+        step = self._mapped.get(n_envs)
+        if step is None:
+            step = self._step_any.map(n_envs, "thread", self.config.batch_threads)
+            self._mapped[n_envs] = step
+        return step
+
+    def _solve_mapped(self, obs: np.ndarray) -> np.ndarray:
+        """All envs in one CasADi call (no Python loop of solver calls). CasADi reports no solver status from inside
+        a map, so a plan is accepted on its outputs alone: finite, primal infeasibility below ``max_infeasibility``,
+        and the batch within ``time_budget``; ``SolveStats.iterations`` is -1 and ``status`` is ``"mapped"``."""
+        n_envs = len(obs)
+        p = self._parameters(obs)
+        cold = self._stack_cold.copy()
+        step = self._mapped_step(n_envs)
+        t0 = time.perf_counter()
+        w, lam_x, lam_g, f, infeasibility, s0, sigma = step.call(
+            [ca.DM(cold.astype(float)).T, *self._stack, ca.DM(p.T)])
+        wall = time.perf_counter() - t0
+        self.solves += n_envs
+        plans = np.asarray(w)
+        f, infeasibility, sigma = (np.asarray(v).ravel() for v in (f, infeasibility, sigma))
+        s0 = np.asarray(s0).T
+        usable = np.isfinite(infeasibility) & np.all(np.isfinite(plans), axis=0)
+        accepted = usable & (infeasibility <= self.config.max_infeasibility)
+        over_budget = self.config.time_budget is not None and wall > self.config.time_budget
+        if over_budget:
+            accepted[:] = False
+        # Accepted and usable (capped but not yet feasible) iterates are the next warm start; failed ones start cold.
+        self._stack = [w, lam_x, lam_g]
+        self._stack_cold = ~usable
+        actions = s0.copy()
+        share = wall / n_envs
+        for i in range(n_envs):
+            st = SolveStats(wall_time=share, iterations=-1, status="mapped", success=bool(accepted[i]),
+                            fallback=not accepted[i], cost=float(f[i]), slack=float(sigma[i]),
+                            infeasibility=float(infeasibility[i]), cold_start=bool(cold[i]), plan=plans[:, i],
+                            x0=p[i, :3], robot=self.robot, times=self._times, layout=self._layout)
+            self.last_stats[i] = st
+            if accepted[i]:
+                if st.slack > 1e-9:
+                    self.slack_active += 1
+                continue
+            self.fallbacks += 1
+            if not usable[i]:
+                reason = "non-finite iterate"
+            elif over_budget:
+                reason = f"time budget overrun ({wall * 1e3:.2f} ms > {self.config.time_budget * 1e3:.2f} ms)"
+            else:
+                reason = f"infeasible iterate ({infeasibility[i]:.2e} > max_infeasibility)"
+            st.status, st.cost = f"fallback: {reason}", math.nan
+        rejected = np.flatnonzero(~accepted)
+        if rejected.size:
+            actions[rejected] = terminal_action(p[rejected, 0], p[rejected, 1], p[rejected, 2], p[rejected, 3],
+                                                p[rejected, 4], self.robot, self.config.k1, self.config.k2)
+        return actions
+
+    def _solve_one(self, obs: np.ndarray, i: int) -> np.ndarray:
+        p = self._parameters(obs[None, :])[0]
+        theta_e = p[2]
+        ur = p[3:]
         warm = self._warm[i]
         cold = warm.cold
 
@@ -519,7 +695,7 @@ class ADRCMPCPolicy:
         st = SolveStats(wall_time=wall, iterations=int(stats.get("iter_count", 0)), status=status,
                         success=reason is None, fallback=reason is not None, cost=float(f), slack=float(sigma),
                         infeasibility=infeasibility, cold_start=cold, plan=w, x0=p[:3], robot=self.robot,
-                        times=self._times)
+                        times=self._times, layout=self._layout)
         self.last_stats[i] = st
         if reason is None:
             warm.w, warm.lam_x, warm.lam_g, warm.cold = w, lam_x, lam_g, False

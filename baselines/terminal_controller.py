@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from wmr_gym.model import RobotParams, project_onto_diamond, velocity_to_diamond
+from wmr_gym.model import RobotParams, kinematic_error_control, project_onto_diamond, velocity_to_diamond
 from wmr_gym.observation import ObservationLayout
 
 #: The paper's gains ``k1 = k2 = 1.5`` (section 5).
@@ -21,11 +21,17 @@ PAPER_GAINS: tuple[float, float] = (1.5, 1.5)
 
 def terminal_control(
     x_e: Any, y_e: Any, theta_e: Any, v_r: Any, w_r: Any, d: float, k1: float = 1.5, k2: float = 1.5,
+    ops: Any = np,
 ) -> tuple[Any, Any]:
-    """Terminal controller (28) of Lemma 1 (floats or numpy arrays):
+    """Terminal controller (28) of Lemma 1 (floats, numpy arrays or CasADi symbols, by ``ops``):
 
     ``v_c^L = k1 x_e + v_r cos th_e - d w_r sin th_e``,
     ``w_c^L = (k2 y_e + v_r sin th_e + d w_r cos th_e) / d``.
+
+    It is the command that makes the kinematic error controller (5) equal ``(-k1 x_e, -k2 y_e)``: with
+    ``(u1, u2) = kinematic_error_control(theta_e, 0, 0, v_r, w_r, d)``, ``v_c = k1 x_e + u1`` and
+    ``w_c = (k2 y_e + u2) / d``; so it is built on :func:`wmr_gym.model.kinematic_error_control` rather than
+    written out again.
 
     Not projected: the command may leave the diamond (25) outside Lemma 1's terminal region; see
     :func:`terminal_action`.
@@ -38,12 +44,12 @@ def terminal_control(
     :param d: offset ``d`` of the mass centre [m].
     :param k1: gain ``k_1`` (Lemma 1 asks ``k_1`` in its interval around ``1/r_1``).
     :param k2: gain ``k_2``.
+    :param ops: namespace with ``cos`` and ``sin`` (``numpy``, the default; :data:`wmr_gym.model.SCALAR_OPS`;
+        ``casadi``).
     :return: ``(v_c^L, w_c^L)`` [m/s, rad/s].
     """
-    c, s = np.cos(theta_e), np.sin(theta_e)
-    v_c = k1 * x_e + v_r * c - d * w_r * s
-    w_c = (k2 * y_e + v_r * s + d * w_r * c) / d
-    return v_c, w_c
+    u1, u2 = kinematic_error_control(theta_e, 0.0, 0.0, v_r, w_r, d, ops)
+    return k1 * x_e + u1, (k2 * y_e + u2) / d
 
 
 def terminal_action(

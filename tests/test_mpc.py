@@ -86,6 +86,81 @@ def test_interpolated_preview_grid() -> None:
     assert policy.last_stats[0].states.shape == (61, 3)
 
 
+# --- the stage-wise layout: plan decoding, warm-start shift, QP solvers -----------------------------------------
+
+
+def _rk4_rollout(x0: np.ndarray, commands: np.ndarray, v_r: float, w_r: float, dt: float) -> np.ndarray:
+    from wmr_gym.model import error_dynamics
+
+    def rate(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return np.array(error_dynamics(*x, u[0], u[1], v_r, w_r, ROBOT.d, math))
+
+    xs = [np.asarray(x0, dtype=float)]
+    for u in commands:
+        x = xs[-1]
+        k1 = rate(x, u)
+        k2 = rate(x + 0.5 * dt * k1, u)
+        k3 = rate(x + 0.5 * dt * k2, u)
+        k4 = rate(x + dt * k3, u)
+        xs.append(x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4))
+    return np.array(xs)
+
+
+def test_plan_decodes_to_the_model_rollout(sqp: ADRCMPCPolicy) -> None:
+    """states/commands read the right entries of the stage-wise vector: the states are RK4 of (4)-(5) under the
+    commands (the cold solve converges, so the shooting gaps are closed)."""
+    sqp.predict(observation(0.5, -0.3, 0.2, 1.0, 0.5), episode_start=np.array([True]))
+    st = sqp.last_stats[0]
+    assert st.states.shape == (31, 3) and st.commands.shape == (30, 2)
+    np.testing.assert_allclose(st.states[0], (0.5, -0.3, 0.2), atol=1e-6)  # float32 observation
+    np.testing.assert_allclose(st.states, _rk4_rollout(st.states[0], st.commands, 1.0, 0.5, 0.1), atol=1e-8)
+    assert np.all(constraint_value(st.commands[:, 0], st.commands[:, 1], ROBOT) <= 1.0 + 1e-9)
+
+
+@pytest.mark.parametrize("horizon_dt", [0.1, 0.01])
+def test_warm_start_shift_moves_the_plan_by_h(horizon_dt: float) -> None:
+    """The shift maps node/stage values to t + h (interpolated on the 0.1 s grid, exactly one stage when dt = h),
+    held at the end; the slack stays a constant state; multipliers move the same way."""
+    policy = ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config=MPCConfig(horizon_steps=30, horizon_dt=horizon_dt))
+    policy.predict(observation(0.5, -0.3, 0.2, 1.0, 0.5), episode_start=np.array([True]))
+    lay = policy._layout
+    rng = np.random.default_rng(0)
+    w, lam_g = rng.normal(size=lay.nw), rng.normal(size=lay.ng)
+    w[lay.sigma] = 0.7
+    mw, mg = (np.asarray(m) for m in policy._shift_matrices())
+    ws, gs = mw @ w, mg @ lam_g
+    nodes, stages, f = np.arange(31.0), np.arange(30.0), 0.01 / horizon_dt
+    for c in range(4):
+        np.testing.assert_allclose(ws[lay.x[:, c]], np.interp(nodes + f, nodes, w[lay.x[:, c]]), atol=1e-12)
+    for c in range(2):
+        np.testing.assert_allclose(ws[lay.u[:, c]], np.interp(stages + f, stages, w[lay.u[:, c]]), atol=1e-12)
+    np.testing.assert_allclose(ws[lay.sigma], 0.7, atol=1e-12)
+    for c in range(4):
+        np.testing.assert_allclose(gs[lay.gap[:, c]], np.interp(stages + f, stages, lam_g[lay.gap[:, c]]), atol=1e-12)
+    np.testing.assert_allclose(gs[lay.row], np.interp(nodes[1:] + f, nodes[1:], lam_g[lay.row]), atol=1e-12)
+    if horizon_dt == 0.01:  # dt = h: a pure shift by one stage
+        np.testing.assert_array_equal(ws[lay.u[:-1]], w[lay.u[1:]])
+
+
+def test_hpipm_and_qrqp_agree_in_closed_loop() -> None:
+    """The two QP solvers of the SQP give the same commands along a short closed loop (cold, then RTI steps)."""
+    env = gym.make("WMRTrack-v0", scenario="circle", duration=0.3)
+    policies = [ADRCMPCPolicy.from_env(env, qpsol=q) for q in ("hpipm", "qrqp")]
+    assert [p.qpsol for p in policies] == ["hpipm", "qrqp"]
+    obs, _ = env.reset(seed=0)
+    done = False
+    while not done:
+        a_hpipm, _ = policies[0].predict(obs)
+        a_qrqp, _ = policies[1].predict(obs)
+        np.testing.assert_allclose(a_hpipm, a_qrqp, atol=1e-6)
+        np.testing.assert_allclose(policies[0].last_stats[0].states, policies[1].last_stats[0].states, atol=1e-6)
+        obs, _, terminated, truncated, _ = env.step(a_hpipm)
+        done = terminated or truncated
+    assert policies[0].fallbacks == policies[1].fallbacks == 0
+    assert MPCConfig().resolved_qpsol == "hpipm"
+    env.close()
+
+
 # --- the fallback ------------------------------------------------------------------------------------------------
 
 
@@ -144,6 +219,52 @@ def test_batched_predict_equals_per_env_predict() -> None:
     assert batch_policy.solves == 40 and batch_policy.fallbacks == 0
 
 
+def test_mapped_batch_equals_per_env_predict() -> None:
+    """batch="map": one mapped CasADi call for the batch gives the per-env loop's commands, plans and counters,
+    with per-env warm starts (one env restarts its episode half-way)."""
+    scenarios = ("circle", "parallel_parking", "regulation")
+    envs = [gym.make("WMRTrack-v0", scenario=s, duration=0.5) for s in scenarios]
+    mapped = ADRCMPCPolicy.from_env(envs[0], batch="map")
+    singles = [ADRCMPCPolicy.from_env(env) for env in envs]
+    obs = np.stack([env.reset(seed=0)[0] for env in envs])
+    starts = np.ones(3, dtype=bool)
+    for step in range(20):
+        if step == 10:
+            obs[1] = envs[1].reset(seed=1)[0]
+            starts[1] = True
+        actions, _ = mapped.predict(obs, episode_start=starts)
+        assert actions.shape == (3, 2) and actions.dtype == np.float32
+        for i, policy in enumerate(singles):
+            single, _ = policy.predict(obs[i], episode_start=starts[i:i + 1])
+            np.testing.assert_allclose(actions[i], single, atol=1e-7)
+            st, ref = mapped.last_stats[i], policy.last_stats[0]
+            assert st.cold_start == ref.cold_start == bool(starts[i])
+            assert st.fallback == ref.fallback and st.iterations == -1 and st.status == "mapped"
+            assert st.cost == pytest.approx(ref.cost, abs=1e-9)
+            np.testing.assert_allclose(st.states, ref.states, atol=1e-9)
+            np.testing.assert_allclose(st.commands, ref.commands, atol=1e-9)
+        obs = np.stack([env.step(a)[0] for env, a in zip(envs, actions)])
+        starts[:] = False
+    assert mapped.solves == 60 and mapped.fallbacks == 0
+    assert list(mapped._mapped) == [3]  # built once for the batch size
+    # A single observation goes through the same mapped path (a batch of one).
+    action, _ = mapped.predict(obs[0])
+    assert action.shape == (2,) and mapped.solves == 61
+
+
+def test_mapped_batch_falls_back_per_env() -> None:
+    """In one mapped call an infeasible hard problem falls back to (28) while its neighbour keeps its plan."""
+    config = MPCConfig(terminal_constraint="hard", epsilon=1e-3, cold_max_iter=20, max_iter=20, batch="map")
+    policy = ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config=config)
+    obs = np.stack([observation(9.0, 0.0, 0.0, 1.0, 0.0), observation(0.0, 0.0, 0.0, 1.0, 0.75)])
+    actions, _ = policy.predict(obs)
+    assert [st.fallback for st in policy.last_stats] == [True, False]
+    assert "fallback" in policy.last_stats[0].status and math.isnan(policy.last_stats[0].cost)
+    np.testing.assert_allclose(actions[0], terminal_action(9.0, 0.0, 0.0, 1.0, 0.0, ROBOT), atol=1e-6)
+    np.testing.assert_allclose(actions[1], velocity_to_diamond(1.0, 0.75, ROBOT), atol=1e-6)
+    assert policy.fallbacks == 1 and policy.solves == 2
+
+
 def test_episode_start_resets_the_warm_start(sqp: ADRCMPCPolicy) -> None:
     obs = np.stack([observation(0.3, 0.1, 0.0, 1.0, 0.0)] * 2)
     sqp.predict(obs, episode_start=np.array([True, True]))
@@ -192,6 +313,9 @@ def test_short_closed_loop_stays_in_the_diamond() -> None:
     ({"terminal_constraint": "maybe"}, "terminal_constraint.*valid choices"),
     ({"max_iter": 0}, "max_iter"),
     ({"time_budget": 0.0}, "time_budget"),
+    ({"qpsol": "osqp"}, "qpsol='osqp'.*valid choices"),
+    ({"batch": "vector"}, "batch='vector'.*valid choices"),
+    ({"batch_threads": 0}, "batch_threads"),
 ])
 def test_bad_config(kwargs: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):

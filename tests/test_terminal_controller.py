@@ -86,3 +86,22 @@ def test_from_env_and_a_short_rollout() -> None:
         assert info["constraint_value"] <= 1.0 + 1e-9
         done = terminated or truncated
     env.close()
+
+
+def test_law_28_is_generic_over_ops() -> None:
+    """Floats, numpy arrays and CasADi symbols give the same law, built on the model's error controller (5)."""
+    import casadi as ca
+
+    from wmr_gym.model import SCALAR_OPS, kinematic_error_control
+
+    args = (0.2, -0.1, 0.3, 1.0, 0.5)
+    by_float = terminal_control(*args, ROBOT.d, ops=SCALAR_OPS)
+    by_numpy = terminal_control(*(np.array([a]) for a in args), ROBOT.d)
+    sym = ca.SX.sym("q", 5)
+    law = ca.Function("law", [sym], [ca.vertcat(*terminal_control(*ca.vertsplit(sym), ROBOT.d, 2.0, 0.5, ca))])
+    by_casadi = np.asarray(law(ca.DM(args))).ravel()
+    np.testing.assert_allclose(by_float, np.ravel(by_numpy), atol=1e-15)
+    np.testing.assert_allclose(terminal_control(*args, ROBOT.d, 2.0, 0.5), by_casadi, atol=1e-14)
+    # (28) makes the kinematic error controller (5) equal (-k1 x_e, -k2 y_e).
+    u_e = kinematic_error_control(0.3, *by_float, 1.0, 0.5, ROBOT.d, SCALAR_OPS)
+    assert u_e == pytest.approx((-1.5 * 0.2, -1.5 * -0.1), abs=1e-14)
