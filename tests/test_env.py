@@ -252,3 +252,19 @@ def test_user_disturbance_object():
     *_, info = env.step(np.zeros(2, np.float32))
     assert info["disturbance"][0] < -0.25  # a push along +x decelerates in (6)'s sign convention
     assert math.isfinite(info["disturbance"][1])
+
+
+@pytest.mark.parametrize("value", [float("nan"), 1e308 * 1e10])
+def test_a_diverging_state_terminates_the_episode_with_a_finite_observation(value):
+    class Diverging:
+        def sample_parameters(self, np_random):
+            return np.zeros(0)
+
+        def force(self, t, theta, v_c, w_c, params, ops):
+            return value, 0.0 * t, 0.0 * t
+
+    env = WMRTrackEnv(disturbance=Diverging())
+    env.reset(seed=0)
+    obs, reward, terminated, truncated, _ = env.step(np.zeros(2, np.float32))
+    assert terminated and not truncated
+    assert env.observation_space.contains(obs) and math.isfinite(reward) and reward < 0

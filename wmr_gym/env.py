@@ -411,8 +411,14 @@ class WMRTrackEnv(gym.Env):
         v_c, w_c, self._flag = self._command_from_action(action)
         self._command = (v_c, w_c)
         cost_start = self._stage_cost(self._error, self._step, v_c, w_c)
-        advance(self.state, self.servo, self.disturbance, self._disturbance_params, v_c, w_c, self._t,
-                self.inner_dt, self.substeps, self.robot, SCALAR_OPS)
+        try:
+            advance(self.state, self.servo, self.disturbance, self._disturbance_params, v_c, w_c, self._t,
+                    self.inner_dt, self.substeps, self.robot, SCALAR_OPS)
+        except (ValueError, OverflowError):
+            # math's sin and cos raise on an infinite angle: the state has diverged, so the episode ends below
+            # as a non-finite one, as the vector env's numpy would have it.
+            s = self.state
+            s.x = s.y = s.theta = s.v = s.w = math.nan
         self._step += 1
         self._t = self._step * self.control_dt
         self._error = self._tracking_error(self._step)
@@ -465,6 +471,8 @@ class WMRTrackEnv(gym.Env):
 
     def _tracking_error(self, k: int) -> tuple[float, float, float]:
         s = self.state
+        if not math.isfinite(s.theta):
+            return math.nan, math.nan, math.nan
         x_r, y_r, th_r = self._ref_pose[k]
         x_e, y_e, th_e = tracking_error(s.x, s.y, s.theta, x_r, y_r, th_r, SCALAR_OPS)
         return x_e, y_e, wrap_angle_scalar(th_e)
