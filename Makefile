@@ -13,7 +13,8 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/wmr-bench
+	$(VENV)/bin/wmr-bench --out results
+	$(VENV)/bin/wmr-benchmark --out results/agents
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest -n 2

@@ -1,0 +1,105 @@
+"""SB3 models from a run configuration, and the zero initialisation that makes a residual agent start as its base."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3 import PPO, SAC, TD3
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.noise import NormalActionNoise
+from stable_baselines3.common.vec_env import VecEnv
+from torch import nn
+
+from agents.config import ALGOS
+
+
+def algo_class(algo: str) -> type[BaseAlgorithm]:
+    """The SB3 class of ``algo`` (TQC from sb3-contrib).
+
+    :raises ValueError: unknown algorithm.
+    """
+    if algo == "tqc":
+        from sb3_contrib import TQC
+
+        return TQC
+    classes = {"ppo": PPO, "sac": SAC, "td3": TD3}
+    if algo not in classes:
+        raise ValueError(f"algo={algo!r} is not known; valid choices: {list(ALGOS)}")
+    return classes[algo]
+
+
+_ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "leaky_relu": nn.LeakyReLU}
+
+
+def _policy_kwargs(raw: dict[str, Any]) -> dict[str, Any]:
+    kwargs = dict(raw)
+    if "activation_fn" in kwargs:
+        name = kwargs["activation_fn"]
+        if name not in _ACTIVATIONS:
+            raise ValueError(f"policy_kwargs.activation_fn={name!r} is not known; valid choices: {list(_ACTIVATIONS)}")
+        kwargs["activation_fn"] = _ACTIVATIONS[name]
+    return kwargs
+
+
+def make_model(algo: str, env: VecEnv, hyperparams: dict[str, Any], policy_kwargs: dict[str, Any], seed: int,
+               device: str = "cpu", tensorboard_log: str | None = None) -> BaseAlgorithm:
+    """A fresh SB3 model with an ``MlpPolicy``.
+
+    :param algo: ``ppo``, ``sac``, ``td3`` or ``tqc``.
+    :param env: the (normalized) training vec env.
+    :param hyperparams: the constructor's arguments; ``action_noise_sigma`` becomes a ``NormalActionNoise``.
+    :param policy_kwargs: ``policy_kwargs`` (``activation_fn`` by name).
+    :param seed: the model's seed.
+    :param device: torch device (CPU by default: these networks are small).
+    :param tensorboard_log: TensorBoard directory, or None.
+    """
+    params = dict(hyperparams)
+    sigma = params.pop("action_noise_sigma", None)
+    if sigma is not None:
+        dim = env.action_space.shape[0]
+        params["action_noise"] = NormalActionNoise(np.zeros(dim), float(sigma) * np.ones(dim))
+    cls = algo_class(algo)
+    try:
+        return cls("MlpPolicy", env, policy_kwargs=_policy_kwargs(policy_kwargs), seed=seed, device=device,
+                   tensorboard_log=tensorboard_log, verbose=0, **params)
+    except TypeError as exc:
+        raise ValueError(f"a [hyperparams] entry is not an argument of {cls.__name__}: {exc}") from exc
+
+
+def _last_linear(module: nn.Module) -> nn.Linear:
+    layers = [m for m in module.modules() if isinstance(m, nn.Linear)]
+    if not layers:
+        raise ValueError(f"no linear layer in {module!r}")
+    return layers[-1]
+
+
+def mean_action_layer(model: BaseAlgorithm) -> nn.Linear:
+    """The last linear layer of the actor's mean (deterministic) action: PPO's ``action_net``, SAC/TQC's
+    ``actor.mu``, TD3's last layer of ``actor.mu`` (before its tanh)."""
+    policy = model.policy
+    if hasattr(policy, "action_net"):
+        return policy.action_net
+    actor = getattr(model, "actor", None)
+    if actor is not None and hasattr(actor, "mu"):
+        return _last_linear(actor.mu)
+    raise ValueError(f"do not know the actor's output layer of {type(model).__name__}")
+
+
+@torch.no_grad()
+def zero_init_actor(model: BaseAlgorithm) -> None:
+    """Zero the weights and bias of the actor's mean-action layer, so the deterministic action is exactly 0
+    (PPO: the Gaussian's mean; SAC/TQC: ``tanh(0)``; TD3: ``tanh(0)``), whatever the observation.
+
+    The residual over the base is then 0 and the agent's trajectory is the base's, bit for bit. Gradients to this
+    layer are non-zero (they depend on the hidden activations), so learning starts at once. TD3's target actor is
+    synchronised so its first targets are the base's too.
+    """
+    layer = mean_action_layer(model)
+    layer.weight.zero_()
+    if layer.bias is not None:
+        layer.bias.zero_()
+    target = getattr(model, "actor_target", None)
+    if target is not None:
+        target.load_state_dict(model.actor.state_dict())

@@ -1,0 +1,364 @@
+"""``wmr-benchmark``: baselines and saved agents on the same scenarios and seeds, measured by the same code
+(:func:`baselines.rollout.rollout` and :mod:`baselines.metrics`).
+
+Examples::
+
+    wmr-benchmark                                      # adrc-mpc, terminal and the shipped agents, default suite
+    wmr-benchmark --policy adrc-mpc --policy runs/ppo-residual --out results/agents
+    wmr-benchmark --policy terminal --policy agents/models/ppo-command --suite paper --duration 5
+
+Writes ``summary.md`` and ``summary.csv`` (mean and std over seeds per policy and scenario), ``episodes.csv``
+(one row per episode), ``figures/<scenario>.png`` (trajectories of all policies overlaid, position and heading
+errors; first seed) and ``figures/learning_curves.png`` (the agents' evaluation returns during training).
+
+The default suite is the four paper scenarios (``disturbance="paper"``, deterministic, so one seed) plus held-out
+random references (``scenario="random"``, ``disturbance="random"``, seeds :data:`HELD_OUT_SEEDS`, never used in
+training), all at the paper's control period ``h = 0.01`` s whatever period an agent trained at.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import gymnasium as gym
+import numpy as np
+
+import wmr_gym  # noqa: F401  (registers WMRTrack-v0)
+from agents.parallel import BACKENDS, run_tasks
+from baselines.metrics import episode_metrics, summarize
+from baselines.plots import plot_comparison
+from baselines.rollout import Trajectory, rollout
+from wmr_gym.references import PAPER_SCENARIOS
+
+#: Seeds of the benchmark's held-out random references (training uses seeds < 100, its evaluation 10000-10005).
+HELD_OUT_SEEDS = tuple(range(20_000, 20_010))
+BASELINES = ("adrc-mpc", "terminal")
+SUITES = ("default", "paper", "random", "tiny")
+MODELS_DIR = Path(__file__).parent / "models"
+
+
+@dataclass(frozen=True)
+class SuiteItem:
+    """One scenario of a suite, run once per seed.
+
+    :param label: the name in tables and figures.
+    :param scenario: the env's scenario.
+    :param disturbance: the env's disturbance.
+    :param seeds: the reset seeds.
+    :param env_kwargs: further ``gym.make`` kwargs (e.g. ``duration``).
+    """
+
+    label: str
+    scenario: str
+    disturbance: str
+    seeds: tuple[int, ...]
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+
+    def make_env(self) -> gym.Env:
+        return gym.make("WMRTrack-v0", scenario=self.scenario, disturbance=self.disturbance, **self.env_kwargs)
+
+
+def default_suite(duration: float | None = None, random_seeds: Sequence[int] = HELD_OUT_SEEDS,
+                  paper: bool = True, random: bool = True) -> list[SuiteItem]:
+    """The paper scenarios and the held-out random references.
+
+    :param duration: cut every episode to this many seconds (smoke runs); None: each scenario's own.
+    :param random_seeds: the held-out random references' seeds.
+    :param paper: include the four paper scenarios.
+    :param random: include the random references.
+    """
+    extra = {} if duration is None else {"duration": float(duration)}
+    items = []
+    if paper:
+        items += [SuiteItem(name, name, "paper", (0,), dict(extra)) for name in PAPER_SCENARIOS]
+    if random:
+        items.append(SuiteItem("random (held out)", "random", "random", tuple(random_seeds), dict(extra)))
+    return items
+
+
+def named_suite(name: str, duration: float | None = None, seeds: Sequence[int] | None = None) -> list[SuiteItem]:
+    """``default``, ``paper``, ``random`` or ``tiny`` (two short scenarios, for tests).
+
+    :raises ValueError: unknown name.
+    """
+    random_seeds = tuple(seeds) if seeds else HELD_OUT_SEEDS
+    if name == "default":
+        return default_suite(duration, random_seeds)
+    if name == "paper":
+        return default_suite(duration, random=False)
+    if name == "random":
+        return default_suite(duration, random_seeds, paper=False)
+    if name == "tiny":
+        d = 1.0 if duration is None else duration
+        return [SuiteItem("circle", "circle", "paper", (0,), {"duration": d}),
+                SuiteItem("random (held out)", "random", "random", random_seeds[:2], {"duration": d})]
+    raise ValueError(f"suite={name!r} is not known; valid choices: {list(SUITES)}")
+
+
+class PolicySpec:
+    """A policy of the benchmark: a name and a way to build the policy for an env.
+
+    :param spec: a baseline's name (:data:`BASELINES`) or the path of a saved agent (run or model directory).
+    :raises ValueError: neither a baseline nor a loadable agent.
+    """
+
+    def __init__(self, spec: str | Path) -> None:
+        text = str(spec)
+        self.agent: Any = None
+        if text in BASELINES:
+            self.name = text
+        else:
+            if not Path(text).exists():
+                raise ValueError(f"policy {text!r} is neither a baseline {list(BASELINES)} nor an existing run or "
+                                 "model directory")
+            from agents.saved import load_agent  # torch and SB3 only when an agent is benchmarked
+
+            self.agent = load_agent(text)
+            self.name = self.agent.name
+        self.path = None if self.agent is None else Path(text)
+        #: What rebuilds this spec in another process (a worker of the local pool or a Ray task).
+        self.source = text
+
+    def build(self, env: gym.Env) -> Any:
+        """The policy, bound to ``env`` (bases and baselines read the robot and layout from it)."""
+        if self.agent is not None:
+            return self.agent.build(env)
+        from agents.residual import make_base
+
+        return make_base(self.name, env)
+
+    def learning_curve(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Timesteps, mean and std of the evaluation returns logged while training, if the directory has them."""
+        if self.path is None:
+            return None
+        directory = self.path if self.path.is_dir() else self.path.parent
+        file = directory / "eval" / "evaluations.npz"
+        if not file.is_file():
+            return None
+        data = np.load(file)
+        results = np.asarray(data["results"], dtype=float)
+        return np.asarray(data["timesteps"]), results.mean(axis=1), results.std(axis=1)
+
+
+def evaluate(spec: PolicySpec, item: SuiteItem) -> tuple[list[dict[str, Any]], list[Trajectory]]:
+    """Run ``spec`` on every seed of ``item``: one metrics row and one trajectory per episode."""
+    env = item.make_env()
+    policy = spec.build(env)
+    rows, trajectories = [], []
+    for seed in item.seeds:
+        traj = rollout(policy, env, seed=seed, policy_name=spec.name)
+        row = episode_metrics(traj)
+        row["scenario"] = item.label
+        row["clips"] = int(getattr(policy, "clips", 0))
+        row["terminations"] = int(traj.terminated)
+        rows.append(row)
+        trajectories.append(traj)
+    env.close()
+    return rows, trajectories
+
+
+def evaluate_job(source: str, item: SuiteItem) -> tuple[list[dict[str, Any]], Trajectory]:
+    """:func:`evaluate` as a picklable job for :func:`agents.parallel.run_tasks`: the policy is rebuilt from its
+    source in the worker, and only the first seed's trajectory (for the figures) travels back."""
+    rows, trajectories = evaluate(PolicySpec(source), item)
+    return rows, trajectories[0]
+
+
+#: The table's columns: (metric, header, format).
+TABLE_COLUMNS = (
+    ("return", "return", ".5g"), ("mean_cost_ratio", "mean cost / adrc-mpc's", ".3f"),
+    ("sse_x_e", "SSE x_e", ".4g"), ("sse_y_e", "SSE y_e", ".4g"), ("sse_theta_e", "SSE θ_e", ".4g"),
+    ("rmse_x_e", "RMSE x_e", ".4f"), ("rmse_y_e", "RMSE y_e", ".4f"), ("rmse_theta_e", "RMSE θ_e", ".4f"),
+    ("max_position_error_after", "max ‖ξ_e‖ after 10 s", ".4f"), ("max_constraint_value", "max |v|/a+|ω|/b", ".3f"),
+    ("fallbacks", "fallbacks", ".1f"), ("clips", "clips", ".1f"), ("terminations", "terminated", ".1f"),
+    ("compute_ms_median", "ms/step (median)", ".3f"), ("compute_ms_p95", "ms/step (p95)", ".3f"),
+)
+
+
+def add_cost_ratio(rows: list[dict[str, Any]], reference: str = "adrc-mpc") -> None:
+    """Each episode's cost (minus its return) over the reference policy's on the same scenario and seed."""
+    ref = {(r["scenario"], r["seed"]): -r["return"] for r in rows if r["policy"] == reference}
+    for row in rows:
+        cost = ref.get((row["scenario"], row["seed"]))
+        row["cost_ratio"] = (-row["return"] / cost) if cost else math.nan
+
+
+def add_mean_cost_ratio(summary: list[dict[str, Any]], reference: str = "adrc-mpc") -> None:
+    """Per policy and scenario, the mean cost over the reference's mean cost (``cost_ratio_mean`` is the mean of the
+    per-episode ratios, which one near-zero reference episode can dominate)."""
+    ref = {s["scenario"]: -s["return_mean"] for s in summary if s["policy"] == reference}
+    for s in summary:
+        cost = ref.get(s["scenario"])
+        s["mean_cost_ratio"] = (-s["return_mean"] / cost) if cost else math.nan
+
+
+def markdown_table(summary: list[dict[str, Any]]) -> str:
+    """The summary as a markdown table, ``mean ± std`` over seeds."""
+    head = ["policy", "scenario", "episodes"] + [h for _, h, _ in TABLE_COLUMNS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for s in summary:
+        cells = [str(s["policy"]), str(s["scenario"]), str(s["episodes"])]
+        for key, _, fmt in TABLE_COLUMNS:
+            if key in s:  # a summary-level figure, no spread
+                mean, std = s[key], math.nan
+            else:
+                mean, std = s.get(f"{key}_mean", math.nan), s.get(f"{key}_std", math.nan)
+            cells.append(f"{mean:{fmt}}" if s["episodes"] == 1 or not math.isfinite(std) else
+                         f"{mean:{fmt}} ± {std:{fmt}}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    columns: list[str] = []
+    for row in rows:
+        columns += [c for c in row if c not in columns]
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def plot_learning_curves(specs: Sequence[PolicySpec], path: Path) -> Path | None:
+    """Evaluation return against training steps of every agent that logged one; None if none did."""
+    curves = [(s.name, c) for s in specs if (c := s.learning_curve()) is not None]
+    if not curves:
+        return None
+    from baselines.plots import _pyplot
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
+    for name, (steps, mean, std) in curves:
+        ax.plot(steps, mean, label=name)
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+    ax.set(xlabel="training env steps", ylabel="return (held-out random references)", title="learning curves")
+    ax.legend(fontsize=8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def run_benchmark(policies: Sequence[str | Path | PolicySpec], suite: Sequence[SuiteItem] | None = None,
+                  out_dir: str | Path = "results/agents", figures: bool = True,
+                  verbose: bool = False, backend: str = "local", workers: int | None = None,
+                  address: str | None = None) -> list[dict[str, Any]]:
+    """Benchmark ``policies`` on ``suite`` and write the tables (and figures) to ``out_dir``.
+
+    Every (policy, scenario) pair is one job of :func:`agents.parallel.run_tasks`; the rows come back in the
+    same order whatever the backend, so the tables are the same.
+
+    :param policies: baseline names (``adrc-mpc``, ``terminal``), saved-agent paths, or :class:`PolicySpec`.
+    :param suite: the scenarios and seeds; None: :func:`default_suite`.
+    :param out_dir: the output directory.
+    :param figures: also draw the comparison figures and learning curves.
+    :param verbose: print each scenario's progress.
+    :param backend: ``"local"`` (a process pool, default), ``"ray"`` or ``"serial"`` (this process).
+    :param workers: parallel jobs (default: the CPUs; with Ray and no address, the local instance's CPUs).
+    :param address: an existing Ray cluster's address, for ``backend="ray"``.
+    :return: one metrics row per policy, scenario and seed (``cost_ratio`` against ``adrc-mpc`` where present).
+    """
+
+    specs = [p if isinstance(p, PolicySpec) else PolicySpec(p) for p in policies]
+    if not specs:
+        raise ValueError("run_benchmark needs at least one policy")
+    names = [s.name for s in specs]
+    if len(set(names)) != len(names):
+        raise ValueError(f"policy names must be distinct, got {names}; rename an agent's directory")
+    suite = default_suite() if suite is None else list(suite)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [(spec.source, item) for item in suite for spec in specs]
+    if verbose:
+        print(f"{len(jobs)} jobs ({len(specs)} policies x {len(suite)} scenarios) on backend={backend!r}", flush=True)
+    results = iter(run_tasks(evaluate_job, jobs, backend=backend, workers=workers, address=address))
+    rows: list[dict[str, Any]] = []
+    for item in suite:
+        first: list[Trajectory] = []
+        for _ in specs:
+            item_rows, trajectory = next(results)
+            rows += item_rows
+            first.append(trajectory)
+        if figures:
+            slug = item.label.split(" ")[0]
+            plot_comparison(first, out / "figures" / f"{slug}.png", title=f"{item.label}: seed {item.seeds[0]}")
+    add_cost_ratio(rows)
+    summary = summarize(rows)
+    add_mean_cost_ratio(summary)
+    _write_csv(out / "episodes.csv", rows)
+    _write_csv(out / "summary.csv", summary)
+    (out / "summary.md").write_text(markdown_table(summary))
+    if any(spec.agent is not None for spec in specs):
+        (out / "training.md").write_text(training_costs(specs))
+    if figures:
+        plot_learning_curves(specs, out / "figures" / "learning_curves.png")
+    return rows
+
+
+def training_costs(specs: Sequence[PolicySpec]) -> str:
+    """A markdown table of the agents' training: algorithm, mode, base, env steps and wall time on this machine."""
+    lines = ["| agent | algo | mode | base | residual scale | train control_dt [s] | env steps | wall time [s] |",
+             "|---|---|---|---|---|---|---|---|"]
+    for spec in specs:
+        if spec.agent is None:
+            continue
+        c = spec.agent.config
+        run, training = c["run"], c.get("training", {})
+        base = run["base"] if c["mode"] == "residual" else "-"
+        scale = run["residual_scale"] if c["mode"] == "residual" else "-"
+        steps = training.get("total_timesteps", training.get("timesteps", "?"))
+        wall = training.get("total_wall_time_s", training.get("wall_time_s", "?"))
+        lines.append(f"| {spec.name} | {c['algo']} | {c['mode']} | {base} | {scale} | "
+                     f"{c['env'].get('control_dt', 0.01)} | {steps} | {wall} |")
+    return "\n".join(lines) + "\n"
+
+
+def shipped_models() -> list[Path]:
+    """The agent directories under ``agents/models`` (each with a ``config.json``)."""
+    return sorted(p.parent for p in MODELS_DIR.glob("*/config.json"))
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="wmr-benchmark", description=__doc__.split("\n\n")[0])
+    p.add_argument("--policy", action="append", metavar="NAME_OR_PATH",
+                   help=f"a baseline ({', '.join(BASELINES)}) or a saved agent's directory; repeat for several "
+                        "(default: both baselines and every agent under agents/models)")
+    p.add_argument("--suite", choices=SUITES, default="default", help="the scenario set (default: default)")
+    p.add_argument("--seeds", type=int, nargs="+", help="seeds of the random references (default: held-out set)")
+    p.add_argument("--duration", type=float, help="cut every episode to this many seconds")
+    p.add_argument("--out", default="results/agents", help="output directory (default: results/agents)")
+    p.add_argument("--no-figures", action="store_true", help="tables only")
+    p.add_argument("--backend", choices=BACKENDS, default="local",
+                   help="where episodes run: local process pool (default), ray, or serial")
+    p.add_argument("--workers", type=int, help="parallel jobs (default: the CPUs)")
+    p.add_argument("--address", help="Ray cluster address for --backend ray (default: start a local instance)")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    p = parser()
+    args = p.parse_args(argv)
+    if args.duration is not None and not args.duration > 0:
+        p.error(f"argument --duration: must be a positive number of seconds, got {args.duration}")
+    policies = args.policy or [*BASELINES, *map(str, shipped_models())]
+    try:
+        specs = [PolicySpec(x) for x in policies]
+    except ValueError as exc:
+        p.error(f"argument --policy: {exc}")
+    suite = named_suite(args.suite, args.duration, args.seeds)
+    if args.address is not None and args.backend != "ray":
+        p.error("argument --address: only with --backend ray")
+    if args.workers is not None and args.workers < 1:
+        p.error(f"argument --workers: must be >= 1, got {args.workers}")
+    run_benchmark(specs, suite, args.out, figures=not args.no_figures, verbose=True, backend=args.backend,
+                  workers=args.workers, address=args.address)
+    print((Path(args.out) / "summary.md").read_text())
+
+
+if __name__ == "__main__":
+    main()

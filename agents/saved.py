@@ -1,0 +1,152 @@
+"""Saved agents: load a run or model directory and act on a plain WMRTrack env like a baseline.
+
+A directory holds ``config.json`` (the resolved run configuration: mode, base, residual scale, env kwargs, seed),
+the model (``model.zip``; a training run also has ``best_model.zip``) and, when the observation was normalized,
+the ``VecNormalize`` statistics beside it (``vecnormalize.pkl``, ``best_vecnormalize.pkl``).
+
+:class:`AgentPolicy` composes everything a step needs (base policy, observation augmentation, normalization,
+the model, the residual sum) behind SB3's ``predict``, so :func:`baselines.rollout.rollout` runs it on the same
+plain env as the baselines and times the whole control step, base solve included.
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.vec_env import VecNormalize
+
+from agents.algos import algo_class
+from agents.residual import augment_observation, combine_actions, make_base
+
+WHICH = ("best", "final")
+
+
+@dataclass
+class SavedAgent:
+    """A loaded agent.
+
+    :param name: a display name (the directory's name).
+    :param model: the SB3 model.
+    :param config: the resolved run configuration.
+    :param vecnormalize: the observation statistics, or None when the run did not normalize observations.
+    :param path: the model file.
+    """
+
+    name: str
+    model: BaseAlgorithm
+    config: dict[str, Any]
+    vecnormalize: VecNormalize | None
+    path: Path
+
+    @property
+    def mode(self) -> str:
+        return self.config["mode"]
+
+    def build(self, env: gym.Env) -> "AgentPolicy":
+        """A policy acting on ``env`` (in residual mode with its own base policy built for ``env``)."""
+        return AgentPolicy(self, env)
+
+
+def _model_files(directory: Path, which: str) -> tuple[Path, Path]:
+    if which not in WHICH:
+        raise ValueError(f"which={which!r} is not known; valid choices: {list(WHICH)}")
+    order = [("best_model.zip", "best_vecnormalize.pkl"), ("model.zip", "vecnormalize.pkl")]
+    if which == "final":
+        order.reverse()
+    for model, stats in order:
+        if (directory / model).is_file():
+            return directory / model, directory / stats
+    raise ValueError(f"{str(directory)!r} has no model.zip or best_model.zip; pass a run directory written by "
+                     "wmr-train or a model directory under agents/models/")
+
+
+def load_agent(path: str | Path, which: str = "best", device: str = "cpu") -> SavedAgent:
+    """Load a saved agent.
+
+    :param path: a run directory (``wmr-train --out``), a shipped model directory, or a model ``.zip`` inside one.
+    :param which: ``best`` (the EvalCallback's best model, where there is one) or ``final``.
+    :param device: torch device.
+    :raises ValueError: the path is not a saved agent, or lacks its ``config.json`` or normalization statistics.
+    """
+    # These networks are small: one thread is faster than several, and the machine is shared.
+    torch.set_num_threads(1)
+    path = Path(path)
+    if path.is_file() and path.suffix == ".zip":
+        directory, model_file = path.parent, path
+        stats = directory / ("best_vecnormalize.pkl" if path.name.startswith("best") else "vecnormalize.pkl")
+    elif path.is_dir():
+        directory = path
+        model_file, stats = _model_files(directory, which)
+    else:
+        raise ValueError(f"agent path {str(path)!r} does not exist; give a run or model directory, or a model .zip")
+    config_file = directory / "config.json"
+    if not config_file.is_file():
+        raise ValueError(f"{str(directory)!r} has no config.json; it is needed to rebuild the agent's env "
+                         "(mode, base, residual scale, env kwargs)")
+    config = json.loads(config_file.read_text())
+    model = algo_class(config["algo"]).load(model_file, device=device)
+    vecnormalize = None
+    if config["run"].get("normalize_obs", False):
+        if not stats.is_file():
+            raise ValueError(f"{str(directory)!r} trained with normalized observations but has no {stats.name}; "
+                             "copy the VecNormalize statistics saved beside the model")
+        with open(stats, "rb") as f:
+            vecnormalize = pickle.load(f)
+        vecnormalize.training = False
+    return SavedAgent(name=directory.name, model=model, config=config, vecnormalize=vecnormalize, path=model_file)
+
+
+class AgentPolicy:
+    """A saved agent acting on a plain WMRTrack env, behind SB3's ``predict`` (single observations or batches).
+
+    In residual mode each call runs the base on the observation, appends its action, normalizes, asks the model
+    for the residual and returns ``clip(base + scale * residual, -1, 1)``. ``clips`` counts the steps since
+    :meth:`reset` whose sum was clipped; ``last_stats`` is the base's (so MPC fallbacks are counted).
+
+    :param agent: the loaded agent.
+    :param env: the env it will act on (the base is built from it).
+    """
+
+    def __init__(self, agent: SavedAgent, env: gym.Env) -> None:
+        self.agent = agent
+        run = agent.config["run"]
+        self.residual = agent.mode == "residual"
+        self.base = make_base(run["base"], env) if self.residual else None
+        self.residual_scale = float(run.get("residual_scale", 0.0))
+        self.clips = 0
+
+    @property
+    def last_stats(self) -> Any:
+        return getattr(self.base, "last_stats", None)
+
+    def reset(self) -> None:
+        """Start an episode: forget the base's warm starts, zero the clip count."""
+        if self.base is not None and hasattr(self.base, "reset"):
+            self.base.reset()
+        self.clips = 0
+
+    def _normalize(self, obs: np.ndarray) -> np.ndarray:
+        vn = self.agent.vecnormalize
+        return obs if vn is None else vn.normalize_obs(obs).astype(np.float32)
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
+                deterministic: bool = True) -> tuple[np.ndarray, Any]:
+        """SB3-style ``predict`` on the plain env's observation(s); returns the env's normalized action(s)."""
+        obs = np.asarray(observation, dtype=np.float32)
+        if not self.residual:
+            action, state = self.agent.model.predict(self._normalize(obs), state, episode_start, deterministic)
+            return np.clip(action, -1.0, 1.0).astype(np.float32), state
+        base_action, _ = self.base.predict(obs, episode_start=episode_start, deterministic=True)
+        residual, state = self.agent.model.predict(self._normalize(augment_observation(obs, base_action)), state,
+                                                   episode_start, deterministic)
+        action, clipped = combine_actions(base_action, residual, self.residual_scale)
+        self.clips += int(np.sum(clipped))
+        return action, state

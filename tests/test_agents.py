@@ -1,0 +1,195 @@
+"""agents: smoke-size training of every algorithm in both modes, the residual wrapper's guarantees, the benchmark
+and the shipped models."""
+
+from __future__ import annotations
+
+import copy
+import csv
+import json
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import wmr_gym  # noqa: F401
+from agents.algos import make_model, zero_init_actor
+from agents.benchmark import TABLE_COLUMNS, main as benchmark_main, named_suite, run_benchmark, shipped_models
+from agents.config import load_config
+from agents.envs import make_vec_env, normalize
+from agents.residual import ResidualWrapper, combine_actions, make_base
+from agents.saved import load_agent
+from agents.train import main as train_main, train
+from baselines.rollout import rollout
+from wmr_gym.model import RobotParams, diamond_to_velocity
+
+SMOKE_HYPERPARAMS = {
+    "ppo": {"n_steps": 64, "batch_size": 64, "n_epochs": 2},
+    "sac": {"buffer_size": 1000, "learning_starts": 64, "batch_size": 32, "train_freq": 8, "gradient_steps": 2},
+    "td3": {"buffer_size": 1000, "learning_starts": 64, "batch_size": 32, "train_freq": 8, "gradient_steps": 2},
+}
+
+
+def smoke_config(algo: str, mode: str, timesteps: int = 256) -> dict:
+    """The shipped configuration at smoke size: a 2 s episode, the terminal base, tiny schedules."""
+    config = load_config(algo, mode)
+    config["hyperparams"].update(SMOKE_HYPERPARAMS[algo])
+    config["policy_kwargs"] = {"net_arch": [16, 16]}
+    config["run"].update(base="terminal", n_envs=1, timesteps=timesteps, eval_freq=128, eval_episodes=1,
+                         checkpoint_freq=128)
+    config["env"].update(duration=2.0)
+    config.update(seed=0, device="cpu")
+    return config
+
+
+def observations(config: dict, n: int = 20) -> np.ndarray:
+    env = make_vec_env(config, 1, seed=123)
+    obs = [env.reset()[0]]
+    for _ in range(n - 1):
+        obs.append(env.step(np.zeros((1, 2), np.float32))[0][0])
+    return np.asarray(obs)
+
+
+@pytest.mark.parametrize("mode", ["command", "residual"])
+@pytest.mark.parametrize("algo", ["ppo", "sac", "td3"])
+def test_train_save_reload_predicts_the_same(tmp_path: Path, algo: str, mode: str) -> None:
+    config = smoke_config(algo, mode)
+    out = train(config, tmp_path / "run", final_eval=False, progress=False)
+    for name in ("model.zip", "vecnormalize.pkl", "config.json", "best_model.zip", "best_vecnormalize.pkl"):
+        assert (out / name).is_file(), name
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["seed"] == 0 and saved["mode"] == mode and saved["training"]["timesteps"] >= 256
+    agent = load_agent(out, which="final")
+    obs = agent.vecnormalize.normalize_obs(observations(config))
+    reloaded = load_agent(out, which="final")
+    first, _ = agent.model.predict(obs, deterministic=True)
+    second, _ = reloaded.model.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(first, second)
+    assert agent.model.observation_space.shape[0] == (70 if mode == "residual" else 68)
+
+
+def test_resume_continues_from_the_latest_checkpoint(tmp_path: Path) -> None:
+    config = smoke_config("ppo", "residual", timesteps=128)
+    train(config, tmp_path / "run", final_eval=True, progress=False, final_suite=named_suite("tiny", 0.2, [20000]))
+    assert (tmp_path / "run" / "final_eval" / "summary.md").is_file()
+    assert any((tmp_path / "run" / "checkpoints").glob("rl_model_128_steps.zip"))
+    train_main(["--resume", str(tmp_path / "run"), "--timesteps", "256", "--no-final-eval", "--no-progress"])
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert saved["training"]["timesteps"] >= 256 and saved["training"]["resumed"]
+    curve = np.load(tmp_path / "run" / "eval" / "evaluations.npz")
+    assert list(curve["timesteps"]) == [128, 256]  # the curve before the resume is kept
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--algo", "dqn"], "--algo"), (["--mode", "x"], "--mode"), (["--base", "pid"], "--base"),
+    (["--scenario", "moon"], "--scenario"), (["--residual-scale", "-1"], "residual_scale"),
+])
+def test_bad_cli_input_names_the_argument(argv: list[str], needle: str, capsys: pytest.CaptureFixture) -> None:
+    with pytest.raises(SystemExit):
+        train_main(argv + ["--out", "/nonexistent/never-written"])
+    assert needle in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("base", ["terminal", "adrc-mpc"])
+@pytest.mark.parametrize("algo", ["ppo", "sac", "td3"])
+def test_zero_residual_is_exactly_the_base_trajectory(algo: str, base: str) -> None:
+    config = smoke_config(algo, "residual")
+    config["run"]["base"] = base
+    config["env"].update(scenario="circle", disturbance="paper", control_dt=0.01)
+    model = make_model(algo, normalize(make_vec_env(config, 1, 0), config, True), config["hyperparams"],
+                       config["policy_kwargs"], seed=0)
+    zero_init_actor(model)
+    env_kwargs = dict(scenario="circle", disturbance="paper", duration=1.0)
+    plain = gym.make("WMRTrack-v0", **env_kwargs)
+    expected = rollout(make_base(base, plain), plain, seed=0)
+    wrapped = ResidualWrapper(gym.make("WMRTrack-v0", **env_kwargs), base=base, residual_scale=0.5)
+    got = rollout(model, wrapped, seed=0)
+    np.testing.assert_array_equal(got.pose, expected.pose)
+    np.testing.assert_array_equal(got.command, expected.command)
+    np.testing.assert_array_equal(got.reward, expected.reward)
+
+
+robot = RobotParams()
+unit = st.floats(-1.0, 1.0, allow_nan=False)
+wide = st.floats(-1e6, 1e6, allow_nan=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(base=st.tuples(unit, unit), residual=st.tuples(wide, wide), scale=st.floats(1e-6, 2.0))
+def test_residual_command_never_leaves_the_diamond(base, residual, scale) -> None:
+    action, clipped = combine_actions(np.array(base), np.array(residual), scale)
+    assert action.dtype == np.float32 and np.all(np.abs(action) <= 1.0)
+    v, w = diamond_to_velocity(float(action[0]), float(action[1]), robot)
+    assert abs(v) / robot.a + abs(w) / robot.b <= 1.0 + 1e-12
+    raw = np.array(base) + scale * np.clip(residual, -1, 1)
+    assert bool(clipped) == bool(np.any(np.abs(raw) > 1.0))
+
+
+def test_wrapper_info_and_observation() -> None:
+    env = ResidualWrapper(gym.make("WMRTrack-v0", scenario="regulation", duration=0.5), base="terminal",
+                          residual_scale=1.0)
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (70,) and env.observation_space.contains(obs)
+    np.testing.assert_array_equal(obs[-2:], info["base_action"])
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        a = rng.uniform(-3, 3, 2).astype(np.float32)
+        base_action = obs[-2:].copy()
+        obs, _, term, trunc, info = env.step(a)
+        np.testing.assert_array_equal(info["base_action"], base_action)
+        np.testing.assert_allclose(info["residual"], np.clip(a, -1, 1), rtol=1e-6)
+        assert info["constraint_value"] <= 1.0 + 1e-12
+        assert info["residual_clipped"] == bool(np.any(np.abs(base_action + np.clip(a, -1, 1)) > 1))
+        if term or trunc:
+            break
+
+
+def test_benchmark_runs_on_a_tiny_suite(tmp_path: Path) -> None:
+    models = shipped_models()
+    assert models, "no shipped agent under agents/models"
+    benchmark_main(["--policy", "terminal", "--policy", str(models[0]), "--suite", "tiny", "--duration", "0.3",
+                    "--seeds", "20000", "--out", str(tmp_path)])
+    with open(tmp_path / "summary.csv") as f:
+        summary = list(csv.DictReader(f))
+    assert {r["policy"] for r in summary} == {"terminal", models[0].name}
+    for key, header, _ in TABLE_COLUMNS:
+        assert key in summary[0] or (f"{key}_mean" in summary[0] and f"{key}_std" in summary[0]), key
+        assert header in (tmp_path / "summary.md").read_text()
+    assert (tmp_path / "figures" / "circle.png").is_file()
+
+
+def test_shipped_models_evaluate_on_the_paper_scenarios(tmp_path: Path) -> None:
+    models = shipped_models()
+    assert {json.loads((m / "config.json").read_text())["mode"] for m in models} >= {"command", "residual"}
+    rows = run_benchmark([str(m) for m in models], named_suite("paper", duration=0.5), tmp_path, figures=False,
+                         backend="serial")
+    assert len(rows) == 4 * len(models)
+    for row in rows:
+        assert np.isfinite(row["return"]) and row["max_constraint_value"] <= 1.0 + 1e-12
+        assert row["steps"] == 50
+
+
+def test_shipped_configs_are_all_loadable() -> None:
+    for algo in ("ppo", "sac", "td3", "tqc"):
+        for mode in ("command", "residual"):
+            config = load_config(algo, mode)
+            assert config["env"]["scenario"] == "random" and config["env"]["disturbance"] == "random"
+            copy.deepcopy(config)
+
+
+def test_critic_warmup_keeps_the_actor_at_the_base() -> None:
+    from agents.train import CriticWarmupCallback
+
+    config = smoke_config("ppo", "residual")
+    model = make_model("ppo", normalize(make_vec_env(config, 1, 0), config, True), config["hyperparams"],
+                       config["policy_kwargs"], seed=0)
+    zero_init_actor(model)
+    critic_before = model.policy.value_net.weight.detach().clone()
+    callback = CriticWarmupCallback(10**6)
+    model.learn(192, callback=callback)
+    assert not np.array_equal(model.policy.value_net.weight.detach().numpy(), critic_before.numpy())
+    callback.on_rollout_start()  # what the next rollout would start with
+    assert float(model.policy.action_net.weight.detach().abs().max()) == 0.0
+    assert float(model.policy.action_net.bias.detach().abs().max()) == 0.0
