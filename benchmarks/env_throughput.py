@@ -17,34 +17,22 @@ import numpy as np
 import wmr_gym  # noqa: F401  (registers WMRTrack-v0)
 
 
-def steps_per_second(env: gym.Env, steps: int, repeats: int, seed: int = 0) -> float:
-    """Median steps/s of ``repeats`` runs of ``steps`` random actions, resets included where episodes end."""
+def steps_per_second(env: gym.Env | gym.vector.VectorEnv, steps: int, repeats: int, seed: int = 0) -> float:
+    """Median env-steps/s of ``repeats`` runs of ``steps`` random actions (a vector env counts ``num_envs`` per
+    step and autoresets its lanes; a single env is reset where an episode ends)."""
     rng = np.random.default_rng(seed)
     actions = rng.uniform(-0.3, 0.3, (steps,) + env.action_space.shape).astype(np.float32)
+    lanes = getattr(env, "num_envs", 1)
+    single = not isinstance(env, gym.vector.VectorEnv)
     rates = []
     for _ in range(repeats):
         env.reset(seed=seed)
         start = time.perf_counter()
         for action in actions:
             _, _, terminated, truncated, _ = env.step(action)
-            if terminated or truncated:
+            if single and (terminated or truncated):
                 env.reset()
-        rates.append(steps / (time.perf_counter() - start))
-    return float(np.median(rates))
-
-
-def vector_steps_per_second(env: gym.vector.VectorEnv, steps: int, repeats: int, seed: int = 0) -> float:
-    """Median total env-steps/s (``num_envs`` x vector steps/s) of ``repeats`` runs of ``steps`` random batched
-    actions; the env autoresets lanes that end."""
-    rng = np.random.default_rng(seed)
-    actions = rng.uniform(-0.3, 0.3, (steps,) + env.action_space.shape).astype(np.float32)
-    rates = []
-    for _ in range(repeats):
-        env.reset(seed=seed)
-        start = time.perf_counter()
-        for action in actions:
-            env.step(action)
-        rates.append(steps * env.num_envs / (time.perf_counter() - start))
+        rates.append(steps * lanes / (time.perf_counter() - start))
     return float(np.median(rates))
 
 
@@ -69,7 +57,7 @@ def main() -> None:
     single = figures[rows[1][0]]
     for n in args.num_envs:
         env = gym.make_vec("WMRTrack-v0", num_envs=n, vectorization_mode="vector_entry_point", **kwargs)
-        rate = vector_steps_per_second(env, args.vector_steps, args.repeats)
+        rate = steps_per_second(env, args.vector_steps, args.repeats)
         name = f"WMRTrack-v0 native vector env, {n} robots (total)"
         print(f"{name:55s} {rate:10,.0f} steps/s  ({1e6 * n / rate:6.1f} us/vector step, "
               f"{rate / single:4.1f}x unwrapped single env)")
