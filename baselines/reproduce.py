@@ -163,12 +163,12 @@ def write_tables(rows: list[dict[str, Any]], out: Path) -> None:
     if lane:
         lines += ["", "Double lane change, SSE of each component of q_e (sum over control steps):", "",
                   "| source | " + " | ".join(ERROR_NAMES) + " |", "|---|---|---|---|",
-                  "| paper (ADRC+MPC) | " + " | ".join(f"{v:.4f}" for v in PAPER_LANE_CHANGE_SSE) + " |",
+                  "| paper (ADRC+MPC) | " + " | ".join(f"{v:.3g}" for v in PAPER_LANE_CHANGE_SSE) + " |",
                   "| paper's predecessor (Yang et al.) | "
-                  + " | ".join(f"{v:.4f}" for v in PREDECESSOR_LANE_CHANGE_SSE) + " |"]
+                  + " | ".join(f"{v:.3g}" for v in PREDECESSOR_LANE_CHANGE_SSE) + " |"]
         for r in lane:
             ours = [r[f"sse_{n}"] for n in ERROR_NAMES]
-            lines.append(f"| ours: {r['policy']} | " + " | ".join(f"{v:.4f}" for v in ours) + " |")
+            lines.append(f"| ours: {r['policy']} | " + " | ".join(f"{v:.3g}" for v in ours) + " |")
     (out / "metrics.md").write_text("\n".join(lines) + "\n")
 
 
