@@ -31,13 +31,14 @@ import numpy as np
 import wmr_gym  # noqa: F401  (registers WMRTrack-v0)
 from agents.parallel import BACKENDS, run_tasks
 from baselines.metrics import episode_metrics, summarize
+from baselines.policies import BASELINES as BASELINE_REGISTRY
 from baselines.plots import plot_comparison
 from baselines.rollout import Trajectory, rollout
 from wmr_gym.references import PAPER_SCENARIOS
 
 #: Seeds of the benchmark's held-out random references (training uses seeds < 100, its evaluation 10000-10005).
 HELD_OUT_SEEDS = tuple(range(20_000, 20_010))
-BASELINES = ("adrc-mpc", "terminal")
+BASELINES = tuple(BASELINE_REGISTRY)
 SUITES = ("default", "paper", "random", "tiny")
 MODELS_DIR = Path(__file__).parent / "models"
 

@@ -14,44 +14,30 @@ base action ``(s1, s2)`` in ``[-1, 1]^2`` (indices ``layout.size`` and ``layout.
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from baselines.terminal_controller import TerminalControllerPolicy
+from baselines.policies import BASELINES, make_baseline
 
 #: Names of the two entries the residual wrapper appends to the env's observation.
 BASE_ACTION_FIELDS = ("base_s1", "base_s2")
 
 
-def _make_terminal(env: gym.Env, **kwargs: Any) -> Any:
-    return TerminalControllerPolicy.from_env(env, **kwargs)
-
-
-def _make_adrc_mpc(env: gym.Env, **kwargs: Any) -> Any:
-    # Imported lazily: the MPC needs CasADi and builds its NLP; the terminal base needs neither.
-    from baselines.mpc import ADRCMPCPolicy
-
-    return ADRCMPCPolicy.from_env(env, **kwargs)
-
-
-#: Base policies by name: ``name -> factory(env, **kwargs)``.
-BASES: dict[str, Callable[..., Any]] = {"adrc-mpc": _make_adrc_mpc, "terminal": _make_terminal}
+#: Base policies by name: the baselines of :mod:`baselines.policies`.
+BASES = BASELINES
 
 
 def make_base(name: str, env: gym.Env, **kwargs: Any) -> Any:
-    """Build the base policy ``name`` for ``env``.
+    """Build the base policy ``name`` for ``env`` (see :func:`baselines.policies.make_baseline`).
 
-    :param name: a key of :data:`BASES` (``"adrc-mpc"`` or ``"terminal"``).
-    :param env: the WMRTrack env the base will act on (wrapped or not).
-    :param kwargs: passed to the policy's ``from_env`` (e.g. MPC settings).
     :raises ValueError: unknown name.
     """
     if name not in BASES:
         raise ValueError(f"base={name!r} is not known; valid choices: {list(BASES)}")
-    return BASES[name](env, **kwargs)
+    return make_baseline(name, env, **kwargs)
 
 
 def check_residual_scale(scale: Any) -> float:

@@ -5,17 +5,12 @@ Nothing here imports torch or SB3.
 """
 
 from baselines.metrics import PAPER_LANE_CHANGE_SSE, episode_metrics, summarize, sum_squared_error
+from baselines.mpc import ADRCMPCPolicy, MPCConfig
+from baselines.policies import BASELINES, make_baseline
 from baselines.rollout import Trajectory, rollout
 from baselines.terminal_controller import TerminalControllerPolicy, terminal_control
 
 __all__ = [
-    "PAPER_LANE_CHANGE_SSE", "TerminalControllerPolicy", "Trajectory", "episode_metrics", "rollout", "summarize",
-    "sum_squared_error", "terminal_control",
+    "ADRCMPCPolicy", "BASELINES", "MPCConfig", "PAPER_LANE_CHANGE_SSE", "TerminalControllerPolicy", "Trajectory",
+    "episode_metrics", "make_baseline", "rollout", "summarize", "sum_squared_error", "terminal_control",
 ]
-
-try:  # the MPC policy, once present
-    from baselines.mpc import ADRCMPCPolicy, MPCConfig  # noqa: F401
-
-    __all__ += ["ADRCMPCPolicy", "MPCConfig"]
-except ImportError:  # pragma: no cover
-    pass

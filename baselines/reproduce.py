@@ -13,7 +13,7 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -21,7 +21,7 @@ import numpy as np
 import wmr_gym  # noqa: F401  (registers WMRTrack-v0)
 from baselines.metrics import ERROR_NAMES, PAPER_LANE_CHANGE_SSE, PREDECESSOR_LANE_CHANGE_SSE, episode_metrics
 from baselines.rollout import Trajectory, rollout
-from baselines.terminal_controller import TerminalControllerPolicy
+from baselines.policies import BASELINES, make_baseline
 from wmr_gym.references import PAPER_SCENARIOS, SCENARIOS
 
 #: Where each scenario's transient is over, for the "max error after" columns [s].
@@ -29,31 +29,17 @@ SETTLING_TIMES = {"circle": 10.0, "double_lane_change": 5.0, "parallel_parking":
                   "figure_eight": 5.0, "random": 10.0}
 
 
-def _mpc_factory(grid: str, solver: str | None) -> Callable[[gym.Env], Any]:
-    from baselines.mpc import ADRCMPCPolicy, MPCConfig
-
-    def make(env: gym.Env) -> Any:
-        config = MPCConfig.paper() if grid == "paper" else MPCConfig()
-        if solver is not None:
-            config = MPCConfig(**{**config.__dict__, "solver": solver})
-        return ADRCMPCPolicy.from_env(env, config)
-
-    return make
-
-
-POLICIES: dict[str, str] = {
-    "adrc-mpc": "the paper's MPC (26)-(33) over the env's ADRC servo",
-    "terminal": "the terminal controller (28) alone, projected onto the diamond",
-}
+POLICIES: dict[str, str] = {name: description for name, (_, description) in BASELINES.items()}
 
 
 def make_policy(name: str, env: gym.Env, grid: str = "default", solver: str | None = None) -> Any:
-    """A baseline policy by name (:data:`POLICIES`), built for ``env``."""
-    if name == "adrc-mpc":
-        return _mpc_factory(grid, solver)(env)
-    if name == "terminal":
-        return TerminalControllerPolicy.from_env(env)
-    raise ValueError(f"policy {name!r} is not known; valid choices: {list(POLICIES)}")
+    """A baseline policy by name (:data:`POLICIES`), built for ``env``; ``grid`` and ``solver`` set the MPC."""
+    if name != "adrc-mpc":
+        return make_baseline(name, env)
+    from baselines.mpc import MPCConfig
+
+    config = MPCConfig.paper() if grid == "paper" else MPCConfig()
+    return make_baseline(name, env, config=config, **({} if solver is None else {"solver": solver}))
 
 
 def env_kwargs(scenario: str, grid: str = "default") -> dict[str, Any]:
