@@ -1,6 +1,8 @@
 """The env's API: registration, the checkers, spaces, info, bad input, determinism, rendering."""
 
 import math
+import subprocess
+import sys
 import warnings
 
 import gymnasium as gym
@@ -18,8 +20,31 @@ INFO_KEYS = {"t", "pose", "reference_pose", "tracking_error", "command", "constr
 def test_registered_with_and_without_import():
     env = gym.make("WMRTrack-v0")
     assert isinstance(env.unwrapped, WMRTrackEnv)
-    env = gym.make("wmr_gym:WMRTrack-v0", scenario="regulation")
-    assert env.unwrapped.scenario.name == "regulation"
+    # Without the import: a fresh interpreter that never imports wmr_gym itself.
+    code = ("import gymnasium as gym; env = gym.make('wmr_gym:WMRTrack-v0', scenario='regulation'); "
+            "print(type(env.unwrapped).__name__, env.unwrapped.scenario.name)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["WMRTrackEnv", "regulation"]
+
+
+def test_human_rendering_paces_one_frame_per_control_step():
+    assert WMRTrackEnv().metadata["render_fps"] == 100
+    assert WMRTrackEnv(control_dt=0.05).metadata["render_fps"] == 20
+
+
+def test_the_step_that_ends_an_episode_keeps_its_observation_in_the_space():
+    class Shove:  # a huge push along x: the velocity leaves 10 a within one step
+        def sample_parameters(self, np_random):
+            return np.zeros(0)
+
+        def force(self, t, theta, v_c, w_c, params, ops):
+            return 1e5 + 0.0 * t, 0.0 * t, 0.0 * t
+
+    env = WMRTrackEnv(scenario="regulation", disturbance=Shove(), inner_loop="pi", initial_pose=(0, 0, 0))
+    env.reset(seed=0)
+    obs, _, terminated, _, info = env.step(np.zeros(2, np.float32))
+    assert terminated and abs(info["velocity"][0]) > 30
+    assert env.observation_space.contains(obs)
 
 
 @pytest.mark.parametrize("scenario", list(SCENARIOS))
@@ -150,6 +175,8 @@ def test_terminated_beyond_the_error_bound_with_a_penalty_for_the_time_left():
     ({"initial_pose": (1, 2)}, "initial_pose must be three finite numbers"),
     ({"initial_pose": (1, 2, np.inf)}, "initial_pose must be three finite numbers"),
     ({"initial_pose_noise": -1}, "initial_pose_noise must be"),
+    ({"initial_pose_noise": [0.1, 0.2]}, "initial_pose_noise must be one number >= 0 or three"),
+    ({"duration": 0.025}, "duration=0.025 must be a whole number of control steps"),
     ({"initial_velocity": (1, 2, 3)}, "initial_velocity must be two finite numbers"),
     ({"robot": {"m": 4}}, "robot must be a wmr_gym.RobotParams"),
     ({"reward_weights": (0.1, 0.2)}, "reward_weights must be a wmr_gym.CostWeights"),
@@ -165,6 +192,7 @@ def test_bad_arguments_raise_clear_errors(kwargs, match):
     (np.array([0.0, np.inf]), "action must be finite"),
     (np.zeros(3), r"action must have shape \(2,\)"),
     (np.zeros((2, 2)), r"action must have shape \(2,\)"),
+    (np.zeros((1, 2)), r"action must have shape \(2,\)"),
 ])
 def test_bad_actions_raise_clear_errors(action, match):
     env = WMRTrackEnv()

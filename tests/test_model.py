@@ -135,3 +135,18 @@ def test_disturbance_acceleration_follows_equation_6():
     M = np.diag([ROBOT.m, ROBOT.reduced_inertia])
     expected = -np.linalg.solve(M, S.T @ g)
     assert disturbance_acceleration(theta, *g, ROBOT) == pytest.approx(tuple(expected))
+
+
+@given(st.floats(-5, 5), st.sampled_from([0.25, 0.5, 0.75, 1.0]), st.sampled_from([0.001, 0.01, 0.1]))
+def test_fal_and_its_inlined_copies_agree_with_the_papers_two_branches(e, sigma, delta):
+    """fal of the notation section; the ESO and NLSEF inline it for speed, so they are checked against it."""
+    from wmr_gym.servo import ExtendedStateObserver, NonlinearStateErrorFeedback, fal
+
+    branch = e / delta ** (1 - sigma) if abs(e) <= delta else abs(e) ** sigma * math.copysign(1.0, e)
+    assert fal(e, sigma, delta, SCALAR_OPS) == pytest.approx(branch, rel=1e-12, abs=1e-15)
+    assert NonlinearStateErrorFeedback(2.0, 0.5, sigma, delta, SCALAR_OPS)(e, 0.0, 0.0) == \
+        pytest.approx(2.0 * branch, rel=1e-12, abs=1e-15)
+    eso = ExtendedStateObserver(30.0, 255.0, 0.25, sigma, delta, SCALAR_OPS)
+    eso.z1 = e
+    eso.update(0.0, 0.0, 1e-3)
+    assert eso.z2 == pytest.approx(-1e-3 * 255.0 * branch, rel=1e-12, abs=1e-15)

@@ -104,12 +104,20 @@ def test_figure_eight_reference_matches_its_formula():
     assert ref.pose[:, 1] == pytest.approx(oy, abs=1e-5)
 
 
-def test_random_references_stay_inside_the_diamond_with_margin():
+@pytest.mark.parametrize("robot", [ROBOT, RobotParams(a=1.2), RobotParams(a=5.0, d=0.5)])
+def test_random_references_stay_inside_the_diamond_with_margin(robot):
     for seed in range(50):
-        episode = SCENARIOS["random"].draw(np.random.default_rng(seed))
+        episode = SCENARIOS["random"].draw(np.random.default_rng(seed), robot)
         v, w = episode.profile(np.linspace(0, 60, 3001))
-        assert np.all(v >= 0) and np.all(v < ROBOT.a / math.sqrt(2))
-        assert np.max(np.abs(v) / ROBOT.a + np.abs(w) / ROBOT.b) <= 0.6
+        assert np.all(v >= 0) and np.all(v < robot.a / math.sqrt(2))
+        assert np.max(np.abs(v) / robot.a + np.abs(w) / robot.b) <= 0.6 + 1e-12
+
+
+def test_a_reference_outside_the_diamond_is_refused_at_reset():
+    # The circle's (v_r, w_r) = (1, 0.75) needs |v_r|/a + |w_r|/b = 1.024 > 1 on this robot.
+    env = WMRTrackEnv(scenario="circle", robot=RobotParams(a=1.05, d=0.1))
+    with pytest.raises(ValueError, match="outside the robot's diamond"):
+        env.reset(seed=0)
 
 
 def _servo_run(inner_loop, steps=2000, command=(1.0, 0.5)):

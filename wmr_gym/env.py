@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import types
 from dataclasses import dataclass
 from typing import Any, Sequence
 
@@ -172,9 +173,16 @@ def make_settings(
         raise ValueError(f"preview_dt={preview_dt} must be at least control_dt={control_dt}")
     preview_stride = _steps_per("control_dt", preview_dt, "preview_dt", control_dt)
     duration = _check_positive("duration", duration) if duration is not None else scenario.duration
+    steps = round(duration / control_dt)
+    if steps < 1 or abs(duration / control_dt - steps) > 1e-9 * max(1.0, steps):
+        raise ValueError(f"duration={duration} must be a whole number of control steps control_dt={control_dt} "
+                         f"(got {duration / control_dt:.6g} steps); e.g. duration={max(1, steps) * control_dt:g}")
     pose = _pose_argument("initial_pose", initial_pose) if initial_pose is not None else None
-    noise = np.broadcast_to(np.asarray(initial_pose_noise, dtype=float), (3,)) if np.ndim(initial_pose_noise) < 2 \
-        else np.asarray(initial_pose_noise)
+    try:
+        noise = np.asarray(initial_pose_noise, dtype=float)
+    except (TypeError, ValueError):
+        noise = np.full(0, np.nan)
+    noise = np.full(3, float(noise)) if noise.ndim == 0 else noise
     if noise.shape != (3,) or not np.all(np.isfinite(noise)) or np.any(noise < 0):
         raise ValueError("initial_pose_noise must be one number >= 0 or three (x [m], y [m], theta [rad]), "
                          f"got {initial_pose_noise!r}")
@@ -188,7 +196,7 @@ def make_settings(
     return EnvSettings(
         scenario=scenario, disturbance=disturbance, inner_loop=inner_loop, robot=robot_params, weights=weights,
         control_dt=control_dt, inner_dt=inner_dt, substeps=substeps, preview_stride=preview_stride,
-        duration=duration, max_steps=max(1, round(duration / control_dt)), initial_pose=pose,
+        duration=duration, max_steps=steps, initial_pose=pose,
         initial_pose_noise=noise.copy(), initial_velocity=velocity,
         max_tracking_error=_check_positive("max_tracking_error", max_tracking_error), action_mode=action_mode,
         render_mode=render_mode, observation_layout=ObservationLayout(int(preview_steps), preview_dt),
@@ -212,7 +220,7 @@ def draw_episode(settings: EnvSettings, rng: np.random.Generator) -> EpisodeStar
     Both envs call this, so the draws come in one order (scenario, disturbance, start noise) and a seed gives
     the same episode in the single env and in any lane of the vector env.
     """
-    episode = settings.scenario.draw(rng)
+    episode = settings.scenario.draw(rng, settings.robot)
     params = np.asarray(settings.disturbance.sample_parameters(rng), dtype=float)
     pose = np.asarray(settings.initial_pose if settings.initial_pose is not None else episode.robot_pose, dtype=float)
     if np.any(settings.initial_pose_noise > 0):
@@ -229,9 +237,15 @@ def episode_reference(settings: EnvSettings, episode: Episode) -> ReferenceTraje
                                     settings.reference_steps * settings.control_dt, settings.control_dt,
                                     settings.robot.d)
     robot = settings.robot
-    if np.any(np.abs(reference.velocity) / (robot.a, robot.b) > 1.0):
-        raise ValueError(f"scenario {settings.scenario.name!r} has reference velocities beyond the robot's limits "
-                         f"|v_r| <= a={robot.a}, |w_r| <= b={robot.b}; slow the reference or raise a")
+    v_r, w_r = reference.velocity[:, 0], reference.velocity[:, 1]
+    worst = float(np.max(constraint_value(v_r, w_r, robot)))
+    if worst > 1.0:
+        raise ValueError(f"scenario {settings.scenario.name!r} has reference velocities outside the robot's diamond "
+                         f"(25): max |v_r|/a + |w_r|/b = {worst:.4g} > 1 with a={robot.a}, b={robot.b}; slow the "
+                         "reference or pass a faster robot=RobotParams(...)")
+    if np.max(np.abs(v_r)) >= robot.a / math.sqrt(2):
+        gym.logger.warn(f"scenario {settings.scenario.name!r} has |v_r| up to {np.max(np.abs(v_r)):.4g} >= a/sqrt(2) = "
+                        f"{robot.a / math.sqrt(2):.4g}: Lemma 1's terminal region (and the MPC's guarantee) needs less")
     return reference
 
 
@@ -296,7 +310,10 @@ class WMRTrackEnv(gym.Env):
     ## Episode End
 
     Truncated at ``duration``. Terminated when ``||xi_e|| > max_tracking_error``, the state stops being finite,
-    or a measured velocity leaves ``10 (a, b)`` (the servo has diverged).
+    or a measured velocity leaves ``10 (a, b)`` (the servo has diverged). The observation of the step that
+    terminates is clipped into the observation space (NaN read as 0). A start farther than
+    ``max_tracking_error`` from the reference ends the episode at its first step (its reset observation then
+    lies outside the box: start closer or raise the bound).
 
     ## Arguments
 
@@ -375,6 +392,9 @@ class WMRTrackEnv(gym.Env):
         self._trail: list[tuple[float, float]] = []
         self._step = 0
         self._episode_ready = False
+        self._reference_key: Any = None
+        # One frame per control step in human mode plays in real time.
+        self.metadata = {**self.metadata, "render_fps": round(1.0 / self.control_dt)}
 
     # --- reset ---------------------------------------------------------------------------------------------
 
@@ -383,13 +403,18 @@ class WMRTrackEnv(gym.Env):
         start = draw_episode(self.settings, self.np_random)
         self._disturbance_params = tuple(float(p) for p in start.disturbance_params)
         pose, velocity = start.pose, start.velocity
-        reference = episode_reference(self.settings, start.episode)
-        self.reference = reference
-        self._ref_pose = reference.pose.tolist()
-        self._ref_velocity = reference.velocity.tolist()
-        n = self.max_steps + 1
-        index = np.arange(n)[:, None] + self.preview_stride * np.arange(1, self.observation_layout.preview_steps + 1)
-        self._preview = reference.velocity[index].reshape(n, -1).astype(np.float32)
+        # A plain function of t from the same start tabulates to the same table: keep it across resets (the
+        # lane change's takes ~20 ms to build, the paper grid's preview ~100 ms). A random profile is new each time.
+        key = (start.episode.profile, start.episode.reference_start)
+        if not (isinstance(start.episode.profile, types.FunctionType) and key == self._reference_key):
+            reference = episode_reference(self.settings, start.episode)
+            self.reference = reference
+            self._ref_pose = reference.pose.tolist()
+            self._ref_velocity = reference.velocity.tolist()
+            n = self.max_steps + 1
+            index = np.arange(n)[:, None] + self.preview_stride * np.arange(1, self.observation_layout.preview_steps + 1)
+            self._preview = reference.velocity[index].reshape(n, -1).astype(np.float32)
+            self._reference_key = key if isinstance(start.episode.profile, types.FunctionType) else None
 
         s = self.state = PlantState(x=float(pose[0]), y=float(pose[1]), theta=float(pose[2]),
                                     v=float(velocity[0]), w=float(velocity[1]))
@@ -438,8 +463,11 @@ class WMRTrackEnv(gym.Env):
         if terminated or truncated:
             self._episode_ready = False
         observation = self._observation()
-        if not finite:
-            observation = np.nan_to_num(observation, nan=0.0, posinf=0.0, neginf=0.0)
+        if terminated:
+            # The step that ends an episode may carry the velocity (or error) past the box's bound that ended it:
+            # the last observation is clipped into observation_space, NaN read as 0 (documented).
+            observation = np.clip(np.nan_to_num(observation, nan=0.0), self.observation_space.low,
+                                  self.observation_space.high)
         if self.render_mode is not None:
             self._trail.append((s.x, s.y))
             if self.render_mode == "human":
@@ -449,10 +477,7 @@ class WMRTrackEnv(gym.Env):
     def _command_from_action(self, action: Any) -> tuple[float, float, bool]:
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (2,):
-            if a.size == 2 and a.ndim <= 2:
-                a = a.reshape(2)
-            else:
-                raise ValueError(f"action must have shape (2,), got shape {a.shape}: {action!r}")
+            raise ValueError(f"action must have shape (2,), got shape {a.shape}: {action!r}")
         s1, s2 = float(a[0]), float(a[1])
         if not (math.isfinite(s1) and math.isfinite(s2)):
             raise ValueError(f"action must be finite, got {action!r}")
@@ -462,7 +487,7 @@ class WMRTrackEnv(gym.Env):
                 s1, s2 = min(1.0, max(-1.0, s1)), min(1.0, max(-1.0, s2))
             v_c, w_c = diamond_to_velocity(s1, s2, self.robot)
             return v_c, w_c, clipped
-        if abs(s1) / self.robot.a + abs(s2) / self.robot.b <= 1.0:
+        if constraint_value(s1, s2, self.robot) <= 1.0:
             return s1, s2, False
         v_c, w_c = project_onto_diamond(s1, s2, self.robot)
         return v_c, w_c, True

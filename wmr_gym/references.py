@@ -19,7 +19,7 @@ from typing import Callable
 
 import numpy as np
 
-from wmr_gym.model import kinematics, sinc
+from wmr_gym.model import RobotParams, pose_step
 
 VelocityProfile = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
@@ -60,11 +60,10 @@ def integrate_reference(
     v_mid, w_mid = (np.broadcast_to(np.asarray(c, dtype=float), mid_t.shape) for c in profile(mid_t))
     x0, y0, th0 = initial_pose
     theta = th0 + np.concatenate(([0.0], np.cumsum(h * w_mid)))
-    half_turn = 0.5 * h * w_mid
-    dx, dy, _ = kinematics(theta[:-1] + half_turn, v_mid, w_mid, d, np)
-    shrink = h * sinc(half_turn, np)
-    x = x0 + np.concatenate(([0.0], np.cumsum(shrink * dx)))
-    y = y0 + np.concatenate(([0.0], np.cumsum(shrink * dy)))
+    # Each interval's displacement is pose_step's from the origin; the headings are already known.
+    dx, dy, _ = pose_step(0.0, 0.0, theta[:-1], v_mid, w_mid, h, d, np)
+    x = x0 + np.concatenate(([0.0], np.cumsum(dx)))
+    y = y0 + np.concatenate(([0.0], np.cumsum(dy)))
     pose = np.stack([x, y, theta], axis=1)[::refine]
     grid_t = np.arange(n) * dt
     velocity = np.stack([np.broadcast_to(np.asarray(c, dtype=float), grid_t.shape) for c in profile(grid_t)], axis=1)
@@ -153,8 +152,8 @@ def figure_eight_velocity(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 class RandomProfile:
     """A smooth random ``u_r``: ``v_r = v0 + sum A_k sin(omega_k t + phi_k)``, ``w_r = sum B_k sin(nu_k t + psi_k)``.
 
-    Drawn by :func:`sample_random_profile` so that ``0 <= v_r <= 1.5 < a / sqrt(2)`` and ``|w_r| <= 1.2``: with the
-    paper's robot ``|v_r|/a + |w_r|/b <= 0.6``, well inside the diamond.
+    Drawn by :func:`sample_random_profile` so that ``0 <= v_r <= a/2 < a / sqrt(2)`` and ``|w_r| <= b/10``:
+    ``|v_r|/a + |w_r|/b <= 0.6``, well inside the diamond (1.5 m/s and 1.2 rad/s for the paper's robot).
     """
 
     v0: float
@@ -172,18 +171,23 @@ class RandomProfile:
         return v, w
 
 
-def sample_random_profile(np_random: np.random.Generator, components: int = 3) -> RandomProfile:
-    """Draw a :class:`RandomProfile`: ``v0`` in [0.3, 1.2], ``sum |A_k| <= min(v0, 1.5 - v0)``,
-    ``sum |B_k|`` in [0, 1.2], frequencies in [0.1, 0.8] rad/s."""
+def sample_random_profile(np_random: np.random.Generator, robot: RobotParams | None = None,
+                          components: int = 3) -> RandomProfile:
+    """Draw a :class:`RandomProfile` for ``robot`` (default: the paper's). For the paper's robot: ``v0`` in
+    [0.3, 1.2] m/s, ``sum |A_k| <= min(v0, 1.5 - v0)``, ``sum |B_k|`` in [0, 1.2] rad/s, frequencies in [0.1, 0.8]
+    rad/s. Speeds scale with ``a / 3`` and turn rates with ``b / 12`` for another robot, so ``0 <= v_r <= a/2``
+    and ``|w_r| <= b/10``: always ``|v_r|/a + |w_r|/b <= 0.6`` and ``v_r < a/sqrt(2)``."""
+    robot = robot if robot is not None else RobotParams()
+    v_unit, w_unit = robot.a / 3.0, robot.b / 12.0
     v0 = np_random.uniform(0.3, 1.2)
     v_share = np_random.dirichlet(np.ones(components)) * np_random.uniform(0.0, min(v0, 1.5 - v0))
     w_share = np_random.dirichlet(np.ones(components)) * np_random.uniform(0.0, 1.2)
     return RandomProfile(
-        v0=v0,
-        v_amp=v_share,
+        v0=v0 * v_unit,
+        v_amp=v_share * v_unit,
         v_freq=np_random.uniform(0.1, 0.8, components),
         v_phase=np_random.uniform(0.0, 2 * np.pi, components),
-        w_amp=w_share * np_random.choice([-1.0, 1.0], components),
+        w_amp=w_share * w_unit * np_random.choice([-1.0, 1.0], components),
         w_freq=np_random.uniform(0.1, 0.8, components),
         w_phase=np_random.uniform(0.0, 2 * np.pi, components),
     )
@@ -208,18 +212,19 @@ class Scenario:
 
     :param name: the ``scenario=`` name.
     :param duration: default episode length [s].
-    :param draw: ``draw(np_random) -> Episode``; deterministic scenarios ignore ``np_random``.
+    :param draw: ``draw(np_random, robot) -> Episode``; deterministic scenarios ignore both arguments, ``random``
+        scales its speeds to the robot.
     :param description: one line for docs and tables.
     """
 
     name: str
     duration: float
-    draw: Callable[[np.random.Generator], Episode]
+    draw: Callable[[np.random.Generator, RobotParams], Episode]
     description: str
 
 
 def _fixed(profile: VelocityProfile, reference_start, robot_pose, start_moving: bool):
-    def draw(np_random: np.random.Generator) -> Episode:
+    def draw(np_random: np.random.Generator, robot: RobotParams | None = None) -> Episode:
         v0, w0 = (float(np.asarray(c).reshape(-1)[0]) for c in profile(np.zeros(1)))
         velocity = (v0, w0) if start_moving else (0.0, 0.0)
         return Episode(profile, tuple(reference_start), tuple(robot_pose), velocity)
@@ -231,8 +236,8 @@ def _zero_velocity(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.zeros_like(t), np.zeros_like(t)
 
 
-def _draw_random(np_random: np.random.Generator) -> Episode:
-    profile = sample_random_profile(np_random)
+def _draw_random(np_random: np.random.Generator, robot: RobotParams | None = None) -> Episode:
+    profile = sample_random_profile(np_random, robot)
     start = (0.0, 0.0, float(np_random.uniform(-np.pi, np.pi)))
     offset = np_random.uniform([-2.0, -2.0, -np.pi / 2], [2.0, 2.0, np.pi / 2])
     robot = tuple(float(s + o) for s, o in zip(start, offset))

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from wmr_gym.model import RobotParams
+from wmr_gym.model import RobotParams, constraint_value
 
 
 class Renderer:
@@ -75,7 +75,7 @@ class Renderer:
         self._artists["target"].set_data([x_r], [y_r])
         x_e, y_e, th_e = env._error
         v_c, w_c = env._command
-        value = abs(v_c) / self.robot.a + abs(w_c) / self.robot.b
+        value = constraint_value(v_c, w_c, self.robot)
         self._artists["text"].set_text(
             f"t = {env._t:6.2f} s\n|xi_e| = {math.hypot(x_e, y_e):.4f} m\ntheta_e = {th_e:+.4f} rad\n"
             f"|v_c|/a + |w_c|/b = {value:.3f}"

@@ -396,7 +396,7 @@ class WMRTrackVectorEnv(VectorEnv):
         if self.render_mode is not None:
             for i in self._lanes:
                 self._trails[i].append((float(s.x[i]), float(s.y[i])))
-        obs, info = self._observe(finite)
+        obs, info = self._observe(terminated)
         if self.autoreset_mode == AutoresetMode.SAME_STEP and self._done.any():
             ended = self._done.copy()
             final_obs = np.full(self.num_envs, None, dtype=object)
@@ -442,7 +442,7 @@ class WMRTrackVectorEnv(VectorEnv):
         self._error = (x_e, y_e, wrap_angle(th_e))
         return self._error
 
-    def _observe(self, finite: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    def _observe(self, terminated: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         n = self.num_envs
         s, ref = self.state, self._ref
         x_e, y_e, th_e = self._error
@@ -452,8 +452,10 @@ class WMRTrackVectorEnv(VectorEnv):
         rows = self._slot * (self.max_steps + 1)
         rows += self._step
         np.take(self._preview, rows, axis=0, out=obs[:, 8:])
-        if finite is not None and not finite.all():
-            obs[~finite] = np.nan_to_num(obs[~finite], nan=0.0, posinf=0.0, neginf=0.0)
+        if terminated is not None and terminated.any():
+            # As the single env: a terminating lane's last observation is clipped into the box, NaN read as 0.
+            space = self.single_observation_space
+            obs[terminated] = np.clip(np.nan_to_num(obs[terminated], nan=0.0), space.low, space.high)
 
         v_c, w_c = self._command
         tau_l, tau_r = wheel_torques(s.tau1, s.tau2, self.robot)
