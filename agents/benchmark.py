@@ -351,6 +351,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         specs = [PolicySpec(x) for x in policies]
     except ValueError as exc:
         p.error(f"argument --policy: {exc}")
+    if args.seeds and args.suite == "paper":
+        p.error("argument --seeds: the paper suite is deterministic (one episode per scenario); --seeds sets the "
+                "random references of --suite default, random or tiny")
     suite = named_suite(args.suite, args.duration, args.seeds)
     if args.address is not None and args.backend != "ray":
         p.error("argument --address: only with --backend ray")

@@ -9,14 +9,10 @@ arguments) and ``[policy_kwargs]``.
 from __future__ import annotations
 
 import copy
-import sys
 from pathlib import Path
 from typing import Any
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+import tomllib
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 ALGOS = ("ppo", "sac", "td3", "tqc")

@@ -36,7 +36,8 @@ class CycleSeeds(gym.Wrapper):
         self._next = itertools.cycle(seeds)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
-        # The cycle restarts whenever a caller seeds explicitly (VecEnv.seed), keeping evaluations identical.
+        # The cycle restarts whenever a caller seeds explicitly (VecEnv.seed): training's SeededEvalCallback seeds
+        # before every evaluation, so each sees the same episodes.
         if seed is not None:
             self._next = itertools.cycle(self.seeds)
         return self.env.reset(seed=next(self._next), options=options)

@@ -18,6 +18,7 @@ import itertools
 from pathlib import Path
 from typing import Any, Sequence
 
+from agents.benchmark import SUITES
 from agents.config import ALGOS, MODES, load_config
 from agents.parallel import BACKENDS, run_tasks
 
@@ -63,11 +64,13 @@ def sweep(
     for mode in modes:
         if mode not in MODES:
             raise ValueError(f"mode={mode!r} is not known; valid choices: {list(MODES)}")
+    # Checked before any training: a typo in the suite would otherwise surface after hours of it.
+    suite_items = named_suite(suite, duration)
     out = Path(out_dir)
     jobs = [(algo, mode, seed, timesteps, str(out / f"{algo}-{mode}-s{seed}"), dict(overrides or {}))
             for algo, mode, seed in itertools.product(algos, modes, seeds)]
     runs = run_tasks(train_job, jobs, backend=backend, workers=workers, address=address)
-    return run_benchmark(["adrc-mpc", "terminal", *runs], named_suite(suite, duration), out / "benchmark",
+    return run_benchmark(["adrc-mpc", "terminal", *runs], suite_items, out / "benchmark",
                          backend=backend, workers=workers, address=address)
 
 
@@ -81,13 +84,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--backend", choices=BACKENDS, default="local", help="where jobs run (default: local pool)")
     p.add_argument("--workers", type=int, help="parallel jobs (default: the CPUs)")
     p.add_argument("--address", help="Ray cluster address for --backend ray (default: start a local instance)")
-    p.add_argument("--suite", default="default", help="benchmark suite (default: default)")
+    p.add_argument("--suite", default="default", choices=SUITES, help="benchmark suite (default: default)")
     p.add_argument("--duration", type=float, help="cut benchmark episodes to this many seconds")
     args = p.parse_args(argv)
     if args.timesteps is not None and args.timesteps < 1:
         p.error(f"argument --timesteps: must be >= 1, got {args.timesteps}")
     if args.address is not None and args.backend != "ray":
         p.error("argument --address: only with --backend ray")
+    if args.duration is not None and not args.duration > 0:
+        p.error(f"argument --duration: must be a positive number of seconds, got {args.duration}")
     sweep(args.algos, args.modes, args.seeds, args.out, args.timesteps, args.backend, args.workers, args.address,
           args.suite, args.duration)
     print((Path(args.out) / "benchmark" / "summary.md").read_text())

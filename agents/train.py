@@ -41,8 +41,9 @@ from agents.algos import algo_class, make_model, zero_init_actor
 from agents.config import ALGOS, MODES, load_config
 from agents.envs import EVAL_SEEDS, make_vec_env, normalize
 from agents.residual import BASES, check_residual_scale
+from wmr_gym.disturbances import DISTURBANCES
 
-DISTURBANCE_CHOICES = ("paper", "none", "random")
+DISTURBANCE_CHOICES = tuple(DISTURBANCES)
 
 
 class TqdmCallback(BaseCallback):
@@ -189,7 +190,12 @@ def build_model(config: dict[str, Any], out: Path, resume: bool) -> tuple[BaseAl
     ``config["init_from"]`` when given) or from the latest checkpoint."""
     run, seed = config["run"], config["seed"]
     (out / "monitor").mkdir(parents=True, exist_ok=True)
-    venv = make_vec_env(config, run["n_envs"], seed, monitor_dir=str(out / "monitor"))
+    if resume:
+        checkpoint, steps = _latest_checkpoint(out)
+        # A resumed run draws new episodes: seeding with the run's seed again would replay its first ones.
+        venv = make_vec_env(config, run["n_envs"], seed + steps, monitor_dir=str(out / "monitor"))
+    else:
+        venv = make_vec_env(config, run["n_envs"], seed, monitor_dir=str(out / "monitor"))
     if not resume:
         env = normalize(venv, config, training=True)
         model = make_model(config["algo"], env, config["hyperparams"], config["policy_kwargs"], seed,
@@ -199,7 +205,6 @@ def build_model(config: dict[str, Any], out: Path, resume: bool) -> tuple[BaseAl
         elif config["mode"] == "residual" and run["zero_init"]:
             zero_init_actor(model)
         return model, env
-    checkpoint, steps = _latest_checkpoint(out)
     stats = out / "checkpoints" / f"rl_model_vecnormalize_{steps}_steps.pkl"
     env = VecNormalize.load(str(stats), venv) if stats.is_file() else normalize(venv, config, training=True)
     env.training = True
@@ -210,6 +215,16 @@ def build_model(config: dict[str, Any], out: Path, resume: bool) -> tuple[BaseAl
         model.load_replay_buffer(buffer)
     print(f"resuming {out} from {checkpoint.name} ({steps} steps)")
     return model, env
+
+
+class SeededEvalCallback(EvalCallback):
+    """EvalCallback that re-seeds its env before every evaluation, so each one runs the same held-out episodes
+    whatever the number of resets the previous one made."""
+
+    def _on_step(self) -> bool:
+        if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
+            self.eval_env.seed(EVAL_SEEDS[0])
+        return super()._on_step()
 
 
 def _continue_evaluations(evaluation: EvalCallback, log: Path) -> None:
@@ -229,7 +244,7 @@ def callbacks(config: dict[str, Any], out: Path, total: int, resume: bool = Fals
     run = config["run"]
     n_envs = run["n_envs"]
     eval_env = normalize(make_vec_env(config, 1, EVAL_SEEDS[0], eval_seeds=EVAL_SEEDS), config, training=False)
-    evaluation = EvalCallback(
+    evaluation = SeededEvalCallback(
         eval_env, n_eval_episodes=run["eval_episodes"], eval_freq=max(1, run["eval_freq"] // n_envs),
         best_model_save_path=str(out), log_path=str(out / "eval"), deterministic=True, verbose=0,
         callback_on_new_best=SaveVecNormalizeCallback(out / "best_vecnormalize.pkl"))
@@ -316,6 +331,12 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+#: Flags a resumed run cannot honour, with their defaults.
+_RESUME_IGNORES = {"algo": "ppo", "mode": "residual", "base": None, "residual_scale": None, "scenario": None,
+                   "disturbance": None, "control_dt": None, "n_envs": None, "eval_freq": None, "seed": 0,
+                   "config": None, "out": None, "init_from": None}
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     p = parser()
     args = p.parse_args(argv)
@@ -324,6 +345,13 @@ def main(argv: Sequence[str] | None = None) -> None:
             out = Path(args.resume)
             if not (out / "config.json").is_file():
                 p.error(f"argument --resume: {str(out)!r} is not a run directory (no config.json)")
+            # The run's config.json fixes everything but the total steps; a flag that would change it is an error,
+            # not something to drop silently.
+            ignored = [f"--{name.replace('_', '-')}" for name, default in _RESUME_IGNORES.items()
+                       if getattr(args, name) != default]
+            if ignored:
+                p.error(f"argument --resume: takes only --timesteps (and --no-progress, --no-final-eval, --device); "
+                        f"the run's config.json fixes {', '.join(ignored)}")
             config = json.loads((out / "config.json").read_text())
             if args.timesteps is not None:
                 config["run"]["timesteps"] = args.timesteps

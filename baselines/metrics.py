@@ -1,7 +1,9 @@
 """Tracking metrics of a :class:`~baselines.rollout.Trajectory`, the paper's SSE among them.
 
 Every metric is a plain function of the trajectory; :func:`episode_metrics` collects them into one flat row
-for tables and CSV files.
+for tables and CSV files. The error metrics (SSE, RMSE, IAE, max error) use every recorded sample of ``q_e``,
+the reset's at ``t = 0`` included (``n + 1`` samples); the step metrics (effort, constraint, compute time) the
+``n`` control steps.
 """
 
 from __future__ import annotations
@@ -32,8 +34,8 @@ def root_mean_squared_error(traj: Trajectory) -> np.ndarray:
 
 
 def integral_absolute_error(traj: Trajectory) -> np.ndarray:
-    """``int |q_e| dt`` of each component (rectangle rule on the control grid)."""
-    return np.sum(np.abs(traj.tracking_error[1:]), axis=0) * traj.control_dt
+    """``int |q_e| dt`` of each component: ``dt`` times the sum over the same samples as the SSE."""
+    return np.sum(np.abs(traj.tracking_error), axis=0) * traj.control_dt
 
 
 def max_error_after(traj: Trajectory, settling_time: float) -> tuple[float, float]:

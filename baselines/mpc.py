@@ -36,7 +36,12 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from baselines.terminal_controller import check_observation, terminal_action, terminal_control
+from baselines.terminal_controller import (
+    check_normalized_actions,
+    check_observation,
+    terminal_action,
+    terminal_control,
+)
 from wmr_gym.model import (
     CostWeights,
     RobotParams,
@@ -351,13 +356,16 @@ class ADRCMPCPolicy:
         :param config: settings; ``config_overrides`` replace its fields (``from_env(env, solver="ipopt")``).
         :raises ValueError: the env's preview covers less than the horizon.
         """
-        base = getattr(env, "unwrapped", env)
+        base = check_normalized_actions(env, "ADRCMPCPolicy")
         for name in ("robot", "observation_layout", "control_dt", "weights", "inner_loop"):
             if not hasattr(base, name):
                 raise ValueError(f"env must be a WMRTrack-v0 env (it has no attribute {name!r}), got {env!r}")
         if config_overrides:
-            fields = {**(config or MPCConfig()).__dict__, **config_overrides}
-            config = MPCConfig(**fields)
+            fields = {**(config or MPCConfig()).__dict__}
+            unknown = sorted(set(config_overrides) - set(fields))
+            if unknown:
+                raise ValueError(f"unknown MPCConfig field(s) {unknown}; valid choices: {sorted(fields)}")
+            config = MPCConfig(**{**fields, **config_overrides})
         if base.inner_loop != "adrc":
             warnings.warn(
                 f"the env's inner loop is {base.inner_loop!r}, not 'adrc': ADRCMPCPolicy then runs the MPC outer loop "

@@ -67,6 +67,22 @@ def terminal_action(
     return np.clip(np.stack([s1, s2], axis=-1), -1.0, 1.0)
 
 
+def check_normalized_actions(env: Any, policy: str) -> Any:
+    """The env (unwrapped) a baseline is built for; its actions must be the normalized square the baselines
+    return.
+
+    :raises ValueError: the env is in ``action_mode="velocity"``, where a normalized action would be read as m/s
+        and rad/s.
+    """
+    base = getattr(env, "unwrapped", env)
+    mode = getattr(base, "action_mode", "normalized")
+    if mode != "normalized":
+        raise ValueError(f"{policy} returns the env's normalized action; the env has action_mode={mode!r}. Make it "
+                         "with action_mode='normalized' (the default), or map the action with "
+                         "wmr_gym.diamond_to_velocity yourself")
+    return base
+
+
 def check_observation(observation: Any, layout: ObservationLayout) -> tuple[np.ndarray, bool]:
     """Validate an observation (``(dim,)`` or ``(n, dim)``) against ``layout``.
 
@@ -114,7 +130,7 @@ class TerminalControllerPolicy:
     @classmethod
     def from_env(cls, env: Any, k1: float = 1.5, k2: float = 1.5) -> "TerminalControllerPolicy":
         """Build from a ``WMRTrack-v0`` env (wrapped or not): reads ``robot`` and ``observation_layout``."""
-        base = getattr(env, "unwrapped", env)
+        base = check_normalized_actions(env, "TerminalControllerPolicy")
         return cls(base.robot, base.observation_layout, k1, k2)
 
     def predict(

@@ -29,6 +29,7 @@ SMOKE_HYPERPARAMS = {
     "ppo": {"n_steps": 64, "batch_size": 64, "n_epochs": 2},
     "sac": {"buffer_size": 1000, "learning_starts": 64, "batch_size": 32, "train_freq": 8, "gradient_steps": 2},
     "td3": {"buffer_size": 1000, "learning_starts": 64, "batch_size": 32, "train_freq": 8, "gradient_steps": 2},
+    "tqc": {"buffer_size": 1000, "learning_starts": 64, "batch_size": 32, "train_freq": 8, "gradient_steps": 2},
 }
 
 
@@ -53,7 +54,7 @@ def observations(config: dict, n: int = 20) -> np.ndarray:
 
 
 @pytest.mark.parametrize("mode", ["command", "residual"])
-@pytest.mark.parametrize("algo", ["ppo", "sac", "td3"])
+@pytest.mark.parametrize("algo", ["ppo", "sac", "td3", "tqc"])
 def test_train_save_reload_predicts_the_same(tmp_path: Path, algo: str, mode: str) -> None:
     config = smoke_config(algo, mode)
     out = train(config, tmp_path / "run", final_eval=False, progress=False)
@@ -80,6 +81,13 @@ def test_resume_continues_from_the_latest_checkpoint(tmp_path: Path) -> None:
     assert saved["training"]["timesteps"] >= 256 and saved["training"]["resumed"]
     curve = np.load(tmp_path / "run" / "eval" / "evaluations.npz")
     assert list(curve["timesteps"]) == [128, 256]  # the curve before the resume is kept
+
+
+def test_resume_refuses_flags_the_run_fixes(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    (tmp_path / "config.json").write_text("{}")
+    with pytest.raises(SystemExit):
+        train_main(["--resume", str(tmp_path), "--seed", "3", "--n-envs", "2"])
+    assert "the run's config.json fixes --n-envs, --seed" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("argv, needle", [

@@ -37,10 +37,25 @@ def test_paper_parameters():
     assert ROBOT.rho == pytest.approx(3 * 12 / math.sqrt(9 + 144))
 
 
-@pytest.mark.parametrize("kwargs", [{"m": -1}, {"d": 0.0}, {"a": float("nan")}, {"I0": 0.2}])
+@pytest.mark.parametrize("kwargs", [{"m": -1}, {"d": 0.0}, {"a": float("nan")}, {"I0": 0.2}, {"m": True}, {"L": "1"}])
 def test_robot_params_reject_nonsense(kwargs):
     with pytest.raises(ValueError, match="RobotParams"):
         RobotParams(**kwargs)
+
+
+def test_robot_params_take_numpy_scalars():
+    assert RobotParams(m=np.float32(4.0), a=np.int64(3)).b == 12.0
+
+
+@pytest.mark.parametrize("make, match", [
+    (lambda: __import__("wmr_gym").ADRCGains(delta=0.0), "ADRCGains.delta must be a finite positive number"),
+    (lambda: __import__("wmr_gym").ADRCGains(sigma=1.5), r"ADRCGains.sigma must be in \(0, 1\]"),
+    (lambda: __import__("wmr_gym").ADRCGains(k_tau=(20.0,)), "ADRCGains.k_tau must be two gains"),
+    (lambda: __import__("wmr_gym").PIGains(ki=(1.0, -1.0)), r"PIGains.ki\[1\] must be a finite positive number"),
+])
+def test_servo_gains_reject_nonsense(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
 
 
 def test_cost_weights_reject_nonsense():

@@ -348,3 +348,27 @@ def test_warns_without_adrc() -> None:
     with pytest.warns(UserWarning, match="inner loop is 'ideal'"):
         ADRCMPCPolicy.from_env(env)
     env.close()
+
+
+def test_from_env_refuses_what_it_cannot_honour():
+    import gymnasium as gym
+
+    from baselines.terminal_controller import TerminalControllerPolicy
+
+    velocity_env = gym.make("WMRTrack-v0", action_mode="velocity")
+    with pytest.raises(ValueError, match="action_mode='velocity'"):
+        ADRCMPCPolicy.from_env(velocity_env)
+    with pytest.raises(ValueError, match="action_mode='velocity'"):
+        TerminalControllerPolicy.from_env(velocity_env)
+    with pytest.raises(ValueError, match=r"unknown MPCConfig field\(s\) \['horizon'\]; valid choices"):
+        ADRCMPCPolicy.from_env(gym.make("WMRTrack-v0"), horizon=3.0)
+
+
+def test_from_env_takes_the_native_vector_env():
+    import gymnasium as gym
+
+    vec = gym.make_vec("WMRTrack-v0", num_envs=3, vectorization_mode="vector_entry_point", duration=0.05)
+    policy = ADRCMPCPolicy.from_env(vec)
+    obs, _ = vec.reset(seed=0)
+    actions, _ = policy.predict(obs)
+    assert actions.shape == (3, 2) and np.all(np.abs(actions) <= 1)

@@ -72,7 +72,7 @@ def test_episode_metrics_by_hand():
     row = episode_metrics(_trajectory(errors), settling_time=6.0)
     assert row["sse_x_e"] == pytest.approx(500 * 0.09)
     assert row["rmse_y_e"] == pytest.approx(math.sqrt((500 * 0.16 + 1e-4) / 1001))
-    assert row["iae_theta_e"] == pytest.approx((499 * 0.2 + 0.05) * 0.01)
+    assert row["iae_theta_e"] == pytest.approx((500 * 0.2 + 0.05) * 0.01)
     assert row["max_position_error_after"] == pytest.approx(0.01)
     assert row["max_heading_error_after"] == pytest.approx(0.05)
     assert row["fallbacks"] == 1 and row["return"] == -1000

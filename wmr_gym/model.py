@@ -17,12 +17,24 @@ opposite of (6). We follow (6). The ESO does not care about the sign.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 from functools import cached_property
 from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
+
+def check_positive_number(name: str, value: Any) -> float:
+    """``value`` as a float, if it is a finite positive real number (numpy scalars included, bools not).
+
+    :raises ValueError: naming ``name`` otherwise.
+    """
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real) or not math.isfinite(value) \
+            or value <= 0:
+        raise ValueError(f"{name} must be a finite positive number, got {value!r}")
+    return float(value)
+
 
 #: Float operations for one robot: ``math`` is several times faster than numpy on scalars.
 SCALAR_OPS = SimpleNamespace(cos=math.cos, sin=math.sin, fmax=max)
@@ -50,9 +62,7 @@ class RobotParams:
 
     def __post_init__(self) -> None:
         for name in ("m", "L", "r", "d", "I0", "a"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"RobotParams.{name} must be a finite positive number, got {value!r}")
+            check_positive_number(f"RobotParams.{name}", getattr(self, name))
         if self.I0 <= self.m * self.d**2:
             raise ValueError(
                 f"RobotParams needs I0 > m d^2 so that the reduced inertia I0 - m d^2 is positive; "

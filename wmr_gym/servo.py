@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from wmr_gym.model import SCALAR_OPS, RobotParams
+from wmr_gym.model import SCALAR_OPS, RobotParams, check_positive_number
 
 
 def fal(e: Any, sigma: float, delta: float, ops: Any = np) -> Any:
@@ -45,6 +45,20 @@ class ADRCGains:
     k_tau: tuple[float, float] = (20.0, 50.0)
     sigma: float = 0.5
     delta: float = 0.01
+
+    def __post_init__(self) -> None:
+        for name in ("beta1", "beta2", "k_tau"):
+            _check_pair(f"ADRCGains.{name}", getattr(self, name))
+        check_positive_number("ADRCGains.delta", self.delta)
+        if not 0 < check_positive_number("ADRCGains.sigma", self.sigma) <= 1:
+            raise ValueError(f"ADRCGains.sigma must be in (0, 1] (fal's exponent), got {self.sigma!r}")
+
+
+def _check_pair(name: str, value: Any) -> None:
+    if not (isinstance(value, (tuple, list)) and len(value) == 2):
+        raise ValueError(f"{name} must be two gains (v channel, w channel), got {value!r}")
+    for i, gain in enumerate(value):
+        check_positive_number(f"{name}[{i}]", gain)
 
 
 class ExtendedStateObserver:
@@ -136,6 +150,10 @@ class PIGains:
 
     kp: tuple[float, float] = (100.0, 250.0)
     ki: tuple[float, float] = (625.0, 6944.0)
+
+    def __post_init__(self) -> None:
+        _check_pair("PIGains.kp", self.kp)
+        _check_pair("PIGains.ki", self.ki)
 
 
 class PIServo:

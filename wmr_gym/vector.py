@@ -154,6 +154,9 @@ class WMRTrackVectorEnv(VectorEnv):
         self.robot = settings.robot
         self.max_steps = settings.max_steps
         self.observation_layout = settings.observation_layout
+        # The single env's public settings, so policies built from_env take either env.
+        self.control_dt, self.weights = settings.control_dt, settings.weights
+        self.inner_loop, self.action_mode = settings.inner_loop, settings.action_mode
         self.single_observation_space = settings.observation_space()
         self.single_action_space = settings.action_space()
         self.observation_space = batch_space(self.single_observation_space, n)
