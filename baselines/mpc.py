@@ -616,7 +616,7 @@ class ADRCMPCPolicy:
         ur = obs[:, self._ur_slice]
         if self._interp is not None:
             ur = np.matmul(self._interp, ur.reshape(len(obs), -1, 2)).reshape(len(obs), -1)
-        return np.column_stack((obs[:, 0], obs[:, 1], theta_e, ur))
+        return np.column_stack((obs[:, self.layout.tracking_error], theta_e, ur))
 
     def _mapped_step(self, n_envs: int) -> ca.Function:
         """The per-step Function mapped over ``n_envs`` problems on ``batch_threads`` threads (built once per size)."""
@@ -718,7 +718,8 @@ class ADRCMPCPolicy:
             # A failed solve leaves nothing trustworthy to warm-start from: the next call starts cold.
             warm.cold = True
         st.status, st.cost = f"fallback: {reason}", math.nan
-        return terminal_action(obs[0], obs[1], theta_e, ur[0], ur[1], self.robot, self.config.k1, self.config.k2)
+        x_e, y_e = obs[self.layout.tracking_error]
+        return terminal_action(x_e, y_e, theta_e, ur[0], ur[1], self.robot, self.config.k1, self.config.k2)
 
     # --- statistics ---------------------------------------------------------------------------------------
 

@@ -144,9 +144,10 @@ class TerminalControllerPolicy:
         """
         obs, single = check_observation(observation, self.layout)
         lay = self.layout
-        x_e, y_e = obs[:, 0], obs[:, 1]
-        theta_e = np.arctan2(obs[:, lay.heading_error.start], obs[:, lay.heading_error.start + 1])
-        v_r, w_r = obs[:, lay.reference_velocity.start], obs[:, lay.reference_velocity.start + 1]
+        x_e, y_e = obs[:, lay.tracking_error].T
+        sin_e, cos_e = obs[:, lay.heading_error].T
+        theta_e = np.arctan2(sin_e, cos_e)
+        v_r, w_r = obs[:, lay.reference_velocity].T
         action = terminal_action(x_e, y_e, theta_e, v_r, w_r, self.robot, self.k1, self.k2).astype(np.float32)
         # float32 rounding of a value at +-1 stays at +-1; the clip is only a guard.
         action = np.clip(action, -1.0, 1.0)
