@@ -204,20 +204,16 @@ class SolveStats:
     @property
     def states(self) -> np.ndarray:
         """``(N + 1, 3)`` predicted error states ``(x_e, y_e, theta_e)``, the measured one first."""
-        if self._plan is None:
+        if self._plan is None or self._layout is None:
             return np.zeros((0, 3))
-        plan = self._plan_array()
-        if self._layout is None:  # the legacy layout [s_k (2), x_{k+1} (3)] per stage, sigma last
-            return np.vstack((self._x0, plan[:-1].reshape(-1, 5)[:, 2:]))
-        return np.vstack((self._x0, plan[self._layout.x[1:, :3]]))
+        return np.vstack((self._x0, self._plan_array()[self._layout.x[1:, :3]]))
 
     @property
     def commands(self) -> np.ndarray:
         """``(N, 2)`` planned commands ``(v_c, w_c)`` per stage [m/s, rad/s] (the solver's, even on fallback)."""
-        if self._plan is None:
+        if self._plan is None or self._layout is None:
             return np.zeros((0, 2))
-        plan = self._plan_array()
-        s = plan[:-1].reshape(-1, 5)[:, :2] if self._layout is None else plan[self._layout.u]
+        s = self._plan_array()[self._layout.u]
         return np.column_stack(diamond_to_velocity(s[:, 0], s[:, 1], self._robot))
 
     def __repr__(self) -> str:
