@@ -2,7 +2,9 @@
 
 Prints medians over repeats, and Gymnasium's Pendulum-v1 measured in the same run for a machine-independent
 ratio; then the native vector env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``) with
-``--num-envs`` robots (256 by default), in total env-steps/s, beside the single env's figure.
+``--num-envs`` robots (256 by default), in total env-steps/s, beside the single env's figure, naming the physics
+backend that ran (``numba``: :mod:`wmr_gym.kernel`, with the ``fast`` extra; ``numpy``: without numba or with
+``WMR_GYM_NUMBA=0``).
 Usage: ``python benchmarks/env_throughput.py [--steps N] [--repeats R] [--num-envs N ...]``.
 """
 
@@ -10,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -17,23 +20,33 @@ import numpy as np
 import wmr_gym  # noqa: F401  (registers WMRTrack-v0)
 
 
-def steps_per_second(env: gym.Env | gym.vector.VectorEnv, steps: int, repeats: int, seed: int = 0) -> float:
-    """Median env-steps/s of ``repeats`` runs of ``steps`` random actions (a vector env counts ``num_envs`` per
-    step and autoresets its lanes; a single env is reset where an episode ends)."""
-    rng = np.random.default_rng(seed)
-    actions = rng.uniform(-0.3, 0.3, (steps,) + env.action_space.shape).astype(np.float32)
+def timed_run(env: gym.Env | gym.vector.VectorEnv, actions: np.ndarray, seed: int = 0) -> float:
+    """Env-steps/s of one run of ``actions`` from ``reset(seed)`` (a vector env counts ``num_envs`` per step and
+    autoresets its lanes; a single env is reset where an episode ends)."""
     lanes = getattr(env, "num_envs", 1)
     single = not isinstance(env, gym.vector.VectorEnv)
-    rates = []
-    for _ in range(repeats):
-        env.reset(seed=seed)
-        start = time.perf_counter()
-        for action in actions:
-            _, _, terminated, truncated, _ = env.step(action)
-            if single and (terminated or truncated):
-                env.reset()
-        rates.append(steps * lanes / (time.perf_counter() - start))
-    return float(np.median(rates))
+    env.reset(seed=seed)
+    start = time.perf_counter()
+    for action in actions:
+        _, _, terminated, truncated, _ = env.step(action)
+        if single and (terminated or truncated):
+            env.reset()
+    return len(actions) * lanes / (time.perf_counter() - start)
+
+
+def interleaved_medians(envs: dict[str, Any], steps: int, repeats: int, seed: int = 0) -> dict[str, float]:
+    """Median env-steps/s of each env over ``repeats`` rounds, the envs taking turns within each round (so a
+    drift in the shared machine's speed falls on all of them alike), after one warm-up round."""
+    rng = np.random.default_rng(seed)
+    actions = {name: rng.uniform(-0.3, 0.3, (steps,) + env.action_space.shape).astype(np.float32)
+               for name, env in envs.items()}
+    rates: dict[str, list[float]] = {name: [] for name in envs}
+    for round_ in range(repeats + 1):
+        for name, env in envs.items():
+            rate = timed_run(env, actions[name], seed)
+            if round_ > 0:
+                rates[name].append(rate)
+    return {name: float(np.median(r)) for name, r in rates.items()}
 
 
 def main() -> None:
@@ -50,15 +63,16 @@ def main() -> None:
         ("WMRTrack-v0 unwrapped", wmr_gym.WMRTrackEnv(**kwargs)),
         ("Pendulum-v1 via gym.make (no inner loop)", gym.make("Pendulum-v1", max_episode_steps=10**9)),
     ]
-    figures = {name: steps_per_second(env, args.steps, args.repeats) for name, env in rows}
+    figures = interleaved_medians(dict(rows), args.steps, args.repeats)
     pendulum = figures[rows[2][0]]
     for name, rate in figures.items():
         print(f"{name:55s} {rate:10,.0f} steps/s  ({1e6 / rate:6.1f} us/step, {rate / pendulum:4.2f}x Pendulum)")
     single = figures[rows[1][0]]
     for n in args.num_envs:
         env = gym.make_vec("WMRTrack-v0", num_envs=n, vectorization_mode="vector_entry_point", **kwargs)
-        rate = steps_per_second(env, args.vector_steps, args.repeats)
-        name = f"WMRTrack-v0 native vector env, {n} robots (total)"
+        rate = interleaved_medians({"vector": env}, args.vector_steps, args.repeats)["vector"]
+        backend = getattr(env, "physics_backend", "numpy")
+        name = f"WMRTrack-v0 native vector env, {n} robots, {backend} (total)"
         print(f"{name:55s} {rate:10,.0f} steps/s  ({1e6 * n / rate:6.1f} us/vector step, "
               f"{rate / single:4.1f}x unwrapped single env)")
 

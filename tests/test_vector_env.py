@@ -333,3 +333,46 @@ def test_registered_vector_entry_point():
     env = gym.make_vec("wmr_gym:WMRTrack-v0", num_envs=2, vectorization_mode="vector_entry_point",
                        scenario="regulation")
     assert env.unwrapped.settings.scenario.name == "regulation" and wmr_gym.WMRTrackEnv is WMRTrackEnv
+
+
+@pytest.mark.parametrize("inner_loop", ["adrc", "pi"])
+@pytest.mark.parametrize("disturbance", ["paper", "none", "random"])
+@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
+def test_numba_kernel_and_numpy_path_agree(monkeypatch, inner_loop, disturbance, mode):
+    """wmr_gym.kernel (numba) against plant.advance on numpy arrays (WMR_GYM_NUMBA=0), over autoresets."""
+    _compare_backends(monkeypatch, dict(scenario="random", inner_loop=inner_loop, disturbance=disturbance,
+                                        duration=0.2, initial_pose_noise=0.2, autoreset_mode=mode), steps=50)
+
+
+def test_numba_kernel_and_numpy_path_agree_past_the_paper_disturbance_step(monkeypatch):
+    _compare_backends(monkeypatch, dict(scenario="circle", duration=10.05), steps=1010)
+
+
+def _compare_backends(monkeypatch, kwargs, steps):
+    pytest.importorskip("numba")
+    fast = _make_vec(5, **kwargs)
+    monkeypatch.setenv("WMR_GYM_NUMBA", "0")
+    slow = _make_vec(5, **kwargs)
+    assert (fast.physics_backend, slow.physics_backend) == ("numba", "numpy")
+    _assert_same(fast.reset(seed=5), slow.reset(seed=5), "reset")
+    rng = np.random.default_rng(5)
+    ends = 0
+    for k in range(steps):
+        actions = rng.uniform(-1.2, 1.2, (5, 2)).astype(np.float32)
+        a, b = fast.step(actions), slow.step(actions)
+        for name, x, y in zip(("obs", "reward", "terminated", "truncated", "info"), a, b):
+            _assert_same(x, y, f"step {k} {name}")
+        ends += int(np.sum(b[2] | b[3]))
+    assert ends >= 5
+
+
+def test_user_servo_state_or_disturbance_keeps_the_numpy_path():
+    class Push:
+        def sample_parameters(self, np_random):
+            return np.zeros(0)
+
+        def force(self, t, theta, v_c, w_c, params, ops):
+            return 0.0 * t, 0.0 * t, 0.0 * t
+
+    assert _make_vec(2, disturbance=Push()).physics_backend == "numpy"
+    assert _make_vec(2, inner_loop="ideal").physics_backend == "numpy"

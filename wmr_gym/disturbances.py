@@ -22,6 +22,23 @@ import numpy as np
 _EMPTY = np.zeros(0)
 
 
+# --- the built-in disturbances' equations as pure functions: the classes below and the numba kernel of
+# :mod:`wmr_gym.kernel` both call these. ---
+
+
+def paper_force(t: Any, v_c: Any, w_c: Any, step_time: float, step_size: float, ops: Any) -> Any:
+    """Each of the three equal components of section 5's ``F + tau_d``:
+    ``v_c + w_c + 0.2 + sin t + cos t + step_size [t >= step_time]``."""
+    return v_c + w_c + 0.2 + ops.sin(t) + ops.cos(t) + step_size * (t >= step_time)
+
+
+def random_force_component(t: Any, v_c: Any, w_c: Any, c_v: Any, c_w: Any, c_0: Any, amp: Any, omega: Any,
+                           phi: Any, step: Any, t_s: Any, ops: Any) -> Any:
+    """One component of :class:`RandomDisturbance`:
+    ``c_v v_c + c_w w_c + c_0 + A sin(omega t + phi) + S [t >= t_s]``."""
+    return c_v * v_c + c_w * w_c + c_0 + amp * ops.sin(omega * t + phi) + step * (t >= t_s)
+
+
 @runtime_checkable
 class Disturbance(Protocol):
     """The interface every disturbance follows; see the module docstring."""
@@ -53,7 +70,7 @@ class PaperDisturbance:
         return _EMPTY
 
     def force(self, t: Any, theta: Any, v_c: Any, w_c: Any, params: Any, ops: Any) -> tuple[Any, Any, Any]:
-        g = v_c + w_c + 0.2 + ops.sin(t) + ops.cos(t) + self.step_size * (t >= self.step_time)
+        g = paper_force(t, v_c, w_c, self.step_time, self.step_size, ops)
         return g, g, g
 
 
@@ -112,7 +129,7 @@ class RandomDisturbance:
         out = []
         for i in range(3):
             c_v, c_w, c_0, amp, omega, phi, step, t_s = (params[i * n + j] for j in range(n))
-            out.append(c_v * v_c + c_w * w_c + c_0 + amp * ops.sin(omega * t + phi) + step * (t >= t_s))
+            out.append(random_force_component(t, v_c, w_c, c_v, c_w, c_0, amp, omega, phi, step, t_s, ops))
         return out[0], out[1], out[2]
 
 

@@ -29,6 +29,40 @@ def fal(e: Any, sigma: float, delta: float, ops: Any = np) -> Any:
     return e * ops.fmax(abs(e), delta) ** (sigma - 1.0)
 
 
+# --- one channel's servo equations as pure functions: the classes below and the numba kernel of
+# :mod:`wmr_gym.kernel` both call these (floats, numpy arrays, or compiled by numba with a module as ``ops``). ---
+
+
+def eso_step(z1: Any, z2: Any, x1: Any, tau: Any, dt: float, beta1: float, beta2: float, b0: float, sigma: float,
+             delta: float, ops: Any = np) -> tuple[Any, Any]:
+    """One forward-Euler step of ``dt`` of the ESO (12)-(13): ``e1 = z1 - x1``,
+    ``z1 += dt (z2 - beta1 e1 + b0 tau)``, ``z2 -= dt beta2 fal(e1, sigma, delta)``.
+
+    ``fal`` is inlined (this runs 2000 times per simulated second); ``test_model`` checks it against :func:`fal`.
+
+    :return: the new ``(z1, z2)``.
+    """
+    e1 = z1 - x1
+    return z1 + dt * (z2 - beta1 * e1 + b0 * tau), z2 - dt * beta2 * e1 * ops.fmax(abs(e1), delta) ** (sigma - 1.0)
+
+
+def nlsef_force(command: Any, z1: Any, z2: Any, k_tau: float, b0: float, sigma: float, delta: float,
+                ops: Any = np) -> Any:
+    """NLSEF (20): ``tau = k_tau fal(u_c - z1, sigma, delta) - z2 / b0`` (``fal`` inlined, as in the ESO)."""
+    e = command - z1
+    return k_tau * e * ops.fmax(abs(e), delta) ** (sigma - 1.0) - z2 / b0
+
+
+def pi_force(command: Any, measured: Any, integral: Any, kp: float, ki: float) -> Any:
+    """PI servo force of one channel: ``tau = kp (u_c - eta) + ki int (u_c - eta)``."""
+    return kp * (command - measured) + ki * integral
+
+
+def pi_integral_step(integral: Any, command: Any, measured: Any, dt: float) -> Any:
+    """Forward-Euler step of the PI servo's integral of one channel: ``int += dt (u_c - eta)``."""
+    return integral + dt * (command - measured)
+
+
 @dataclass(frozen=True)
 class ADRCGains:
     """Gains of the ADRC inner loop (section 5) and the ``fal`` shape the paper leaves open.
@@ -72,7 +106,6 @@ class ExtendedStateObserver:
     def __init__(self, beta1: float, beta2: float, b0: float, sigma: float, delta: float, ops: Any) -> None:
         self.beta1, self.beta2, self.b0 = beta1, beta2, b0
         self.sigma, self.delta, self.ops = sigma, delta, ops
-        self._power = sigma - 1.0  # fal inlined: this runs 2000 times per simulated second
         self.z1: Any = 0.0
         self.z2: Any = 0.0
 
@@ -83,10 +116,8 @@ class ExtendedStateObserver:
 
     def update(self, x1: Any, tau: Any, dt: float) -> None:
         """Advance the observer by ``dt`` given the measurement ``x1`` and the applied input ``tau``."""
-        z1, z2 = self.z1, self.z2
-        e1 = z1 - x1
-        self.z2 = z2 - dt * self.beta2 * e1 * self.ops.fmax(abs(e1), self.delta) ** self._power
-        self.z1 = z1 + dt * (z2 - self.beta1 * e1 + self.b0 * tau)
+        self.z1, self.z2 = eso_step(self.z1, self.z2, x1, tau, dt, self.beta1, self.beta2, self.b0, self.sigma,
+                                    self.delta, self.ops)
 
 
 class NonlinearStateErrorFeedback:
@@ -95,12 +126,10 @@ class NonlinearStateErrorFeedback:
 
     def __init__(self, k_tau: float, b0: float, sigma: float, delta: float, ops: Any) -> None:
         self.k_tau, self.b0, self.sigma, self.delta, self.ops = k_tau, b0, sigma, delta, ops
-        self._power = sigma - 1.0  # fal inlined, as in the ESO
 
     def __call__(self, command: Any, z1: Any, z2: Any) -> Any:
         """``tau`` for the command ``u_c`` given the ESO's ``z1`` and ``z2``."""
-        e = command - z1
-        return self.k_tau * e * self.ops.fmax(abs(e), self.delta) ** self._power - z2 / self.b0
+        return nlsef_force(command, z1, z2, self.k_tau, self.b0, self.sigma, self.delta, self.ops)
 
 
 class ADRCServo:
@@ -116,8 +145,6 @@ class ADRCServo:
             ExtendedStateObserver(g.beta1[i], g.beta2[i], b0[i], g.sigma, g.delta, ops) for i in range(2)
         )
         self.feedbacks = tuple(NonlinearStateErrorFeedback(g.k_tau[i], b0[i], g.sigma, g.delta, ops) for i in range(2))
-        self._feedback_v, self._feedback_w = self.feedbacks
-        self._update_v, self._update_w = (o.update for o in self.observers)
 
     def reset(self, v: Any, w: Any) -> None:
         self.observers[0].reset(v)
@@ -125,13 +152,17 @@ class ADRCServo:
 
     def forces(self, v_c: Any, w_c: Any, v: Any, w: Any) -> tuple[Any, Any]:
         """Generalized forces ``(tau_1, tau_2)`` for the command; the measurement enters through the ESO."""
-        ov, ow = self.observers
-        return self._feedback_v(v_c, ov.z1, ov.z2), self._feedback_w(w_c, ow.z1, ow.z2)
+        # The pure functions called directly, not through the objects' methods: one Python call fewer per channel
+        # and inner step (this runs 2000 times per simulated second in the single env).
+        (ov, ow), (fv, fw) = self.observers, self.feedbacks
+        return (nlsef_force(v_c, ov.z1, ov.z2, fv.k_tau, fv.b0, fv.sigma, fv.delta, fv.ops),
+                nlsef_force(w_c, ow.z1, ow.z2, fw.k_tau, fw.b0, fw.sigma, fw.delta, fw.ops))
 
     def update(self, v_c: Any, w_c: Any, v: Any, w: Any, tau1: Any, tau2: Any, dt: float) -> None:
         """Advance the servo's state by ``dt`` after applying ``(tau1, tau2)`` at the measured ``(v, w)``."""
-        self._update_v(v, tau1, dt)
-        self._update_w(w, tau2, dt)
+        ov, ow = self.observers
+        ov.z1, ov.z2 = eso_step(ov.z1, ov.z2, v, tau1, dt, ov.beta1, ov.beta2, ov.b0, ov.sigma, ov.delta, ov.ops)
+        ow.z1, ow.z2 = eso_step(ow.z1, ow.z2, w, tau2, dt, ow.beta1, ow.beta2, ow.b0, ow.sigma, ow.delta, ow.ops)
 
     def disturbance_estimate(self) -> tuple[Any, Any]:
         """The ESO's ``z2``: the estimate of ``varpi``."""
@@ -170,14 +201,11 @@ class PIServo:
 
     def forces(self, v_c: Any, w_c: Any, v: Any, w: Any) -> tuple[Any, Any]:
         kp, ki = self.gains.kp, self.gains.ki
-        return (
-            kp[0] * (v_c - v) + ki[0] * self.integral[0],
-            kp[1] * (w_c - w) + ki[1] * self.integral[1],
-        )
+        return pi_force(v_c, v, self.integral[0], kp[0], ki[0]), pi_force(w_c, w, self.integral[1], kp[1], ki[1])
 
     def update(self, v_c: Any, w_c: Any, v: Any, w: Any, tau1: Any, tau2: Any, dt: float) -> None:
-        self.integral[0] = self.integral[0] + dt * (v_c - v)
-        self.integral[1] = self.integral[1] + dt * (w_c - w)
+        self.integral[0] = pi_integral_step(self.integral[0], v_c, v, dt)
+        self.integral[1] = pi_integral_step(self.integral[1], w_c, w, dt)
 
     def disturbance_estimate(self) -> None:
         return None

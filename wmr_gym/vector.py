@@ -3,11 +3,15 @@
 ``gym.make_vec("WMRTrack-v0", num_envs=N, vectorization_mode="vector_entry_point", **kwargs)`` builds it. The
 physics is the single env's: :func:`wmr_gym.plant.advance` and the servos of :mod:`wmr_gym.servo` run once per
 control step on arrays of shape ``(N,)`` with ``ops=numpy``; this module only batches the bookkeeping around
-them (references, observation, reward, info, resets).
+them (references, observation, reward, info, resets). With numba installed (the ``fast`` extra) and a built-in
+servo (``adrc``, ``pi``) and disturbance (``paper``, ``none``, ``random``), :mod:`wmr_gym.kernel` runs that same
+loop compiled, calling the same equations (about three times faster at N = 256); ``WMR_GYM_NUMBA=0`` in the
+environment forces the numpy path, and ``env.physics_backend`` says which one runs.
 """
 
 from __future__ import annotations
 
+import os
 import types
 from typing import Any, Sequence
 
@@ -53,6 +57,19 @@ def _servo_state(servo: Any) -> list[tuple[Any, Any]]:
     return []
 
 
+def _kernel_plant(servo: Any, disturbance: Any, robot: Any) -> Any:
+    """A :class:`wmr_gym.kernel.KernelPlant` where it applies (see ``WMRTrackVectorEnv._kernel_plant``), else None."""
+    if os.environ.get("WMR_GYM_NUMBA", "1") == "0":
+        return None
+    try:
+        from wmr_gym import kernel
+    except ImportError:  # pragma: no cover
+        return None
+    if not kernel.supports(servo, disturbance):
+        return None
+    return kernel.KernelPlant(servo, disturbance, robot)
+
+
 def _only(info: dict[str, Any], lanes: np.ndarray) -> dict[str, Any]:
     """The info of the masked lanes alone, laid out as SyncVectorEnv lays out the infos of some envs: zeros and
     a False mask elsewhere."""
@@ -75,7 +92,8 @@ class WMRTrackVectorEnv(VectorEnv):
     lane has its own time, reference table, disturbance parameters, servo state and random generator, and for
     the same seeds produces the single env's trajectory to floating-point tolerance (the single env computes
     with ``math`` on floats, this one with numpy on arrays; both through the same
-    :func:`wmr_gym.plant.advance`). See :class:`~wmr_gym.env.WMRTrackEnv` for the task, the reward and the
+    :func:`wmr_gym.plant.advance`, or here that loop compiled by :mod:`wmr_gym.kernel` on the same equations
+    where numba is installed). See :class:`~wmr_gym.env.WMRTrackEnv` for the task, the reward and the
     episode's end.
 
     ## Action Space
@@ -163,6 +181,11 @@ class WMRTrackVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, n)
 
         self.servo = SERVOS[settings.inner_loop](self.robot, ops=np)
+        #: The compiled plant of :mod:`wmr_gym.kernel` (built-in servo and disturbance, numba installed, and
+        #: ``WMR_GYM_NUMBA`` not "0"), or None: then :func:`~wmr_gym.plant.advance` steps numpy arrays.
+        self._kernel_plant = _kernel_plant(self.servo, settings.disturbance, self.robot)
+        #: Which implementation steps the physics: "numba" (:mod:`wmr_gym.kernel`) or "numpy".
+        self.physics_backend = "numpy" if self._kernel_plant is None else "numba"
         self._servo_class = SERVOS[settings.inner_loop]
         self._has_estimate = isinstance(self.servo, ADRCServo)
         self._flag_key = "action_clipped" if settings.action_mode == "normalized" else "command_projected"
@@ -363,8 +386,12 @@ class WMRTrackVectorEnv(VectorEnv):
         ref = self._ref
         cost_start = step_stage_cost(x_e, y_e, th_e, ref[:, 3], ref[:, 4], v_c, w_c, self.robot, settings.weights,
                                      np)
-        advance(self.state, self.servo, settings.disturbance, self._params, v_c, w_c, self._t, settings.inner_dt,
-                settings.substeps, self.robot, np)
+        if self._kernel_plant is not None:
+            self._kernel_plant.advance(self.state, self._params_array, v_c, w_c, self._t, settings.inner_dt,
+                                       settings.substeps)
+        else:
+            advance(self.state, self.servo, settings.disturbance, self._params, v_c, w_c, self._t,
+                    settings.inner_dt, settings.substeps, self.robot, np)
         self._step += 1
         np.multiply(self._step, settings.control_dt, out=self._t)
         self._command, self._flag = (v_c, w_c), flag
