@@ -75,16 +75,14 @@ def test_bad_inputs() -> None:
         TerminalControllerPolicy(ROBOT, "layout")  # type: ignore[arg-type]
 
 
-def test_from_env_and_a_short_rollout() -> None:
-    env = gym.make("WMRTrack-v0", scenario="circle", duration=1.0)
-    policy = TerminalControllerPolicy.from_env(env)
-    obs, _ = env.reset(seed=0)
-    done = False
-    while not done:
-        action, _ = policy.predict(obs)
-        obs, _, terminated, truncated, info = env.step(action)
-        assert info["constraint_value"] <= 1.0 + 1e-9
-        done = terminated or truncated
+def test_from_env_and_a_short_rollout_that_closes_the_gap() -> None:
+    from baselines.rollout import rollout
+
+    env = gym.make("WMRTrack-v0", scenario="circle", duration=3.0)
+    traj = rollout(TerminalControllerPolicy.from_env(env), env, seed=0)
+    error = np.hypot(traj.tracking_error[:, 0], traj.tracking_error[:, 1])
+    assert error[-1] < 0.2 * error[0]  # from 3.6 m to well under a metre in 3 s
+    assert np.all(traj.constraint_value <= 1.0 + 1e-9)
     env.close()
 
 
