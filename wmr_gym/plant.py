@@ -1,7 +1,8 @@
 """One control step of the plant: the velocity servo and the robot, integrated at the inner step.
 
-This is the only integrator of the robot. The single env calls it with Python floats and
-:data:`~wmr_gym.model.SCALAR_OPS`; the vector env with numpy arrays of shape ``(num_envs,)`` and ``numpy``.
+The single env calls it with Python floats and :data:`~wmr_gym.model.SCALAR_OPS`; the vector env with numpy
+arrays of shape ``(num_envs,)`` and ``numpy`` when numba is absent. :mod:`wmr_gym.kernel` repeats this loop, and
+only this loop, numba-compiled over the same equation functions; a test holds the two to rounding.
 """
 
 from __future__ import annotations
