@@ -25,15 +25,14 @@ from typing import Any
 
 import numpy as np
 
+from wmr_gym.validation import check_positive
+
 def check_positive_number(name: str, value: Any) -> float:
-    """``value`` as a float, if it is a finite positive real number (numpy scalars included, bools not).
+    """``value`` as a float, if it is a finite positive real number (see :func:`wmr_gym.validation.check_positive`).
 
     :raises ValueError: naming ``name`` otherwise.
     """
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real) or not math.isfinite(value) \
-            or value <= 0:
-        raise ValueError(f"{name} must be a finite positive number, got {value!r}")
-    return float(value)
+    return check_positive(name, value)
 
 
 #: Float operations for one robot: ``math`` is several times faster than numpy on scalars.
