@@ -261,11 +261,13 @@ def project_onto_diamond(v_c: Any, w_c: Any, robot: RobotParams) -> tuple[Any, A
     a, b = robot.a, robot.b
     av, aw = np.abs(v), np.abs(w)
     inside = av / a + aw / b <= 1.0
-    # Project (av, aw) onto the segment from (a, 0) to (0, b), parameter clipped to [0, 1].
-    ex, ey = -a, b
-    lam = np.clip(((av - a) * ex + aw * ey) / (ex * ex + ey * ey), 0.0, 1.0)
-    pv = np.where(inside, av, a + lam * ex)
-    pw = np.where(inside, aw, lam * ey)
+    # Project (av, aw) onto the segment from (a, 0) to (0, b), parameter clipped to [0, 1]:
+    # lam = ((av - a)(-a) + aw b) / (a^2 + b^2), written with weights below 1 on av/a and aw/b so that a huge
+    # finite command (1e308) cannot overflow to inf - inf.
+    p, q = a * a / (a * a + b * b), b * b / (a * a + b * b)
+    lam = np.clip(p * (1.0 - av / a) + q * (aw / b), 0.0, 1.0)
+    pv = np.where(inside, av, a - lam * a)
+    pw = np.where(inside, aw, lam * b)
     pv, pw = np.copysign(pv, v), np.copysign(pw, w)
     if np.ndim(pv) == 0:
         return float(pv), float(pw)
