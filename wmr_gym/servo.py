@@ -6,13 +6,15 @@ disturbance estimate, to show what the ESO buys. ``IdealServo`` makes ``eta = u_
 kinematic robot.
 
 Every servo works on Python floats (one robot) and on numpy arrays of shape ``(num_envs,)`` (many robots) with
-the same code; ``ops`` supplies ``fmax`` (``SCALAR_OPS`` or ``numpy``).
+the same code; ``ops`` supplies ``fmax`` (``SCALAR_OPS`` or ``numpy``). Every servo follows the :class:`Servo`
+Protocol: the plant, the vector env and the numba kernel use only its methods and class attributes, never a
+servo's internals or its class.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -63,6 +65,58 @@ def pi_integral_step(integral: Any, command: Any, measured: Any, dt: float) -> A
     return integral + dt * (command - measured)
 
 
+@runtime_checkable
+class Servo(Protocol):
+    """The interface of a velocity servo: the inner loop between the command ``u_c = (v_c, w_c)`` and the
+    generalized forces ``tau~ = (tau_1, tau_2)`` of (7), with its state explicit.
+
+    Values are Python floats for one robot or float64 arrays of shape ``(num_envs,)`` for many, as the servo was
+    built (``ops``). One inner step of :func:`wmr_gym.plant.advance` calls ``forces`` then ``update``.
+
+    Class attributes:
+
+    - ``name``: the ``inner_loop`` name (``"adrc"``, ``"pi"``, ``"ideal"``).
+    - ``is_ideal``: True if the servo makes ``eta = u_c`` at once (no forces: the plant moves the pose on the
+      command's arc and never calls ``forces`` or ``update``).
+    - ``has_estimate``: True if :meth:`disturbance_estimate` returns ``(varpi_1, varpi_2)`` estimates (else None).
+    - ``state_names``: the names of :meth:`get_state`'s entries, in its order.
+    """
+
+    name: ClassVar[str]
+    is_ideal: ClassVar[bool]
+    has_estimate: ClassVar[bool]
+    state_names: ClassVar[tuple[str, ...]]
+
+    def reset(self, v: Any, w: Any) -> None:
+        """Start the servo's state at the measured velocity ``(v, w)``."""
+
+    def forces(self, v_c: Any, w_c: Any, v: Any, w: Any) -> tuple[Any, Any]:
+        """The generalized forces ``(tau_1, tau_2)`` for the command ``(v_c, w_c)`` at the measured ``(v, w)``."""
+
+    def update(self, v_c: Any, w_c: Any, v: Any, w: Any, tau1: Any, tau2: Any, dt: float) -> None:
+        """Advance the state by ``dt`` after ``(tau1, tau2)`` acted (the applied forces, which differ from
+        :meth:`forces`' when a torque limit clipped them) at the measured ``(v, w)``."""
+
+    def disturbance_estimate(self) -> tuple[Any, Any] | None:
+        """The servo's estimate of ``varpi``, or None if it has none."""
+
+    def get_state(self) -> tuple[Any, ...]:
+        """The state's values in the order of ``state_names``. For array servos these are the live arrays the
+        servo holds now, so writing into them writes the servo's state, e.g. resetting some lanes from a fresh
+        servo: ``for a, b in zip(servo.get_state(), fresh.get_state()): a[lanes] = b``. ``update`` on numpy
+        arrays rebinds them to new arrays: call ``get_state`` again after a step rather than keeping the tuple."""
+
+    def set_state(self, state: tuple[Any, ...]) -> None:
+        """Replace the state by ``state`` (the order of ``state_names``), stored as given, without a copy."""
+
+
+def _check_state(servo: Any, state: Any) -> tuple[Any, ...]:
+    names = type(servo).state_names
+    if not isinstance(state, (tuple, list)) or len(state) != len(names):
+        raise ValueError(f"{type(servo).__name__}.set_state needs {len(names)} values {names}, got {state!r}")
+    return tuple(state)
+
+
 @dataclass(frozen=True)
 class ADRCGains:
     """Gains of the ADRC inner loop (section 5) and the ``fal`` shape the paper leaves open.
@@ -95,6 +149,23 @@ def _check_pair(name: str, value: Any) -> None:
         check_positive_number(f"{name}[{i}]", gain)
 
 
+def _ops_state(obj: Any) -> dict[str, Any]:
+    """``vars(obj)`` with a module ``ops`` (numpy) replaced by its name, so servos pickle."""
+    state = dict(vars(obj))
+    if isinstance(state.get("ops"), type(np)):
+        state["ops"] = ("module", state["ops"].__name__)
+    return state
+
+
+def _restore_ops(obj: Any, state: dict[str, Any]) -> None:
+    ops = state.get("ops")
+    if isinstance(ops, tuple) and len(ops) == 2 and ops[0] == "module":
+        import importlib
+
+        state = {**state, "ops": importlib.import_module(ops[1])}
+    vars(obj).update(state)
+
+
 class ExtendedStateObserver:
     """Second-order nonlinear ESO (12)-(13) of one channel ``x1' = b0 tau + x2``, ``x2' = epsilon``:
     ``z1' = z2 - beta1 e1 + b0 tau``, ``z2' = -beta2 fal(e1, sigma, delta)``, ``e1 = z1 - x1``.
@@ -119,6 +190,9 @@ class ExtendedStateObserver:
         self.z1, self.z2 = eso_step(self.z1, self.z2, x1, tau, dt, self.beta1, self.beta2, self.b0, self.sigma,
                                     self.delta, self.ops)
 
+    __getstate__ = _ops_state
+    __setstate__ = _restore_ops
+
 
 class NonlinearStateErrorFeedback:
     """NLSEF (20) of one channel: ``tau = k_tau fal(u_c - z1, sigma, delta) - z2 / b0``; the second term cancels
@@ -131,16 +205,28 @@ class NonlinearStateErrorFeedback:
         """``tau`` for the command ``u_c`` given the ESO's ``z1`` and ``z2``."""
         return nlsef_force(command, z1, z2, self.k_tau, self.b0, self.sigma, self.delta, self.ops)
 
+    __getstate__ = _ops_state
+    __setstate__ = _restore_ops
+
 
 class ADRCServo:
     """The paper's inner loop (section 3): ESO (12)-(13) plus NLSEF (20) on ``v`` (``b0 = 1/m``) and on ``w``
-    (``b0 = 1/(I0 - m d^2)``)."""
+    (``b0 = 1/(I0 - m d^2)``), with ``m``, ``I0``, ``d`` of the robot it is built for (the nominal model).
 
-    name = "adrc"
+    State (:meth:`get_state`): ``(z1_v, z2_v, z1_w, z2_w)``, the ESO's velocity and disturbance estimates of each
+    channel. ``gains`` and ``b0`` are public, read by :mod:`wmr_gym.kernel`.
+    """
+
+    name: ClassVar[str] = "adrc"
+    is_ideal: ClassVar[bool] = False
+    has_estimate: ClassVar[bool] = True
+    state_names: ClassVar[tuple[str, ...]] = ("z1_v", "z2_v", "z1_w", "z2_w")
 
     def __init__(self, robot: RobotParams, gains: ADRCGains | None = None, ops: Any = SCALAR_OPS) -> None:
         g = gains or ADRCGains()
         b0 = (1.0 / robot.m, 1.0 / robot.reduced_inertia)
+        #: The gains, and ``b0 = (1/m, 1/(I0 - m d^2))`` of the nominal robot, per channel ``(v, w)``.
+        self.gains, self.b0 = g, b0
         self.observers = tuple(
             ExtendedStateObserver(g.beta1[i], g.beta2[i], b0[i], g.sigma, g.delta, ops) for i in range(2)
         )
@@ -168,6 +254,16 @@ class ADRCServo:
         """The ESO's ``z2``: the estimate of ``varpi``."""
         return self.observers[0].z2, self.observers[1].z2
 
+    def get_state(self) -> tuple[Any, Any, Any, Any]:
+        """``(z1_v, z2_v, z1_w, z2_w)``; see :meth:`Servo.get_state`."""
+        ov, ow = self.observers
+        return ov.z1, ov.z2, ow.z1, ow.z2
+
+    def set_state(self, state: tuple[Any, ...]) -> None:
+        """Set ``(z1_v, z2_v, z1_w, z2_w)``; see :meth:`Servo.set_state`."""
+        ov, ow = self.observers
+        ov.z1, ov.z2, ow.z1, ow.z2 = _check_state(self, state)
+
 
 @dataclass(frozen=True)
 class PIGains:
@@ -188,9 +284,16 @@ class PIGains:
 
 
 class PIServo:
-    """A plain PI velocity loop on each channel: no model, no disturbance estimate."""
+    """A plain PI velocity loop on each channel: no model, no disturbance estimate, no anti-windup (under a
+    torque limit its integral keeps integrating the error).
 
-    name = "pi"
+    State (:meth:`get_state`): ``(integral_v, integral_w)``, the integrals of the velocity errors.
+    """
+
+    name: ClassVar[str] = "pi"
+    is_ideal: ClassVar[bool] = False
+    has_estimate: ClassVar[bool] = False
+    state_names: ClassVar[tuple[str, ...]] = ("integral_v", "integral_w")
 
     def __init__(self, robot: RobotParams, gains: PIGains | None = None, ops: Any = SCALAR_OPS) -> None:
         self.gains = gains or PIGains()
@@ -210,11 +313,22 @@ class PIServo:
     def disturbance_estimate(self) -> None:
         return None
 
+    def get_state(self) -> tuple[Any, Any]:
+        """``(integral_v, integral_w)``; see :meth:`Servo.get_state`."""
+        return self.integral[0], self.integral[1]
+
+    def set_state(self, state: tuple[Any, ...]) -> None:
+        """Set ``(integral_v, integral_w)``; see :meth:`Servo.set_state`."""
+        self.integral = list(_check_state(self, state))
+
 
 class IdealServo:
-    """``eta = u_c`` at once: the kinematic robot. No forces; the disturbance does not act on it."""
+    """``eta = u_c`` at once: the kinematic robot. No forces; the disturbance does not act on it. No state."""
 
-    name = "ideal"
+    name: ClassVar[str] = "ideal"
+    is_ideal: ClassVar[bool] = True
+    has_estimate: ClassVar[bool] = False
+    state_names: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, robot: RobotParams, ops: Any = SCALAR_OPS) -> None:
         pass
@@ -222,8 +336,23 @@ class IdealServo:
     def reset(self, v: Any, w: Any) -> None:
         pass
 
+    def forces(self, v_c: Any, w_c: Any, v: Any, w: Any) -> tuple[Any, Any]:
+        """No forces: the ideal servo sets the velocity, it does not drive it (the plant never calls this)."""
+        zero = v_c * 0.0
+        return zero, zero
+
+    def update(self, v_c: Any, w_c: Any, v: Any, w: Any, tau1: Any, tau2: Any, dt: float) -> None:
+        pass
+
     def disturbance_estimate(self) -> None:
         return None
 
+    def get_state(self) -> tuple[()]:
+        return ()
 
-SERVOS = {"adrc": ADRCServo, "pi": PIServo, "ideal": IdealServo}
+    def set_state(self, state: tuple[Any, ...]) -> None:
+        _check_state(self, state)
+
+
+#: The built-in servos by ``inner_loop`` name.
+SERVOS: dict[str, type] = {"adrc": ADRCServo, "pi": PIServo, "ideal": IdealServo}
