@@ -175,7 +175,7 @@ def test_terminated_beyond_the_error_bound_with_a_penalty_for_the_time_left():
     ({"initial_pose": (1, 2)}, "initial_pose must be three finite numbers"),
     ({"initial_pose": (1, 2, np.inf)}, "initial_pose must be three finite numbers"),
     ({"initial_pose_noise": -1}, "initial_pose_noise must be"),
-    ({"initial_pose_noise": [0.1, 0.2]}, "initial_pose_noise must be one number >= 0 or three"),
+    ({"initial_pose_noise": [0.1, 0.2]}, "initial_pose_noise must be three finite numbers .* or one for all"),
     ({"duration": 0.025}, "duration=0.025 must be a whole number of control steps"),
     ({"initial_velocity": (1, 2, 3)}, "initial_velocity must be two finite numbers"),
     ({"robot": {"m": 4}}, "robot must be a wmr_gym.RobotParams"),

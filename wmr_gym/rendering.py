@@ -7,11 +7,37 @@ text. ``rgb_array`` draws offscreen (Agg); ``human`` opens a window and paces it
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from wmr_gym.model import RobotParams, constraint_value
+
+
+@dataclass(frozen=True)
+class RenderFrame:
+    """What one frame shows: everything the renderer draws, handed over explicitly by the env (single or one
+    lane of the vector env), so the renderer reads no env's internals.
+
+    :param t: time [s].
+    :param pose: the robot's pose ``(x, y, theta)``.
+    :param trail: the robot's positions ``(x, y)`` since the episode started.
+    :param reference_path: the reference's poses over the episode, ``(n, 3)``; a new array means a new episode.
+    :param reference_now: the reference's position ``(x_r, y_r)`` now.
+    :param tracking_error: ``(x_e, y_e, theta_e)``.
+    :param command: the command ``(v_c, w_c)`` applied last.
+    :param render_fps: frames a second in ``human`` mode.
+    """
+
+    t: float
+    pose: tuple[float, float, float]
+    trail: Any
+    reference_path: np.ndarray
+    reference_now: tuple[float, float]
+    tracking_error: tuple[float, float, float]
+    command: tuple[float, float]
+    render_fps: float
 
 
 class Renderer:
@@ -36,21 +62,21 @@ class Renderer:
         self.render_mode = render_mode
         self.robot = robot
         self.axes = self.figure.add_subplot(1, 1, 1)
-        self._reference_id: int | None = None
+        self._reference: np.ndarray | None = None
         self._artists: dict[str, Any] = {}
 
-    def _setup(self, env: Any) -> None:
+    def _setup(self, frame: RenderFrame) -> None:
         ax = self.axes
         ax.clear()
-        ref = env.reference.pose[: env.max_steps + 1]
+        ref = frame.reference_path
         (self._artists["reference"],) = ax.plot(ref[:, 0], ref[:, 1], "--", color="0.5", lw=1, label="reference")
         (self._artists["trail"],) = ax.plot([], [], "-", color="tab:blue", lw=1.5, label="robot")
         (self._artists["body"],) = ax.fill([0], [0], color="tab:blue", alpha=0.6)
         (self._artists["target"],) = ax.plot([], [], "o", color="tab:red", ms=5, label="reference now")
         self._artists["text"] = ax.text(0.02, 0.98, "", transform=ax.transAxes, va="top", family="monospace",
                                         fontsize=8)
-        xs = np.concatenate([ref[:, 0], [env.state.x]])
-        ys = np.concatenate([ref[:, 1], [env.state.y]])
+        xs = np.concatenate([ref[:, 0], [frame.pose[0]]])
+        ys = np.concatenate([ref[:, 1], [frame.pose[1]]])
         pad = 1.0
         ax.set_xlim(xs.min() - pad, xs.max() + pad)
         ax.set_ylim(ys.min() - pad, ys.max() + pad)
@@ -58,26 +84,26 @@ class Renderer:
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         ax.legend(loc="lower right", fontsize=7)
-        self._reference_id = id(env.reference)
+        self._reference = frame.reference_path
 
-    def draw(self, env: Any) -> np.ndarray | None:
-        if self._reference_id != id(env.reference):
-            self._setup(env)
-        s = env.state
-        trail = np.asarray(env._trail)
+    def draw(self, frame: RenderFrame) -> np.ndarray | None:
+        """Draw ``frame``: an ``(H, W, 3)`` uint8 image in ``rgb_array`` mode, None in ``human`` mode."""
+        if self._reference is not frame.reference_path:
+            self._setup(frame)
+        x, y, theta = frame.pose
+        trail = np.asarray(frame.trail)
         self._artists["trail"].set_data(trail[:, 0], trail[:, 1])
         # Body: a triangle 0.4 m long pointing along the heading, centred on the mass centre o.
-        c, sn = math.cos(s.theta), math.sin(s.theta)
+        c, sn = math.cos(theta), math.sin(theta)
         shape = np.array([[0.25, 0.0], [-0.15, 0.15], [-0.15, -0.15]])
-        body = shape @ np.array([[c, sn], [-sn, c]]) + (s.x, s.y)
+        body = shape @ np.array([[c, sn], [-sn, c]]) + (x, y)
         self._artists["body"].set_xy(body)
-        x_r, y_r, _ = env._ref_pose[env._step]
-        self._artists["target"].set_data([x_r], [y_r])
-        x_e, y_e, th_e = env._error
-        v_c, w_c = env._command
+        self._artists["target"].set_data([frame.reference_now[0]], [frame.reference_now[1]])
+        x_e, y_e, th_e = frame.tracking_error
+        v_c, w_c = frame.command
         value = constraint_value(v_c, w_c, self.robot)
         self._artists["text"].set_text(
-            f"t = {env._t:6.2f} s\n|xi_e| = {math.hypot(x_e, y_e):.4f} m\ntheta_e = {th_e:+.4f} rad\n"
+            f"t = {frame.t:6.2f} s\n|xi_e| = {math.hypot(x_e, y_e):.4f} m\ntheta_e = {th_e:+.4f} rad\n"
             f"|v_c|/a + |w_c|/b = {value:.3f}"
         )
         canvas = self.figure.canvas
@@ -87,7 +113,7 @@ class Renderer:
         import matplotlib.pyplot as plt
 
         canvas.draw_idle()
-        plt.pause(1.0 / env.metadata["render_fps"])
+        plt.pause(1.0 / frame.render_fps)
         return None
 
     def close(self) -> None:

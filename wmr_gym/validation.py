@@ -142,7 +142,8 @@ def check_vector(name: str, value: Any, length: int, what: str, low: float | Non
     :param what: the entries as a user reads them (``"(x [m], y [m], theta [rad])"``).
     :raises ValueError: naming ``name``, the expected length and the entries' meaning.
     """
-    expected = f"{length} finite numbers {what}" + (" or one for all" if broadcast else "")
+    count = {1: "one", 2: "two", 3: "three", 4: "four", 5: "five"}.get(length, str(length))
+    expected = f"{count} finite numbers {what}" + (" or one for all" if broadcast else "")
     if broadcast and is_real_number(value):
         entries: list[Any] = [value] * length
     elif isinstance(value, np.ndarray):

@@ -11,8 +11,8 @@ environment forces the numpy path, and ``env.physics_backend`` says which one ru
 
 from __future__ import annotations
 
+import inspect
 import os
-import types
 from typing import Any, Sequence
 
 import numpy as np
@@ -20,32 +20,33 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from wmr_gym.env import (
-    VELOCITY_BOUND,
-    EnvSettings,
-    draw_episode,
-    episode_reference,
-    make_settings,
-    step_stage_cost,
-)
-from wmr_gym.model import (
-    constraint_value,
-    diamond_to_velocity,
-    project_onto_diamond,
-    tracking_error,
-    wheel_torques,
-    wrap_angle,
-)
 from wmr_gym.plant import PlantState, advance
 from wmr_gym.references import ReferenceTrajectory
-from wmr_gym.servo import SERVOS, ADRCServo, PIServo
-
-#: Info fields of the single env held in one float block per step: name -> number of columns (1 = a scalar).
-_INFO_COLUMNS = (
-    ("t", 1), ("pose", 3), ("reference_pose", 3), ("reference_velocity", 2), ("tracking_error", 3),
-    ("command", 2), ("constraint_value", 1), ("velocity", 2), ("wheel_torques", 2), ("disturbance", 2),
+from wmr_gym.rendering import RenderFrame
+from wmr_gym.rules import (
+    ARRAY_RULES,
+    INFO_FIELDS,
+    EnvSettings,
+    action_to_command,
+    as_actions,
+    check_table_memory,
+    clip_terminal_observation,
+    config_signature,
+    draw_episode,
+    early_end_reward,
+    episode_reference,
+    info_columns,
+    is_terminated,
+    make_config,
+    make_settings,
+    observation_head,
+    preview_rows,
+    reference_key,
+    step_cost,
+    step_reward,
 )
-
+from wmr_gym.servo import SERVOS, ADRCServo, PIServo
+from wmr_gym.validation import check_whole
 
 def _servo_state(servo: Any) -> list[tuple[Any, Any]]:
     """``(container, key)`` of every state array of a built-in servo, so that a reset can overwrite some lanes
@@ -150,11 +151,10 @@ class WMRTrackVectorEnv(VectorEnv):
                  **kwargs: Any) -> None:
         """:param num_envs: number of robots.
         :param autoreset_mode: Gymnasium's autoreset mode (see the class docstring).
-        :param kwargs: the keyword arguments of :class:`~wmr_gym.env.WMRTrackEnv`.
+        :param kwargs: the keyword arguments of :class:`~wmr_gym.env.WMRTrackEnv` (:class:`wmr_gym.rules.EnvConfig`).
         :raises ValueError: for a bad ``num_envs``, ``autoreset_mode`` or any argument the single env rejects.
         """
-        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-            raise ValueError(f"num_envs must be a whole number >= 1, got {num_envs!r}")
+        n = check_whole("num_envs", num_envs, low=1)
         # Gymnasium's own values ("NextStep") and their snake-case spellings ("next_step") both name a mode.
         modes = {m.value.lower(): m for m in AutoresetMode}
         name = autoreset_mode.replace("_", "").lower() if isinstance(autoreset_mode, str) else None
@@ -163,9 +163,11 @@ class WMRTrackVectorEnv(VectorEnv):
             raise ValueError(f"autoreset_mode={autoreset_mode!r} is not known; valid choices: 'next_step', "
                              "'same_step', 'disabled' (or Gymnasium's 'NextStep', 'SameStep', 'Disabled') or a "
                              "gymnasium.vector.AutoresetMode")
-        settings = make_settings(self.metadata["render_modes"], **kwargs)
+        settings = make_settings(self.metadata["render_modes"], make_config(kwargs))
+        # Lanes of a deterministic scenario share one table; a random one's need one each.
+        check_table_memory(settings, 1 if _shares_tables(settings) else n)
         self.settings: EnvSettings = settings
-        self.num_envs = n = int(num_envs)
+        self.num_envs = n
         self.autoreset_mode = mode
         self.metadata = {**type(self).metadata, "autoreset_mode": mode}
         self.render_mode = settings.render_mode
@@ -186,9 +188,7 @@ class WMRTrackVectorEnv(VectorEnv):
         self._kernel_plant = _kernel_plant(self.servo, settings.disturbance, self.robot)
         #: Which implementation steps the physics: "numba" (:mod:`wmr_gym.kernel`) or "numpy".
         self.physics_backend = "numpy" if self._kernel_plant is None else "numba"
-        self._servo_class = SERVOS[settings.inner_loop]
-        self._has_estimate = isinstance(self.servo, ADRCServo)
-        self._flag_key = "action_clipped" if settings.action_mode == "normalized" else "command_projected"
+        self._has_estimate = self.servo.disturbance_estimate() is not None
         self._lanes = np.arange(n)
         self._rngs: list[np.random.Generator | None] = [None] * n
         self._seeds: list[int | None] = [None] * n
@@ -206,13 +206,16 @@ class WMRTrackVectorEnv(VectorEnv):
         self._slot_reference: list[ReferenceTrajectory | None] = []
         self._grow_slots(1)
 
+    @property
+    def reference_slots(self) -> int:
+        """How many reference tables the env holds (lanes of a deterministic scenario share one)."""
+        return self._capacity
+
     # --- reference slots -----------------------------------------------------------------------------------
 
     def _grow_slots(self, capacity: int) -> None:
         old = self._capacity
         table = np.zeros((capacity, self._rows, 5))
-        # Each slot's preview rows as the single env tabulates them: one row gather a step fills every lane's
-        # preview (a strided gather of the 2 N points costs ten times more at N = 256).
         preview = np.zeros((capacity * (self.max_steps + 1), 2 * self.observation_layout.preview_steps),
                            dtype=np.float32)
         if old:
@@ -225,13 +228,10 @@ class WMRTrackVectorEnv(VectorEnv):
 
     def _assign_reference(self, lane: int, start: Any) -> None:
         episode = start.episode
-        # A plain function of t with the same start tabulates to the same table, so lanes share it; any other
-        # callable (a random scenario's RandomProfile) may carry state and gets a slot of its own.
-        key = (episode.profile, episode.reference_start) if isinstance(episode.profile, types.FunctionType) \
-            else object()
+        key = reference_key(episode)
         if self._slot[lane] >= 0:
             self._slot_users[self._slot[lane]] -= 1
-        if key in self._slot_key:
+        if key is not None and key in self._slot_key:
             slot = self._slot_key.index(key)
         else:
             free = np.flatnonzero(self._slot_users == 0)
@@ -240,14 +240,10 @@ class WMRTrackVectorEnv(VectorEnv):
                 free = np.flatnonzero(self._slot_users == 0)
             slot = int(free[0])
             reference = episode_reference(self.settings, episode)
-            if reference.pose.shape[0] != self._rows:
-                raise RuntimeError(f"reference table has {reference.pose.shape[0]} rows, expected {self._rows}")
             self._table[slot, :, :3] = reference.pose
             self._table[slot, :, 3:] = reference.velocity
             n = self.max_steps + 1
-            index = np.arange(n)[:, None] + self.settings.preview_stride * np.arange(
-                1, self.observation_layout.preview_steps + 1)
-            self._preview[slot * n:(slot + 1) * n] = reference.velocity[index].reshape(n, -1)
+            self._preview[slot * n:(slot + 1) * n] = preview_rows(self.settings, reference)
             self._slot_key[slot] = key
             self._slot_reference[slot] = reference
         self._slot[lane] = slot
@@ -286,22 +282,11 @@ class WMRTrackVectorEnv(VectorEnv):
             ``s`` (lane ``i`` seeded with ``s + i``, Gymnasium's convention) or one seed (or ``None``) per lane.
         :param options: ``{"reset_mask": bool array of shape (num_envs,)}`` resets only those lanes; the info then
             holds those lanes only (masks False elsewhere), as in :class:`~gymnasium.vector.SyncVectorEnv`.
+        :raises ValueError: for a seed or options of the wrong kind.
         """
-        n = self.num_envs
-        if seed is None:
-            seeds: list[int | None] = [None] * n
-        elif isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
-            seeds = [int(seed) + i for i in range(n)]
-        else:
-            seeds = list(seed)
-            if len(seeds) != n:
-                raise ValueError(f"seed must be None, an int or one seed per env (num_envs={n}); got {len(seeds)}")
-        mask = None if options is None else options.get("reset_mask")
+        seeds = _lane_seeds(seed, self.num_envs)
+        mask = _reset_mask(options, self.num_envs)
         if mask is not None:
-            mask = np.asarray(mask)
-            if mask.shape != (n,) or mask.dtype != np.bool_ or not mask.any():
-                raise ValueError(f"options['reset_mask'] must be a bool array of shape ({n},) with at least one "
-                                 f"True, got {options['reset_mask']!r}")
             if not self._ready:
                 raise RuntimeError("call reset() without a reset_mask first")
             lanes = np.flatnonzero(mask)
@@ -327,7 +312,7 @@ class WMRTrackVectorEnv(VectorEnv):
         self._step = np.zeros(n, dtype=np.intp)
         self._t = np.zeros(n)
         self._command = (np.zeros(n), np.zeros(n))
-        self._flag = np.zeros(n, dtype=bool)
+        self._action_changed = np.zeros(n, dtype=bool)
         self._done = np.zeros(n, dtype=bool)
         self._params_array = np.zeros((0, n))
         self._params: tuple[np.ndarray, ...] = ()
@@ -356,7 +341,8 @@ class WMRTrackVectorEnv(VectorEnv):
         s.v[lanes], s.w[lanes] = velocity.T
         for name in ("tau1", "tau2", "varpi1", "varpi2"):
             getattr(s, name)[lanes] = 0.0
-        fresh = self._servo_class(self.robot, ops=np)
+        # The lanes' servo state is what a fresh servo's own reset gives: no copy of the reset's equations here.
+        fresh = SERVOS[self.settings.inner_loop](self.robot, ops=np)
         fresh.reset(velocity[:, 0].copy(), velocity[:, 1].copy())
         for (container, key), (new, new_key) in zip(_servo_state(self.servo), _servo_state(fresh)):
             container[key][lanes] = new[new_key]
@@ -364,7 +350,7 @@ class WMRTrackVectorEnv(VectorEnv):
         self._t[lanes] = 0.0
         self._command[0][lanes] = 0.0
         self._command[1][lanes] = 0.0
-        self._flag[lanes] = False
+        self._action_changed[lanes] = False
         self._done[lanes] = False
         if self.render_mode is not None:
             for i in lanes:
@@ -380,37 +366,23 @@ class WMRTrackVectorEnv(VectorEnv):
         if any_pending and self.autoreset_mode == AutoresetMode.DISABLED:
             raise RuntimeError(f"envs {np.flatnonzero(pending).tolist()} have ended; with autoreset_mode=DISABLED "
                                "reset them with reset(options={'reset_mask': mask}) before stepping")
-        v_c, w_c, flag = self._commands(actions)
-        settings = self.settings
-        x_e, y_e, th_e = self._error
-        ref = self._ref
-        cost_start = step_stage_cost(x_e, y_e, th_e, ref[:, 3], ref[:, 4], v_c, w_c, self.robot, settings.weights,
-                                     np)
+        settings, s = self.settings, self.state
+        a = as_actions(actions, (self.num_envs, 2), name="actions")
+        v_c, w_c, changed = action_to_command(a[:, 0], a[:, 1], self.action_mode, self.robot, ARRAY_RULES)
+        cost_start = self._cost(v_c, w_c)
         if self._kernel_plant is not None:
-            self._kernel_plant.advance(self.state, self._params_array, v_c, w_c, self._t, settings.inner_dt,
-                                       settings.substeps)
+            self._kernel_plant.advance(s, self._params_array, v_c, w_c, self._t, settings.inner_dt, settings.substeps)
         else:
-            advance(self.state, self.servo, settings.disturbance, self._params, v_c, w_c, self._t,
+            advance(s, self.servo, settings.disturbance, self._params, v_c, w_c, self._t,
                     settings.inner_dt, settings.substeps, self.robot, np)
         self._step += 1
         np.multiply(self._step, settings.control_dt, out=self._t)
-        self._command, self._flag = (v_c, w_c), flag
+        self._command, self._action_changed = (v_c, w_c), changed
         if any_pending:  # NEXT_STEP: these lanes were stepped for nothing; their reset overwrites them
             self._reset_lanes(np.flatnonzero(pending))
-        x_e, y_e, th_e = self._measure()
-        ref = self._ref
-        cost_end = step_stage_cost(x_e, y_e, th_e, ref[:, 3], ref[:, 4], v_c, w_c, self.robot, settings.weights, np)
-        reward = cost_start
-        reward += cost_end
-        reward *= -0.5 * settings.control_dt
-
-        s = self.state
-        finite = np.isfinite(x_e + y_e + s.theta + s.v + s.w)
-        a, b = self.robot.a, self.robot.b
-        terminated = ~finite
-        terminated |= np.hypot(x_e, y_e) > settings.max_tracking_error
-        terminated |= np.abs(s.v) > VELOCITY_BOUND * a
-        terminated |= np.abs(s.w) > VELOCITY_BOUND * b
+        x_e, y_e, _ = self._measure()
+        reward = step_reward(cost_start, self._cost(v_c, w_c), settings.control_dt)
+        terminated = is_terminated(x_e, y_e, s.theta, s.v, s.w, settings, ARRAY_RULES)
         truncated = self._step >= self.max_steps
         if any_pending:
             terminated[pending] = False
@@ -418,10 +390,7 @@ class WMRTrackVectorEnv(VectorEnv):
             reward[pending] = 0.0
         if terminated.any():
             truncated &= ~terminated
-            remaining = (self.max_steps - self._step[terminated]) * settings.control_dt
-            rate = settings.termination_cost_rate
-            lost = reward[terminated]
-            reward[terminated] = -rate * remaining + np.where(np.isfinite(lost), lost, -rate * settings.control_dt)
+            reward[terminated] = early_end_reward(reward[terminated], self._step[terminated], settings, ARRAY_RULES)
         self._done = terminated | truncated
         if self.render_mode is not None:
             for i in self._lanes:
@@ -440,75 +409,68 @@ class WMRTrackVectorEnv(VectorEnv):
             info["final_info"], info["_final_info"] = final_info, ended.copy()
         return obs, reward, terminated, truncated, info
 
-    def _commands(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        a = np.asarray(actions, dtype=np.float64)
-        if a.shape != (self.num_envs, 2):
-            raise ValueError(f"actions must have shape (num_envs, 2) = ({self.num_envs}, 2), got shape {a.shape}")
-        if not np.isfinite(a).all():
-            bad = np.flatnonzero(~np.isfinite(a).all(axis=1)).tolist()
-            raise ValueError(f"actions must be finite, got non-finite rows for envs {bad}")
-        s1, s2 = a[:, 0], a[:, 1]
-        if self.settings.action_mode == "normalized":
-            flag = np.zeros(self.num_envs, dtype=bool)
-            if np.abs(a).max() > 1.0:
-                flag = (np.abs(a) > 1.0).any(axis=1)
-                a = np.clip(a, -1.0, 1.0)
-                s1, s2 = a[:, 0], a[:, 1]
-            v_c, w_c = diamond_to_velocity(s1, s2, self.robot)
-            return v_c, w_c, flag
-        flag = constraint_value(s1, s2, self.robot) > 1.0
-        if flag.any():
-            v_c, w_c = project_onto_diamond(s1, s2, self.robot)
-            return v_c, w_c, flag
-        return s1.copy(), s2.copy(), flag
-
     # --- observation and info ------------------------------------------------------------------------------
+
+    def _cost(self, v_c: np.ndarray, w_c: np.ndarray) -> np.ndarray:
+        x_e, y_e, th_e = self._error
+        ref = self._ref
+        return step_cost(x_e, y_e, th_e, ref[:, 3], ref[:, 4], v_c, w_c, self.robot, self.settings.weights,
+                         ARRAY_RULES)
 
     def _measure(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Look up every lane's reference at its step and compute the tracking error (2)-(3)."""
         ref = self._ref = self._table[self._slot, self._step]
         s = self.state
-        x_e, y_e, th_e = tracking_error(s.x, s.y, s.theta, ref[:, 0], ref[:, 1], ref[:, 2], np)
-        self._error = (x_e, y_e, wrap_angle(th_e))
+        self._error = ARRAY_RULES.tracking_error(s.x, s.y, s.theta, ref[:, 0], ref[:, 1], ref[:, 2])
         return self._error
 
     def _observe(self, terminated: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         n = self.num_envs
         s, ref = self.state, self._ref
-        x_e, y_e, th_e = self._error
         obs = np.empty((n, self.observation_layout.size), dtype=np.float32)
-        np.stack((x_e, y_e, np.sin(th_e), np.cos(th_e), s.v, s.w, ref[:, 3], ref[:, 4]), axis=1, out=obs[:, :8],
-                 casting="same_kind")
+        np.stack(observation_head(self._error, s.v, s.w, ref[:, 3], ref[:, 4], ARRAY_RULES), axis=1,
+                 out=obs[:, :8], casting="same_kind")
         rows = self._slot * (self.max_steps + 1)
         rows += self._step
         np.take(self._preview, rows, axis=0, out=obs[:, 8:])
         if terminated is not None and terminated.any():
-            # As the single env: a terminating lane's last observation is clipped into the box, NaN read as 0.
-            space = self.single_observation_space
-            obs[terminated] = np.clip(np.nan_to_num(obs[terminated], nan=0.0), space.low, space.high)
+            obs[terminated] = clip_terminal_observation(obs[terminated], self.single_observation_space)
 
-        v_c, w_c = self._command
-        tau_l, tau_r = wheel_torques(s.tau1, s.tau2, self.robot)
-        columns = [self._t, s.x, s.y, s.theta, ref[:, 0], ref[:, 1], ref[:, 2], ref[:, 3], ref[:, 4], x_e, y_e, th_e,
-                   v_c, w_c, constraint_value(v_c, w_c, self.robot), s.v, s.w, tau_l, tau_r, s.varpi1, s.varpi2]
+        columns = info_columns(self._t, s, ref[:, :3].T, ref[:, 3:].T, self._error, self._command, self.robot)
         if self._has_estimate:
             columns += list(self.servo.disturbance_estimate())
         # One new block per step and views into it: cheap, and nothing a caller keeps is overwritten later.
         block = np.stack(columns, axis=1)
         # Every lane has every key: one new block of True masks, a row each, so no two masks share memory.
-        masks = iter(np.ones((len(_INFO_COLUMNS) + 2, n), dtype=bool))
+        masks = iter(np.ones((len(INFO_FIELDS) + 2, n), dtype=bool))
         info: dict[str, Any] = {}
         column = 0
-        for key, width in _INFO_COLUMNS:
+        for key, width in INFO_FIELDS:
             info[key] = block[:, column] if width == 1 else block[:, column:column + width]
             info["_" + key] = next(masks)
             column += width
-        info[self._flag_key], info["_" + self._flag_key] = self._flag.copy(), next(masks)
+        flag_key = self.settings.flag_key
+        info[flag_key], info["_" + flag_key] = self._action_changed.copy(), next(masks)
         if self._has_estimate:
             info["disturbance_estimate"], info["_disturbance_estimate"] = block[:, column:], next(masks)
         return obs, info
 
     # --- rendering -----------------------------------------------------------------------------------------
+
+    def render_frame(self, lane: int) -> RenderFrame:
+        """What lane ``lane``'s frame of :meth:`render` shows (the single env's :meth:`~wmr_gym.env.WMRTrackEnv.render_frame`)."""
+        if not self._ready:
+            raise RuntimeError("call reset() before render()")
+        s, step = self.state, int(self._step[lane])
+        reference = self.reference(lane)
+        return RenderFrame(
+            t=float(self._t[lane]), pose=(float(s.x[lane]), float(s.y[lane]), float(s.theta[lane])),
+            trail=self._trails[lane], reference_path=reference.pose[: self.max_steps + 1],
+            reference_now=(float(reference.pose[step, 0]), float(reference.pose[step, 1])),
+            tracking_error=tuple(float(e[lane]) for e in self._error),
+            command=(float(self._command[0][lane]), float(self._command[1][lane])),
+            render_fps=self.metadata["render_fps"],
+        )
 
     def render(self) -> tuple[np.ndarray, ...] | None:
         """One ``rgb_array`` frame per lane (the single env's drawing of each)."""
@@ -517,27 +479,81 @@ class WMRTrackVectorEnv(VectorEnv):
 
             logger.warn("render() called without a render_mode; pass render_mode='rgb_array' to gym.make_vec")
             return None
-        if not self._ready:
-            raise RuntimeError("call reset() before render()")
+        frames = [self.render_frame(i) for i in range(self.num_envs)]
         from wmr_gym.rendering import Renderer
 
         if not self._renderers:
             self._renderers = [Renderer(self.render_mode, self.robot) for _ in range(self.num_envs)]
-        return tuple(renderer.draw(self._lane_view(i)) for i, renderer in enumerate(self._renderers))
-
-    def _lane_view(self, i: int) -> Any:
-        """What the single env's renderer reads off an env, for lane ``i``."""
-        s, step = self.state, int(self._step[i])
-        reference = self.reference(i)
-        return types.SimpleNamespace(
-            reference=reference, max_steps=self.max_steps, metadata=self.metadata, _trail=self._trails[i],
-            _step=step, _ref_pose=reference.pose, _t=float(self._t[i]),
-            state=types.SimpleNamespace(x=float(s.x[i]), y=float(s.y[i]), theta=float(s.theta[i])),
-            _error=tuple(float(e[i]) for e in self._error),
-            _command=(float(self._command[0][i]), float(self._command[1][i])),
-        )
+        return tuple(renderer.draw(frame) for renderer, frame in zip(self._renderers, frames))
 
     def close_extras(self, **kwargs: Any) -> None:
         for renderer in self._renderers:
             renderer.close()
         self._renderers = []
+
+    def __getstate__(self) -> dict[str, Any]:
+        # Figures do not pickle into working canvases, and the compiled kernel is rebuilt from the servo.
+        state = self.__dict__.copy()
+        state["_renderers"] = []
+        state["_kernel_plant"] = None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        if self.physics_backend == "numba":
+            self._kernel_plant = _kernel_plant(self.servo, self.settings.disturbance, self.robot)
+
+
+WMRTrackVectorEnv.__init__.__signature__ = config_signature([  # type: ignore[attr-defined]
+    inspect.Parameter("num_envs", inspect.Parameter.POSITIONAL_OR_KEYWORD, default=1, annotation="int"),
+    inspect.Parameter("autoreset_mode", inspect.Parameter.POSITIONAL_OR_KEYWORD, default=AutoresetMode.NEXT_STEP,
+                      annotation="str | AutoresetMode"),
+])
+
+
+def _shares_tables(settings: EnvSettings) -> bool:
+    """Whether the scenario's lanes can share one reference table (a deterministic scenario's can)."""
+    episode = settings.scenario.draw(np.random.default_rng(0), settings.robot)
+    return reference_key(episode) is not None
+
+
+def _lane_seeds(seed: Any, n: int) -> list[int | None]:
+    """One seed (or None) per lane from ``reset``'s ``seed`` argument.
+
+    :raises ValueError: for a seed of the wrong kind or count.
+    """
+    if seed is None:
+        return [None] * n
+    if isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)):
+        return [int(seed) + i for i in range(n)]
+    if isinstance(seed, (str, bytes, dict)) or not isinstance(seed, (Sequence, np.ndarray)):
+        raise ValueError(f"seed must be None, an int or one seed per env (num_envs={n}), got {seed!r:.80}")
+    seeds = list(seed)
+    if len(seeds) != n:
+        raise ValueError(f"seed must be None, an int or one seed per env (num_envs={n}); got {len(seeds)}")
+    for i, value in enumerate(seeds):
+        if value is not None:
+            seeds[i] = check_whole(f"seed[{i}]", value)
+    return seeds
+
+
+def _reset_mask(options: Any, n: int) -> np.ndarray | None:
+    """``options["reset_mask"]`` checked, or None.
+
+    :raises ValueError: for options that are not a dict, unknown keys or a bad mask.
+    """
+    if options is None:
+        return None
+    if not isinstance(options, dict):
+        raise ValueError(f"options must be None or a dict like {{'reset_mask': mask}}, got {options!r:.80}")
+    unknown = sorted(set(options) - {"reset_mask"})
+    if unknown:
+        raise ValueError(f"options has unknown key(s) {unknown}; valid choices: ['reset_mask']")
+    mask = options.get("reset_mask")
+    if mask is None:
+        return None
+    mask = np.asarray(mask)
+    if mask.shape != (n,) or mask.dtype != np.bool_ or not mask.any():
+        raise ValueError(f"options['reset_mask'] must be a bool array of shape ({n},) with at least one "
+                         f"True, got {options['reset_mask']!r}")
+    return mask

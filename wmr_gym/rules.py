@@ -1,0 +1,504 @@
+"""The episode rules of ``WMRTrack-v0``, written once for the single env and the vector env.
+
+Above the physics (:mod:`wmr_gym.plant`, :mod:`wmr_gym.kernel`) an episode has rules: which keyword arguments
+an env takes and what they must be (:class:`EnvConfig`, :func:`make_settings`), how an episode is drawn and its
+reference tabulated (:func:`draw_episode`, :func:`episode_reference`, :func:`preview_rows`), how an action
+becomes a command (:func:`action_to_command`), the reward (:func:`step_cost`, :func:`step_reward`), when an
+episode ends (:func:`is_terminated`, :func:`early_end_reward`), what the policy observes
+(:func:`observation_head`, :func:`clip_terminal_observation`) and what ``info`` reports (:data:`INFO_FIELDS`,
+:func:`info_columns`). Each rule is a plain function of floats or numpy arrays, written against an ``ops``
+namespace (:data:`SCALAR_RULES` for one robot on Python floats, :data:`ARRAY_RULES` for many on numpy), the
+way :mod:`wmr_gym.model` writes the equations once for floats, numpy and CasADi. The envs
+(:class:`wmr_gym.env.WMRTrackEnv`, :class:`wmr_gym.vector.WMRTrackVectorEnv`) are thin shells that hold the
+state and call these, the split of Gymnasium's functional envs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import math
+import operator
+import types
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from wmr_gym.disturbances import make_disturbance
+from wmr_gym.model import (
+    CostWeights,
+    RobotParams,
+    constraint_value,
+    diamond_to_velocity,
+    kinematic_error_control,
+    project_onto_diamond,
+    stage_cost,
+    tracking_error,
+    wheel_torques,
+    wrap_angle,
+    wrap_angle_scalar,
+)
+from wmr_gym.observation import ObservationLayout
+from wmr_gym.references import SCENARIOS, Episode, ReferenceTrajectory, Scenario, integrate_reference
+from wmr_gym.servo import SERVOS
+from wmr_gym.validation import (
+    check_ceiling,
+    check_choice,
+    check_instance,
+    check_positive,
+    check_vector,
+    check_whole,
+    whole_ratio,
+)
+
+ACTION_MODES = ("normalized", "velocity")
+#: Measured velocities beyond this many times ``(a, b)`` mean the servo has diverged: the episode terminates.
+VELOCITY_BOUND = 10.0
+
+# Ceilings on the size and rate arguments, so that no argument makes ``gym.make`` or ``reset`` allocate more
+# than about 1 GB or take more than about a second (tabulating a reference costs about 4 us a row here).
+#: Rows of one reference table (control steps of the episode plus its preview): 200,000 rows are 2,000 s at
+#: the paper's ``h = 0.01`` and take about 0.8 s and 0.3 GB to tabulate.
+MAX_REFERENCE_ROWS = 200_000
+#: Preview points of the observation.
+MAX_PREVIEW_STEPS = 1_000
+#: Inner (servo) steps per control step: 1,000 are about 4 ms a step for one robot.
+MAX_SUBSTEPS = 1_000
+#: Bytes the reference tables of one env may take (the vector env holds one table per distinct reference).
+MAX_TABLE_BYTES = 1 << 30
+#: Largest ``max_tracking_error`` [m] and start noise [m]: far beyond any robot's workspace, and small enough
+#: that the early-end penalty ``max(P) e_max^2`` per second stays a finite float.
+MAX_DISTANCE = 1e6
+#: Longest control step [s].
+MAX_CONTROL_DT = 10.0
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """The keyword arguments of ``WMRTrack-v0`` and their defaults, declared here and nowhere else.
+
+    :class:`~wmr_gym.env.WMRTrackEnv` and :class:`~wmr_gym.vector.WMRTrackVectorEnv` take exactly these (their
+    signatures are generated from this class); :func:`make_settings` checks them. The meaning of each is in
+    :class:`~wmr_gym.env.WMRTrackEnv`'s Arguments table.
+    """
+
+    scenario: str | Scenario = "circle"
+    disturbance: Any = "paper"
+    inner_loop: str = "adrc"
+    control_dt: float = 0.01
+    inner_dt: float = 0.001
+    preview_steps: int = 30
+    preview_dt: float = 0.1
+    duration: float | None = None
+    initial_pose: Sequence[float] | None = None
+    initial_pose_noise: float | Sequence[float] = 0.0
+    initial_velocity: Sequence[float] | None = None
+    robot: RobotParams | None = None
+    reward_weights: CostWeights | None = None
+    max_tracking_error: float = 10.0
+    action_mode: str = "normalized"
+    render_mode: str | None = None
+
+
+CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(EnvConfig))
+
+
+def config_signature(leading: Sequence[inspect.Parameter] = ()) -> inspect.Signature:
+    """A signature ``(self, *leading, *, <the fields of EnvConfig with their defaults>)`` for an env's
+    ``__init__``, so ``help()`` and IDEs show the keyword arguments while their defaults stay in one place."""
+    params = [inspect.Parameter("self", inspect.Parameter.POSITIONAL_OR_KEYWORD), *leading]
+    params += [inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=f.default, annotation=f.type)
+               for f in dataclasses.fields(EnvConfig)]
+    return inspect.Signature(params)
+
+
+def make_config(kwargs: dict[str, Any]) -> EnvConfig:
+    """:class:`EnvConfig` from keyword arguments.
+
+    :raises TypeError: for an argument the env does not take, listing the ones it does (as Python does for an
+        unknown keyword).
+    """
+    unknown = sorted(set(kwargs) - set(CONFIG_FIELDS))
+    if unknown:
+        raise TypeError(f"WMRTrack-v0 got unexpected keyword argument(s) {unknown}; valid ones: {list(CONFIG_FIELDS)}")
+    return EnvConfig(**kwargs)
+
+
+@dataclass(frozen=True)
+class EnvSettings:
+    """The checked keyword arguments of ``WMRTrack-v0`` plus what follows from them, shared by both envs so
+    that they accept and reject exactly the same input (built by :func:`make_settings`).
+
+    ``substeps`` inner steps a control step, ``preview_stride`` control steps between preview points,
+    ``max_steps`` control steps an episode.
+    """
+
+    config: EnvConfig
+    scenario: Scenario
+    disturbance: Any
+    inner_loop: str
+    robot: RobotParams
+    weights: CostWeights
+    control_dt: float
+    inner_dt: float
+    substeps: int
+    preview_stride: int
+    duration: float
+    max_steps: int
+    initial_pose: tuple[float, float, float] | None
+    initial_pose_noise: np.ndarray
+    initial_velocity: tuple[float, float] | None
+    max_tracking_error: float
+    action_mode: str
+    render_mode: str | None
+    observation_layout: ObservationLayout
+
+    @property
+    def termination_cost_rate(self) -> float:
+        """Reward lost per second left when an episode terminates early: ``max(P) max_tracking_error^2``."""
+        return max(self.weights.P) * self.max_tracking_error**2
+
+    @property
+    def reference_steps(self) -> int:
+        """Control steps the reference table spans: the episode plus the preview beyond its last step."""
+        return self.max_steps + self.observation_layout.preview_steps * self.preview_stride
+
+    @property
+    def table_bytes(self) -> int:
+        """Bytes of one tabulated reference: its poses and velocities and the preview rows of every step."""
+        return (self.reference_steps + 1) * 5 * 8 + (self.max_steps + 1) * 2 * self.observation_layout.preview_steps * 4
+
+    @property
+    def flag_key(self) -> str:
+        """The info key of the action's flag: ``action_clipped`` or ``command_projected``."""
+        return "action_clipped" if self.action_mode == "normalized" else "command_projected"
+
+    def observation_bound(self) -> np.ndarray:
+        a, b = self.robot.a, self.robot.b
+        # The error norm grows at most (|v| + |v_r| + d |w| + d |w_r|) <= 22 a within the velocity bounds, so
+        # even the step that ends an episode stays inside the box.
+        error = self.max_tracking_error + 22.0 * a * self.control_dt
+        head = [error, error, 1.0, 1.0, VELOCITY_BOUND * a, VELOCITY_BOUND * b, a, b]
+        return np.array(head + [a, b] * self.observation_layout.preview_steps, dtype=np.float32)
+
+    def observation_space(self) -> spaces.Box:
+        """The observation space of one robot."""
+        bound = self.observation_bound()
+        return spaces.Box(-bound, bound, dtype=np.float32)
+
+    def action_space(self) -> spaces.Box:
+        """The action space of one robot."""
+        if self.action_mode == "normalized":
+            return spaces.Box(-1.0, 1.0, (2,), np.float32)
+        bound = np.array([self.robot.a, self.robot.b], dtype=np.float32)
+        return spaces.Box(-bound, bound, (2,), np.float32)
+
+
+def make_settings(render_modes: Sequence[str], config: EnvConfig | None = None, **kwargs: Any) -> EnvSettings:
+    """Check the keyword arguments of ``WMRTrack-v0`` (see :class:`~wmr_gym.env.WMRTrackEnv`) and derive the
+    step counts.
+
+    :param render_modes: the render modes the calling env supports.
+    :param config: the arguments as an :class:`EnvConfig`; or give them as keywords.
+    :raises ValueError: naming the argument and its valid choices, for any bad argument, and for sizes beyond
+        the ceilings of this module (naming the limit and what it would have cost).
+    """
+    c = config if config is not None else make_config(kwargs)
+    if isinstance(c.scenario, Scenario):
+        scenario = c.scenario
+    else:
+        scenario = SCENARIOS[check_choice("scenario", c.scenario, SCENARIOS, "or a wmr_gym.references.Scenario")]
+    disturbance = make_disturbance(c.disturbance)
+    inner_loop = check_choice("inner_loop", c.inner_loop, SERVOS)
+    robot = check_instance("robot", c.robot if c.robot is not None else RobotParams(), RobotParams,
+                           "a wmr_gym.RobotParams")
+    weights = check_instance("reward_weights", c.reward_weights if c.reward_weights is not None else CostWeights(),
+                             CostWeights, "a wmr_gym.CostWeights(P=..., R=...)")
+    action_mode = check_choice("action_mode", c.action_mode, ACTION_MODES)
+    render_mode = check_choice("render_mode", c.render_mode, [*render_modes, None])
+    control_dt = check_positive("control_dt", c.control_dt, high=MAX_CONTROL_DT, unit="s")
+    inner_dt = check_positive("inner_dt", c.inner_dt, unit="s")
+    substeps = whole_ratio("inner_dt", inner_dt, "control_dt", control_dt)
+    check_ceiling("inner_dt", substeps, MAX_SUBSTEPS, "inner steps per control step",
+                  f"about {4e-6 * substeps:.3g} s of servo integration per step of one robot")
+    preview_steps = check_whole("preview_steps", c.preview_steps, low=1, high=MAX_PREVIEW_STEPS)
+    preview_dt = check_positive("preview_dt", c.preview_dt, unit="s")
+    if preview_dt < control_dt * (1 - 2e-7):
+        raise ValueError(f"preview_dt={preview_dt:g} must be at least control_dt={control_dt:g}")
+    preview_stride = whole_ratio("control_dt", control_dt, "preview_dt", preview_dt)
+    duration = check_positive("duration", c.duration, unit="s") if c.duration is not None else scenario.duration
+    ratio = duration / control_dt
+    check_ceiling("duration", ratio + preview_steps * preview_stride, MAX_REFERENCE_ROWS,
+                  f"reference table rows at control_dt={control_dt:g} (with the preview)",
+                  f"about {4e-6 * ratio:.3g} s and {ratio * (80 + 8 * preview_steps) / 1e9:.3g} GB to tabulate at "
+                  "each reset")
+    steps = round(ratio)
+    if steps < 1 or abs(ratio - steps) > 2e-7 * max(1.0, ratio):
+        raise ValueError(f"duration={duration:g} must be a whole number of control steps control_dt={control_dt:g} "
+                         f"(got {ratio:.6g} steps); e.g. duration={max(1, steps) * control_dt:g}")
+    pose = None
+    if c.initial_pose is not None:
+        pose = tuple(check_vector("initial_pose", c.initial_pose, 3, "(x [m], y [m], theta [rad])",
+                                  low=-MAX_DISTANCE, high=MAX_DISTANCE).tolist())
+    noise = check_vector("initial_pose_noise", c.initial_pose_noise, 3,
+                         "(half-widths x [m], y [m], theta [rad]) >= 0", low=0.0, high=MAX_DISTANCE, broadcast=True)
+    velocity = None
+    if c.initial_velocity is not None:
+        velocity = tuple(check_vector("initial_velocity", c.initial_velocity, 2, "(v [m/s], w [rad/s])",
+                                      low=-VELOCITY_BOUND * robot.b, high=VELOCITY_BOUND * robot.b).tolist())
+    max_error = check_positive("max_tracking_error", c.max_tracking_error, high=MAX_DISTANCE, unit="m")
+    return EnvSettings(
+        config=c, scenario=scenario, disturbance=disturbance, inner_loop=inner_loop, robot=robot, weights=weights,
+        control_dt=control_dt, inner_dt=inner_dt, substeps=substeps, preview_stride=preview_stride,
+        duration=duration, max_steps=steps, initial_pose=pose, initial_pose_noise=noise, initial_velocity=velocity,
+        max_tracking_error=max_error, action_mode=action_mode, render_mode=render_mode,
+        observation_layout=ObservationLayout(preview_steps, preview_dt),
+    )
+
+
+def check_table_memory(settings: EnvSettings, tables: int, name: str = "num_envs") -> None:
+    """Refuse an env that would hold ``tables`` reference tables of more than :data:`MAX_TABLE_BYTES` in all.
+
+    :raises ValueError: naming ``name``, the limit and the memory it would have taken.
+    """
+    total = tables * settings.table_bytes
+    if total > MAX_TABLE_BYTES:
+        raise ValueError(f"{name}={tables} with duration={settings.duration:g} s, control_dt={settings.control_dt:g} "
+                         f"and preview_steps={settings.observation_layout.preview_steps} would hold "
+                         f"{total / 1e9:.3g} GB of reference tables, above the limit of {MAX_TABLE_BYTES / 1e9:.3g} GB; "
+                         "use fewer envs, a shorter duration or a coarser control_dt")
+
+
+# --- the episode's draw and its reference ------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EpisodeStart:
+    """One robot's episode as drawn at reset (see :func:`draw_episode`): the scenario's draw, the disturbance's
+    parameters and the robot's start pose and velocity."""
+
+    episode: Episode
+    disturbance_params: np.ndarray
+    pose: tuple[float, float, float]
+    velocity: tuple[float, float]
+
+
+def draw_episode(settings: EnvSettings, rng: np.random.Generator) -> EpisodeStart:
+    """Draw one robot's episode from its own generator.
+
+    Both envs call this, so the draws come in one order (scenario, disturbance, start noise) and a seed gives
+    the same episode in the single env and in any lane of the vector env.
+    """
+    episode = settings.scenario.draw(rng, settings.robot)
+    params = np.asarray(settings.disturbance.sample_parameters(rng), dtype=float)
+    pose = np.asarray(settings.initial_pose if settings.initial_pose is not None else episode.robot_pose, dtype=float)
+    if np.any(settings.initial_pose_noise > 0):
+        pose = pose + rng.uniform(-settings.initial_pose_noise, settings.initial_pose_noise)
+    velocity = settings.initial_velocity if settings.initial_velocity is not None else episode.robot_velocity
+    return EpisodeStart(episode, params, (float(pose[0]), float(pose[1]), float(pose[2])),
+                        (float(velocity[0]), float(velocity[1])))
+
+
+def reference_key(episode: Episode) -> Any:
+    """A key under which an episode's tabulated reference may be kept and shared, or None.
+
+    A plain function of ``t`` from the same start tabulates to the same table (the lane change's takes ~20 ms to
+    build), so it is kept across resets and shared between lanes; any other callable (a random scenario's
+    :class:`~wmr_gym.references.RandomProfile`) is new each episode.
+    """
+    if isinstance(episode.profile, types.FunctionType):
+        return episode.profile, episode.reference_start
+    return None
+
+
+def episode_reference(settings: EnvSettings, episode: Episode) -> ReferenceTrajectory:
+    """Tabulate the episode's reference at ``control_dt`` over the episode and the preview beyond it
+    (``settings.reference_steps + 1`` rows), after checking it stays within the robot's velocity limits."""
+    reference = integrate_reference(episode.profile, episode.reference_start,
+                                    settings.reference_steps * settings.control_dt, settings.control_dt,
+                                    settings.robot.d)
+    robot = settings.robot
+    v_r, w_r = reference.velocity[:, 0], reference.velocity[:, 1]
+    worst = float(np.max(constraint_value(v_r, w_r, robot)))
+    if worst > 1.0:
+        raise ValueError(f"scenario {settings.scenario.name!r} has reference velocities outside the robot's diamond "
+                         f"(25): max |v_r|/a + |w_r|/b = {worst:.4g} > 1 with a={robot.a}, b={robot.b}; slow the "
+                         "reference or pass a faster robot=RobotParams(...)")
+    if np.max(np.abs(v_r)) >= robot.a / math.sqrt(2):
+        gym.logger.warn(f"scenario {settings.scenario.name!r} has |v_r| up to {np.max(np.abs(v_r)):.4g} >= a/sqrt(2) = "
+                        f"{robot.a / math.sqrt(2):.4g}: Lemma 1's terminal region (and the MPC's guarantee) needs less")
+    return reference
+
+
+def preview_rows(settings: EnvSettings, reference: ReferenceTrajectory) -> np.ndarray:
+    """The observation's preview at every control step of the episode, one float32 row a step: row ``k`` holds
+    ``v_r, w_r`` at steps ``k + j preview_stride``, ``j = 1..N``, interleaved (one row gather fills a step's
+    preview; a strided gather of the 2 N points costs ten times more)."""
+    n = settings.max_steps + 1
+    index = np.arange(n)[:, None] + settings.preview_stride * np.arange(1, settings.observation_layout.preview_steps + 1)
+    return reference.velocity[index].reshape(n, -1).astype(np.float32)
+
+
+# --- the rules of a step, generic over floats (one robot) and numpy arrays (many) ---------------------------
+
+
+def _scalar_tracking_error(x: float, y: float, theta: float, x_r: float, y_r: float, th_r: float,
+                           ) -> tuple[float, float, float]:
+    if not math.isfinite(theta):  # math.cos raises on inf; numpy gives NaN, and the episode ends on it
+        return math.nan, math.nan, math.nan
+    x_e, y_e, th_e = tracking_error(x, y, theta, x_r, y_r, th_r, SCALAR_RULES)
+    return x_e, y_e, wrap_angle_scalar(th_e)
+
+
+def _array_tracking_error(x: Any, y: Any, theta: Any, x_r: Any, y_r: Any, th_r: Any) -> tuple[Any, Any, Any]:
+    x_e, y_e, th_e = tracking_error(x, y, theta, x_r, y_r, th_r, np)
+    return x_e, y_e, wrap_angle(th_e)
+
+
+#: The rules' operations on Python floats (one robot): ``math`` is several times faster than numpy on scalars.
+SCALAR_RULES = types.SimpleNamespace(
+    cos=math.cos, sin=math.sin, fmax=max, fmin=min, isfinite=math.isfinite, hypot=math.hypot,
+    any=bool, logical_not=operator.not_, where=lambda condition, yes, no: yes if condition else no,
+    tracking_error=_scalar_tracking_error,
+)
+#: The rules' operations on numpy arrays of shape ``(num_envs,)``.
+ARRAY_RULES = types.SimpleNamespace(
+    cos=np.cos, sin=np.sin, fmax=np.fmax, fmin=np.fmin, isfinite=np.isfinite, hypot=np.hypot,
+    any=np.any, logical_not=np.logical_not, where=np.where, tracking_error=_array_tracking_error,
+)
+
+
+def action_to_command(s1: Any, s2: Any, action_mode: str, robot: RobotParams, ops: Any) -> tuple[Any, Any, Any]:
+    """The velocity command ``u_c = (v_c, w_c)`` of an action, and whether the action had to be changed.
+
+    ``normalized``: ``(s1, s2)`` clipped to ``[-1, 1]^2`` (flagged when it was outside), then mapped exactly onto
+    the diamond (25) by :func:`~wmr_gym.model.diamond_to_velocity`. ``velocity``: ``(s1, s2)`` is ``(v_c, w_c)``;
+    a command outside the diamond is replaced by its Euclidean projection onto it (flagged).
+
+    :return: ``(v_c, w_c, flag)``.
+    """
+    if action_mode == "normalized":
+        flag = (abs(s1) > 1.0) | (abs(s2) > 1.0)
+        if ops.any(flag):
+            s1, s2 = ops.fmin(1.0, ops.fmax(-1.0, s1)), ops.fmin(1.0, ops.fmax(-1.0, s2))
+        v_c, w_c = diamond_to_velocity(s1, s2, robot)
+        return v_c, w_c, flag
+    flag = constraint_value(s1, s2, robot) > 1.0
+    if ops.any(flag):
+        v_c, w_c = project_onto_diamond(s1, s2, robot)
+        return v_c, w_c, flag
+    return s1 * 1.0, s2 * 1.0, flag
+
+
+def step_cost(x_e: Any, y_e: Any, theta_e: Any, v_r: Any, w_r: Any, v_c: Any, w_c: Any, robot: RobotParams,
+              weights: CostWeights, ops: Any) -> Any:
+    """The stage cost ``L`` of (26) at one instant, ``u_e`` of (5) from the command."""
+    u1, u2 = kinematic_error_control(theta_e, v_c, w_c, v_r, w_r, robot.d, ops)
+    return stage_cost(x_e, y_e, u1, u2, weights.P, weights.R)
+
+
+def step_reward(cost_start: Any, cost_end: Any, control_dt: float) -> Any:
+    """Minus the stage cost integrated over the control step by the trapezoid rule."""
+    return -0.5 * control_dt * (cost_start + cost_end)
+
+
+def is_terminated(x_e: Any, y_e: Any, theta: Any, v: Any, w: Any, settings: EnvSettings, ops: Any) -> Any:
+    """Whether the episode ends here: ``||xi_e|| > max_tracking_error``, a state that is no longer finite, or a
+    measured velocity beyond ``VELOCITY_BOUND (a, b)`` (the servo has diverged)."""
+    robot = settings.robot
+    return (ops.logical_not(ops.isfinite(x_e + y_e + theta + v + w)) | (ops.hypot(x_e, y_e) > settings.max_tracking_error)
+            | (abs(v) > VELOCITY_BOUND * robot.a) | (abs(w) > VELOCITY_BOUND * robot.b))
+
+
+def early_end_reward(reward: Any, steps_done: Any, settings: EnvSettings, ops: Any) -> Any:
+    """The reward of a step that terminates the episode: ``max(P) max_tracking_error^2`` lost for every second
+    left, so ending early never pays, plus the step's own reward (or one second's worth of that rate, where the
+    step's reward is not finite)."""
+    rate = settings.termination_cost_rate
+    remaining = (settings.max_steps - steps_done) * settings.control_dt
+    return -rate * remaining + ops.where(ops.isfinite(reward), reward, -rate * settings.control_dt)
+
+
+def observation_head(error: tuple[Any, Any, Any], v: Any, w: Any, v_r: Any, w_r: Any, ops: Any) -> tuple[Any, ...]:
+    """The observation's first 8 entries (see :class:`~wmr_gym.observation.ObservationLayout`):
+    ``x_e, y_e, sin theta_e, cos theta_e, v, w, v_r, w_r``."""
+    x_e, y_e, th_e = error
+    return x_e, y_e, ops.sin(th_e), ops.cos(th_e), v, w, v_r, w_r
+
+
+def clip_terminal_observation(observation: np.ndarray, space: spaces.Box) -> np.ndarray:
+    """The observation of a step that terminates, in ``space``: the step may carry a velocity or error past the
+    bound that ended the episode; NaN is read as 0 (documented)."""
+    return np.clip(np.nan_to_num(observation, nan=0.0), space.low, space.high)
+
+
+#: The info fields that are numbers, in order, with their widths (1 = a scalar); then come the action's flag
+#: (``action_clipped`` or ``command_projected``) and, with the ADRC servo, ``disturbance_estimate``.
+INFO_FIELDS: tuple[tuple[str, int], ...] = (
+    ("t", 1), ("pose", 3), ("reference_pose", 3), ("reference_velocity", 2), ("tracking_error", 3),
+    ("command", 2), ("constraint_value", 1), ("velocity", 2), ("wheel_torques", 2), ("disturbance", 2),
+)
+
+
+def info_columns(t: Any, state: Any, reference_pose: Sequence[Any], reference_velocity: Sequence[Any],
+                 error: tuple[Any, Any, Any], command: tuple[Any, Any], robot: RobotParams) -> list[Any]:
+    """The numbers of :data:`INFO_FIELDS`, flat and in order (floats for one robot, arrays for many).
+
+    :param state: the :class:`~wmr_gym.plant.PlantState`.
+    """
+    v_c, w_c = command
+    tau_l, tau_r = wheel_torques(state.tau1, state.tau2, robot)
+    return [t, state.x, state.y, state.theta, *reference_pose, *reference_velocity, *error, v_c, w_c,
+            constraint_value(v_c, w_c, robot), state.v, state.w, tau_l, tau_r, state.varpi1, state.varpi2]
+
+
+# --- strict actions ---------------------------------------------------------------------------------------------
+
+
+def as_actions(action: Any, shape: tuple[int, ...], name: str = "action") -> np.ndarray:
+    """``action`` as a float64 array of ``shape``, if it is an array or (nested) sequence of real numbers.
+
+    :raises ValueError: naming ``name``, for the wrong shape, strings, complex numbers, bools, containers of the
+        wrong kind (a dict, a set, a generator) and entries that are not finite.
+    """
+    if type(action) is np.ndarray and action.dtype.kind == "f":  # the fast path of every vector step
+        array = action
+    else:
+        if isinstance(action, (str, bytes, dict, set, frozenset)) or inspect.isgenerator(action):
+            raise ValueError(f"{name} must be an array of {shape} real numbers, got {type(action).__name__} "
+                             f"{action!r:.80}")
+        try:
+            array = np.asarray(action)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"{name} must be an array of {shape} real numbers, got {action!r:.80} ({error})") from None
+        if array.dtype.kind not in "iuf":
+            raise ValueError(f"{name} must be an array of {shape} real numbers, got {array.dtype} entries: "
+                             f"{action!r:.80}")
+    if array.shape != shape:
+        label = "(num_envs, 2) = " if len(shape) == 2 else ""
+        raise ValueError(f"{name} must have shape {label}{shape}, got shape {array.shape}: {action!r:.80}")
+    array = array.astype(np.float64, copy=False)
+    if not np.isfinite(array).all():
+        if array.ndim == 2:
+            bad = np.flatnonzero(~np.isfinite(array).all(axis=1)).tolist()
+            raise ValueError(f"{name} must be finite, got non-finite rows for envs {bad}")
+        raise ValueError(f"{name} must be finite, got {action!r:.80}")
+    return array
+
+
+def as_action_pair(action: Any) -> tuple[float, float]:
+    """One robot's action as two finite floats (:func:`as_actions` with shape ``(2,)``, its fast path for a
+    float array written out: this runs every step of the single env).
+
+    :raises ValueError: as :func:`as_actions`.
+    """
+    if type(action) is np.ndarray and action.dtype.kind == "f" and action.shape == (2,):
+        s1, s2 = float(action[0]), float(action[1])
+        if math.isfinite(s1) and math.isfinite(s2):
+            return s1, s2
+    array = as_actions(action, (2,))
+    return float(array[0]), float(array[1])
