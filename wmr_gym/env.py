@@ -257,9 +257,8 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
             info[key] = values[column] if width == 1 else np.array(values[column:column + width])
             column += width
         info[self.settings.flag_key] = bool(self._action_changed)
-        estimate = self.servo.disturbance_estimate()
-        if estimate is not None:
-            info["disturbance_estimate"] = np.array(estimate)
+        if self.servo.has_estimate:
+            info["disturbance_estimate"] = np.array(self.servo.disturbance_estimate())
         return info
 
     # --- rendering -----------------------------------------------------------------------------------------

@@ -7,8 +7,9 @@ start pose; the poses are integrated from them through kinematics (1) (:func:`in
 With ``d != 0`` a path given by formulas is the path of the axle centre ``p``, not of the mass centre ``o``
 (``p' = v (cos theta, sin theta)`` by (1)). Since ``theta_r' = w_r``, the offset term of (1) integrates in closed
 form, ``int d w_r (-sin, cos)(theta_r) dt = d (cos theta_r - cos theta_r(0), sin theta_r - sin theta_r(0))``: the
-reference's ``o`` starts at the formula's start and runs that far from the formula's path (at most about 5 cm in the double lane change; zero at the end of
-the parallel parking, which starts and ends at ``theta_r = pi``).
+reference's ``o`` starts at the formula's start and runs that far from the formula's path: at most 7.45 cm in
+the double lane change, and up to 19 cm in the parallel parking, zero at its end (it starts and ends at
+``theta_r = pi``).
 """
 
 from __future__ import annotations
@@ -223,13 +224,30 @@ class Scenario:
     description: str
 
 
-def _fixed(profile: VelocityProfile, reference_start, robot_pose, start_moving: bool):
-    def draw(np_random: np.random.Generator, robot: RobotParams | None = None) -> Episode:
-        v0, w0 = (float(np.asarray(c).reshape(-1)[0]) for c in profile(np.zeros(1)))
-        velocity = (v0, w0) if start_moving else (0.0, 0.0)
-        return Episode(profile, tuple(reference_start), tuple(robot_pose), velocity)
+@dataclass(frozen=True)
+class FixedDraw:
+    """The draw of a deterministic scenario: the same reference and start every episode (it ignores its
+    arguments). A module-level class rather than a closure, so a scenario, and an env holding it, pickles.
 
-    return draw
+    :param profile: the reference's velocity profile ``u_r(t)``.
+    :param reference_start: the reference's start pose.
+    :param robot_pose: the robot's start pose.
+    :param start_moving: whether the robot starts at the reference's velocity (else at rest).
+    """
+
+    profile: VelocityProfile
+    reference_start: tuple[float, float, float]
+    robot_pose: tuple[float, float, float]
+    start_moving: bool
+
+    def __call__(self, np_random: np.random.Generator, robot: RobotParams | None = None) -> Episode:
+        v0, w0 = (float(np.asarray(c).reshape(-1)[0]) for c in self.profile(np.zeros(1)))
+        velocity = (v0, w0) if self.start_moving else (0.0, 0.0)
+        return Episode(self.profile, tuple(self.reference_start), tuple(self.robot_pose), velocity)
+
+
+def _fixed(profile: VelocityProfile, reference_start, robot_pose, start_moving: bool) -> FixedDraw:
+    return FixedDraw(profile, tuple(reference_start), tuple(robot_pose), start_moving)
 
 
 def _zero_velocity(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -45,18 +45,8 @@ from wmr_gym.rules import (
     step_cost,
     step_reward,
 )
-from wmr_gym.servo import SERVOS, ADRCServo, PIServo
+from wmr_gym.servo import SERVOS
 from wmr_gym.validation import check_whole
-
-def _servo_state(servo: Any) -> list[tuple[Any, Any]]:
-    """``(container, key)`` of every state array of a built-in servo, so that a reset can overwrite some lanes
-    with the state a fresh servo's own ``reset`` gives (no copy of the reset's equations here)."""
-    if isinstance(servo, ADRCServo):
-        return [(vars(observer), key) for observer in servo.observers for key in ("z1", "z2")]
-    if isinstance(servo, PIServo):
-        return [(servo.integral, 0), (servo.integral, 1)]
-    return []
-
 
 def _kernel_plant(servo: Any, disturbance: Any, robot: Any) -> Any:
     """A :class:`wmr_gym.kernel.KernelPlant` where it applies (see ``WMRTrackVectorEnv._kernel_plant``), else None."""
@@ -188,7 +178,7 @@ class WMRTrackVectorEnv(VectorEnv):
         self._kernel_plant = _kernel_plant(self.servo, settings.disturbance, self.robot)
         #: Which implementation steps the physics: "numba" (:mod:`wmr_gym.kernel`) or "numpy".
         self.physics_backend = "numpy" if self._kernel_plant is None else "numba"
-        self._has_estimate = self.servo.disturbance_estimate() is not None
+        self._has_estimate = self.servo.has_estimate
         self._lanes = np.arange(n)
         self._rngs: list[np.random.Generator | None] = [None] * n
         self._seeds: list[int | None] = [None] * n
@@ -344,8 +334,8 @@ class WMRTrackVectorEnv(VectorEnv):
         # The lanes' servo state is what a fresh servo's own reset gives: no copy of the reset's equations here.
         fresh = SERVOS[self.settings.inner_loop](self.robot, ops=np)
         fresh.reset(velocity[:, 0].copy(), velocity[:, 1].copy())
-        for (container, key), (new, new_key) in zip(_servo_state(self.servo), _servo_state(fresh)):
-            container[key][lanes] = new[new_key]
+        for live, new in zip(self.servo.get_state(), fresh.get_state()):
+            live[lanes] = new
         self._step[lanes] = 0
         self._t[lanes] = 0.0
         self._command[0][lanes] = 0.0
