@@ -154,3 +154,248 @@ def test_pi_servo_does_visibly_worse_on_the_disturbance():
     _, pi, _ = _servo_run("pi")
     late = t > 1
     assert np.mean(pi[late, 0]) > 5 * np.mean(adrc[late, 0])
+
+
+# --- the plant's options (model mismatch, torque limit, servo noise), at the plant's level -------------------
+
+from wmr_gym import disturbances, kernel, plant as plant_module, servo as servo_module  # noqa: E402
+from wmr_gym.model import SCALAR_OPS, generalized_forces  # noqa: E402
+from wmr_gym.plant import PlantParams, PlantState, advance, plant_params, stack_plant_params  # noqa: E402
+
+#: Today's trajectories (recorded before the options existed): 12 s of a varying command under the paper's
+#: disturbance from the circle's start, final (x, y, theta, v, w, tau1, tau2, varpi1, varpi2).
+RECORDED = {
+    "adrc": (-5.426003633741431, -3.5955787702079047, 4.042783860516592, 0.7216679737903764, -0.38474953327539807,
+             -4.1054040949680815, 3.7504147339568465, 1.3514562016345875, -1.780514324418931),
+    "pi": (-5.494380255079828, -3.763805239526494, 4.062352138581427, 0.730964692364796, -0.38721096618597456,
+           -3.881918878733563, 3.486766269023715, 1.348110921176326, -1.7922552215862178),
+    "ideal": (-5.488347742645492, -3.767241534456641, 4.0629279344069005, 0.7275077557380961, -0.3849703410708316,
+              0.0, 0.0, 1.3473563121182863, -1.7946742027949607),
+}
+
+
+def _command(t):
+    return 1.0 + 0.5 * math.sin(t), 0.75 * math.cos(0.7 * t)
+
+
+def _float_run(name, steps=1200, **options):
+    servo = servo_module.SERVOS[name](ROBOT)
+    state = PlantState(x=3.0, y=-2.0, theta=math.pi, v=0.2, w=-0.1)
+    servo.reset(0.2, -0.1)
+    disturbance = disturbances.PaperDisturbance()
+    for k in range(steps):
+        t = k * 0.01
+        advance(state, servo, disturbance, (), *_command(t), t, 1e-3, 10, ROBOT, SCALAR_OPS, **options)
+    return state, servo
+
+
+@pytest.mark.parametrize("name", list(RECORDED))
+def test_every_option_off_is_bit_identical_to_the_recorded_trajectory(name):
+    for options in ({}, {"plant": None, "torque_limit": None, "servo_noise": None}):
+        state, _ = _float_run(name, **options)
+        got = (state.x, state.y, state.theta, state.v, state.w, state.tau1, state.tau2, state.varpi1, state.varpi2)
+        assert got == RECORDED[name]
+        assert state.saturated is False
+        assert (state.tau_l, state.tau_r) == wheel_torques_of(state.tau1, state.tau2)
+
+
+def wheel_torques_of(tau1, tau2):
+    from wmr_gym.model import wheel_torques
+
+    return wheel_torques(tau1, tau2, ROBOT)
+
+
+@pytest.mark.parametrize("name", ["adrc", "pi"])
+def test_zero_servo_noise_is_no_noise(name):
+    off, _ = _float_run(name, 300)
+    zero, _ = _float_run(name, 300, servo_noise=np.zeros((10, 2)))
+    assert vars(zero) == vars(off)
+
+
+@pytest.mark.parametrize("name", ["adrc", "pi"])
+def test_the_nominal_plant_given_explicitly_matches_the_default_to_rounding(name):
+    off, _ = _float_run(name, 300)
+    given, _ = _float_run(name, 300, plant=plant_params(ROBOT))
+    assert [getattr(given, k) for k in "x y theta v w".split()] == pytest.approx(
+        [getattr(off, k) for k in "x y theta v w".split()], abs=1e-11)
+
+
+def test_plant_params_duck_type_the_robot_and_stack_per_lane():
+    robots = [RobotParams(), RobotParams(m=5.0, I0=3.0, r=0.12, L=0.28, d=0.2)]
+    p = plant_params(robots[1])
+    assert p == PlantParams(5.0, 3.0 - 5.0 * 0.2**2, 0.2, 0.12, 0.28)
+    assert generalized_forces(1.0, 2.0, p) == generalized_forces(1.0, 2.0, robots[1])
+    lanes = stack_plant_params(robots)
+    assert lanes.m.tolist() == [4.0, 5.0] and lanes.r.dtype == np.float64
+    assert stack_plant_params([p, robots[0]]).L.tolist() == [0.28, 0.3]
+
+
+@pytest.mark.parametrize("name", ["adrc", "pi"])
+def test_torque_limit_is_never_exceeded_and_saturation_is_flagged(name):
+    limit = (4.0, 3.0)
+    servo = servo_module.SERVOS[name](ROBOT)
+    state = PlantState()
+    servo.reset(0.0, 0.0)
+    flags, worst = [], [0.0, 0.0]
+    for k in range(200):  # a 2 m/s, 1 rad/s step from rest: the servo asks for more than the motors give
+        advance(state, servo, disturbances.PaperDisturbance(), (), 2.0, 1.0, k * 0.01, 1e-3, 10, ROBOT, SCALAR_OPS,
+                torque_limit=limit)
+        worst = [max(worst[0], abs(state.tau_l)), max(worst[1], abs(state.tau_r))]
+        flags.append(state.saturated)
+    assert worst[0] <= limit[0] and worst[1] <= limit[1]
+    assert flags[0] and worst == [4.0, 3.0]
+    # A limit above anything the servo asks for changes nothing but rounding and flags nothing.
+    free, _ = _float_run(name, 300, torque_limit=(1e6, 1e6))
+    off, _ = _float_run(name, 300)
+    assert free.saturated is False
+    assert (free.x, free.v, free.w) == pytest.approx((off.x, off.v, off.w), abs=1e-11)
+
+
+def test_the_eso_sees_the_applied_torque_under_saturation_so_it_does_not_wind_up():
+    servo = servo_module.ADRCServo(ROBOT)
+    state = PlantState()
+    servo.reset(0.0, 0.0)
+    estimates, flags = [], []
+    for k in range(100):  # no disturbance: the ESO, fed the clipped torque, keeps z2 = varpi = 0
+        advance(state, servo, disturbances.NoDisturbance(), (), 2.0, 0.0, k * 0.01, 1e-3, 10, ROBOT, SCALAR_OPS,
+                torque_limit=(1.0, 1.0))
+        estimates.append(servo.disturbance_estimate()[0])
+        flags.append(state.saturated)
+    assert sum(flags) >= 10
+    assert max(abs(z) for z in estimates) < 1e-9
+    assert state.v == pytest.approx(2.0, abs=1e-6)
+
+
+def _step_response(name, true):
+    servo = servo_module.SERVOS[name](ROBOT)
+    state = PlantState()
+    servo.reset(0.0, 0.0)
+    v = []
+    for k in range(1000):  # 1 s of a 1 m/s step, recorded at the inner step
+        advance(state, servo, disturbances.NoDisturbance(), (), 1.0, 0.0, k * 1e-3, 1e-3, 1, ROBOT, SCALAR_OPS,
+                plant=true)
+        v.append(state.v)
+    v = np.array(v)
+    return (np.argmax(v >= 0.9) + 1) * 1e-3, v
+
+
+def test_a_heavier_plant_slows_the_pi_servo_and_not_adrc():
+    """The ESO takes the unmodelled inertia as part of the total disturbance; the PI loop's bandwidth falls
+    with the mass. Measured: twice the mass and inertia leaves ADRC's 90 % rise time unchanged (within 5 %)
+    and slows the PI's by 45 % or more."""
+    heavy = plant_params(RobotParams(m=8.0, I0=5.0))
+    rise = {}
+    for name in ("adrc", "pi"):
+        nominal, v_nominal = _step_response(name, None)
+        slow, v_slow = _step_response(name, heavy)
+        rise[name] = slow / nominal
+    assert rise["adrc"] < 1.05
+    assert rise["pi"] > 1.45
+    assert rise["pi"] > rise["adrc"] + 0.3
+
+
+def test_the_ideal_servo_moves_on_the_true_plants_offset():
+    state = PlantState()
+    true = plant_params(RobotParams(d=0.1, I0=2.0))
+    advance(state, servo_module.IdealServo(ROBOT), disturbances.NoDisturbance(), (), 0.0, 1.0, 0.0, 1e-3, 10, ROBOT,
+            SCALAR_OPS, plant=true, torque_limit=(1.0, 1.0))
+    # Turning on the spot about the axle: o moves on a circle of radius d = 0.1, not the nominal 0.25.
+    assert math.hypot(state.x + 0.1 - 0.1 * math.cos(0.01), state.y - 0.1 * math.sin(0.01)) < 1e-12
+    assert state.saturated is False and state.tau_l == 0.0
+
+
+def test_servo_noise_reaches_the_servo_not_the_plant():
+    rng = np.random.default_rng(0)
+    servo = servo_module.PIServo(ROBOT)
+    state = PlantState(v=1.0)
+    servo.reset(1.0, 0.0)
+    noise = rng.normal(0.0, 0.05, size=(10, 2))
+    advance(state, servo, disturbances.NoDisturbance(), (), 1.0, 0.0, 0.0, 1e-3, 10, ROBOT, SCALAR_OPS,
+            servo_noise=noise)
+    # The PI integral integrates the error the servo saw: the command minus the true velocity minus the noise.
+    assert servo.get_state()[0] == pytest.approx(-1e-3 * noise[:, 0].sum(), abs=1e-5)
+    with pytest.raises(ValueError, match="servo_noise must have shape"):
+        advance(state, servo, disturbances.NoDisturbance(), (), 1.0, 0.0, 0.0, 1e-3, 10, ROBOT, SCALAR_OPS,
+                servo_noise=np.zeros((9, 2)))
+
+
+N_LANES = 6
+LANE_ROBOTS = [RobotParams(m=4.0 * (1 + 0.1 * k), I0=2.5 * (1 + 0.08 * k), r=0.1 * (1 - 0.02 * k),
+                           L=0.3 * (1 + 0.03 * k), d=0.25 * (1 - 0.04 * k)) for k in range(N_LANES)]
+DISTURBANCES = [disturbances.PaperDisturbance(), disturbances.RandomDisturbance(), disturbances.NoDisturbance()]
+
+
+def _lane_setup(name, disturbance):
+    rng = np.random.default_rng(1)
+    params = (np.stack([disturbance.sample_parameters(np.random.default_rng(k)) for k in range(N_LANES)], axis=1)
+              if disturbance.sample_parameters(rng).size else np.zeros((0, N_LANES)))
+    noise = rng.normal(0.0, 0.02, size=(200, N_LANES, 10, 2))
+    return params, noise
+
+
+def _array_run(name, disturbance, use_kernel, options):
+    params, noise = _lane_setup(name, disturbance)
+    servo = servo_module.SERVOS[name](ROBOT, ops=np)
+    state = PlantState(*(np.zeros(N_LANES) for _ in range(9)))
+    state.v[:], state.w[:] = np.linspace(0.0, 1.0, N_LANES), np.linspace(-0.5, 0.5, N_LANES)
+    servo.reset(state.v.copy(), state.w.copy())
+    fast = kernel.KernelPlant(servo, disturbance, ROBOT) if use_kernel else None
+    t = np.zeros(N_LANES)
+    sat = np.zeros(N_LANES, bool)
+    for k in range(200):
+        v_c, w_c = np.full(N_LANES, 1.5 + 0.5 * math.sin(0.05 * k)), np.linspace(-1.0, 1.0, N_LANES)
+        kwargs = dict(options)
+        if options.get("servo_noise") is not None:
+            kwargs["servo_noise"] = noise[k]
+        if fast is not None:
+            fast.advance(state, params, v_c, w_c, t, 1e-3, 10, **kwargs)
+        else:
+            advance(state, servo, disturbance, tuple(params), v_c, w_c, t, 1e-3, 10, ROBOT, np, **kwargs)
+        sat |= state.saturated
+        t = t + 0.01
+    values = np.array([getattr(state, f) for f in ("x", "y", "theta", "v", "w", "tau1", "tau2", "varpi1", "varpi2",
+                                                    "tau_l", "tau_r")])
+    return values, np.array(servo.get_state()), sat
+
+
+OPTION_SETS = {
+    "off": {},
+    "plant": {"plant": stack_plant_params(LANE_ROBOTS)},
+    "limit": {"torque_limit": (3.0, 2.5)},
+    "noise": {"servo_noise": True},
+    "all": {"plant": stack_plant_params(LANE_ROBOTS), "torque_limit": (3.0, 2.5), "servo_noise": True},
+}
+
+
+@pytest.mark.skipif(not kernel.AVAILABLE, reason="numba not installed")
+@pytest.mark.parametrize("options", list(OPTION_SETS))
+@pytest.mark.parametrize("disturbance", DISTURBANCES, ids=lambda d: type(d).__name__)
+@pytest.mark.parametrize("name", ["adrc", "pi"])
+def test_kernel_and_numpy_path_agree_with_every_option(name, disturbance, options):
+    slow = _array_run(name, disturbance, False, OPTION_SETS[options])
+    fast = _array_run(name, disturbance, True, OPTION_SETS[options])
+    assert np.allclose(fast[0], slow[0], rtol=1e-12, atol=1e-12)
+    assert np.allclose(fast[1], slow[1], rtol=1e-12, atol=1e-12)
+    assert np.array_equal(fast[2], slow[2])
+    if options in ("limit", "all"):
+        assert fast[2].any()
+        assert np.all(np.abs(fast[0][9]) <= 3.0) and np.all(np.abs(fast[0][10]) <= 2.5)
+
+
+@pytest.mark.parametrize("name", ["adrc", "pi"])
+def test_lanes_of_the_array_path_equal_single_float_robots_with_every_option(name):
+    disturbance = disturbances.PaperDisturbance()
+    values, z, _ = _array_run(name, disturbance, False, OPTION_SETS["all"])
+    _, noise = _lane_setup(name, disturbance)
+    for k in (0, N_LANES - 1):
+        servo = servo_module.SERVOS[name](ROBOT)
+        state = PlantState(v=float(np.linspace(0.0, 1.0, N_LANES)[k]), w=float(np.linspace(-0.5, 0.5, N_LANES)[k]))
+        servo.reset(state.v, state.w)
+        for step in range(200):
+            v_c, w_c = 1.5 + 0.5 * math.sin(0.05 * step), float(np.linspace(-1.0, 1.0, N_LANES)[k])
+            advance(state, servo, disturbance, (), v_c, w_c, step * 0.01, 1e-3, 10, ROBOT, SCALAR_OPS,
+                    plant=plant_params(LANE_ROBOTS[k]), torque_limit=(3.0, 2.5), servo_noise=noise[step, k])
+        got = [getattr(state, f) for f in ("x", "y", "theta", "v", "w", "tau1", "tau2", "varpi1", "varpi2", "tau_l",
+                                           "tau_r")]
+        assert np.allclose(got, values[:, k], rtol=1e-11, atol=1e-11)
+        assert np.allclose(servo.get_state(), z[:, k], rtol=1e-11, atol=1e-11)

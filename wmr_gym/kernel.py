@@ -48,17 +48,21 @@ NB_OPS = types.ModuleType("wmr_nb_ops")
 NB_OPS.cos = math.cos
 NB_OPS.sin = math.sin
 NB_OPS.fmax = max
+NB_OPS.clip = model.clip_scalar
 
-#: The robot parameters the equations read, as a tuple numba can pass (a frozen dataclass it cannot).
-KernelRobot = namedtuple("KernelRobot", ("m", "reduced_inertia", "d"))
+#: The robot parameters the equations read, as a tuple numba can pass (a frozen dataclass it cannot); the same
+#: fields as :class:`wmr_gym.plant.PlantParams`.
+KernelRobot = namedtuple("KernelRobot", ("m", "reduced_inertia", "d", "r", "L"))
 
-SERVO_KINDS = {servo.ADRCServo: 0, servo.PIServo: 1}
+#: The built-in servos the kernel compiles, by their ``name`` (the :class:`~wmr_gym.servo.Servo` Protocol's).
+SERVO_KINDS = {"adrc": 0, "pi": 1}
 DISTURBANCE_KINDS = {disturbances.NoDisturbance: 0, disturbances.PaperDisturbance: 1,
                      disturbances.RandomDisturbance: 2}
 
 #: The pure functions the kernel calls, compiled from their own source.
 _EQUATIONS = (
     model.kinematics, model.sinc, model.pose_step, model.velocity_rate, model.disturbance_acceleration,
+    model.wheel_torques, model.generalized_forces, model.clip_scalar, model.clip_torque,
     servo.eso_step, servo.nlsef_force, servo.pi_force, servo.pi_integral_step,
     disturbances.paper_force, disturbances.random_force_component,
 )
@@ -77,31 +81,54 @@ def _make_kernel(source_hash: str) -> Any:
         register_jitable(function)
     pose_step, velocity_rate = model.pose_step, model.velocity_rate
     disturbance_acceleration = model.disturbance_acceleration
+    wheel_torques, generalized_forces, clip_torque = model.wheel_torques, model.generalized_forces, model.clip_torque
     eso_step, nlsef_force = servo.eso_step, servo.nlsef_force
     pi_force, pi_integral_step = servo.pi_force, servo.pi_integral_step
     paper_force, random_force_component = disturbances.paper_force, disturbances.random_force_component
 
     @numba.njit(cache=True)
-    def advance_kernel(x, y, th, v, w, tau1_out, tau2_out, varpi1_out, varpi2_out, s1, s2, s3, s4,
-                       v_c, w_c, t0, params, dt, substeps, robot, servo_kind, gains, disturbance_kind,
-                       disturbance_constants):  # pragma: no cover - compiled
+    def advance_kernel(x, y, th, v, w, tau1_out, tau2_out, varpi1_out, varpi2_out, tau_l_out, tau_r_out,
+                       saturated_out, z1, z2, z3, z4, v_c, w_c, t0, params, dt, substeps, robot, servo_kind, gains,
+                       disturbance_kind, disturbance_constants, has_plant, plant_m, plant_inertia, plant_d, plant_r,
+                       plant_L, limited, limit_l, limit_r, noisy, noise):  # pragma: no cover - compiled
         # source_hash is part of numba's cache key (a closure variable): a changed equation recompiles.
         if len(source_hash) == 0:
             return
-        d = robot.d
+        convert = has_plant or limited
         for k in range(x.shape[0]):
             xk, yk, thk, vk, wk = x[k], y[k], th[k], v[k], w[k]
-            a1k, a2k, a3k, a4k = s1[k], s2[k], s3[k], s4[k]  # ADRC: z1, z2 of v and of w; PI: the integrals
+            # The servo's state: ADRC's z1, z2 of v and of w; PI's two integrals (z3, z4 unused).
+            z1k, z2k, z3k, z4k = z1[k], z2[k], z3[k], z4[k]
             vck, wck = v_c[k], w_c[k]
-            tau1 = tau2 = p1 = p2 = 0.0
+            true = robot
+            if has_plant:
+                true = KernelRobot(plant_m[k], plant_inertia[k], plant_d[k], plant_r[k], plant_L[k])
+            d = true.d
+            tau1 = tau2 = p1 = p2 = tau_l = tau_r = 0.0
+            saturated = False
             for i in range(substeps):
                 t = t0[k] + i * dt
+                vm, wm = vk, wk
+                if noisy:
+                    vm, wm = vk + noise[k, i, 0], wk + noise[k, i, 1]
                 if servo_kind == 0:
-                    tau1 = nlsef_force(vck, a1k, a2k, gains[0, 5], gains[0, 6], gains[0, 7], gains[0, 8], NB_OPS)
-                    tau2 = nlsef_force(wck, a3k, a4k, gains[1, 5], gains[1, 6], gains[1, 7], gains[1, 8], NB_OPS)
+                    tau1 = nlsef_force(vck, z1k, z2k, gains[0, 5], gains[0, 6], gains[0, 7], gains[0, 8], NB_OPS)
+                    tau2 = nlsef_force(wck, z3k, z4k, gains[1, 5], gains[1, 6], gains[1, 7], gains[1, 8], NB_OPS)
                 else:
-                    tau1 = pi_force(vck, vk, a1k, gains[0, 0], gains[0, 1])
-                    tau2 = pi_force(wck, wk, a2k, gains[1, 0], gains[1, 1])
+                    tau1 = pi_force(vck, vm, z1k, gains[0, 0], gains[0, 1])
+                    tau2 = pi_force(wck, wm, z2k, gains[1, 0], gains[1, 1])
+                f1, f2 = tau1, tau2
+                if convert:
+                    tau_l, tau_r = wheel_torques(tau1, tau2, robot)
+                    if limited:
+                        clipped_l = clip_torque(tau_l, limit_l, NB_OPS)
+                        clipped_r = clip_torque(tau_r, limit_r, NB_OPS)
+                        saturated = saturated or clipped_l != tau_l or clipped_r != tau_r
+                        tau_l, tau_r = clipped_l, clipped_r
+                        tau1, tau2 = generalized_forces(tau_l, tau_r, robot)
+                        f1, f2 = tau1, tau2
+                    if has_plant:
+                        f1, f2 = generalized_forces(tau_l, tau_r, true)
                 if disturbance_kind == 0:
                     g1 = g2 = g3 = t * 0.0
                 elif disturbance_kind == 1:
@@ -116,22 +143,25 @@ def _make_kernel(source_hash: str) -> Any:
                     g3 = random_force_component(t, vck, wck, params[16, k], params[17, k], params[18, k],
                                                 params[19, k], params[20, k], params[21, k], params[22, k],
                                                 params[23, k], NB_OPS)
-                p1, p2 = disturbance_acceleration(thk, g1, g2, g3, robot, NB_OPS)
-                acc1, acc2 = velocity_rate(tau1, tau2, p1, p2, robot)
+                p1, p2 = disturbance_acceleration(thk, g1, g2, g3, true, NB_OPS)
+                acc1, acc2 = velocity_rate(f1, f2, p1, p2, true)
                 if servo_kind == 0:
-                    a1k, a2k = eso_step(a1k, a2k, vk, tau1, dt, gains[0, 0], gains[0, 1], gains[0, 2],
+                    z1k, z2k = eso_step(z1k, z2k, vm, tau1, dt, gains[0, 0], gains[0, 1], gains[0, 2],
                                         gains[0, 3], gains[0, 4], NB_OPS)
-                    a3k, a4k = eso_step(a3k, a4k, wk, tau2, dt, gains[1, 0], gains[1, 1], gains[1, 2],
+                    z3k, z4k = eso_step(z3k, z4k, wm, tau2, dt, gains[1, 0], gains[1, 1], gains[1, 2],
                                         gains[1, 3], gains[1, 4], NB_OPS)
                 else:
-                    a1k = pi_integral_step(a1k, vck, vk, dt)
-                    a2k = pi_integral_step(a2k, wck, wk, dt)
+                    z1k = pi_integral_step(z1k, vck, vm, dt)
+                    z2k = pi_integral_step(z2k, wck, wm, dt)
                 v_next, w_next = vk + dt * acc1, wk + dt * acc2
                 xk, yk, thk = pose_step(xk, yk, thk, 0.5 * (vk + v_next), 0.5 * (wk + w_next), dt, d, NB_OPS)
                 vk, wk = v_next, w_next
+            if not convert:
+                tau_l, tau_r = wheel_torques(tau1, tau2, robot)
             x[k], y[k], th[k], v[k], w[k] = xk, yk, thk, vk, wk
-            s1[k], s2[k], s3[k], s4[k] = a1k, a2k, a3k, a4k
+            z1[k], z2[k], z3[k], z4[k] = z1k, z2k, z3k, z4k
             tau1_out[k], tau2_out[k], varpi1_out[k], varpi2_out[k] = tau1, tau2, p1, p2
+            tau_l_out[k], tau_r_out[k], saturated_out[k] = tau_l, tau_r, saturated
 
     return advance_kernel
 
@@ -151,25 +181,48 @@ def kernel() -> Any:
 
 def supports(servo_object: Any, disturbance: Any) -> bool:
     """Whether the kernel can step this servo and disturbance (built-in classes only, numba installed)."""
-    return AVAILABLE and type(servo_object) in SERVO_KINDS and type(disturbance) in DISTURBANCE_KINDS
+    name = getattr(type(servo_object), "name", None)
+    # Only the built-in class of that name: a subclass may change the equations the kernel compiles.
+    builtin = name in SERVO_KINDS and type(servo_object) is servo.SERVOS[name]
+    return AVAILABLE and builtin and type(disturbance) in DISTURBANCE_KINDS
+
+
+_STATE_FIELDS = ("x", "y", "theta", "v", "w", "tau1", "tau2", "varpi1", "varpi2", "tau_l", "tau_r")
+_EMPTY1 = np.zeros(0)
+_EMPTY3 = np.zeros((0, 0, 2))
+
+
+def _float_array(name: str, value: Any, n: int) -> np.ndarray:
+    a = np.ascontiguousarray(value, dtype=np.float64)
+    if a.shape != (n,):
+        raise ValueError(f"{name} must be a float array of shape ({n},), got shape {a.shape}")
+    return a
 
 
 class KernelPlant:
     """:func:`wmr_gym.plant.advance` for arrays of robots, with a built-in servo and disturbance, in one compiled
-    call. The plant state and the servo's state arrays are updated in place."""
+    call. The plant state and the servo's state arrays are updated in place.
+
+    :param servo_object: an ``"adrc"`` or ``"pi"`` servo of :mod:`wmr_gym.servo` built with ``ops=numpy``, for the
+        nominal robot.
+    :param robot: the nominal robot (the servo's model; its ``r``, ``L`` convert forces to wheel torques).
+    """
 
     def __init__(self, servo_object: Any, disturbance: Any, robot: RobotParams) -> None:
         if not supports(servo_object, disturbance):
-            raise ValueError(f"the kernel steps the servos {[c.__name__ for c in SERVO_KINDS]} and the "
+            raise ValueError(f"the kernel steps the servos {list(SERVO_KINDS)} and the "
                              f"disturbances {[c.__name__ for c in DISTURBANCE_KINDS]} only")
-        self.servo, self.disturbance = servo_object, disturbance
-        self.robot = KernelRobot(float(robot.m), float(robot.reduced_inertia), float(robot.d))
-        self.servo_kind = SERVO_KINDS[type(servo_object)]
+        self.servo, self.disturbance, self.nominal = servo_object, disturbance, robot
+        self.robot = KernelRobot(float(robot.m), float(robot.reduced_inertia), float(robot.d), float(robot.r),
+                                 float(robot.L))
+        self.servo_kind = SERVO_KINDS[servo_object.name]
         self.disturbance_kind = DISTURBANCE_KINDS[type(disturbance)]
         gains = np.zeros((2, 9))
         if self.servo_kind == 0:
-            for row, (o, f) in enumerate(zip(servo_object.observers, servo_object.feedbacks)):
-                gains[row] = (o.beta1, o.beta2, o.b0, o.sigma, o.delta, f.k_tau, f.b0, f.sigma, f.delta)
+            g, b0 = servo_object.gains, servo_object.b0
+            for row in range(2):
+                gains[row] = (g.beta1[row], g.beta2[row], b0[row], g.sigma, g.delta, g.k_tau[row], b0[row], g.sigma,
+                              g.delta)
         else:
             g = servo_object.gains
             gains[:, 0], gains[:, 1] = g.kp, g.ki
@@ -180,18 +233,18 @@ class KernelPlant:
         self.constants = constants
         self._kernel = kernel()
         # Compile (or load from the cache) now, on empty arrays, rather than in the first step.
-        empty = types.SimpleNamespace(**{k: np.zeros(0) for k in ("x", "y", "theta", "v", "w", "tau1", "tau2",
-                                                                  "varpi1", "varpi2")})
+        empty = types.SimpleNamespace(**{k: np.zeros(0) for k in _STATE_FIELDS},
+                                      saturated=np.zeros(0, dtype=bool))
         self._call(empty, [np.zeros(0) for _ in range(4)], np.zeros((24 if self.disturbance_kind == 2 else 0, 0)),
-                   np.zeros(0), np.zeros(0), np.zeros(0), 1e-3, 1)
+                   np.zeros(0), np.zeros(0), np.zeros(0), 1e-3, 1, None, None, None)
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        # The compiled kernel does not pickle; a copy recompiles (or loads numba's cache) from the same inputs.
+        return type(self), (self.servo, self.disturbance, self.nominal)
 
     def _servo_arrays(self, n: int) -> list[np.ndarray]:
-        s = self.servo
-        if self.servo_kind == 0:
-            ov, ow = s.observers
-            arrays = [ov.z1, ov.z2, ow.z1, ow.z2]
-        else:
-            arrays = [s.integral[0], s.integral[1], np.zeros(n), np.zeros(n)]
+        arrays = list(self.servo.get_state())  # the live arrays (ADRC: z1_v, z2_v, z1_w, z2_w; PI: the integrals)
+        arrays += [np.zeros(n) for _ in range(4 - len(arrays))]
         for a in arrays:  # the kernel writes in place: each must be its own contiguous float array
             if not (isinstance(a, np.ndarray) and a.dtype == np.float64 and a.flags.c_contiguous
                     and a.flags.writeable and a.shape == (n,)):
@@ -199,22 +252,63 @@ class KernelPlant:
         return arrays
 
     def advance(self, state: Any, params: np.ndarray, v_c: np.ndarray, w_c: np.ndarray, t0: np.ndarray,
-                dt: float, substeps: int) -> None:
-        """:func:`wmr_gym.plant.advance` with ``ops=numpy``, in place (``params`` is the ``(count, n)`` array)."""
+                dt: float, substeps: int, plant: Any = None, torque_limit: tuple[float, float] | None = None,
+                servo_noise: np.ndarray | None = None) -> None:
+        """:func:`wmr_gym.plant.advance` with ``ops=numpy``, in place (``params`` is the ``(count, n)`` array).
+
+        :param plant: the true plants, a :class:`wmr_gym.plant.PlantParams` of ``(n,)`` arrays (one robot per
+            lane), or None for the nominal robot.
+        :param torque_limit: ``(left, right)`` wheel torque limits [N m], the same for every lane, or None.
+        :param servo_noise: ``(n, substeps, 2)`` noise on the servo's measured ``(v, w)``, or None.
+
+        ``state`` is a :class:`wmr_gym.plant.PlantState` of float64 ``(n,)`` arrays; ``tau_l``, ``tau_r`` and the
+        bool ``saturated`` are made arrays here if they are not yet.
+        """
         n = state.x.shape[0]
         if self.disturbance_kind == 2 and params.shape[0] != 24:
             raise ValueError(f"RandomDisturbance needs 24 parameter rows, got {params.shape[0]}")
-        self._call(state, self._servo_arrays(n), params, v_c, w_c, t0, dt, substeps)
+        for name in ("tau_l", "tau_r"):
+            a = getattr(state, name)
+            if not (isinstance(a, np.ndarray) and a.shape == (n,)):
+                setattr(state, name, np.zeros(n))
+        sat = state.saturated
+        if not (isinstance(sat, np.ndarray) and sat.shape == (n,) and sat.dtype == np.bool_):
+            state.saturated = np.zeros(n, dtype=bool)
+        self._call(state, self._servo_arrays(n), params, v_c, w_c, t0, dt, substeps, plant, torque_limit,
+                   servo_noise)
 
     def _call(self, state: Any, servo_arrays: list[np.ndarray], params: np.ndarray, v_c: np.ndarray,
-              w_c: np.ndarray, t0: np.ndarray, dt: float, substeps: int) -> None:
-        for name in ("x", "y", "theta", "v", "w", "tau1", "tau2", "varpi1", "varpi2"):
+              w_c: np.ndarray, t0: np.ndarray, dt: float, substeps: int, plant: Any, torque_limit: Any,
+              servo_noise: Any) -> None:
+        for name in _STATE_FIELDS:
             a = getattr(state, name)
             if not (isinstance(a, np.ndarray) and a.dtype == np.float64 and a.flags.c_contiguous
                     and a.flags.writeable):
                 raise TypeError(f"PlantState.{name} must be a writeable float64 array")
+        sat = state.saturated
+        if not (isinstance(sat, np.ndarray) and sat.dtype == np.bool_ and sat.flags.c_contiguous
+                and sat.flags.writeable):
+            raise TypeError("PlantState.saturated must be a writeable bool array")
+        n = state.x.shape[0]
+        if plant is None:
+            has_plant, plant_arrays = False, (_EMPTY1,) * 5
+        else:
+            has_plant = True
+            plant_arrays = tuple(_float_array(f"plant.{f}", getattr(plant, f), n) for f in KernelRobot._fields)
+        if torque_limit is None:
+            limited, limit_l, limit_r = False, 0.0, 0.0
+        else:
+            limited, (limit_l, limit_r) = True, (float(torque_limit[0]), float(torque_limit[1]))
+        if servo_noise is None:
+            noisy, noise = False, _EMPTY3
+        else:
+            noisy, noise = True, np.ascontiguousarray(servo_noise, dtype=np.float64)
+            if noise.shape != (n, substeps, 2):
+                raise ValueError(f"servo_noise must have shape (num_envs, substeps, 2) = ({n}, {substeps}, 2), "
+                                 f"got {noise.shape}")
         self._kernel(state.x, state.y, state.theta, state.v, state.w, state.tau1, state.tau2, state.varpi1,
-                     state.varpi2, *servo_arrays, np.ascontiguousarray(v_c, dtype=np.float64),
-                     np.ascontiguousarray(w_c, dtype=np.float64), np.ascontiguousarray(t0, dtype=np.float64),
-                     np.ascontiguousarray(params, dtype=np.float64), float(dt), int(substeps), self.robot,
-                     self.servo_kind, self.gains, self.disturbance_kind, self.constants)
+                     state.varpi2, state.tau_l, state.tau_r, state.saturated, *servo_arrays,
+                     np.ascontiguousarray(v_c, dtype=np.float64), np.ascontiguousarray(w_c, dtype=np.float64),
+                     np.ascontiguousarray(t0, dtype=np.float64), np.ascontiguousarray(params, dtype=np.float64),
+                     float(dt), int(substeps), self.robot, self.servo_kind, self.gains, self.disturbance_kind,
+                     self.constants, has_plant, *plant_arrays, limited, limit_l, limit_r, noisy, noise)

@@ -6,7 +6,8 @@ Every function here is pure and works component by component, so the same code s
 - the vector environment, with numpy arrays of shape ``(num_envs,)`` and ``numpy`` as ``ops``;
 - the MPC's prediction model, with CasADi symbols and ``casadi`` as ``ops``.
 
-``ops`` is any namespace with ``cos``, ``sin`` and ``fmax`` (``math``-like floats, ``numpy`` or ``casadi``).
+``ops`` is any namespace with ``cos``, ``sin`` and ``fmax`` (``math``-like floats, ``numpy`` or ``casadi``);
+:func:`clip_torque` also needs ``clip`` (numpy's, or :func:`clip_scalar` for floats).
 
 Sign convention (see ``DESIGN.md``): equation (6) has :math:`F(\\dot q) + \\tau_d` on its left-hand side, so
 multiplying by :math:`S^T` gives :math:`\\varpi = -\\tilde M^{-1} S^T (F + \\tau_d)`. The paper prints
@@ -35,8 +36,13 @@ def check_positive_number(name: str, value: Any) -> float:
     return check_positive(name, value)
 
 
+def clip_scalar(x: float, low: float, high: float) -> float:
+    """``x`` clipped to ``[low, high]`` for floats (``np.clip``'s counterpart in :data:`SCALAR_OPS`); NaN stays NaN."""
+    return min(max(x, low), high)
+
+
 #: Float operations for one robot: ``math`` is several times faster than numpy on scalars.
-SCALAR_OPS = SimpleNamespace(cos=math.cos, sin=math.sin, fmax=max)
+SCALAR_OPS = SimpleNamespace(cos=math.cos, sin=math.sin, fmax=max, clip=clip_scalar)
 
 
 @dataclass(frozen=True)
@@ -156,6 +162,14 @@ def generalized_forces(tau_l: Any, tau_r: Any, robot: RobotParams) -> tuple[Any,
 def wheel_torques(tau1: Any, tau2: Any, robot: RobotParams) -> tuple[Any, Any]:
     """Inverse of :func:`generalized_forces`: wheel torques ``(tau_l, tau_r)`` that produce ``(tau_1, tau_2)``."""
     return 0.5 * robot.r * (tau1 + tau2 / robot.L), 0.5 * robot.r * (tau1 - tau2 / robot.L)
+
+
+def clip_torque(tau: Any, limit: Any, ops: Any = np) -> Any:
+    """``tau`` clipped to ``[-limit, limit]`` (a wheel's torque saturation); NaN stays NaN.
+
+    ``ops`` needs ``clip``: numpy's, or :func:`clip_scalar` in :data:`SCALAR_OPS` and the kernel's ops.
+    """
+    return ops.clip(tau, -limit, limit)
 
 
 def disturbance_acceleration(
