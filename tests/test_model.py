@@ -165,3 +165,46 @@ def test_fal_and_its_inlined_copies_agree_with_the_papers_two_branches(e, sigma,
     eso.z1 = e
     eso.update(0.0, 0.0, 1e-3)
     assert eso.z2 == pytest.approx(-1e-3 * 255.0 * branch, rel=1e-12, abs=1e-15)
+
+
+# --- disturbances: strict inputs, pickling --------------------------------------------------------------------
+
+import pickle  # noqa: E402
+
+from wmr_gym.disturbances import (  # noqa: E402
+    DISTURBANCES,
+    NoDisturbance,
+    PaperDisturbance,
+    RandomDisturbance,
+    make_disturbance,
+)
+
+
+@pytest.mark.parametrize("spec, match", [
+    (["paper"], "disturbance must be one of"), ({"paper": 1}, "disturbance must be one of"),
+    (3, "disturbance must be one of"), (True, "disturbance must be one of"), (None, "disturbance must be one of"),
+    (PaperDisturbance, "disturbance must be one of"), ("Paper", "disturbance='Paper' is not known; valid choices"),
+])
+def test_make_disturbance_refuses_anything_but_a_name_or_a_disturbance(spec, match):
+    with pytest.raises(ValueError, match=match):
+        make_disturbance(spec)
+
+
+@pytest.mark.parametrize("scale", [True, -1.0, float("nan"), float("inf"), [1.0], "1", 1j])
+def test_random_disturbance_scale_is_checked(scale):
+    with pytest.raises(ValueError, match="RandomDisturbance scale must be a finite number >= 0"):
+        RandomDisturbance(scale)
+
+
+@pytest.mark.parametrize("name", list(DISTURBANCES))
+def test_disturbances_pickle_into_the_same_forces(name):
+    disturbance = make_disturbance(name)
+    params = disturbance.sample_parameters(np.random.default_rng(3))
+    clone = pickle.loads(pickle.dumps(disturbance))
+    assert type(clone) is type(disturbance) and repr(clone) == repr(disturbance)
+    assert np.array_equal(clone.sample_parameters(np.random.default_rng(3)), params)
+    for t in (0.0, 5.0, 12.0):
+        assert clone.force(t, 0.3, 1.0, 0.5, params, SCALAR_OPS) == disturbance.force(t, 0.3, 1.0, 0.5, params,
+                                                                                          SCALAR_OPS)
+    assert repr(RandomDisturbance(0.5)) == "RandomDisturbance(scale=0.5)"
+    assert isinstance(make_disturbance(NoDisturbance()), NoDisturbance)

@@ -19,6 +19,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from wmr_gym.validation import check_choice, check_nonnegative
+
 _EMPTY = np.zeros(0)
 
 
@@ -51,6 +53,9 @@ class Disturbance(Protocol):
 class NoDisturbance:
     """``F = tau_d = 0``: the nominal robot."""
 
+    def __repr__(self) -> str:
+        return "NoDisturbance()"
+
     def sample_parameters(self, np_random: np.random.Generator) -> np.ndarray:
         return _EMPTY
 
@@ -65,6 +70,9 @@ class PaperDisturbance:
 
     step_time = 10.0
     step_size = 3.0
+
+    def __repr__(self) -> str:
+        return "PaperDisturbance()"
 
     def sample_parameters(self, np_random: np.random.Generator) -> np.ndarray:
         return _EMPTY
@@ -112,13 +120,14 @@ class RandomDisturbance:
     _SCALED = ("c_v", "c_w", "c_0", "A", "S")
 
     def __init__(self, scale: float = 1.0) -> None:
-        if not (np.isfinite(scale) and scale >= 0):
-            raise ValueError(f"RandomDisturbance scale must be a finite number >= 0, got {scale!r}")
-        self.scale = float(scale)
+        self.scale = check_nonnegative("RandomDisturbance scale", scale)
         low = np.array([lo for lo, _ in self.RANGES.values()])
         high = np.array([hi for _, hi in self.RANGES.values()])
         gain = np.array([self.scale if k in self._SCALED else 1.0 for k in self.RANGES])
         self._low, self._high, self._gain = low, high, gain
+
+    def __repr__(self) -> str:
+        return f"RandomDisturbance(scale={self.scale!r})"
 
     def sample_parameters(self, np_random: np.random.Generator) -> np.ndarray:
         draws = np_random.uniform(self._low, self._high, size=(3, len(self.RANGES))) * self._gain
@@ -136,14 +145,16 @@ class RandomDisturbance:
 DISTURBANCES = {"paper": PaperDisturbance, "none": NoDisturbance, "random": RandomDisturbance}
 
 
+_USER_OBJECT = "or an object with sample_parameters(np_random) and force(t, theta, v_c, w_c, params, ops)"
+
+
 def make_disturbance(spec: Any) -> Any:
-    """A disturbance from a name in :data:`DISTURBANCES` or a user object with the :class:`Disturbance` methods."""
+    """A disturbance from a name in :data:`DISTURBANCES` or a user object with the :class:`Disturbance` methods.
+
+    :raises ValueError: naming ``disturbance`` for anything else (unknown names, lists, numbers, bools...).
+    """
     if isinstance(spec, str):
-        if spec not in DISTURBANCES:
-            raise ValueError(f"disturbance={spec!r} is not known; valid choices: {sorted(DISTURBANCES)} or an object "
-                             "with sample_parameters(np_random) and force(t, theta, v_c, w_c, params, ops)")
-        return DISTURBANCES[spec]()
-    if isinstance(spec, Disturbance):
+        return DISTURBANCES[check_choice("disturbance", spec, sorted(DISTURBANCES), _USER_OBJECT)]()
+    if isinstance(spec, Disturbance) and not isinstance(spec, type):
         return spec
-    raise ValueError(f"disturbance must be one of {sorted(DISTURBANCES)} or an object with "
-                     f"sample_parameters(np_random) and force(t, theta, v_c, w_c, params, ops); got {spec!r}")
+    raise ValueError(f"disturbance must be one of {sorted(DISTURBANCES)} {_USER_OBJECT}; got {spec!r:.80}")
