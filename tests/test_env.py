@@ -257,7 +257,7 @@ def test_non_rendering_env_keeps_no_trail():
     env.reset(seed=0)
     for _ in range(10):
         env.step(np.zeros(2, np.float32))
-    assert env._trail == [] and env._renderer is None
+    assert env.render_frame().trail == []
 
 
 def test_custom_robot_changes_the_diamond():

@@ -196,13 +196,13 @@ def test_unseeded_resets_continue_each_generator_like_the_single_env():
 def test_deterministic_scenarios_share_one_reference_table():
     env = _make_vec(8, scenario="circle").unwrapped
     env.reset(seed=0)
-    assert env._capacity == 1 and env.reference(0) is env.reference(7)
+    assert env.reference_slots == 1 and env.reference(0) is env.reference(7)
     env = _make_vec(4, scenario="random").unwrapped
     env.reset(seed=0)
-    assert env._capacity == 4 and len({id(env.reference(i)) for i in range(4)}) == 4
+    assert env.reference_slots == 4 and len({id(env.reference(i)) for i in range(4)}) == 4
     # Slots are recycled across resets, not grown.
     env.reset()
-    assert env._capacity == 4
+    assert env.reference_slots == 4
 
 
 BAD_ARGUMENTS = [

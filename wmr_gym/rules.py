@@ -59,11 +59,13 @@ ACTION_MODES = ("normalized", "velocity")
 #: Measured velocities beyond this many times ``(a, b)`` mean the servo has diverged: the episode terminates.
 VELOCITY_BOUND = 10.0
 
-# Ceilings on the size and rate arguments, so that no argument makes ``gym.make`` or ``reset`` allocate more
-# than about 1 GB or take more than about a second (tabulating a reference costs about 4 us a row here).
-#: Rows of one reference table (control steps of the episode plus its preview): 200,000 rows are 2,000 s at
-#: the paper's ``h = 0.01`` and take about 0.8 s and 0.3 GB to tabulate.
-MAX_REFERENCE_ROWS = 200_000
+# Ceilings on the size and rate arguments, so that no argument makes ``gym.make`` or ``reset`` of one robot
+# allocate more than about 1 GB or take more than about a second (tabulating a reference costs 4-7 us a row
+# here). A vector env of a random scenario tabulates one reference per lane, so its reset takes num_envs times
+# as long (about 10 ms a lane at the default 20 s).
+#: Rows of one reference table (control steps of the episode plus its preview): 100,000 rows are 1,000 s at
+#: the paper's ``h = 0.01`` (10,000 s at 0.1) and take about 0.5 s and 0.15 GB to tabulate here.
+MAX_REFERENCE_ROWS = 100_000
 #: Preview points of the observation.
 MAX_PREVIEW_STEPS = 1_000
 #: Inner (servo) steps per control step: 1,000 are about 4 ms a step for one robot.
@@ -234,8 +236,8 @@ def make_settings(render_modes: Sequence[str], config: EnvConfig | None = None, 
     ratio = duration / control_dt
     check_ceiling("duration", ratio + preview_steps * preview_stride, MAX_REFERENCE_ROWS,
                   f"reference table rows at control_dt={control_dt:g} (with the preview)",
-                  f"about {4e-6 * ratio:.3g} s and {ratio * (80 + 8 * preview_steps) / 1e9:.3g} GB to tabulate at "
-                  "each reset")
+                  f"about {5e-6 * ratio:.3g} s and {ratio * (80 + 8 * preview_steps) / 1e9:.3g} GB to tabulate at "
+                  "each reset; a longer control_dt tabulates fewer rows")
     steps = round(ratio)
     if steps < 1 or abs(ratio - steps) > 2e-7 * max(1.0, ratio):
         raise ValueError(f"duration={duration:g} must be a whole number of control steps control_dt={control_dt:g} "
