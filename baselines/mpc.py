@@ -1,28 +1,31 @@
 """The paper's outer loop: the nonlinear MPC (26)-(33) of section 4, as an SB3-style policy.
 
-The optimal control problem, transcribed once by multiple shooting on a grid of ``N`` stages of ``dt``
-(``T = N dt``) and solved every control step ``h`` from the observation alone:
+The optimal control problem (:mod:`baselines.mpc_problem`), transcribed once by multiple shooting on a grid of
+``N`` stages of ``dt`` (``T = N dt``) and solved every control step ``h`` from the observation alone:
 
 - decision variables: the normalized command ``s_k = (v/a + w/b, v/a - w/b)`` per stage (piecewise constant),
   so the diamond (25) is the box ``-1 <= s <= 1``, i.e. exactly the two two-sided rows
   ``-1 <= v/a +- w/b <= 1``; the error states ``(x_e, y_e, theta_e)`` at the nodes, the first fixed to the
   measurement by its bounds; the slack ``sigma`` as a fourth state held constant along the horizon. Ordered
-  stage-wise, ``[X_0 s_0 X_1 s_1 ... X_N]`` (see :class:`_PlanLayout`), so every row couples neighbouring stages
-  only: the banded shape structure-exploiting QP solvers (HPIPM) need, and one that gives qrqp's sparse QR
-  little fill-in (at 300 stages the QP took 11.9 ms with the former ``[s_k, x_{k+1}]`` blocks and a trailing slack,
-  1.1 ms now);
+  stage-wise, ``[X_0 s_0 X_1 s_1 ... X_N]`` (see :class:`~baselines.mpc_problem.PlanLayout`), so every row couples
+  neighbouring stages only: the banded shape structure-exploiting QP solvers (HPIPM) need;
 - parameters: the measured error ``(x_e, y_e, theta_e)(t)`` and ``u_r = (v_r, w_r)`` at the ``N + 1`` grid
   nodes, taken from the observation's preview (linearly interpolated when the grids differ);
 - prediction (30): :func:`wmr_gym.model.error_dynamics` (4)-(5) with ``theta_e' = w_r - w_c``, RK4 per stage with
   ``u_r`` linear within the stage; the stage cost ``L`` of (26) integrated by the same RK4 as a quadrature state;
 - cost (26): ``sum_k int L + 1/2 ||xi_e(t+T)||^2`` (+ the slack's penalty);
 - (32) ``||xi_e(t + k dt)||^2 <= (rho T / (k dt))^2 + sigma`` at every node ``k >= 1``;
-- (33) ``||xi_e(t+T)||^2 <= eps^2 + sigma``, ``eps = rho exp(-2 min(k1, k2) h)`` by Theorem 4's condition.
+- (33) ``||xi_e(t+T)||^2 <= eps^2 + sigma``, ``eps = rho exp(-2 min(k1, k2) h)`` by Theorem 4's condition as
+  printed (see the README on the factor 2).
 
 ``sigma >= 0`` softens (32)-(33) by an exact (L1) penalty: while the hard problem is feasible and the penalty
 exceeds the constraint's multiplier the optimum is the hard optimum (``sigma = 0``); when no command can meet
 them (a far start) the plan is the least-violating one instead of a failure. ``terminal_constraint="hard"`` fixes
 ``sigma = 0`` (the paper's problem as printed; infeasibility then ends in the fallback).
+
+Solvers: ``"rti"`` (default), the acados-style real-time iteration of :mod:`baselines.mpc_rti` (one Gauss-Newton
+QP step per control step, compiled linearization, HPIPM); ``"sqp-rti"`` (alias ``"sqp"``), the former default,
+CasADi ``sqpmethod`` capped at one iteration; ``"ipopt"``, interior point to convergence.
 """
 
 from __future__ import annotations
@@ -30,37 +33,38 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
-from baselines.terminal_controller import (
-    check_normalized_actions,
-    check_observation,
-    terminal_action,
-    terminal_control,
+from baselines.mpc_problem import (
+    PlanLayout,
+    build_horizon,
+    build_problem,
+    interpolation_matrix,
+    shift_matrices,
+    stage_function,
 )
-from wmr_gym.model import (
-    CostWeights,
-    RobotParams,
-    diamond_to_velocity,
-    error_dynamics,
-    kinematic_error_control,
-    stage_cost,
-    velocity_to_diamond,
-)
+from baselines.mpc_rti import RealTimeIteration
+from baselines.terminal_controller import check_normalized_actions, check_observation, terminal_action
+from wmr_gym.model import CostWeights, RobotParams, diamond_to_velocity
 from wmr_gym.observation import ObservationLayout
+from wmr_gym.validation import check_choice, check_instance, check_positive, check_whole
 
-SOLVERS = ("sqp", "ipopt")
+SOLVERS = ("rti", "sqp-rti", "sqp", "ipopt")
 QP_SOLVERS = ("auto", "hpipm", "qrqp")
-BATCH_MODES = ("loop", "map")
+BATCH_MODES = ("auto", "loop", "map")
 TERMINAL_CONSTRAINTS = ("soft", "hard", "none")
+CODEGEN_MODES = ("auto", "c", "vm")
 
 #: sqpmethod return statuses after which the iterate is a usable plan (the iteration cap is the RTI-like budget).
 _SQP_ACCEPTED = ("Solve_Succeeded", "Maximum_Iterations_Exceeded", "Search_Direction_Becomes_Too_Small")
 _IPOPT_ACCEPTED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+#: Backwards-compatible name of the plan layout.
+_PlanLayout = PlanLayout
 
 
 @dataclass(frozen=True)
@@ -70,14 +74,18 @@ class MPCConfig:
     :param horizon_steps: number of stages ``N`` of the prediction grid; ``T = N dt``.
     :param horizon_dt: stage length ``dt`` [s]. Default 30 x 0.1 s (T = 3 s, the env's default preview exactly);
         the paper-faithful grid is 300 x 0.01 s (``dt = h``), see :meth:`paper`.
-    :param solver: ``"sqp"`` (CasADi ``sqpmethod`` + the QP solver ``qpsol``, exact Hessian, iteration cap ``max_iter``: the fast
-        default) or ``"ipopt"`` (interior point, full primal-dual warm start: the robust setting).
-    :param max_iter: iteration cap of a warm-started solve; ``None``: 1 for SQP (real-time iteration: one SQP step
-        per control step from the shifted plan), 100 for IPOPT. The capped iterate is used
-        when its primal infeasibility is below ``max_infeasibility``).
+    :param solver: ``"rti"`` (default: the real-time iteration of :mod:`baselines.mpc_rti`, Gauss-Newton QP steps
+        from compiled linearizations), ``"sqp-rti"`` or its alias ``"sqp"`` (CasADi ``sqpmethod`` + ``qpsol``,
+        exact Hessian: the former default, kept to compare against) or ``"ipopt"`` (interior point, full
+        primal-dual warm start).
+    :param max_iter: iteration cap of a warm-started solve; ``None``: 1 for ``"rti"`` and ``"sqp-rti"`` (one QP step
+        per control step from the shifted plan), 100 for IPOPT. With ``"rti"``, more iterations stop early once a
+        step's inf-norm is below ``tol`` (:meth:`converged` sets 50 and 1e-8). The iterate is used when its primal
+        infeasibility is below ``max_infeasibility``.
     :param cold_max_iter: iteration cap of a cold solve (first step of an episode, or after a failure), which
         starts from law (28) rolled out over the horizon; ``None``: 50.
-    :param tol: optimality/feasibility tolerance passed to the solver.
+    :param tol: optimality/feasibility tolerance passed to the solver; for ``"rti"``, the inf-norm of a QP step
+        below which further iterations stop.
     :param max_infeasibility: largest primal infeasibility (inf-norm of the shooting defects and constraint
         violations) of an accepted plan; above it the fallback is used.
     :param time_budget: wall-clock budget of one solve [s]; a solve that takes longer is discarded for the
@@ -86,23 +94,30 @@ class MPCConfig:
     :param terminal_constraint: ``"soft"`` (default: (32)-(33) with an exact penalty slack), ``"hard"`` or ``"none"``
         (drops (32)-(33), keeps the terminal penalty).
     :param slack_weight: weight of the L1 penalty on the slack ``sigma`` [1/m^2].
-    :param epsilon: radius ``eps`` of the terminal set (33) [m]; ``None``: ``rho exp(-2 min(k1, k2) h)``, the
-        smallest value Theorem 4's condition ``2 k h >= ln(rho / eps)`` allows.
+    :param epsilon: radius ``eps`` of the terminal set (33) [m]; ``None``: ``rho exp(-2 min(k1, k2) h)``, Theorem
+        4's condition ``2 k h >= ln(rho / eps)`` as printed.
     :param k1: gain ``k_1`` of the terminal controller (28) (fallback, and ``k`` of Theorem 4).
     :param k2: gain ``k_2`` of (28).
-    :param qpsol: QP solver of the SQP setting: ``"hpipm"`` (Riccati-based interior point on the stage structure),
-        ``"qrqp"`` (CasADi's sparse active-set QP: ~20% faster medians in closed loop on this layout, but its QP
-        fails on far, infeasible starts, e.g. 9 m off with ``epsilon=1e-3``) or ``"auto"`` (default: HPIPM).
-    :param batch: how :meth:`ADRCMPCPolicy.predict` solves a batch: ``"loop"`` (default: one solver call per env,
-        full solver statistics) or ``"map"`` (one call of the step Function mapped over the batch on
-        ``batch_threads`` threads; no Python loop of solver calls, but CasADi reports no solver status from inside a
-        map: plans are accepted on their primal infeasibility and ``SolveStats.iterations`` is -1).
+    :param qpsol: QP solver: ``"hpipm"`` (Riccati-based interior point on the stage structure), ``"qrqp"``
+        (CasADi's sparse active-set QP; slower here, and its QP fails on far, infeasible starts) or ``"auto"``
+        (default: HPIPM).
+    :param qp_max_iter: iteration cap of the QP solver inside ``"rti"``.
+    :param qp_tol: largest QP residual (primal, and dual relative to the gradient) of an accepted ``"rti"`` step;
+        a step above it is rejected (the fallback, then a cold start).
+    :param codegen: ``"rti"``'s linearization: ``"auto"`` (default: C code generated and compiled once, cached in
+        ``~/.cache/wmrtrack``; the CasADi VM, with one warning, where no C compiler exists), ``"c"`` (compiled or an
+        error) or ``"vm"`` (never compile; same plans, slower).
+    :param batch: how :meth:`ADRCMPCPolicy.predict` solves a batch: ``"loop"`` (one solver call per env),
+        ``"map"`` (one call of the step Function mapped over the batch on ``batch_threads`` threads) or ``"auto"``
+        (default: ``"map"`` for ``"rti"``, whose mapped step reports the same statistics as the loop, else
+        ``"loop"``; for ``"sqp-rti"`` and ``"ipopt"`` a mapped solve reports no solver status, so plans are
+        accepted on their primal infeasibility and ``SolveStats.iterations`` is -1).
     :param batch_threads: threads of ``batch="map"``.
     """
 
     horizon_steps: int = 30
     horizon_dt: float = 0.1
-    solver: str = "sqp"
+    solver: str = "rti"
     max_iter: int | None = None
     cold_max_iter: int | None = None
     tol: float = 1e-6
@@ -114,45 +129,53 @@ class MPCConfig:
     k1: float = 1.5
     k2: float = 1.5
     qpsol: str = "auto"
-    batch: str = "loop"
+    qp_max_iter: int = 50
+    qp_tol: float = 1e-6
+    codegen: str = "auto"
+    batch: str = "auto"
     batch_threads: int = 2
 
     def __post_init__(self) -> None:
-        if isinstance(self.horizon_steps, bool) or not isinstance(self.horizon_steps, (int, np.integer)) \
-                or self.horizon_steps < 1:
-            raise ValueError(f"MPCConfig.horizon_steps must be a whole number >= 1, got {self.horizon_steps!r}")
-        if not (isinstance(self.horizon_dt, (int, float)) and math.isfinite(self.horizon_dt) and self.horizon_dt > 0):
-            raise ValueError(f"MPCConfig.horizon_dt must be a finite positive number [s], got {self.horizon_dt!r}")
-        if self.solver not in SOLVERS:
-            raise ValueError(f"MPCConfig.solver={self.solver!r} is not known; valid choices: {list(SOLVERS)}")
-        if self.batch not in BATCH_MODES:
-            raise ValueError(f"MPCConfig.batch={self.batch!r} is not known; valid choices: {list(BATCH_MODES)}")
-        if isinstance(self.batch_threads, bool) or not isinstance(self.batch_threads, (int, np.integer)) \
-                or self.batch_threads < 1:
-            raise ValueError(f"MPCConfig.batch_threads must be a whole number >= 1, got {self.batch_threads!r}")
-        if self.qpsol not in QP_SOLVERS:
-            raise ValueError(f"MPCConfig.qpsol={self.qpsol!r} is not known; valid choices: {list(QP_SOLVERS)}")
-        if self.terminal_constraint not in TERMINAL_CONSTRAINTS:
-            raise ValueError(f"MPCConfig.terminal_constraint={self.terminal_constraint!r} is not known; valid "
-                             f"choices: {list(TERMINAL_CONSTRAINTS)}")
+        # Normalized values are written back (frozen dataclass), so np.float32(0.1) is stored as 0.1.
+        def put(name: str, value: Any) -> None:
+            object.__setattr__(self, name, value)
+
+        put("horizon_steps", check_whole("MPCConfig.horizon_steps", self.horizon_steps, low=1, high=10_000))
+        put("horizon_dt", check_positive("MPCConfig.horizon_dt", self.horizon_dt, unit="s"))
+        check_choice("MPCConfig.solver", self.solver, SOLVERS)
+        check_choice("MPCConfig.batch", self.batch, BATCH_MODES)
+        check_choice("MPCConfig.qpsol", self.qpsol, QP_SOLVERS)
+        check_choice("MPCConfig.codegen", self.codegen, CODEGEN_MODES)
+        check_choice("MPCConfig.terminal_constraint", self.terminal_constraint, TERMINAL_CONSTRAINTS)
+        put("batch_threads", check_whole("MPCConfig.batch_threads", self.batch_threads, low=1, high=256))
+        put("qp_max_iter", check_whole("MPCConfig.qp_max_iter", self.qp_max_iter, low=1, high=100_000))
         for name in ("max_iter", "cold_max_iter"):
             value = getattr(self, name)
-            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer))
-                                      or value < 1):
-                raise ValueError(f"MPCConfig.{name} must be None or a whole number >= 1, got {value!r}")
-        for name in ("tol", "max_infeasibility", "slack_weight", "k1", "k2"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"MPCConfig.{name} must be a finite positive number, got {value!r}")
+            if value is not None:
+                put(name, check_whole(f"MPCConfig.{name}", value, low=1, high=100_000))
+        for name in ("tol", "max_infeasibility", "slack_weight", "k1", "k2", "qp_tol"):
+            put(name, check_positive(f"MPCConfig.{name}", getattr(self, name)))
         for name in ("time_budget", "epsilon"):
             value = getattr(self, name)
-            if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"MPCConfig.{name} must be None or a finite positive number, got {value!r}")
+            if value is not None:
+                put(name, check_positive(f"MPCConfig.{name}", value))
 
     @property
     def resolved_qpsol(self) -> str:
-        """The QP solver of the SQP setting that ``qpsol="auto"`` stands for."""
+        """The QP solver that ``qpsol="auto"`` stands for."""
         return "hpipm" if self.qpsol == "auto" else self.qpsol
+
+    @property
+    def resolved_solver(self) -> str:
+        """``"rti"``, ``"sqp-rti"`` (for ``"sqp"`` too) or ``"ipopt"``."""
+        return "sqp-rti" if self.solver == "sqp" else self.solver
+
+    @property
+    def resolved_batch(self) -> str:
+        """The batch mode that ``batch="auto"`` stands for."""
+        if self.batch != "auto":
+            return self.batch
+        return "map" if self.resolved_solver == "rti" else "loop"
 
     @property
     def horizon(self) -> float:
@@ -164,32 +187,44 @@ class MPCConfig:
         """The paper-faithful grid: 300 stages of ``h = 0.01`` s (T = 3 s)."""
         return cls(**{"horizon_steps": 300, "horizon_dt": 0.01, **overrides})
 
+    @classmethod
+    def converged(cls, **overrides: Any) -> "MPCConfig":
+        """The real-time iteration's machinery run to convergence every step (up to 50 Gauss-Newton QP steps,
+        stopping when a step's inf-norm is below 1e-8): the NLP's optimum, at several times the time."""
+        return cls(**{"solver": "rti", "max_iter": 50, "tol": 1e-8, **overrides})
+
 
 class SolveStats:
     """Statistics of one env's last call (the plan is decoded from the solver's output only when read).
 
     :ivar wall_time: wall time of the solver call, warm-start shift included [s].
-    :ivar iterations: solver iterations.
-    :ivar status: solver return status; ``"fallback: <why>"`` when the fallback was used.
+    :ivar iterations: solver iterations (``"rti"``: QP steps taken, 1 in the real-time iteration).
+    :ivar status: what the solver did: for ``"rti"`` ``"QP step accepted"`` (or ``"converged after k QP steps"``);
+        the solver's return status for the others; ``"fallback: <why>"`` when the fallback was used.
     :ivar success: the plan was accepted (``fallback`` is its negation).
     :ivar fallback: the returned command is law (28) projected onto the diamond.
-    :ivar cost: optimal cost ``J`` of (26) (with the slack's penalty); ``nan`` on fallback.
+    :ivar cost: cost ``J`` of (26) of the plan (with the slack's penalty); ``nan`` on fallback.
     :ivar slack: the slack ``sigma`` of (32)-(33) [m^2]; > 0 means they could not be met.
-    :ivar infeasibility: primal infeasibility of the solver's iterate (shooting defects, violated rows).
+    :ivar infeasibility: primal infeasibility of the plan (shooting defects, violated rows).
     :ivar cold_start: the solve started from the rolled-out law (28) instead of the shifted previous plan.
+    :ivar qp_primal: ``"rti"``: the last QP's primal residual (violation of its linearized constraints and bounds).
+    :ivar qp_dual: ``"rti"``: the last QP's stationarity residual, relative to its gradient's size.
+    :ivar step: ``"rti"``: inf-norm of the last QP step.
     """
 
     __slots__ = ("wall_time", "iterations", "status", "success", "fallback", "cost", "slack", "infeasibility",
-                 "cold_start", "_plan", "_x0", "_robot", "_times", "_layout")
+                 "cold_start", "qp_primal", "qp_dual", "step", "_plan", "_x0", "_robot", "_times", "_layout")
 
     def __init__(self, wall_time: float = 0.0, iterations: int = 0, status: str = "not solved",
                  success: bool = False, fallback: bool = False, cost: float = math.nan, slack: float = 0.0,
                  infeasibility: float = math.nan, cold_start: bool = False, plan: Any = None,
                  x0: np.ndarray | None = None, robot: RobotParams | None = None,
-                 times: np.ndarray | None = None, layout: "_PlanLayout | None" = None) -> None:
+                 times: np.ndarray | None = None, layout: PlanLayout | None = None, qp_primal: float = math.nan,
+                 qp_dual: float = math.nan, step: float = math.nan) -> None:
         self.wall_time, self.iterations, self.status = wall_time, iterations, status
         self.success, self.fallback, self.cost, self.slack = success, fallback, cost, slack
         self.infeasibility, self.cold_start = infeasibility, cold_start
+        self.qp_primal, self.qp_dual, self.step = qp_primal, qp_dual, step
         self._plan, self._x0, self._robot, self._times = plan, x0, robot, times
         self._layout = layout
 
@@ -219,40 +254,12 @@ class SolveStats:
     def __repr__(self) -> str:
         return (f"SolveStats(wall_time={self.wall_time:.3g}, iterations={self.iterations}, status={self.status!r}, "
                 f"fallback={self.fallback}, cost={self.cost:.6g}, slack={self.slack:.3g}, "
-                f"infeasibility={self.infeasibility:.3g}, cold_start={self.cold_start})")
-
-
-class _PlanLayout:
-    """Where each quantity sits in the decision vector ``w`` and the constraint vector ``g`` (stage-wise order).
-
-    ``w = [X_0 s_0 X_1 s_1 ... X_{N-1} s_{N-1} X_N]`` with ``X_k = (x_e, y_e, theta_e, sigma)`` at node ``k`` and
-    ``s_k`` the normalized command of stage ``k``; ``g = [gap_0, gap_1, r_1, gap_2, r_2, ..., gap_{N-1}, r_{N-1},
-    r_N]`` with ``gap_k = F(X_k, s_k) - X_{k+1}`` (4 rows) and ``r_k = ||xi_e(k)||^2 - sigma_k`` ((32), and (33) at
-    ``k = N``).
-
-    :ivar x: ``(N + 1, 4)`` indices of ``X_k`` in ``w``.
-    :ivar u: ``(N, 2)`` indices of ``s_k`` in ``w``.
-    :ivar sigma: ``(N + 1,)`` indices of ``sigma_k`` in ``w``.
-    :ivar gap: ``(N, 4)`` indices of ``gap_k`` in ``g``.
-    :ivar row: ``(N,)`` indices of ``r_1 .. r_N`` in ``g``.
-    """
-
-    __slots__ = ("n", "nw", "ng", "x", "u", "sigma", "gap", "row")
-
-    def __init__(self, n: int) -> None:
-        self.n, self.nw, self.ng = n, 6 * n + 4, 5 * n
-        k = np.arange(n + 1)[:, None]
-        self.x = 6 * k + np.arange(4)
-        self.u = 6 * k[:n] + 4 + np.arange(2)
-        self.sigma = self.x[:, 3]
-        # gap_0 at 0..3; stage k >= 1 occupies 5 rows from 5 k - 1: gap_k, then r_k; r_N last.
-        start = np.concatenate(([0], 5 * np.arange(1, n) - 1))
-        self.gap = start[:, None] + np.arange(4)
-        self.row = np.concatenate((start[1:] + 4, [5 * n - 1])).astype(int)
+                f"infeasibility={self.infeasibility:.3g}, qp_primal={self.qp_primal:.3g}, "
+                f"qp_dual={self.qp_dual:.3g}, step={self.step:.3g}, cold_start={self.cold_start})")
 
 
 class _WarmStart:
-    """One env's solver memory: the last accepted primal-dual solution as CasADi DMs (no conversions per call)."""
+    """One env's solver memory: the last accepted primal(-dual) solution as CasADi DMs (no conversions per call)."""
 
     __slots__ = ("w", "lam_x", "lam_g", "cold")
 
@@ -261,17 +268,57 @@ class _WarmStart:
         self.cold = True
 
 
-def _interpolation_matrix(src_times: np.ndarray, dst_times: np.ndarray) -> np.ndarray:
-    """Matrix ``M`` with ``M @ f(src_times) = interp(dst_times)`` (linear, held at the ends)."""
-    eye = np.eye(len(src_times))
-    return np.stack([np.interp(dst_times, src_times, eye[:, j]) for j in range(len(src_times))], axis=1)
+def _check_episode_start(episode_start: Any, n_envs: int) -> np.ndarray | None:
+    """``predict``'s ``episode_start`` as a bool array of one entry per observation (None stays None).
+
+    :raises ValueError: naming ``episode_start``: strings, objects, numbers other than 0/1, or the wrong length.
+    """
+    if episode_start is None:
+        return None
+    try:
+        arr = np.asarray(episode_start)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"episode_start must be bools (or 0/1), one per observation, got {episode_start!r:.80}") \
+            from exc
+    if arr.dtype.kind == "b":
+        starts = arr.reshape(-1)
+    elif arr.dtype.kind in "iuf" and np.all((arr == 0) | (arr == 1)):
+        starts = arr.reshape(-1).astype(bool)
+    else:
+        raise ValueError(f"episode_start must be bools (or 0/1), one per observation, got {episode_start!r:.80}")
+    if starts.size != n_envs:
+        raise ValueError(f"episode_start must have one entry per observation ({n_envs}), got {starts.size}")
+    return starts
+
+
+def _check_real_observation(observation: Any) -> None:
+    """Refuse observations that are not real numbers before they are converted to float (``np.asarray(['0.1'],
+    float)`` would parse strings, and complex numbers would lose their imaginary part).
+
+    :raises ValueError: naming ``observation``.
+    """
+    if isinstance(observation, np.ndarray):
+        kind = observation.dtype.kind
+    elif isinstance(observation, (str, bytes, dict, set)) or not hasattr(observation, "__len__"):
+        raise ValueError(f"observation must be an array of real numbers, got {type(observation).__name__}")
+    else:
+        try:
+            kind = np.asarray(observation).dtype.kind
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"observation must be an array of real numbers, got {observation!r:.80}") from exc
+    if kind not in "iuf":
+        raise ValueError(f"observation must be an array of real numbers (integer or float), got dtype kind {kind!r}")
 
 
 class ADRCMPCPolicy:
     """The paper's dual closed-loop controller's outer loop: MPC (26)-(33) with the terminal controller (28) as
     fallback. The inner ADRC loop is the env's servo (``inner_loop="adrc"``, the default).
 
-    The NLP is built once at construction; each :meth:`predict` only fills parameters and calls the solver.
+    The problem is built once at construction (and its linearization compiled, or loaded from the cache); each
+    :meth:`predict` only fills parameters and calls one CasADi Function per env (or one for the batch).
+
+    The policy pickles by its settings and warm starts, not its solver: unpickling rebuilds the solver (the
+    compiled code comes from the cache) and continues from the same warm starts.
 
     :param robot: the robot (``d`` of (4)-(5); ``a``, ``b`` of the diamond (25); ``rho`` of (32)).
     :param layout: the env's observation layout; its preview must cover the horizon ``T``.
@@ -289,18 +336,13 @@ class ADRCMPCPolicy:
         weights: CostWeights | None = None,
         config: MPCConfig | None = None,
     ) -> None:
-        if not isinstance(robot, RobotParams):
-            raise ValueError(f"robot must be a wmr_gym.RobotParams, got {robot!r}")
-        if not isinstance(layout, ObservationLayout):
-            raise ValueError(f"layout must be a wmr_gym.ObservationLayout, got {layout!r}")
-        if not (isinstance(control_dt, (int, float)) and math.isfinite(control_dt) and control_dt > 0):
-            raise ValueError(f"control_dt must be a finite positive number [s], got {control_dt!r}")
+        check_instance("robot", robot, RobotParams, "a wmr_gym.RobotParams")
+        check_instance("layout", layout, ObservationLayout, "a wmr_gym.ObservationLayout")
+        control_dt = check_positive("control_dt", control_dt, unit="s")
         weights = CostWeights() if weights is None else weights
-        if not isinstance(weights, CostWeights):
-            raise ValueError(f"weights must be a wmr_gym.CostWeights, got {weights!r}")
+        check_instance("weights", weights, CostWeights, "a wmr_gym.CostWeights")
         config = MPCConfig() if config is None else config
-        if not isinstance(config, MPCConfig):
-            raise ValueError(f"config must be a baselines.mpc.MPCConfig, got {config!r}")
+        check_instance("config", config, MPCConfig, "a baselines.mpc.MPCConfig")
         if layout.horizon < config.horizon * (1.0 - 1e-9):
             raise ValueError(
                 f"the observation's preview covers preview_steps x preview_dt = {layout.preview_steps} x "
@@ -313,6 +355,7 @@ class ADRCMPCPolicy:
         self.control_dt = float(control_dt)
         self.weights = weights
         self.config = config
+        self.solver = config.resolved_solver
         self.rho = robot.rho
         k = min(config.k1, config.k2)
         self.epsilon = config.epsilon if config.epsilon is not None else \
@@ -328,18 +371,53 @@ class ADRCMPCPolicy:
         if n == layout.preview_steps and abs(dt - layout.preview_dt) <= 1e-12 * dt:
             self._interp: np.ndarray | None = None
         else:
-            self._interp = _interpolation_matrix(preview_times, self._times)
+            self._interp = interpolation_matrix(preview_times, self._times)
         self._ur_slice = slice(layout.reference_velocity.start, layout.preview.stop)
-        # The warm start moves forward by h = control_dt, a fraction of a stage on the default grid.
-        self._shift = _interpolation_matrix(np.arange(n, dtype=float), np.arange(n) + self.control_dt / dt)
-        self._layout = _PlanLayout(n)
         self.qpsol = config.resolved_qpsol
-        self._build_nlp()
+        self._problem = build_problem(
+            robot, weights, n, dt, self.rho, self.epsilon, config.terminal_constraint, config.slack_weight,
+            config.k1, config.k2, slack_bound_every_node=self.solver != "ipopt")
+        self._layout = self._problem.layout
+        self._nw, self._ng = self._layout.nw, self._layout.ng
+        self._lbx, self._ubx = self._problem.lbx, self._problem.ubx
+        self._lbg, self._ubg = self._problem.lbg, self._problem.ubg
+        self._rti: RealTimeIteration | None = None
+        if self.solver == "rti":
+            horizon = build_horizon(robot, weights, n, dt, config.slack_weight, config.k1, config.k2)
+            self._rti = RealTimeIteration(self._problem, horizon, stage_function(robot, weights, dt),
+                                          self.control_dt / dt, self.qpsol, config.qp_max_iter, config.codegen)
+        else:
+            self._build_nlp()
         self._warm: list[_WarmStart] = []
         self.last_stats: list[SolveStats] = []
         self.solves = 0
         self.fallbacks = 0
         self.slack_active = 0
+        self.reset(0)
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the real-time iteration runs compiled C (False: the CasADi VM, or another solver)."""
+        return self._rti is not None and self._rti.compiled
+
+    # --- pickling: the settings and the warm starts, never the solver ------------------------------------------
+
+    def __getstate__(self) -> dict[str, Any]:
+        warm = [(np.asarray(ws.w).ravel(), np.asarray(ws.lam_x).ravel(), np.asarray(ws.lam_g).ravel(), ws.cold)
+                for ws in self._warm]
+        return {"args": (self.robot, self.layout, self.control_dt, self.weights, self.config), "warm": warm,
+                "stack": [np.asarray(m) for m in self._stack], "stack_cold": self._stack_cold.copy(),
+                "counters": (self.solves, self.fallbacks, self.slack_active)}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(*state["args"])
+        self.reset(len(state["warm"]))
+        for ws, (w, lam_x, lam_g, cold) in zip(self._warm, state["warm"]):
+            ws.w, ws.lam_x, ws.lam_g, ws.cold = ca.DM(w), ca.DM(lam_x), ca.DM(lam_g), cold
+        if len(state["stack_cold"]) == len(self._warm):
+            self._stack = [ca.DM(m) for m in state["stack"]]
+            self._stack_cold = state["stack_cold"].copy()
+        self.solves, self.fallbacks, self.slack_active = state["counters"]
 
     # --- construction -------------------------------------------------------------------------------------
 
@@ -357,11 +435,12 @@ class ADRCMPCPolicy:
             if not hasattr(base, name):
                 raise ValueError(f"env must be a WMRTrack-v0 env (it has no attribute {name!r}), got {env!r}")
         if config_overrides:
-            fields = {**(config or MPCConfig()).__dict__}
-            unknown = sorted(set(config_overrides) - set(fields))
+            current = config or MPCConfig()
+            values = {f.name: getattr(current, f.name) for f in fields(MPCConfig)}
+            unknown = sorted(set(config_overrides) - set(values))
             if unknown:
-                raise ValueError(f"unknown MPCConfig field(s) {unknown}; valid choices: {sorted(fields)}")
-            config = MPCConfig(**{**fields, **config_overrides})
+                raise ValueError(f"unknown MPCConfig field(s) {unknown}; valid choices: {sorted(values)}")
+            config = MPCConfig(**{**values, **config_overrides})
         if base.inner_loop != "adrc":
             warnings.warn(
                 f"the env's inner loop is {base.inner_loop!r}, not 'adrc': ADRCMPCPolicy then runs the MPC outer loop "
@@ -370,103 +449,24 @@ class ADRCMPCPolicy:
         return cls(base.robot, base.observation_layout, base.control_dt, base.weights, config)
 
     def _build_nlp(self) -> None:
-        cfg, robot, weights = self.config, self.robot, self.weights
-        n, dt, d = cfg.horizon_steps, cfg.horizon_dt, robot.d
-        lay = self._layout
-
-        xs, s = ca.SX.sym("x", 3), ca.SX.sym("s", 2)
-        ur0, ur1 = ca.SX.sym("ur0", 2), ca.SX.sym("ur1", 2)
-        v_c, w_c = diamond_to_velocity(s[0], s[1], robot)
-
-        def rate(x: Any, ur: Any) -> tuple[Any, Any]:
-            dx = error_dynamics(x[0], x[1], x[2], v_c, w_c, ur[0], ur[1], d, ca)
-            u_e1, u_e2 = kinematic_error_control(x[2], v_c, w_c, ur[0], ur[1], d, ca)
-            return ca.vertcat(*dx), stage_cost(x[0], x[1], u_e1, u_e2, weights.P, weights.R)
-
-        # RK4 with u_r linear over the stage; the cost rides along as a quadrature state.
-        urm = 0.5 * (ur0 + ur1)
-        k1, q1 = rate(xs, ur0)
-        k2, q2 = rate(xs + 0.5 * dt * k1, urm)
-        k3, q3 = rate(xs + 0.5 * dt * k2, urm)
-        k4, q4 = rate(xs + dt * k3, ur1)
-        x_next = xs + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-        q = dt / 6.0 * (q1 + 2 * q2 + 2 * q3 + q4)
-        stage = ca.Function("stage", [xs, s, ur0, ur1], [x_next, q])
-
-        x0 = ca.SX.sym("x0", 3)
-        ur = ca.SX.sym("ur", 2 * (n + 1))
-        # Stage-wise layout [X_0 s_0 X_1 s_1 ... X_N] with the state X_k = (x_e, y_e, theta_e, sigma): the slack is a
-        # state held constant along the horizon (sigma_{k+1} = sigma_k), so every row couples neighbours only, the
-        # shape a Riccati-based QP solver (HPIPM) needs. X_0's error is fixed to the measurement by its bounds.
-        w = ca.SX.sym("w", lay.nw)
-        cost = 0
-        g = []
-        for k in range(n):
-            x_k, s_k, x_k1 = w[lay.x[k]], w[lay.u[k]], w[lay.x[k + 1]]
-            x_pred, q_k = stage(x_k[:3], s_k, ur[2 * k:2 * k + 2], ur[2 * k + 2:2 * k + 4])
-            cost += q_k
-            # Stage k's rows: the gap to X_{k+1}, then (32) at node k (none at node 0, the measurement).
-            g.append(ca.vertcat(x_pred, x_k[3]) - x_k1)
-            if k >= 1:
-                g.append(ca.sumsqr(x_k[:2]) - x_k[3])
-        x_end = w[lay.x[n]]
-        # (32) and (33) at the last node share a row: both bound ||xi_e(t+T)||^2 - sigma, and eps < rho.
-        g.append(ca.sumsqr(x_end[:2]) - x_end[3])
-        sigma = x_end[3]
-        cost += weights.terminal * ca.sumsqr(x_end[:2]) + cfg.slack_weight * sigma + sigma**2
-        g_all = ca.vertcat(*g)
-        nlp = {"x": w, "p": ca.vertcat(x0, ur), "f": cost, "g": g_all}
-
-        ng = lay.ng
-        lbg, ubg = np.zeros(ng), np.zeros(ng)
-        node = np.arange(1, n + 1)
-        # (32) at t + k dt: ||xi_e|| <= rho T / (k dt) = rho N / k; (33) at the last node (eps < rho: it binds).
-        state_bound = (self.rho * n / node) ** 2
-        state_bound[-1] = min(state_bound[-1], self.epsilon**2)
-        lbg[lay.row] = -np.inf
-        ubg[lay.row] = np.inf if cfg.terminal_constraint == "none" else state_bound
-        lbx, ubx = np.full(lay.nw, -np.inf), np.full(lay.nw, np.inf)
-        lbx[lay.u], ubx[lay.u] = -1.0, 1.0
-        # sigma >= 0 at every node for the SQP (its QP must not wander through negative slacks while the gaps are
-        # open); IPOPT bounds it once, at the last node (the gaps hold it constant, and an interior point would
-        # otherwise pay N + 1 barrier terms, and relax N + 1 bounds, for one variable).
-        bounded = lay.sigma[-1:] if cfg.solver == "ipopt" else lay.sigma
-        lbx[bounded] = 0.0
-        ubx[bounded] = np.inf if cfg.terminal_constraint == "soft" else 0.0
-        # X_0's error (entries 0..2) is the measurement: its bounds are set per call.
-        self._lbx, self._ubx, self._lbg, self._ubg = lbx, ubx, lbg, ubg
-        self._nw, self._ng = lay.nw, ng
-
-        warm_iter = cfg.max_iter if cfg.max_iter is not None else (100 if cfg.solver == "ipopt" else 1)
+        """``sqpmethod`` or IPOPT on the NLP, wrapped with the warm-start shift in one Function per start kind."""
+        cfg = self.config
+        nlp = self._problem.nlp
+        warm_iter = cfg.max_iter if cfg.max_iter is not None else (100 if self.solver == "ipopt" else 1)
         cold_iter = cfg.cold_max_iter if cfg.cold_max_iter is not None else 50
-        if cfg.solver == "ipopt":
-            self._accepted = _IPOPT_ACCEPTED
-        else:
-            self._accepted = _SQP_ACCEPTED
+        self._accepted = _IPOPT_ACCEPTED if self.solver == "ipopt" else _SQP_ACCEPTED
         self._solver = self._make_solver(nlp, warm_iter, "adrc_mpc")
         cold_solver = self._make_solver(nlp, cold_iter, "adrc_mpc_cold")
-
-        # Cold-start guess: roll law (28) forward (scaled radially into the square; only an initial guess).
-        x_cur = x0
-        guess = [x_cur, ca.DM(0.0)]
-        for k in range(n):
-            ur_k = ur[2 * k:2 * k + 2]
-            v_l, w_l = terminal_control(x_cur[0], x_cur[1], x_cur[2], ur_k[0], ur_k[1], d, cfg.k1, cfg.k2, ca)
-            s_l = ca.vertcat(*velocity_to_diamond(v_l, w_l, robot))
-            s_l = s_l / ca.fmax(1.0, ca.mmax(ca.fabs(s_l)))
-            x_cur, _ = stage(x_cur, s_l, ur_k, ur[2 * k + 2:2 * k + 4])
-            guess += [s_l, x_cur, ca.DM(0.0)]
-        cold_guess = ca.Function("cold_guess", [x0, ur], [ca.vertcat(*guess)]).expand()
-        n_par = ca.vertcat(x0, ur).numel()
+        n_par = self._problem.p.numel()
         self._step_warm = self._wrap_solver(self._solver, None, n_par)
-        self._step_cold = self._wrap_solver(cold_solver, cold_guess, n_par)
+        self._step_cold = self._wrap_solver(cold_solver, self._problem.cold_guess, n_par)
         # The batched path: one Function that runs the warm (0) or the cold (1) step, mapped over the batch.
         self._step_any = ca.Function.conditional("mpc_step_any", [self._step_warm], self._step_cold)
         self._mapped: dict[int, ca.Function] = {}
 
     def _make_solver(self, nlp: dict, max_iter: int, name: str) -> ca.Function:
         cfg = self.config
-        if cfg.solver == "ipopt":
+        if self.solver == "ipopt":
             ipopt = {
                 "print_level": 0, "sb": "yes", "tol": cfg.tol, "acceptable_tol": 1e-4, "max_iter": max_iter,
                 # The full warm start: without these IPOPT pushes the shifted solution away from the bounds and
@@ -500,23 +500,8 @@ class ADRCMPCPolicy:
 
     def _shift_matrices(self) -> tuple[ca.DM, ca.DM]:
         """Sparse maps of the previous primal (and bound-multiplier) vector and of the constraint multipliers onto
-        their warm starts one control step ``h`` later: node and stage values interpolated at ``+h``, held at the
-        end."""
-        lay, n, f = self._layout, self._n, self.control_dt / self.config.horizon_dt
-        node_shift = _interpolation_matrix(np.arange(n + 1, dtype=float), np.arange(n + 1) + f)
-        stage_shift = self._shift
-
-        def scatter(matrix: np.ndarray, size: int, blocks: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
-            for index, shift in blocks:  # index: (count, width) entries of the vector, one row per node/stage
-                for c in range(index.shape[1]):
-                    matrix[np.ix_(index[:, c], index[:, c])] = shift
-            return matrix
-
-        mw = scatter(np.zeros((lay.nw, lay.nw)), lay.nw,
-                     [(np.array(lay.x), node_shift), (np.array(lay.u), stage_shift)])
-        mg = scatter(np.zeros((lay.ng, lay.ng)), lay.ng,
-                     [(np.array(lay.gap), stage_shift), (lay.row[:, None], node_shift[1:, 1:])])
-        return ca.sparsify(ca.DM(mw)), ca.sparsify(ca.DM(mg))
+        their warm starts one control step ``h`` later (:func:`baselines.mpc_problem.shift_matrices`)."""
+        return shift_matrices(self._layout, self.control_dt / self.config.horizon_dt)
 
     def _wrap_solver(self, solver: ca.Function, cold_guess: ca.Function | None, n_par: int) -> ca.Function:
         """One CasADi call per control step: warm-start shift, solve, infeasibility, first command.
@@ -577,25 +562,26 @@ class ADRCMPCPolicy:
     ) -> tuple[np.ndarray, Any]:
         """SB3-style ``predict``: solve the MPC for each observation and return the first planned command (35).
 
-        :param observation: one observation ``(dim,)`` or a batch ``(n_envs, dim)`` of the env's layout.
+        :param observation: one observation ``(dim,)`` or a batch ``(n_envs, dim)`` of the env's layout (real
+            numbers).
         :param state: passed through (SB3's recurrent state; the warm starts live in the policy, one per row).
-        :param episode_start: bool per env; ``True`` resets that env's warm start (a new episode began).
+        :param episode_start: bool (or 0/1) per env; ``True`` resets that env's warm start (a new episode began).
         :param deterministic: accepted for SB3 compatibility; the MPC is deterministic.
         :return: ``(action, state)``, the action float32 ``(2,)`` or ``(n_envs, 2)`` in the normalized space.
-        :raises ValueError: wrong observation shape, or ``episode_start`` of the wrong length.
+        :raises ValueError: naming ``observation`` (not real numbers, wrong shape, non-finite) or ``episode_start``
+            (not bools, wrong length).
         """
+        _check_real_observation(observation)
         obs, single = check_observation(observation, self.layout)
         n_envs = obs.shape[0]
+        starts = _check_episode_start(episode_start, n_envs)
         if n_envs != len(self._warm):
             self.reset(n_envs)
-        if episode_start is not None:
-            starts = np.asarray(episode_start, dtype=bool).reshape(-1)
-            if starts.size != n_envs:
-                raise ValueError(f"episode_start must have one entry per observation ({n_envs}), got {starts.size}")
+        if starts is not None:
             for i in np.flatnonzero(starts):
                 self._warm[i] = _WarmStart(self._nw, self._ng)
             self._stack_cold[starts] = True
-        if self.config.batch == "map":
+        if self.config.resolved_batch == "map" and (n_envs > 1 or self.solver != "rti"):
             actions = self._solve_mapped(obs).astype(np.float32)
         else:
             actions = np.empty((n_envs, 2), dtype=np.float32)
@@ -614,6 +600,110 @@ class ADRCMPCPolicy:
             ur = np.matmul(self._interp, ur.reshape(len(obs), -1, 2)).reshape(len(obs), -1)
         return np.column_stack((obs[:, self.layout.tracking_error], theta_e, ur))
 
+    def _fallback_action(self, p: np.ndarray) -> np.ndarray:
+        """Law (28) projected onto the diamond, for parameter rows ``p``."""
+        return terminal_action(p[..., 0], p[..., 1], p[..., 2], p[..., 3], p[..., 4], self.robot, self.config.k1,
+                               self.config.k2)
+
+    # --- the real-time iteration --------------------------------------------------------------------------
+
+    def _rti_verdict(self, info: np.ndarray, wall: float) -> tuple[str | None, bool]:
+        """Why an RTI step is rejected (None: accepted), and whether its plan may warm-start the next step.
+
+        A QP step is accepted when it is finite, the QP's residuals are below ``qp_tol`` (HPIPM really solved
+        the QP) and the new plan's primal infeasibility is below ``max_infeasibility``.
+        """
+        cfg = self.config
+        if not np.all(np.isfinite(info)):
+            return "QP step rejected: non-finite step", False
+        if info[5] > cfg.qp_tol or info[6] > cfg.qp_tol:
+            return (f"QP step rejected: QP residuals primal {info[5]:.2e}, dual {info[6]:.2e} > qp_tol "
+                    f"{cfg.qp_tol:.0e}"), False
+        if not info[3] <= cfg.max_infeasibility:
+            # Not yet feasible but the QP was solved: the next step continues from it.
+            return f"infeasible iterate ({info[3]:.2e} > max_infeasibility)", True
+        if cfg.time_budget is not None and wall > cfg.time_budget:
+            return f"time budget overrun ({wall * 1e3:.2f} ms > {cfg.time_budget * 1e3:.2f} ms)", True
+        return None, True
+
+    def _rti_stats(self, i: int, plan: Any, info: np.ndarray, steps: int, wall: float, cold: bool,
+                   p: np.ndarray) -> tuple[SolveStats, bool]:
+        """Record env ``i``'s step; return its stats and whether it was accepted (counters updated)."""
+        reason, usable = self._rti_verdict(info, wall)
+        if reason is None:
+            status = "QP step accepted" if steps == 1 else (
+                f"converged after {steps} QP steps" if info[7] <= self.config.tol else f"{steps} QP steps accepted")
+        else:
+            status = f"fallback: {reason}"
+        st = SolveStats(wall_time=wall, iterations=steps, status=status, success=reason is None,
+                        fallback=reason is not None, cost=float(info[2]) if reason is None else math.nan,
+                        slack=float(info[4]), infeasibility=float(info[3]), cold_start=cold, plan=plan, x0=p[:3],
+                        robot=self.robot, times=self._times, layout=self._layout, qp_primal=float(info[5]),
+                        qp_dual=float(info[6]), step=float(info[7]))
+        self.last_stats[i] = st
+        self.solves += 1
+        if reason is None:
+            if st.slack > 1e-9:
+                self.slack_active += 1
+        else:
+            self.fallbacks += 1
+        return st, usable
+
+    def _solve_one_rti(self, p: np.ndarray, i: int) -> np.ndarray:
+        warm = self._warm[i]
+        cfg = self.config
+        cold = warm.cold
+        t0 = time.perf_counter()
+        plan, info, steps = self._rti.solve_one(warm.w, ca.DM(p), cold, cfg.max_iter or 1, cfg.cold_max_iter or 50,
+                                                cfg.tol)
+        wall = time.perf_counter() - t0
+        st, usable = self._rti_stats(i, plan, info, steps, wall, cold, p)
+        if usable:
+            warm.w, warm.cold = plan, False
+        else:
+            warm.cold = True
+        return info[:2] if st.success else self._fallback_action(p)
+
+    def _solve_mapped_rti(self, obs: np.ndarray) -> np.ndarray:
+        """All envs in one mapped call of the step (threads), then further iterations for the envs that need them
+        (cold starts, ``max_iter > 1``) in mapped calls of the iteration: the per-env loop's arithmetic exactly."""
+        cfg, rti = self.config, self._rti
+        n_envs = len(obs)
+        p = self._parameters(obs)
+        cold = self._stack_cold.copy()
+        p_dm = ca.DM(p.T)
+        t0 = time.perf_counter()
+        plans, info = rti.mapped("any", n_envs, cfg.batch_threads).call(
+            [ca.DM(cold.astype(float)).T, self._stack[0], p_dm])
+        info = np.asarray(info)
+        steps = np.ones(n_envs, dtype=int)
+        caps = np.where(cold, cfg.cold_max_iter or 50, cfg.max_iter or 1)
+        active = (steps < caps) & (info[7] > cfg.tol) & np.all(np.isfinite(info), axis=0)
+        if active.any():
+            plans_np = np.asarray(plans)
+            iterate = rti.mapped("iterate", n_envs, cfg.batch_threads)
+            while active.any():
+                more, more_info = iterate.call([ca.DM(plans_np), p_dm])
+                more_info = np.asarray(more_info)
+                plans_np[:, active] = np.asarray(more)[:, active]
+                info[:, active] = more_info[:, active]
+                steps[active] += 1
+                active &= (steps < caps) & (info[7] > cfg.tol) & np.all(np.isfinite(info), axis=0)
+            plans = ca.DM(plans_np)
+        wall = time.perf_counter() - t0
+        plans_np = np.asarray(plans)
+        actions = np.empty((n_envs, 2))
+        usable = np.zeros(n_envs, dtype=bool)
+        share = wall / n_envs
+        for i in range(n_envs):
+            st, usable[i] = self._rti_stats(i, plans_np[:, i], info[:, i], int(steps[i]), share, bool(cold[i]), p[i])
+            actions[i] = info[:2, i] if st.success else self._fallback_action(p[i])
+        self._stack[0] = plans
+        self._stack_cold = ~usable
+        return actions
+
+    # --- sqpmethod and IPOPT ------------------------------------------------------------------------------
+
     def _mapped_step(self, n_envs: int) -> ca.Function:
         """The per-step Function mapped over ``n_envs`` problems on ``batch_threads`` threads (built once per size)."""
         step = self._mapped.get(n_envs)
@@ -623,9 +713,12 @@ class ADRCMPCPolicy:
         return step
 
     def _solve_mapped(self, obs: np.ndarray) -> np.ndarray:
-        """All envs in one CasADi call (no Python loop of solver calls). CasADi reports no solver status from inside
-        a map, so a plan is accepted on its outputs alone: finite, primal infeasibility below ``max_infeasibility``,
-        and the batch within ``time_budget``; ``SolveStats.iterations`` is -1 and ``status`` is ``"mapped"``."""
+        """All envs in one CasADi call (no Python loop of solver calls). For ``"sqp-rti"`` and IPOPT, CasADi reports
+        no solver status from inside a map, so a plan is accepted on its outputs alone: finite, primal infeasibility
+        below ``max_infeasibility``, and the batch within ``time_budget``; ``SolveStats.iterations`` is -1 and
+        ``status`` is ``"mapped"``."""
+        if self._rti is not None:
+            return self._solve_mapped_rti(obs)
         n_envs = len(obs)
         p = self._parameters(obs)
         cold = self._stack_cold.copy()
@@ -668,14 +761,13 @@ class ADRCMPCPolicy:
             st.status, st.cost = f"fallback: {reason}", math.nan
         rejected = np.flatnonzero(~accepted)
         if rejected.size:
-            actions[rejected] = terminal_action(p[rejected, 0], p[rejected, 1], p[rejected, 2], p[rejected, 3],
-                                                p[rejected, 4], self.robot, self.config.k1, self.config.k2)
+            actions[rejected] = self._fallback_action(p[rejected])
         return actions
 
     def _solve_one(self, obs: np.ndarray, i: int) -> np.ndarray:
         p = self._parameters(obs[None, :])[0]
-        theta_e = p[2]
-        ur = p[3:]
+        if self._rti is not None:
+            return self._solve_one_rti(p, i)
         warm = self._warm[i]
         cold = warm.cold
 
@@ -714,8 +806,7 @@ class ADRCMPCPolicy:
             # A failed solve leaves nothing trustworthy to warm-start from: the next call starts cold.
             warm.cold = True
         st.status, st.cost = f"fallback: {reason}", math.nan
-        x_e, y_e = obs[self.layout.tracking_error]
-        return terminal_action(x_e, y_e, theta_e, ur[0], ur[1], self.robot, self.config.k1, self.config.k2)
+        return self._fallback_action(p)
 
     # --- statistics ---------------------------------------------------------------------------------------
 

@@ -1,0 +1,238 @@
+"""The real-time iteration (RTI) of the MPC (26)-(33), the acados scheme built from CasADi parts.
+
+Each control step is one Gauss-Newton SQP step on the problem of :mod:`baselines.mpc_problem`, in two phases:
+
+- **preparation**: shift the previous plan by ``h`` (the warm start) and linearize there: the QP's Hessian (the
+  Gauss-Newton ``2 J_r^T J_r`` of the stage costs' residuals, plus the exact Hessian of the quadratic terminal and
+  slack terms), the cost's gradient, the Jacobian of the multiple-shooting gaps and of the (32)-(33) rows. One SX
+  Function, code-generated to C and compiled (:mod:`baselines.mpc_codegen`); it needs the reference preview
+  ``u_r`` but not the measured state.
+- **feedback**: embed the measured error as the bounds of ``dX_0``, solve the QP (CasADi ``conic``, HPIPM on the
+  stage structure by default), step ``w + dw``, and evaluate the new plan's cost and infeasibility.
+
+Both phases and the acceptance figures run in one CasADi Function call (an MX graph around the compiled parts),
+so a control step costs one call from Python. The Gauss-Newton Hessian is positive semi-definite by
+construction, so no convexification is needed (the exact Lagrangian Hessian is indefinite away from the optimum,
+through the rotation terms of (4)). More iterations of the same step on a fixed linearization point converge to
+the NLP's KKT point: the "converged" setting.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from baselines.mpc_codegen import compile_functions
+from baselines.mpc_problem import HorizonExpressions, PlanLayout, Problem, shift_matrices
+
+#: Entries of the ``info`` output of a step Function, in order.
+INFO_FIELDS = ("s0", "s1", "cost", "infeasibility", "sigma", "qp_primal", "qp_dual", "step")
+
+
+class RealTimeIteration:
+    """The compiled preparation, the QP and the step Functions of one problem.
+
+    :param problem: the transcribed problem.
+    :param fraction: the warm start's shift, ``h / dt`` stages.
+    :param qpsol: ``"hpipm"`` or ``"qrqp"`` (any CasADi conic plugin taking the problem's sparsity).
+    :param qp_iter_max: iteration cap of the QP solver.
+    :param codegen: ``"auto"``, ``"c"`` or ``"vm"`` (see :func:`baselines.mpc_codegen.compile_functions`).
+    :param name: prefix of the Functions and of the compiled library.
+    """
+
+    def __init__(self, problem: Problem, horizon: HorizonExpressions, stage: ca.Function, fraction: float,
+                 qpsol: str, qp_iter_max: int, codegen: str, name: str = "wmr_rti") -> None:
+        self.problem = problem
+        lay = problem.layout
+        w, ur, x0 = horizon.w, horizon.ur, horizon.x0
+        # The preparation phase needs u_r only: the measurement enters through the bounds of dX_0.
+        prepare = self._prepare_function(lay, horizon, stage, f"{name}_prepare")
+        hessian_sp, jac_sp = prepare.sparsity_out(0), prepare.sparsity_out(2)
+        evaluate = self._evaluate_function(lay, horizon, f"{name}_evaluate")
+        cold = ca.Function(f"{name}_cold_guess", [x0, ur], [horizon.cold_guess])
+        # Bounds (epsilon, hard or soft (33)) are inputs, not constants: one compiled library serves them all.
+        self._row_ub = ca.DM(problem.ubg[lay.row])
+        self._sigma_ub = ca.DM(problem.ubx[lay.sigma[-1]])
+        functions = [prepare, evaluate, cold]
+        if codegen == "vm":
+            functions = [f.expand() for f in functions]  # the SX VM is several times faster than the MX one
+        (self.prepare, self.evaluate, self.cold), self.compiled = compile_functions(functions, name, codegen)
+        if not self.compiled and codegen != "vm":
+            self.prepare, self.evaluate, self.cold = (f.expand() for f in (self.prepare, self.evaluate, self.cold))
+
+        if qpsol == "hpipm":
+            # "speed" mode: HPIPM's tolerances stay 1e-8 and the step's residuals are checked below, so the
+            # robust mode's extra factorization safeguards buy nothing on this well-conditioned QP.
+            qp_opts: dict[str, Any] = {**lay.hpipm_structure(), "error_on_fail": False,
+                                       "hpipm": {"mode": "speed", "iter_max": qp_iter_max}}
+        elif qpsol == "daqp":
+            qp_opts = {"error_on_fail": False, "daqp": {"eps_prox": 1e-6}}
+        else:
+            qp_opts = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False,
+                       "max_iter": qp_iter_max}
+        self.qp = ca.conic(f"{name}_qp", qpsol, {"h": hessian_sp, "a": jac_sp}, qp_opts)
+        self.nw, self.npar = lay.nw, 3 + ur.numel()
+        self._mw, _ = shift_matrices(lay, fraction)
+        self.warm = self._step("warm", f"{name}_warm")
+        self.iterate = self._step("iterate", f"{name}_iterate")
+        self.cold_step = self._step("cold", f"{name}_cold")
+        # The batched path: the warm (0) or the cold (1) step per column, mapped over the batch.
+        self.any = ca.Function.conditional(f"{name}_any", [self.warm], self.cold_step)
+        self._mapped: dict[tuple[str, int, int], ca.Function] = {}
+
+    @staticmethod
+    def _prepare_function(lay: PlanLayout, horizon: HorizonExpressions, stage: ca.Function,
+                          name: str) -> ca.Function:
+        """``(w, u_r) -> (H, grad, A, g)``: the QP's matrices at ``w``, stage by stage.
+
+        One SX Function linearizes a stage (its gap's Jacobian in ``(X_k, s_k)``, the Gauss-Newton block
+        ``2 J_r^T J_r`` of its cost's residuals, its cost's gradient); it is mapped over the ``N`` stages (a loop in
+        the generated code) and the blocks are scattered into the stage-wise sparse ``H`` and ``A`` by one gather of
+        nonzeros each.
+        """
+        n = lay.n
+        xk, sk = ca.SX.sym("X", 4), ca.SX.sym("s", 2)
+        ur0, ur1 = ca.SX.sym("ur0", 2), ca.SX.sym("ur1", 2)
+        x_next, q, r = stage(xk[:3], sk, ur0, ur1)
+        z = ca.vertcat(xk, sk)
+        f_k = ca.vertcat(x_next, xk[3])
+        j_r = ca.jacobian(r, z)
+        lin = ca.Function("stage_lin", [xk, sk, ur0, ur1],
+                          [ca.densify(ca.jacobian(f_k, z)), ca.densify(2 * ca.mtimes(j_r.T, j_r)),
+                           ca.densify(ca.gradient(q, z))])
+        w, ur = horizon.w, horizon.ur
+        blocks = ca.reshape(w[:6 * n], 6, n)
+        urs = ca.reshape(ur, 2, n + 1)
+        jac, hess, grad = lin.map(n, "serial")(blocks[:4, :], blocks[4:6, :], urs[:, :n], urs[:, 1:])
+        x_end = w[6 * n:]
+        term_grad = ca.gradient(horizon.exact_quadratic, w)[6 * n:]
+        # The terminal block: the exact Hessian of the (quadratic) terminal and slack terms, a constant.
+        quadratic = ca.Function("quadratic", [w], [horizon.exact_quadratic])
+        t_sym = ca.SX.sym("t", 4)
+        term_hess = np.asarray(ca.evalf(ca.hessian(quadratic(ca.vertcat(ca.SX.zeros(6 * n), t_sym)), t_sym)[0]))
+        nodes = ca.horzcat(blocks[:4, 1:], x_end)  # X_1 .. X_N
+        row_jac = ca.vertcat(2 * nodes[:2, :], ca.MX.zeros(1, n), -ca.MX.ones(1, n))  # d r_k / d X_k
+
+        # Values: [vec(jac) (24 N), vec(row_jac) (4 N), -1]; triplets of A refer to them by index.
+        a_rows, a_cols, a_vals = [], [], []
+        for k in range(n):
+            cols = np.concatenate((lay.x[k], lay.u[k]))
+            for i in range(4):
+                for j in range(6):
+                    a_rows.append(lay.gap[k, i]), a_cols.append(cols[j]), a_vals.append(24 * k + 4 * j + i)
+                a_rows.append(lay.gap[k, i]), a_cols.append(lay.x[k + 1, i]), a_vals.append(28 * n)
+            for j in range(4):
+                a_rows.append(lay.row[k]), a_cols.append(lay.x[k + 1, j]), a_vals.append(24 * n + 4 * k + j)
+        a_values = ca.vertcat(ca.vec(jac), ca.vec(row_jac), -1)
+        # Values: [vec(hess) (36 N), the terminal block (16)].
+        h_rows, h_cols, h_vals = [], [], []
+        for k in range(n + 1):
+            cols = np.concatenate((lay.x[k], lay.u[k])) if k < n else lay.x[n]
+            size = len(cols)
+            for j in range(size):
+                for i in range(size):
+                    if k == n and term_hess[i, j] == 0:
+                        continue
+                    h_rows.append(cols[i]), h_cols.append(cols[j])
+                    h_vals.append(36 * k + 6 * j + i if k < n else 36 * n + 4 * j + i)
+        h_values = ca.vertcat(ca.vec(hess), ca.vec(ca.DM(term_hess)))
+        a_matrix = RealTimeIteration._scatter(lay.ng, lay.nw, a_rows, a_cols, a_vals, a_values)
+        h_matrix = RealTimeIteration._scatter(lay.nw, lay.nw, h_rows, h_cols, h_vals, h_values)
+        gradient = ca.vertcat(ca.vec(grad), term_grad)
+        return ca.Function(name, [w, ur], [h_matrix, gradient, a_matrix, horizon.g], ["w", "ur"],
+                           ["H", "grad", "A", "g"])
+
+    @staticmethod
+    def _scatter(nrow: int, ncol: int, rows: list, cols: list, value_index: list, values: ca.MX) -> ca.MX:
+        """The sparse matrix with entry ``values[value_index[t]]`` at ``(rows[t], cols[t])`` (one gather)."""
+        sparsity, mapping = ca.Sparsity.triplet(nrow, ncol, [int(r) for r in rows], [int(c) for c in cols], False)
+        order = np.asarray(value_index)[np.asarray(mapping, dtype=int)]  # mapping[nz]: the triplet of nonzero nz
+        return ca.MX(sparsity, values[order.tolist()])
+
+    @staticmethod
+    def _evaluate_function(lay: PlanLayout, horizon: HorizonExpressions, name: str) -> ca.Function:
+        """``(w, x0, u_r, row_ub, sigma_ub) -> (cost, infeasibility, sigma_N)``: the plan's cost (26) and primal
+        infeasibility (the largest shooting gap, deviation from the measurement, violated (32)-(33) row or bound)."""
+        w, g = horizon.w, horizon.g
+        row_ub, sigma_ub = ca.MX.sym("row_ub", lay.n), ca.MX.sym("sigma_ub")
+        gap = g[np.asarray(lay.gap).ravel().tolist()]
+        s_all = w[np.asarray(lay.u).ravel().tolist()]
+        sigma = w[lay.sigma.tolist()]
+        # An infinite row bound (terminal_constraint="none") gives -inf, which max() ignores.
+        violation = ca.vertcat(ca.mmax(ca.fabs(gap)), ca.mmax(ca.fabs(w[:3] - horizon.x0)),
+                               ca.mmax(g[lay.row.tolist()] - row_ub), ca.mmax(ca.fabs(s_all)) - 1.0,
+                               -ca.mmin(sigma), ca.mmax(sigma) - sigma_ub, 0)
+        return ca.Function(name, [w, horizon.x0, horizon.ur, row_ub, sigma_ub],
+                           [horizon.f, ca.mmax(violation), w[int(lay.sigma[-1])]],
+                           ["w", "x0", "ur", "row_ub", "sigma_ub"], ["cost", "infeasibility", "sigma"])
+
+    def _step(self, kind: str, name: str) -> ca.Function:
+        """One RTI step ``(w_in, p) -> (w, info)``: from the shifted ``w_in`` (``"warm"``), from ``w_in`` itself
+        (``"iterate"``: another iteration at the same time) or from law (28) rolled out (``"cold"``)."""
+        pb, lay = self.problem, self.problem.layout
+        w_in, p = ca.MX.sym("w_in", self.nw), ca.MX.sym("p", self.npar)
+        x0, ur = p[:3], p[3:]
+        if kind == "warm":
+            w_lin = ca.mtimes(self._mw, w_in)
+            # theta_e is wrapped in the observation but continuous in the plan: move the plan onto the measured
+            # branch (the QP's matrices are 2 pi-periodic in theta_e, so this changes no linearization).
+            theta = np.asarray(lay.x)[:, 2]
+            turn = 2 * math.pi * ca.floor((w_lin[int(theta[0])] - x0[2]) / (2 * math.pi) + 0.5)
+            mask = np.zeros(self.nw)
+            mask[theta] = 1.0
+            w_lin = w_lin - turn * ca.DM(mask)
+        elif kind == "iterate":
+            w_lin = w_in
+        else:
+            w_lin = self.cold(x0, ur)
+        # Preparation phase.
+        hessian, grad, jac_g, g = self.prepare(w_lin, ur)
+        lbx = ca.vertcat(x0 - w_lin[:3], ca.DM(pb.lbx[3:]) - w_lin[3:])
+        ubx = ca.vertcat(x0 - w_lin[:3], ca.DM(pb.ubx[3:]) - w_lin[3:])
+        lba, uba = ca.DM(pb.lbg) - g, ca.DM(pb.ubg) - g
+        # Feedback phase: the measurement is in the bounds of dX_0.
+        sol = self.qp(h=hessian, g=grad, a=jac_g, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+        dw, lam_a, lam_x = sol["x"], sol["lam_a"], sol["lam_x"]
+        w_new = w_lin + dw
+        # The QP's own residuals: the honest status of the step (is dw the QP's solution?).
+        a_dw = ca.mtimes(jac_g, dw)
+        primal = ca.mmax(ca.vertcat(ca.fmax(lba - a_dw, 0), ca.fmax(a_dw - uba, 0),
+                                    ca.fmax(lbx - dw, 0), ca.fmax(dw - ubx, 0)))
+        dual = ca.mmax(ca.fabs(ca.mtimes(hessian, dw) + grad + ca.mtimes(jac_g.T, lam_a) + lam_x))
+        dual = dual / ca.fmax(1.0, ca.mmax(ca.fabs(grad)))
+        cost, infeasibility, sigma = self.evaluate(w_new, x0, ur, self._row_ub, self._sigma_ub)
+        u0 = lay.u[0]
+        info = ca.vertcat(w_new[int(u0[0])], w_new[int(u0[1])], cost, infeasibility, sigma, primal, dual,
+                          ca.mmax(ca.fabs(dw)))
+        return ca.Function(name, [w_in, p], [w_new, info], ["w_in", "p"], ["w", "info"])
+
+    def mapped(self, kind: str, n: int, threads: int) -> ca.Function:
+        """The step ``kind`` (``"any"``: the conditional warm/cold step, flag first; ``"iterate"``) mapped over
+        ``n`` columns on ``threads`` threads, built once per size."""
+        key = (kind, n, threads)
+        fn = self._mapped.get(key)
+        if fn is None:
+            base = self.any if kind == "any" else self.iterate
+            fn = base.map(n, "thread", threads) if threads > 1 and n > 1 else base.map(n, "serial")
+            self._mapped[key] = fn
+        return fn
+
+    def solve_one(self, w_prev: Any, p: ca.DM, cold: bool, max_iter: int, cold_max_iter: int,
+                  tol: float) -> tuple[Any, np.ndarray, int]:
+        """The step of one env: cold (law (28) rolled out) or warm (the shifted previous plan), then more iterations at
+        the same time while the step's inf-norm exceeds ``tol``, at most ``max_iter`` (``cold_max_iter``) in all.
+
+        :return: the plan (DM), its :data:`INFO_FIELDS` and the number of QP steps taken.
+        """
+        w, info = (self.cold_step if cold else self.warm).call([w_prev, p])
+        info = np.asarray(info).ravel()
+        cap = cold_max_iter if cold else max_iter
+        count = 1
+        while count < cap and info[7] > tol and np.all(np.isfinite(info)):
+            w, info = self.iterate.call([w, p])
+            info = np.asarray(info).ravel()
+            count += 1
+        return w, info, count
