@@ -8,8 +8,17 @@ Examples::
     wmr-benchmark --policy terminal --policy agents/models/ppo-command --suite paper --duration 5
 
 Writes ``summary.md`` and ``summary.csv`` (mean and std over seeds per policy and scenario), ``episodes.csv``
-(one row per episode), ``figures/<scenario>.png`` (trajectories of all policies overlaid, position and heading
-errors; first seed) and ``figures/learning_curves.png`` (the agents' evaluation returns during training).
+(one row per episode, with its normalized score and cost ratio), ``statistics.md``/``statistics.csv`` (per scenario
+group and policy family: IQM of the normalized score with its 95 % stratified-bootstrap CI, probability of
+improvement over ADRC+MPC, ...; :mod:`agents.statistics`), ``scores.md`` (the score per scenario),
+``figures/<scenario>.png`` (trajectories of all policies overlaid, position and heading errors; first seed),
+``figures/profile-<group>.png`` (performance profiles) and ``figures/learning_curves.png`` (the agents' evaluation
+returns during training, with ADRC+MPC's and the feed-forward's level on the same episodes). With ``--video``,
+``videos/<scenario>.mp4``: the baselines and the best agent side by side on each paper scenario.
+
+``adrc-mpc`` (score 1, and the cost ratio's denominator) and ``feedforward`` (score 0) are always run, whether
+asked for or not. A directory of seeds (``agents/models/ppo-residual-mpc/seed0``, ``seed1``, ...) is one policy
+family: each seed is benchmarked, and the statistics treat the seeds as runs.
 
 The default suite is the four paper scenarios (``disturbance="paper"``, deterministic, so one seed) plus held-out
 random references (``scenario="random"``, ``disturbance="random"``, seeds :data:`HELD_OUT_SEEDS`, never used in
@@ -30,15 +39,15 @@ import numpy as np
 
 import wmr_gym  # noqa: F401  (registers WMRTrack-v0)
 from agents.parallel import BACKENDS, run_tasks
+from agents.statistics import BASELINE, TRIVIAL, add_scores, group_statistics, per_scenario_scores
 from baselines.metrics import episode_metrics, summarize
-from baselines.policies import BASELINES as BASELINE_REGISTRY
+from baselines.policies import BASELINES
 from baselines.plots import plot_comparison
 from baselines.rollout import Trajectory, rollout
 from wmr_gym.references import PAPER_SCENARIOS
 
 #: Seeds of the benchmark's held-out random references (training uses seeds < 100, its evaluation 10000-10005).
 HELD_OUT_SEEDS = tuple(range(20_000, 20_010))
-BASELINES = tuple(BASELINE_REGISTRY)
 SUITES = ("default", "paper", "random", "tiny")
 MODELS_DIR = Path(__file__).parent / "models"
 
@@ -108,19 +117,24 @@ class PolicySpec:
     :raises ValueError: neither a baseline nor a loadable agent.
     """
 
-    def __init__(self, spec: str | Path) -> None:
+    def __init__(self, spec: str | Path, family: str | None = None, run: str | None = None) -> None:
         text = str(spec)
         self.agent: Any = None
         if text in BASELINES:
             self.name = text
         else:
             if not Path(text).exists():
-                raise ValueError(f"policy {text!r} is neither a baseline {list(BASELINES)} nor an existing run or "
-                                 "model directory")
+                raise ValueError(f"policy {text!r} is neither a baseline {list(BASELINES)} nor an existing "
+                                 "run or model directory")
             from agents.saved import load_agent  # torch and SB3 only when an agent is benchmarked
 
             self.agent = load_agent(text)
-            self.name = self.agent.name
+            self.name = self.agent.name if family is None else f"{family}/{run}"
+        #: The statistics' grouping: the family (an agent's seeds together) and this spec's run in it.
+        self.family = family or self.name
+        self.run = run or "0"
+        #: Whether this spec is one seed of a family (its name is ``family/run``).
+        self.grouped = family is not None
         self.path = None if self.agent is None else Path(text)
         #: What rebuilds this spec in another process (a worker of the local pool or a Ray task).
         self.source = text
@@ -163,16 +177,47 @@ def evaluate(spec: PolicySpec, item: SuiteItem) -> tuple[list[dict[str, Any]], l
     return rows, trajectories
 
 
-def evaluate_job(source: str, item: SuiteItem) -> tuple[list[dict[str, Any]], Trajectory]:
+def evaluate_job(source: str, item: SuiteItem, family: str | None = None, run: str | None = None,
+                 keep: str = "first") -> tuple[list[dict[str, Any]], list[Trajectory]]:
     """:func:`evaluate` as a picklable job for :func:`agents.parallel.run_tasks`: the policy is rebuilt from its
-    source in the worker, and only the first seed's trajectory (for the figures) travels back."""
-    rows, trajectories = evaluate(PolicySpec(source), item)
-    return rows, trajectories[0]
+    source in the worker, and only the first seed's trajectory (for the figures; ``keep="all"``: every one)
+    travels back."""
+    spec = PolicySpec(source, family, run)
+    rows, trajectories = evaluate(spec, item)
+    for row in rows:
+        row["family"], row["run"] = spec.family, spec.run
+    return rows, (trajectories if keep == "all" else trajectories[:1])
+
+
+def expand_policies(policies: Sequence[str | Path | PolicySpec]) -> list[PolicySpec]:
+    """Specs of every policy: a directory of seed directories (``<family>/seed<k>/config.json``) becomes one spec
+    per seed, of family ``<family>``; ``adrc-mpc`` and ``feedforward`` are added when missing (the normalized
+    score needs them)."""
+    specs: list[PolicySpec] = []
+    for p in policies:
+        if isinstance(p, PolicySpec):
+            specs.append(p)
+            continue
+        path = Path(str(p))
+        if str(p) not in BASELINES and path.is_dir() and not (path / "config.json").is_file():
+            seeds = sorted((d for d in path.iterdir() if (d / "config.json").is_file()), key=lambda d: d.name)
+            if not seeds:
+                raise ValueError(f"policy {str(p)!r} is a directory without config.json and without seed "
+                                 "directories holding one")
+            specs += [PolicySpec(d, family=path.name, run=d.name) for d in seeds]
+        else:
+            specs.append(PolicySpec(p))
+    names = {s.name for s in specs}
+    for required in (TRIVIAL, BASELINE):
+        if required not in names:
+            specs.insert(0, PolicySpec(required))
+    return specs
 
 
 #: The table's columns: (metric, header, format).
 TABLE_COLUMNS = (
-    ("return", "return", ".5g"), ("mean_cost_ratio", "mean cost / adrc-mpc's", ".3f"),
+    ("score", "normalized score", ".4f"), ("return", "return", ".5g"),
+    ("mean_cost_ratio", "mean cost / adrc-mpc's", ".3f"),
     ("sse_x_e", "SSE x_e", ".4g"), ("sse_y_e", "SSE y_e", ".4g"), ("sse_theta_e", "SSE θ_e", ".4g"),
     ("rmse_x_e", "RMSE x_e", ".4f"), ("rmse_y_e", "RMSE y_e", ".4f"), ("rmse_theta_e", "RMSE θ_e", ".4f"),
     ("max_position_error_after", "max ‖ξ_e‖ after 10 s", ".4f"), ("max_constraint_value", "max |v|/a+|ω|/b", ".3f"),
@@ -225,20 +270,49 @@ def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
         writer.writerows(rows)
 
 
+def baseline_levels(spec: PolicySpec) -> dict[str, float]:
+    """The baselines' mean return on the agent's training evaluation episodes (``eval/baselines.json``, written by
+    ``wmr-train``), or {} for an older run."""
+    if spec.path is None:
+        return {}
+    directory = spec.path if spec.path.is_dir() else spec.path.parent
+    file = directory / "eval" / "baselines.json"
+    if not file.is_file():
+        return {}
+    import json
+
+    return dict(json.loads(file.read_text())["mean_return"])
+
+
 def plot_learning_curves(specs: Sequence[PolicySpec], path: Path) -> Path | None:
-    """Evaluation return against training steps of every agent that logged one; None if none did."""
-    curves = [(s.name, c) for s in specs if (c := s.learning_curve()) is not None]
-    if not curves:
+    """Evaluation return against training steps of every agent that logged one, one panel per family (its seeds
+    as thin lines, their mean thick), with ADRC+MPC's level on the same evaluation episodes as a dashed line; None
+    if no agent logged a curve."""
+    families: dict[str, list[tuple[PolicySpec, Any]]] = {}
+    for s in specs:
+        c = s.learning_curve()
+        if c is not None:
+            families.setdefault(s.family, []).append((s, c))
+    if not families:
         return None
     from baselines.plots import _pyplot
 
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
-    for name, (steps, mean, std) in curves:
-        ax.plot(steps, mean, label=name)
-        ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
-    ax.set(xlabel="training env steps", ylabel="return (held-out random references)", title="learning curves")
-    ax.legend(fontsize=8)
+    n = len(families)
+    fig, axes = plt.subplots(1, n, figsize=(4.6 * n, 4.2), constrained_layout=True, squeeze=False)
+    for ax, (family, curves) in zip(axes[0], families.items()):
+        for spec, (steps, mean, _) in curves:
+            ax.plot(steps, mean, lw=0.8, alpha=0.6, label=spec.run if len(curves) > 1 else family)
+        if len(curves) > 1 and len({len(c[1][0]) for c in curves}) == 1:
+            ax.plot(curves[0][1][0], np.mean([c[1][1] for c in curves], axis=0), color="k", lw=2, label="mean")
+        levels = baseline_levels(curves[0][0])
+        if BASELINE in levels:
+            ax.axhline(levels[BASELINE], color="tab:red", ls="--", lw=1.2, label=f"{BASELINE} (same episodes)")
+            low = min(levels[BASELINE], min(float(np.min(c[1][1])) for c in curves))
+            ax.set_ylim(low - 0.1 * abs(low), max(0.0, levels[BASELINE] * 0.5 if levels[BASELINE] < 0 else 0.0)
+                        + 0.05 * abs(low))
+        ax.set(xlabel="training env steps", ylabel="mean return, training's evaluation episodes", title=family)
+        ax.legend(fontsize=7)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -248,57 +322,111 @@ def plot_learning_curves(specs: Sequence[PolicySpec], path: Path) -> Path | None
 def run_benchmark(policies: Sequence[str | Path | PolicySpec], suite: Sequence[SuiteItem] | None = None,
                   out_dir: str | Path = "results/agents", figures: bool = True,
                   verbose: bool = False, backend: str = "local", workers: int | None = None,
-                  address: str | None = None) -> list[dict[str, Any]]:
+                  address: str | None = None, video: bool = False, reps: int = 2000) -> list[dict[str, Any]]:
     """Benchmark ``policies`` on ``suite`` and write the tables (and figures) to ``out_dir``.
 
     Every (policy, scenario) pair is one job of :func:`agents.parallel.run_tasks`; the rows come back in the
     same order whatever the backend, so the tables are the same.
 
-    :param policies: baseline names (``adrc-mpc``, ``terminal``), saved-agent paths, or :class:`PolicySpec`.
+    :param policies: baseline names (``adrc-mpc``, ``terminal``, ``feedforward``), saved-agent paths (a run or
+        model directory, or a directory of seed directories), or :class:`PolicySpec`. ``adrc-mpc`` and
+        ``feedforward`` are always run.
     :param suite: the scenarios and seeds; None: :func:`default_suite`.
     :param out_dir: the output directory.
-    :param figures: also draw the comparison figures and learning curves.
+    :param figures: also draw the comparison figures, performance profiles and learning curves.
     :param verbose: print each scenario's progress.
     :param backend: ``"local"`` (a process pool, default), ``"ray"`` or ``"serial"`` (this process).
     :param workers: parallel jobs (default: the CPUs; with Ray and no address, the local instance's CPUs).
     :param address: an existing Ray cluster's address, for ``backend="ray"``.
-    :return: one metrics row per policy, scenario and seed (``cost_ratio`` against ``adrc-mpc`` where present).
+    :param video: also render ``videos/<scenario>.mp4`` of the baselines and the best agent family's first run on
+        each paper scenario of the suite (:mod:`agents.video`).
+    :param reps: bootstrap repetitions of the statistics.
+    :return: one metrics row per policy, scenario and seed, with ``score`` (normalized: 0 feed-forward, 1
+        ADRC+MPC) and ``cost_ratio`` (cost over ADRC+MPC's on the same episode).
     """
 
-    specs = [p if isinstance(p, PolicySpec) else PolicySpec(p) for p in policies]
-    if not specs:
-        raise ValueError("run_benchmark needs at least one policy")
+    specs = expand_policies(policies)
     names = [s.name for s in specs]
     if len(set(names)) != len(names):
         raise ValueError(f"policy names must be distinct, got {names}; rename an agent's directory")
     suite = default_suite() if suite is None else list(suite)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [(spec.source, item) for item in suite for spec in specs]
+    jobs = [(spec.source, item, *((spec.family, spec.run) if spec.grouped else (None, None)))
+            for item in suite for spec in specs]
     if verbose:
         print(f"{len(jobs)} jobs ({len(specs)} policies x {len(suite)} scenarios) on backend={backend!r}", flush=True)
     results = iter(run_tasks(evaluate_job, jobs, backend=backend, workers=workers, address=address))
     rows: list[dict[str, Any]] = []
     for item in suite:
         first: list[Trajectory] = []
-        for _ in specs:
-            item_rows, trajectory = next(results)
+        for spec in specs:
+            item_rows, trajectories = next(results)
             rows += item_rows
-            first.append(trajectory)
+            # The figures overlay the baselines and each family's first run.
+            if spec.run == "0" or spec.run == min(s.run for s in specs if s.family == spec.family):
+                first.append(trajectories[0])
         if figures:
             slug = item.label.split(" ")[0]
             plot_comparison(first, out / "figures" / f"{slug}.png", title=f"{item.label}: seed {item.seeds[0]}")
-    add_cost_ratio(rows)
+    add_scores(rows)
     summary = summarize(rows)
     add_mean_cost_ratio(summary)
+    groups = scenario_groups(suite)
+    stats, matrices = group_statistics(rows, groups, reps=reps)
     _write_csv(out / "episodes.csv", rows)
     _write_csv(out / "summary.csv", summary)
+    _write_csv(out / "statistics.csv", stats)
     (out / "summary.md").write_text(markdown_table(summary))
+    from agents.statistics import statistics_markdown
+
+    (out / "statistics.md").write_text(statistics_markdown(stats))
+    (out / "scores.md").write_text(scores_markdown(per_scenario_scores(rows), [i.label for i in suite]))
     if any(spec.agent is not None for spec in specs):
         (out / "training.md").write_text(training_costs(specs))
     if figures:
+        from agents.statistics import plot_performance_profiles
+
+        for group, group_matrices in matrices.items():
+            plot_performance_profiles(group_matrices, out / "figures" / f"profile-{group.split(' ')[0]}.png",
+                                      title=f"performance profiles: {group}")
         plot_learning_curves(specs, out / "figures" / "learning_curves.png")
+    if video:
+        from agents.video import render_videos
+
+        render_videos(specs, suite, stats, out / "videos", backend=backend, workers=workers)
     return rows
+
+
+def scenario_groups(suite: Sequence[SuiteItem]) -> dict[str, list[str]]:
+    """The statistics' scenario groups: the paper scenarios together (one task each), and every other suite item
+    on its own (its seeds are the tasks)."""
+    paper = [i.label for i in suite if i.scenario in PAPER_SCENARIOS]
+    groups = {"paper": paper} if paper else {}
+    for item in suite:
+        if item.scenario not in PAPER_SCENARIOS:
+            groups[item.label] = [item.label]
+    return groups
+
+
+def scores_markdown(cells: Sequence[dict[str, Any]], scenarios: Sequence[str]) -> str:
+    """A table of the normalized score, policies x scenarios: IQM over runs x episodes (min where there are
+    several)."""
+    families = list(dict.fromkeys(c["policy"] for c in cells))
+    index = {(c["policy"], c["scenario"]): c for c in cells}
+    lines = ["| policy | " + " | ".join(scenarios) + " |", "|---|" + "---|" * len(scenarios)]
+    for f in families:
+        out = []
+        for sc in scenarios:
+            c = index.get((f, sc))
+            if c is None:
+                out.append("-")
+            elif c["n"] > 1:
+                out.append(f"{c['iqm']:.4f} (min {c['min']:.4f})")
+            else:
+                out.append(f"{c['iqm']:.4f}")
+        lines.append(f"| {f} | " + " | ".join(out) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def training_costs(specs: Sequence[PolicySpec]) -> str:
@@ -320,8 +448,11 @@ def training_costs(specs: Sequence[PolicySpec]) -> str:
 
 
 def shipped_models() -> list[Path]:
-    """The agent directories under ``agents/models`` (each with a ``config.json``)."""
-    return sorted(p.parent for p in MODELS_DIR.glob("*/config.json"))
+    """The agents under ``agents/models``: directories with a ``config.json``, or families of seed directories
+    (``<family>/seed<k>/config.json``)."""
+    singles = {p.parent for p in MODELS_DIR.glob("*/config.json")}
+    families = {p.parent.parent for p in MODELS_DIR.glob("*/*/config.json")} - singles
+    return sorted(singles | families)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -334,6 +465,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="cut every episode to this many seconds")
     p.add_argument("--out", default="results/agents", help="output directory (default: results/agents)")
     p.add_argument("--no-figures", action="store_true", help="tables only")
+    p.add_argument("--video", action="store_true",
+                   help="also render videos/<scenario>.mp4: the baselines and the best agent side by side on each "
+                        "paper scenario")
     p.add_argument("--backend", choices=BACKENDS, default="local",
                    help="where episodes run: local process pool (default), ray, or serial")
     p.add_argument("--workers", type=int, help="parallel jobs (default: the CPUs)")
@@ -347,8 +481,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.duration is not None and not args.duration > 0:
         p.error(f"argument --duration: must be a positive number of seconds, got {args.duration}")
     policies = args.policy or [*BASELINES, *map(str, shipped_models())]
+    if args.video and args.suite == "random":
+        p.error("argument --video: renders the paper scenarios; use --suite default or paper")
     try:
-        specs = [PolicySpec(x) for x in policies]
+        specs = expand_policies(policies)
     except ValueError as exc:
         p.error(f"argument --policy: {exc}")
     if args.seeds and args.suite == "paper":
@@ -360,8 +496,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.workers is not None and args.workers < 1:
         p.error(f"argument --workers: must be >= 1, got {args.workers}")
     run_benchmark(specs, suite, args.out, figures=not args.no_figures, verbose=True, backend=args.backend,
-                  workers=args.workers, address=args.address)
+                  workers=args.workers, address=args.address, video=args.video)
     print((Path(args.out) / "summary.md").read_text())
+    print((Path(args.out) / "statistics.md").read_text())
+    print("normalized score per scenario (0 = feed-forward u_c = u_r, 1 = adrc-mpc on the same episode):")
+    print((Path(args.out) / "scores.md").read_text())
 
 
 if __name__ == "__main__":

@@ -1,31 +1,161 @@
 """Run configurations: one versioned TOML file per algorithm and mode in ``agents/configs`` (rl-baselines3-zoo's
 layout), read with the stdlib ``tomllib``, then overridden from the command line and saved resolved with the run.
 
-A file has ``algo``, ``mode`` and the tables ``[run]`` (wrapper, normalization and schedule settings),
-``[env]`` (the training env's ``gym.make`` kwargs), ``[hyperparams]`` (the SB3 algorithm's constructor
-arguments) and ``[policy_kwargs]``.
+A file has ``algo``, ``mode`` and the tables ``[run]`` (wrapper, normalization and schedule settings: the typed
+:class:`RunConfig`), ``[env]`` (the training env's ``gym.make`` kwargs), ``[hyperparams]`` (the SB3 algorithm's
+constructor arguments) and ``[policy_kwargs]``. Every table is checked: an unknown key anywhere (``n_env = 4`` in
+``[run]``, a misspelt env kwarg, a hyperparameter the algorithm does not take) is a ``ValueError`` naming the key
+and the valid ones, and every ``[run]`` value is checked by :mod:`wmr_gym.validation`.
+
+:func:`load_config` returns the configuration as a plain dict (``asdict`` of :class:`RunConfig` under ``"run"``),
+the form that is saved in a run's ``config.json`` and read back by :mod:`agents.saved`.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
+import inspect
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import tomllib
 
+from wmr_gym.validation import check_choice, check_nonnegative, check_positive, check_whole
+
 CONFIG_DIR = Path(__file__).parent / "configs"
 ALGOS = ("ppo", "sac", "td3", "tqc")
 MODES = ("command", "residual")
+#: How training envs are vectorized: the native vector env behind SB3's VecEnv (default, fast), or SB3's
+#: DummyVecEnv of single envs.
+VEC_ENVS = ("native", "dummy")
+TOP_LEVEL_KEYS = ("algo", "mode", "run", "env", "hyperparams", "policy_kwargs")
+
+
+def _check_bool(name: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be true or false, got {value!r}")
+    return value
+
+
+@dataclass
+class RunConfig:
+    """The ``[run]`` table: everything about a run that is not the env or the algorithm.
+
+    :param base: residual mode's base policy (a key of :data:`baselines.policies.BASELINES`).
+    :param base_kwargs: passed to the base's ``from_env`` (e.g. ``{batch = "map"}`` for ADRC+MPC).
+    :param residual_scale: factor on the agent's residual, in ``(0, 2]``.
+    :param residual_gate: the residual's error gate [m] (:mod:`agents.residual`); 0: none.
+    :param residual_penalty: weight of the residual's size in the training reward; 0: none.
+    :param zero_init: start the actor's mean at zero (residual mode: the untrained agent is the base).
+    :param n_envs: training envs (robots of the native vector env).
+    :param timesteps: total env steps.
+    :param normalize_obs: VecNormalize the observation.
+    :param normalize_reward: VecNormalize the reward (training only).
+    :param eval_freq: env steps (all envs together) between evaluations on the held-out evaluation seeds.
+    :param eval_episodes: episodes per evaluation (one per evaluation seed).
+    :param checkpoint_freq: env steps between checkpoints.
+    :param critic_warmup_steps: env steps during which the actor stays at its initial weights.
+    :param vec_env: ``native`` (the native vector env, default) or ``dummy`` (SB3's DummyVecEnv).
+    """
+
+    base: str = "adrc-mpc"
+    base_kwargs: dict[str, Any] = field(default_factory=dict)
+    residual_scale: float = 0.25
+    residual_gate: float = 0.0
+    residual_penalty: float = 0.0
+    zero_init: bool = True
+    n_envs: int = 1
+    timesteps: int = 100_000
+    normalize_obs: bool = True
+    normalize_reward: bool = True
+    eval_freq: int = 10_000
+    eval_episodes: int = 6
+    checkpoint_freq: int = 50_000
+    critic_warmup_steps: int = 0
+    vec_env: str = "native"
+
+    def __post_init__(self) -> None:
+        from baselines.policies import BASELINES
+
+        self.base = check_choice("[run] base", self.base, list(BASELINES))
+        if not isinstance(self.base_kwargs, dict):
+            raise ValueError(f"[run] base_kwargs must be a table, got {self.base_kwargs!r}")
+        self.residual_scale = check_positive("[run] residual_scale", self.residual_scale, high=2.0)
+        self.residual_gate = check_nonnegative("[run] residual_gate", self.residual_gate, high=100.0, unit="m")
+        self.residual_penalty = check_nonnegative("[run] residual_penalty", self.residual_penalty, high=1e6)
+        for name in ("zero_init", "normalize_obs", "normalize_reward"):
+            setattr(self, name, _check_bool(f"[run] {name}", getattr(self, name)))
+        for name in ("n_envs", "timesteps", "eval_freq", "eval_episodes", "checkpoint_freq"):
+            setattr(self, name, check_whole(f"[run] {name}", getattr(self, name), low=1))
+        self.n_envs = check_whole("[run] n_envs", self.n_envs, low=1, high=4096)
+        self.critic_warmup_steps = check_whole("[run] critic_warmup_steps", self.critic_warmup_steps, low=0)
+        self.vec_env = check_choice("[run] vec_env", self.vec_env, VEC_ENVS)
+
+    @classmethod
+    def from_table(cls, table: dict[str, Any], where: str = "[run]") -> "RunConfig":
+        """:raises ValueError: an unknown key (naming it and the valid ones) or a bad value."""
+        valid = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(table) - set(valid))
+        if unknown:
+            raise ValueError(f"{where} has unknown key(s) {unknown}; valid keys: {valid}")
+        return cls(**table)
+
 
 #: Defaults of ``[run]`` for settings a file leaves out.
-RUN_DEFAULTS: dict[str, Any] = {
-    "base": "adrc-mpc", "residual_scale": 0.25, "zero_init": True, "n_envs": 1, "timesteps": 100_000,
-    "normalize_obs": True, "normalize_reward": True, "eval_freq": 10_000, "eval_episodes": 5,
-    "checkpoint_freq": 50_000, "critic_warmup_steps": 0,
-}
+RUN_DEFAULTS: dict[str, Any] = dataclasses.asdict(RunConfig())
 #: The training env, unless the file says otherwise: randomized references and disturbances.
 ENV_DEFAULTS: dict[str, Any] = {"scenario": "random", "disturbance": "random"}
+
+
+def env_keys() -> list[str]:
+    """The keyword arguments ``gym.make("WMRTrack-v0", ...)`` takes (read from the env's signature)."""
+    from wmr_gym.env import WMRTrackEnv
+
+    params = inspect.signature(WMRTrackEnv.__init__).parameters
+    return [n for n, p in params.items() if n != "self" and p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)]
+
+
+def check_env_table(table: dict[str, Any], where: str = "[env]") -> dict[str, Any]:
+    """:raises ValueError: a key the env does not take, naming it and the valid ones."""
+    valid = env_keys()
+    unknown = sorted(set(table) - set(valid))
+    if unknown:
+        raise ValueError(f"{where} has unknown key(s) {unknown}; valid keys (WMRTrack-v0's kwargs): {valid}")
+    return dict(table)
+
+
+#: Constructor arguments ``agents.algos.make_model`` sets itself, and the extras it understands.
+_SET_BY_MAKE_MODEL = {"self", "policy", "env", "policy_kwargs", "seed", "device", "tensorboard_log", "verbose",
+                      "_init_setup_model"}
+_EXTRA_HYPERPARAMS = {"td3": {"action_noise_sigma"}, "sac": {"action_noise_sigma"}, "tqc": {"action_noise_sigma"}}
+
+
+def check_hyperparams(algo: str, table: dict[str, Any]) -> dict[str, Any]:
+    """:raises ValueError: a key that is not a constructor argument of the algorithm, naming the valid ones."""
+    from agents.algos import algo_class
+
+    cls = algo_class(algo)
+    valid = sorted((set(inspect.signature(cls.__init__).parameters) - _SET_BY_MAKE_MODEL)
+                   | _EXTRA_HYPERPARAMS.get(algo, set()))
+    unknown = sorted(set(table) - set(valid))
+    if unknown:
+        raise ValueError(f"[hyperparams] has unknown key(s) {unknown} for {algo}; valid keys: {valid}")
+    return copy.deepcopy(table)
+
+
+def check_policy_kwargs(algo: str, table: dict[str, Any]) -> dict[str, Any]:
+    """:raises ValueError: a key the algorithm's ``MlpPolicy`` does not take, naming the valid ones."""
+    from agents.algos import algo_class
+
+    policy = algo_class(algo).policy_aliases["MlpPolicy"]
+    valid = sorted(set(inspect.signature(policy.__init__).parameters)
+                   - {"self", "observation_space", "action_space", "lr_schedule"})
+    unknown = sorted(set(table) - set(valid))
+    if unknown:
+        raise ValueError(f"[policy_kwargs] has unknown key(s) {unknown} for {algo}'s MlpPolicy; valid keys: {valid}")
+    return copy.deepcopy(table)
 
 
 def config_path(algo: str, mode: str) -> Path:
@@ -33,20 +163,41 @@ def config_path(algo: str, mode: str) -> Path:
 
     :raises ValueError: unknown algorithm or mode.
     """
-    if algo not in ALGOS:
-        raise ValueError(f"algo={algo!r} is not known; valid choices: {list(ALGOS)}")
-    if mode not in MODES:
-        raise ValueError(f"mode={mode!r} is not known; valid choices: {list(MODES)}")
+    check_choice("algo", algo, ALGOS)
+    check_choice("mode", mode, MODES)
     return CONFIG_DIR / f"{algo}-{mode}.toml"
 
 
+def resolve_tables(algo: str, mode: str, raw: dict[str, Any], where: str = "config") -> dict[str, Any]:
+    """A configuration dict from raw tables, every table checked (see the module docstring).
+
+    :raises ValueError: an unknown key or a bad value anywhere.
+    """
+    unknown = sorted(set(raw) - set(TOP_LEVEL_KEYS))
+    if unknown:
+        raise ValueError(f"{where} has unknown top-level key(s) {unknown}; valid: algo, mode, [run], [env], "
+                         "[hyperparams], [policy_kwargs]")
+    for key in ("run", "env", "hyperparams", "policy_kwargs"):
+        if not isinstance(raw.get(key, {}), dict):
+            raise ValueError(f"{where}: [{key}] must be a table, got {raw[key]!r}")
+    run = RunConfig.from_table(raw.get("run", {}))
+    return {
+        "algo": algo, "mode": mode,
+        "run": dataclasses.asdict(run),
+        "env": check_env_table({**ENV_DEFAULTS, **raw.get("env", {})}),
+        "hyperparams": check_hyperparams(algo, raw.get("hyperparams", {})),
+        "policy_kwargs": check_policy_kwargs(algo, raw.get("policy_kwargs", {})),
+    }
+
+
 def load_config(algo: str, mode: str, path: str | Path | None = None) -> dict[str, Any]:
-    """Read a run configuration, with :data:`RUN_DEFAULTS` and :data:`ENV_DEFAULTS` filled in.
+    """Read a run configuration, with :class:`RunConfig`'s and :data:`ENV_DEFAULTS`' defaults filled in.
 
     :param algo: the algorithm (``ppo``, ``sac``, ``td3``, ``tqc``).
     :param mode: ``command`` or ``residual``.
     :param path: a TOML file to read instead of the shipped ``agents/configs/<algo>-<mode>.toml``.
-    :raises ValueError: the file is missing, unreadable, or names another algorithm or mode.
+    :raises ValueError: the file is missing, unreadable, names another algorithm or mode, or has an unknown key or
+        a bad value in any table.
     """
     file = Path(path) if path is not None else config_path(algo, mode)
     if not file.is_file():
@@ -59,14 +210,9 @@ def load_config(algo: str, mode: str, path: str | Path | None = None) -> dict[st
     for key, want in (("algo", algo), ("mode", mode)):
         if raw.get(key, want) != want:
             raise ValueError(f"config file {str(file)!r} is for {key}={raw[key]!r}, not {want!r}")
-    unknown = set(raw) - {"algo", "mode", "run", "env", "hyperparams", "policy_kwargs"}
-    if unknown:
-        raise ValueError(f"config file {str(file)!r} has unknown keys {sorted(unknown)}; valid: algo, mode, [run], "
-                         "[env], [hyperparams], [policy_kwargs]")
-    return {
-        "algo": algo, "mode": mode, "config_file": str(file),
-        "run": {**RUN_DEFAULTS, **raw.get("run", {})},
-        "env": {**ENV_DEFAULTS, **raw.get("env", {})},
-        "hyperparams": copy.deepcopy(raw.get("hyperparams", {})),
-        "policy_kwargs": copy.deepcopy(raw.get("policy_kwargs", {})),
-    }
+    try:
+        config = resolve_tables(algo, mode, raw, f"config file {str(file)!r}")
+    except ValueError as exc:
+        raise ValueError(f"config file {str(file)!r}: {exc}") from exc
+    config["config_file"] = str(file)
+    return config

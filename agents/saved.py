@@ -24,7 +24,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.vec_env import VecNormalize
 
 from agents.algos import algo_class
-from agents.residual import augment_observation, combine_actions, make_base
+from agents.residual import augment_observation, combine_actions, make_base, residual_gate
 
 WHICH = ("best", "final")
 
@@ -121,6 +121,8 @@ class AgentPolicy:
         self.residual = agent.mode == "residual"
         self.base = make_base(run["base"], env) if self.residual else None
         self.residual_scale = float(run.get("residual_scale", 0.0))
+        self.residual_gate = float(run.get("residual_gate", 0.0))
+        self.layout = env.unwrapped.observation_layout
         self.clips = 0
 
     @property
@@ -147,6 +149,7 @@ class AgentPolicy:
         base_action, _ = self.base.predict(obs, episode_start=episode_start, deterministic=True)
         residual, state = self.agent.model.predict(self._normalize(augment_observation(obs, base_action)), state,
                                                    episode_start, deterministic)
-        action, clipped = combine_actions(base_action, residual, self.residual_scale)
+        gate = residual_gate(obs, self.layout, self.residual_gate)
+        action, clipped = combine_actions(base_action, residual, self.residual_scale, gate)
         self.clips += int(np.sum(clipped))
         return action, state

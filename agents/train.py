@@ -22,6 +22,7 @@ model continues to ``--timesteps`` steps in total)::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import re
@@ -38,9 +39,9 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecNormalize
 
 from agents.algos import algo_class, make_model, zero_init_actor
-from agents.config import ALGOS, MODES, load_config
-from agents.envs import EVAL_SEEDS, make_vec_env, normalize
-from agents.residual import BASES, check_residual_scale
+from agents.config import ALGOS, MODES, VEC_ENVS, RunConfig, load_config
+from agents.envs import EVAL_SEEDS, make_native_env, make_vec_env, normalize
+from baselines.policies import BASELINES
 from wmr_gym.disturbances import DISTURBANCES
 
 DISTURBANCE_CHOICES = tuple(DISTURBANCES)
@@ -117,7 +118,7 @@ def resolve_config(args: argparse.Namespace) -> dict[str, Any]:
     """
     config = load_config(args.algo, args.mode, args.config)
     run, env = config["run"], config["env"]
-    for key in ("base", "residual_scale", "n_envs", "timesteps"):
+    for key in ("base", "residual_scale", "residual_gate", "residual_penalty", "n_envs", "timesteps", "vec_env"):
         value = getattr(args, key)
         if value is not None:
             run[key] = value
@@ -129,15 +130,8 @@ def resolve_config(args: argparse.Namespace) -> dict[str, Any]:
         env["control_dt"] = args.control_dt
     if args.eval_freq is not None:
         run["eval_freq"] = args.eval_freq
-    try:
-        check_residual_scale(run["residual_scale"])
-    except ValueError as exc:
-        raise ValueError(f"argument --residual-scale (or [run] residual_scale): {exc}") from exc
-    if run["base"] not in BASES:
-        raise ValueError(f"base={run['base']!r} is not known; valid choices: {list(BASES)}")
-    for key in ("n_envs", "timesteps", "eval_freq", "eval_episodes", "checkpoint_freq"):
-        if not isinstance(run[key], int) or run[key] < 1:
-            raise ValueError(f"{key} must be a whole number >= 1, got {run[key]!r}")
+    # The typed [run] checks every value again, command-line overrides included.
+    config["run"] = dataclasses.asdict(RunConfig.from_table(run))
     config["seed"] = args.seed
     config["device"] = args.device
     config["init_from"] = args.init_from
@@ -190,12 +184,14 @@ def build_model(config: dict[str, Any], out: Path, resume: bool) -> tuple[BaseAl
     ``config["init_from"]`` when given) or from the latest checkpoint."""
     run, seed = config["run"], config["seed"]
     (out / "monitor").mkdir(parents=True, exist_ok=True)
+    steps = 0
     if resume:
         checkpoint, steps = _latest_checkpoint(out)
-        # A resumed run draws new episodes: seeding with the run's seed again would replay its first ones.
-        venv = make_vec_env(config, run["n_envs"], seed + steps, monitor_dir=str(out / "monitor"))
+    # A resumed run draws new episodes: seeding with the run's seed again would replay its first ones.
+    if run.get("vec_env", "dummy") == "native":
+        venv = make_native_env(config, run["n_envs"], seed + steps)
     else:
-        venv = make_vec_env(config, run["n_envs"], seed, monitor_dir=str(out / "monitor"))
+        venv = make_vec_env(config, run["n_envs"], seed + steps, monitor_dir=str(out / "monitor"))
     if not resume:
         env = normalize(venv, config, training=True)
         model = make_model(config["algo"], env, config["hyperparams"], config["policy_kwargs"], seed,
@@ -239,11 +235,43 @@ def _continue_evaluations(evaluation: EvalCallback, log: Path) -> None:
         evaluation.best_mean_reward = float(np.max(np.mean(data["results"], axis=1)))
 
 
+def eval_seeds(config: dict[str, Any]) -> tuple[int, ...]:
+    """The training evaluation's seeds: ``eval_episodes`` seeds from 10000 on (the benchmark's are 20000 on)."""
+    return tuple(range(EVAL_SEEDS[0], EVAL_SEEDS[0] + int(config["run"]["eval_episodes"])))
+
+
+def make_eval_env(config: dict[str, Any]) -> Any:
+    """The evaluation env: on the native path one robot per evaluation seed (each evaluation runs one episode on
+    each), else a DummyVecEnv of one env cycling through the seeds; never a residual penalty."""
+    seeds = eval_seeds(config)
+    if config["run"].get("vec_env", "dummy") == "native":
+        return make_native_env(config, len(seeds), seeds[0], training=False)
+    return make_vec_env(config, 1, seeds[0], eval_seeds=seeds)
+
+
+def baseline_levels(config: dict[str, Any], names: Sequence[str] = ("adrc-mpc", "feedforward")) -> dict[str, float]:
+    """The baselines' mean return on the training evaluation's episodes (same seeds, env and control period), the
+    levels a learning curve is drawn against."""
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    from baselines.policies import make_baseline
+
+    seeds = eval_seeds(config)
+    levels = {}
+    for name in names:
+        venv = make_native_env({**config, "mode": "command"}, len(seeds), seeds[0], training=False)
+        policy = make_baseline(name, venv.venv.vector_env)
+        mean, _ = evaluate_policy(policy, venv, n_eval_episodes=len(seeds), deterministic=True)
+        levels[name] = float(mean)
+        venv.close()
+    return levels
+
+
 def callbacks(config: dict[str, Any], out: Path, total: int, resume: bool = False) -> CallbackList:
     """Progress bar, evaluation on held-out seeds (best model kept) and checkpoints."""
     run = config["run"]
     n_envs = run["n_envs"]
-    eval_env = normalize(make_vec_env(config, 1, EVAL_SEEDS[0], eval_seeds=EVAL_SEEDS), config, training=False)
+    eval_env = normalize(make_eval_env(config), config, training=False)
     evaluation = SeededEvalCallback(
         eval_env, n_eval_episodes=run["eval_episodes"], eval_freq=max(1, run["eval_freq"] // n_envs),
         best_model_save_path=str(out), log_path=str(out / "eval"), deterministic=True, verbose=0,
@@ -261,7 +289,7 @@ def callbacks(config: dict[str, Any], out: Path, total: int, resume: bool = Fals
 
 
 def train(config: dict[str, Any], out: str | Path, resume: bool = False, final_eval: bool = True,
-          progress: bool = True, final_suite: Sequence[Any] | None = None) -> Path:
+          progress: bool = True, final_suite: Sequence[Any] | None = None, summary: bool = True) -> Path:
     """Train one agent and save everything in ``out``.
 
     :param config: a resolved configuration (:func:`resolve_config`, or :func:`agents.config.load_config` plus
@@ -271,6 +299,7 @@ def train(config: dict[str, Any], out: str | Path, resume: bool = False, final_e
     :param final_eval: benchmark the final agent on the default suite into ``out/final_eval``.
     :param progress: show the progress bar.
     :param final_suite: the final benchmark's suite (:class:`agents.benchmark.SuiteItem` list); None: the default.
+    :param summary: print a short summary when done (steps, wall time, steps/s, evaluation, where the model is).
     :return: the run directory.
     """
     out = Path(out)
@@ -280,6 +309,10 @@ def train(config: dict[str, Any], out: str | Path, resume: bool = False, final_e
     total = int(config["run"]["timesteps"])
     config = {**config, "versions": _versions(), "command_line": sys.argv}
     _write_json(out / "config.json", config)
+    (out / "eval").mkdir(parents=True, exist_ok=True)
+    if not (out / "eval" / "baselines.json").is_file():
+        _write_json(out / "eval" / "baselines.json", {"seeds": list(eval_seeds(config)),
+                                                      "mean_return": baseline_levels(config)})
     cbs = callbacks(config, out, total, resume)
     if not progress:
         cbs.callbacks.pop(0)
@@ -296,13 +329,42 @@ def train(config: dict[str, Any], out: str | Path, resume: bool = False, final_e
         "steps_per_s": round((model.num_timesteps - steps0) / max(wall, 1e-9), 1),
         "resumed": resume,
     }
+    evaluation = next((c for c in cbs.callbacks if isinstance(c, EvalCallback)), None)
+    if evaluation is not None and evaluation.evaluations_results:
+        config["training"]["last_eval_mean_return"] = float(np.mean(evaluation.evaluations_results[-1]))
+        config["training"]["best_eval_mean_return"] = float(evaluation.best_mean_reward)
     _write_json(out / "config.json", config)
     if final_eval:
         from agents.benchmark import default_suite, run_benchmark
 
         run_benchmark([str(out)], final_suite if final_suite is not None else default_suite(), out / "final_eval",
                       figures=False)
+    if summary:
+        print(training_summary(config, out, final_eval), flush=True)
     return out
+
+
+def training_summary(config: dict[str, Any], out: Path, final_eval: bool) -> str:
+    """What ``wmr-train`` prints at the end: steps, wall time, steps/s, the evaluation, the baselines' level on
+    the same episodes, and where everything is."""
+    t = config["training"]
+    lines = [f"wmr-train: {config['algo']} {config['mode']}"
+             + (f" over {config['run']['base']}" if config["mode"] == "residual" else "")
+             + f", seed {config.get('seed')}: {t['timesteps']} env steps in {t['wall_time_s']:.1f} s "
+             f"({t['steps_per_s']:,.0f} steps/s)"]
+    if "last_eval_mean_return" in t:
+        levels = ""
+        file = out / "eval" / "baselines.json"
+        if file.is_file():
+            data = json.loads(file.read_text())["mean_return"]
+            levels = " (" + ", ".join(f"{k} {v:.4g}" for k, v in data.items()) + " on the same episodes)"
+        lines.append(f"  evaluation on {config['run']['eval_episodes']} held-out seeds: last mean return "
+                     f"{t['last_eval_mean_return']:.4g}, best {t['best_eval_mean_return']:.4g}{levels}")
+    lines.append(f"  model: {out / 'model.zip'} (best: {out / 'best_model.zip'}), config: {out / 'config.json'}")
+    if final_eval:
+        lines.append(f"  final benchmark: {out / 'final_eval' / 'summary.md'}")
+    lines.append(f"  TensorBoard: tensorboard --logdir {out / 'tb'}")
+    return "\n".join(lines)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -310,8 +372,13 @@ def parser() -> argparse.ArgumentParser:
                                 epilog="See agents/train.py's docstring for the run directory and --resume.")
     p.add_argument("--algo", choices=ALGOS, default="ppo", help="the SB3 algorithm (default: ppo)")
     p.add_argument("--mode", choices=MODES, default="residual", help="command or residual (default: residual)")
-    p.add_argument("--base", choices=list(BASES), help="residual mode's base policy (default: the config's)")
+    p.add_argument("--base", choices=list(BASELINES), help="residual mode's base policy (default: the config's)")
     p.add_argument("--residual-scale", type=float, help="factor on the agent's residual, in (0, 2]")
+    p.add_argument("--residual-gate", type=float,
+                   help="residual mode: the residual is scaled by min(1, (e/GATE)^2), e the position error [m]; 0: off")
+    p.add_argument("--residual-penalty", type=float, help="residual mode: weight of |residual|^2 in the training reward")
+    p.add_argument("--vec-env", choices=VEC_ENVS,
+                   help="native (the native vector env, default) or dummy (SB3's DummyVecEnv of single envs)")
     p.add_argument("--scenario", help="training scenario (default: the config's, 'random')")
     p.add_argument("--disturbance", choices=DISTURBANCE_CHOICES, help="training disturbance (default: 'random')")
     p.add_argument("--control-dt", type=float, help="the training env's control period [s]")
@@ -332,7 +399,8 @@ def parser() -> argparse.ArgumentParser:
 
 
 #: Flags a resumed run cannot honour, with their defaults.
-_RESUME_IGNORES = {"algo": "ppo", "mode": "residual", "base": None, "residual_scale": None, "scenario": None,
+_RESUME_IGNORES = {"algo": "ppo", "mode": "residual", "base": None, "residual_scale": None, "residual_gate": None,
+                   "residual_penalty": None, "vec_env": None, "scenario": None,
                    "disturbance": None, "control_dt": None, "n_envs": None, "eval_freq": None, "seed": 0,
                    "config": None, "out": None, "init_from": None}
 

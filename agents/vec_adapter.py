@@ -4,6 +4,12 @@ SB3 resets an ended env inside ``step`` and reports the ended episode's last obs
 ``infos[i]["terminal_observation"]`` (and truncation as ``infos[i]["TimeLimit.truncated"]``), which is
 Gymnasium's ``SAME_STEP`` autoreset: the adapter builds the vector env in that mode and translates its info
 dict of arrays into SB3's list of per-env dicts.
+
+It follows SB3's ``VecEnv`` contract as ``DummyVecEnv`` does (tested against it): ``seed(s)`` sets the seeds
+``s + i`` of the next ``reset()`` and ``seed(None)`` draws ``s`` from numpy's global generator, as SB3 does;
+``set_options`` takes one dict or one per env for the next ``reset()`` (the vector env resets every env with one
+dict, so per-env dicts must be equal); ``reset_infos`` holds each env's reset info after ``reset()`` and after an
+autoreset inside ``step``.
 """
 
 from __future__ import annotations
@@ -38,14 +44,30 @@ class GymnasiumVecEnvAdapter(VecEnv):
         self.info_keys = tuple(info_keys)
         super().__init__(vector_env.num_envs, vector_env.single_observation_space, vector_env.single_action_space)
         self._actions: np.ndarray | None = None
-        self._seeds: list[int | None] = [None] * self.num_envs
-        self._options: dict[str, Any] = {}
+
+    def _shared_options(self) -> dict[str, Any] | None:
+        options = self._options
+        if all(o == options[0] for o in options[1:]):
+            return dict(options[0]) or None
+        raise ValueError("set_options: the native vector env resets all its envs with one options dict; got "
+                         f"different dicts per env ({options!r:.200})")
+
+    def _per_env_info(self, info: dict[str, Any], i: int) -> dict[str, Any]:
+        out = {}
+        for key, values in info.items():
+            if key.startswith("_") or key in ("final_obs", "final_info"):
+                continue
+            mask = info.get(f"_{key}")
+            if mask is None or mask[i]:
+                out[key] = values[i]
+        return out
 
     def reset(self) -> VecEnvObs:
         seeds = self._seeds if any(s is not None for s in self._seeds) else None
-        obs, _ = self.vector_env.reset(seed=seeds, options=self._options or None)
-        self._seeds = [None] * self.num_envs
-        self._options = {}
+        obs, info = self.vector_env.reset(seed=seeds, options=self._shared_options())
+        self.reset_infos = [self._per_env_info(info, i) for i in range(self.num_envs)]
+        self._reset_seeds()
+        self._reset_options()
         return obs
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -68,12 +90,9 @@ class GymnasiumVecEnvAdapter(VecEnv):
         for i in np.flatnonzero(dones):
             infos[i]["terminal_observation"] = info["final_obs"][i]
             infos[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
+            # SAME_STEP: the step's info of an ended env is its reset's.
+            self.reset_infos[i] = self._per_env_info(info, i)
         return obs, rewards.astype(np.float32), dones, infos
-
-    def seed(self, seed: int | None = None) -> Sequence[None | int]:
-        """Seeds used at the next reset: ``seed + i`` for env ``i`` (SB3's and Gymnasium's convention)."""
-        self._seeds = [None if seed is None else seed + i for i in range(self.num_envs)]
-        return self._seeds
 
     def close(self) -> None:
         self.vector_env.close()

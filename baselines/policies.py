@@ -1,11 +1,13 @@
-"""The baseline policies by name: one registry for the reproduction, the residual agents' bases and the
-benchmark."""
+"""The baseline policies by name: the one registry the reproduction (``wmr-bench --policies``), the residual
+agents' bases (``wmr-train --base``) and the benchmark (``wmr-benchmark --policy``) all read.
+
+``feedforward`` is the trivial policy ``u_c = u_r`` that the normalized score calls 0 (``adrc-mpc`` is 1)."""
 
 from __future__ import annotations
 
 from typing import Any, Callable
 
-from baselines.terminal_controller import TerminalControllerPolicy
+from baselines.terminal_controller import FeedForwardPolicy, TerminalControllerPolicy
 
 
 def _adrc_mpc(env: Any, **kwargs: Any) -> Any:
@@ -19,7 +21,23 @@ def _adrc_mpc(env: Any, **kwargs: Any) -> Any:
 BASELINES: dict[str, tuple[Callable[..., Any], str]] = {
     "adrc-mpc": (_adrc_mpc, "the paper's MPC (26)-(33) over the env's ADRC servo"),
     "terminal": (TerminalControllerPolicy.from_env, "the terminal controller (28) alone, projected onto the diamond"),
+    "feedforward": (FeedForwardPolicy.from_env, "the reference's feed-forward u_c = u_r, no feedback (score 0)"),
 }
+
+
+def baseline_names() -> list[str]:
+    """The registry's names, in order."""
+    return list(BASELINES)
+
+
+def describe(name: str) -> str:
+    """A baseline's one-line description.
+
+    :raises ValueError: an unknown name.
+    """
+    if name not in BASELINES:
+        raise ValueError(f"baseline {name!r} is not known; valid choices: {list(BASELINES)}")
+    return BASELINES[name][1]
 
 
 def make_baseline(name: str, env: Any, **kwargs: Any) -> Any:

@@ -29,11 +29,8 @@ SETTLING_TIMES = {"circle": 10.0, "double_lane_change": 5.0, "parallel_parking":
                   "figure_eight": 5.0, "random": 10.0}
 
 
-POLICIES: dict[str, str] = {name: description for name, (_, description) in BASELINES.items()}
-
-
 def make_policy(name: str, env: gym.Env, grid: str = "default", solver: str | None = None) -> Any:
-    """A baseline policy by name (:data:`POLICIES`), built for ``env``; ``grid`` and ``solver`` set the MPC."""
+    """A baseline policy by name (:data:`baselines.policies.BASELINES`), built for ``env``; ``grid`` and ``solver`` set the MPC."""
     if name != "adrc-mpc":
         return make_baseline(name, env)
     from baselines.mpc import MPCConfig
@@ -59,7 +56,7 @@ def run(
     """Run every policy on every scenario once, write figures and tables, return the metric rows.
 
     :param scenarios: scenario names (default: the paper's four).
-    :param policies: baseline names of :data:`POLICIES`.
+    :param policies: baseline names of :data:`baselines.policies.BASELINES`.
     :param out_dir: results folder (created).
     :param seed: the reset's seed (the paper scenarios are deterministic; it matters for ``random``).
     :param grid: ``"default"`` (30 x 0.1 s) or ``"paper"`` (300 x 0.01 s) prediction grid for ``adrc-mpc``.
@@ -71,8 +68,8 @@ def run(
         if name not in SCENARIOS:
             raise ValueError(f"scenario {name!r} is not known; valid choices: {list(SCENARIOS)}")
     for name in policies:
-        if name not in POLICIES:
-            raise ValueError(f"policy {name!r} is not known; valid choices: {list(POLICIES)}")
+        if name not in BASELINES:
+            raise ValueError(f"policy {name!r} is not known; valid choices: {list(BASELINES)}")
     if grid not in ("default", "paper"):
         raise ValueError(f"grid={grid!r} is not known; valid choices: ['default', 'paper']")
     out = Path(out_dir)
@@ -162,7 +159,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="wmr-bench", description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results", help="results folder (default: results)")
     parser.add_argument("--scenarios", nargs="+", default=list(PAPER_SCENARIOS), choices=list(SCENARIOS))
-    parser.add_argument("--policies", nargs="+", default=["adrc-mpc", "terminal"], choices=list(POLICIES))
+    parser.add_argument("--policies", nargs="+", default=["adrc-mpc", "terminal"], choices=list(BASELINES))
     parser.add_argument("--grid", default="default", choices=["default", "paper"],
                         help="MPC prediction grid: 30 x 0.1 s (default) or the paper's 300 x 0.01 s")
     parser.add_argument("--solver", default=None, choices=["sqp", "ipopt"], help="MPC solver (default: the MPC's)")

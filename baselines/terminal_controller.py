@@ -14,6 +14,7 @@ import numpy as np
 
 from wmr_gym.model import RobotParams, kinematic_error_control, project_onto_diamond, velocity_to_diamond
 from wmr_gym.observation import ObservationLayout
+from wmr_gym.validation import check_instance, check_positive
 
 #: The paper's gains ``k1 = k2 = 1.5`` (section 5).
 PAPER_GAINS: tuple[float, float] = (1.5, 1.5)
@@ -87,9 +88,21 @@ def check_observation(observation: Any, layout: ObservationLayout) -> tuple[np.n
     """Validate an observation (``(dim,)`` or ``(n, dim)``) against ``layout``.
 
     :return: the observations as a float64 ``(n, dim)`` array, and whether the input was a single observation.
-    :raises ValueError: wrong rank or size, or non-finite entries.
+    :raises ValueError: naming ``observation``: not real numbers (strings, complex numbers, objects, bools), wrong
+        rank or size, or non-finite entries.
     """
-    obs = np.asarray(observation, dtype=np.float64)
+    raw = observation if isinstance(observation, np.ndarray) else None
+    if raw is None:
+        if isinstance(observation, (str, bytes, dict)) or not hasattr(observation, "__len__"):
+            raise ValueError(f"observation must be an array of real numbers of shape ({layout.size},) or "
+                             f"(n_envs, {layout.size}), got {type(observation).__name__}")
+        try:
+            raw = np.asarray(observation)
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"observation must be an array of real numbers, got {observation!r:.80}: {exc}") from exc
+    if raw.dtype.kind not in "iuf":
+        raise ValueError(f"observation must be an array of real numbers (integer or float), got dtype {raw.dtype}")
+    obs = np.asarray(raw, dtype=np.float64)
     single = obs.ndim == 1
     if single:
         obs = obs[None, :]
@@ -101,35 +114,49 @@ def check_observation(observation: Any, layout: ObservationLayout) -> tuple[np.n
         raise ValueError("observation has non-finite entries")
     return obs, single
 
+def check_episode_start(episode_start: Any, n_envs: int) -> np.ndarray | None:
+    """Validate ``predict``'s ``episode_start``: None, or one bool (or 0/1) per observation.
+
+    :raises ValueError: naming ``episode_start``: strings, non-0/1 numbers, or the wrong length.
+    """
+    if episode_start is None:
+        return None
+    arr = np.asarray(episode_start)
+    if arr.dtype.kind == "b":
+        starts = arr.reshape(-1)
+    elif arr.dtype.kind in "iuf" and np.all((arr == 0) | (arr == 1)):
+        starts = arr.reshape(-1).astype(bool)
+    else:
+        raise ValueError(f"episode_start must be bools (or 0/1), one per observation, got {episode_start!r:.80}")
+    if starts.size != n_envs:
+        raise ValueError(f"episode_start must have one entry per observation ({n_envs}), got {starts.size}")
+    return starts
+
 
 class TerminalControllerPolicy:
     """Law (28) with the paper's gains, projected onto the diamond (25), behind SB3's ``predict``.
 
     A cheap baseline and a base for residual learning. It reads ``x_e, y_e, theta_e`` and ``v_r, w_r`` (now) from
-    the observation; the preview is not used.
+    the observation; the preview is not used. ``predict`` takes one observation or a whole batch at once (numpy,
+    no loop over envs). The policy is plain data (robot, layout, gains) and pickles.
 
     :param robot: the robot (``d``, and ``a``, ``b`` of the diamond).
     :param layout: the env's observation layout.
     :param k1: gain ``k_1`` of (28).
     :param k2: gain ``k_2`` of (28).
+    :raises ValueError: a robot or layout of the wrong type, or a gain that is not a finite positive number.
     """
 
     def __init__(self, robot: RobotParams, layout: ObservationLayout, k1: float = 1.5, k2: float = 1.5) -> None:
-        if not isinstance(robot, RobotParams):
-            raise ValueError(f"robot must be a wmr_gym.RobotParams, got {robot!r}")
-        if not isinstance(layout, ObservationLayout):
-            raise ValueError(f"layout must be a wmr_gym.ObservationLayout, got {layout!r}")
-        for name, k in (("k1", k1), ("k2", k2)):
-            if not (isinstance(k, (int, float)) and np.isfinite(k) and k > 0):
-                raise ValueError(f"{name} must be a finite positive gain, got {k!r}")
-        self.robot = robot
-        self.layout = layout
-        self.k1 = float(k1)
-        self.k2 = float(k2)
+        self.robot = check_instance("robot", robot, RobotParams, "a wmr_gym.RobotParams")
+        self.layout = check_instance("layout", layout, ObservationLayout, "a wmr_gym.ObservationLayout")
+        self.k1 = check_positive("k1", k1)
+        self.k2 = check_positive("k2", k2)
 
     @classmethod
     def from_env(cls, env: Any, k1: float = 1.5, k2: float = 1.5) -> "TerminalControllerPolicy":
-        """Build from a ``WMRTrack-v0`` env (wrapped or not): reads ``robot`` and ``observation_layout``."""
+        """Build from a ``WMRTrack-v0`` env (wrapped or not, single or native vector): reads ``robot`` and
+        ``observation_layout``."""
         base = check_normalized_actions(env, "TerminalControllerPolicy")
         return cls(base.robot, base.observation_layout, k1, k2)
 
@@ -141,8 +168,10 @@ class TerminalControllerPolicy:
         compatibility; the law is memoryless and deterministic.
 
         :return: ``(action, state)`` with ``state`` passed through.
+        :raises ValueError: a bad observation or ``episode_start`` (naming it).
         """
         obs, single = check_observation(observation, self.layout)
+        check_episode_start(episode_start, obs.shape[0])
         lay = self.layout
         x_e, y_e = obs[:, lay.tracking_error].T
         sin_e, cos_e = obs[:, lay.heading_error].T
@@ -151,4 +180,36 @@ class TerminalControllerPolicy:
         action = terminal_action(x_e, y_e, theta_e, v_r, w_r, self.robot, self.k1, self.k2).astype(np.float32)
         # float32 rounding of a value at +-1 stays at +-1; the clip is only a guard.
         action = np.clip(action, -1.0, 1.0)
+        return (action[0] if single else action), state
+
+
+class FeedForwardPolicy:
+    """The trivial policy of the normalized score: the reference's feed-forward ``u_c = u_r = (v_r, w_r)`` now,
+    with no feedback at all (projected onto the diamond, which every reference satisfies). It scores 0 by
+    definition (:mod:`agents.statistics`).
+
+    :param robot: the robot (``a``, ``b`` of the diamond).
+    :param layout: the env's observation layout.
+    """
+
+    def __init__(self, robot: RobotParams, layout: ObservationLayout) -> None:
+        self.robot = check_instance("robot", robot, RobotParams, "a wmr_gym.RobotParams")
+        self.layout = check_instance("layout", layout, ObservationLayout, "a wmr_gym.ObservationLayout")
+
+    @classmethod
+    def from_env(cls, env: Any) -> "FeedForwardPolicy":
+        """Build from a ``WMRTrack-v0`` env (wrapped or not, single or native vector)."""
+        base = check_normalized_actions(env, "FeedForwardPolicy")
+        return cls(base.robot, base.observation_layout)
+
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True,
+    ) -> tuple[np.ndarray, Any]:
+        """SB3-style ``predict`` (one observation or a batch): the normalized action of ``(v_r, w_r)``."""
+        obs, single = check_observation(observation, self.layout)
+        check_episode_start(episode_start, obs.shape[0])
+        v_r, w_r = obs[:, self.layout.reference_velocity].T
+        v_c, w_c = project_onto_diamond(v_r, w_r, self.robot)
+        s1, s2 = velocity_to_diamond(np.asarray(v_c, dtype=float), np.asarray(w_c, dtype=float), self.robot)
+        action = np.clip(np.stack([s1, s2], axis=-1), -1.0, 1.0).astype(np.float32)
         return (action[0] if single else action), state

@@ -1,0 +1,250 @@
+"""Normalized scores and their statistics over seeds x episodes (Agarwal et al. 2021, "Deep RL at the Edge of the
+Statistical Precipice", through their library ``rliable``).
+
+**The normalized score** of an episode (a scenario and a reset seed) is
+
+    ``score = (C_trivial - C) / (C_trivial - C_baseline)``
+
+with ``C`` the episode's cost (minus the return: the paper's cost (26) integrated, plus the early-end penalty),
+``C_baseline`` ADRC+MPC's cost on the same episode and ``C_trivial`` the trivial policy's: the reference
+feed-forward ``u_c = u_r`` with no feedback (:class:`baselines.terminal_controller.FeedForwardPolicy`). So ADRC+MPC
+scores exactly 1 and the feed-forward exactly 0 on every episode; above 1 beats ADRC+MPC. Unlike a cost ratio it is
+well-conditioned where ADRC+MPC's cost is nearly zero (the lane change starts on the reference: 5.7e-7), because
+the feed-forward's cost there is not (a millimetre of offset is a tiny fraction of what no feedback costs). The
+flip side: the feed-forward is poor, so the scale is wide; a score of 0.99 means 1 % of the gap between no feedback
+and ADRC+MPC, which can still be a cost ratio of 1.5 against ADRC+MPC. Read it beside the raw metrics.
+
+**Statistics** per policy and scenario group: a score matrix of ``runs x tasks`` (runs = the agent's training
+seeds, tasks = the group's episodes: the paper scenarios, or the held-out random references), and then with
+``rliable``: the interquartile mean (IQM) and its 95 % stratified-bootstrap confidence interval, the probability of
+improvement over ADRC+MPC ``P(X > Y)`` with its interval, and score-distribution performance profiles.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+#: The policy that scores 1, and the one that scores 0.
+BASELINE = "adrc-mpc"
+TRIVIAL = "feedforward"
+#: Bootstrap repetitions (rliable's default is 50,000; 2,000 gives CI ends stable to ~1e-3 of the score here).
+DEFAULT_REPS = 2000
+#: Performance profiles' thresholds.
+DEFAULT_TAUS = np.linspace(0.9, 1.05, 61)
+
+
+def normalized_score(cost: Any, trivial_cost: Any, baseline_cost: Any) -> np.ndarray:
+    """``(trivial_cost - cost) / (trivial_cost - baseline_cost)`` elementwise; NaN where the trivial policy is not
+    worse than the baseline (no scale to measure on).
+
+    :param cost: the policy's episode cost(s) (minus the return).
+    :param trivial_cost: the trivial policy's cost on the same episode(s).
+    :param baseline_cost: ADRC+MPC's cost on the same episode(s).
+    """
+    c, c0, c1 = (np.asarray(x, dtype=np.float64) for x in (cost, trivial_cost, baseline_cost))
+    gap = c0 - c1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        score = np.where(gap > 0, (c0 - c) / np.where(gap > 0, gap, 1.0), np.nan)
+    return score
+
+
+def add_scores(rows: list[dict[str, Any]], baseline: str = BASELINE, trivial: str = TRIVIAL) -> None:
+    """Add ``score`` (normalized score) and ``cost_ratio`` (cost over the baseline's) to every row in place.
+
+    Rows are the benchmark's episodes (``policy``, ``scenario``, ``seed``, ``return``); the baseline's and the trivial
+    policy's rows on the same ``(scenario, seed)`` must be among them.
+
+    :raises ValueError: an episode without the baseline's or the trivial policy's row.
+    """
+    costs: dict[str, dict[tuple[str, int], float]] = defaultdict(dict)
+    for row in rows:
+        costs[row["policy"]][(row["scenario"], row["seed"])] = -float(row["return"])
+    for name in (baseline, trivial):
+        if name not in costs:
+            raise ValueError(f"the normalized score needs the {name!r} policy's episodes among the rows")
+    for row in rows:
+        key = (row["scenario"], row["seed"])
+        if key not in costs[baseline] or key not in costs[trivial]:
+            raise ValueError(f"episode {key} has no {baseline!r} or {trivial!r} row")
+        c, c1 = -float(row["return"]), costs[baseline][key]
+        row["score"] = float(normalized_score(c, costs[trivial][key], c1))
+        row["cost_ratio"] = c / c1 if c1 > 0 else math.nan
+
+
+def score_matrix(rows: Iterable[dict[str, Any]], family: str, tasks: Sequence[tuple[str, int]]) -> np.ndarray:
+    """The ``runs x tasks`` score matrix of one policy family (rows with ``family`` = ``family``; runs are its
+    ``run`` values in sorted order, tasks the given ``(scenario, seed)`` episodes).
+
+    :raises ValueError: a run without a score for one of the tasks.
+    """
+    by_run: dict[Any, dict[tuple[str, int], float]] = defaultdict(dict)
+    for row in rows:
+        if row["family"] == family:
+            by_run[row["run"]][(row["scenario"], row["seed"])] = row["score"]
+    if not by_run:
+        raise ValueError(f"no rows of policy family {family!r}")
+    matrix = np.empty((len(by_run), len(tasks)))
+    for i, run in enumerate(sorted(by_run, key=str)):
+        for j, task in enumerate(tasks):
+            if task not in by_run[run]:
+                raise ValueError(f"{family} run {run!r} has no score on episode {task}")
+            matrix[i, j] = by_run[run][task]
+    return matrix
+
+
+def iqm(scores: np.ndarray) -> float:
+    """Interquartile mean of all entries (rliable's ``aggregate_iqm``: the mean of the middle 50 %)."""
+    from rliable import metrics
+
+    return float(metrics.aggregate_iqm(np.asarray(scores, dtype=np.float64)))
+
+
+def _random_state(seed: int) -> np.random.RandomState:
+    return np.random.RandomState(seed)
+
+
+def _quiet(fn: Any, *args: Any, **kwargs: Any) -> Any:
+    """Call rliable without arch's FutureWarning about ``random_state`` (rliable 1.2 passes one; fixed seeds are
+    what make the intervals reproducible)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=FutureWarning, module="arch")
+        return fn(*args, **kwargs)
+
+
+def iqm_interval(matrices: Mapping[str, np.ndarray], reps: int = DEFAULT_REPS, seed: int = 0,
+                 confidence: float = 0.95) -> dict[str, tuple[float, float, float]]:
+    """IQM and its stratified-bootstrap confidence interval per matrix (``rliable.library.get_interval_estimates``,
+    runs resampled within each task).
+
+    :return: ``name -> (iqm, low, high)``.
+    """
+    from rliable import library as rly
+    from rliable import metrics
+
+    def aggregate(x: np.ndarray) -> np.ndarray:
+        return np.array([metrics.aggregate_iqm(x)])
+
+    points, intervals = _quiet(rly.get_interval_estimates, dict(matrices), aggregate, reps=reps,
+                                                   confidence_interval_size=confidence,
+                                                   random_state=_random_state(seed))
+    return {k: (float(points[k][0]), float(intervals[k][0, 0]), float(intervals[k][1, 0])) for k in matrices}
+
+
+def probability_of_improvement(matrices: Mapping[str, np.ndarray], reference: np.ndarray, reps: int = DEFAULT_REPS,
+                               seed: int = 0, confidence: float = 0.95) -> dict[str, tuple[float, float, float]]:
+    """``P(X > Y)`` of each matrix ``X`` over ``reference`` ``Y`` (ADRC+MPC's scores, all 1): per task the
+    Mann-Whitney statistic over runs, averaged over tasks (``rliable.metrics.probability_of_improvement``), with its
+    stratified-bootstrap interval. A deterministic reference has one run; it is repeated to each matrix's runs.
+
+    :return: ``name -> (probability, low, high)``.
+    """
+    from rliable import library as rly
+    from rliable import metrics
+
+    pairs = {k: (np.asarray(x, float), np.broadcast_to(np.asarray(reference, float)[:1], np.shape(x)).copy())
+             for k, x in matrices.items()}
+    points, intervals = _quiet(rly.get_interval_estimates, pairs, metrics.probability_of_improvement, reps=reps,
+                                                   confidence_interval_size=confidence,
+                                                   random_state=_random_state(seed))
+    return {k: (float(points[k]), float(intervals[k][0, 0]), float(intervals[k][1, 0])) for k in matrices}
+
+
+def performance_profiles(matrices: Mapping[str, np.ndarray], taus: np.ndarray = DEFAULT_TAUS,
+                         reps: int = DEFAULT_REPS) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Score-distribution performance profiles (fraction of runs x tasks with score > tau) and their intervals
+    (``rliable.library.create_performance_profile``)."""
+    from rliable import library as rly
+
+    return _quiet(rly.create_performance_profile, dict(matrices), taus, reps=reps)
+
+
+def group_statistics(rows: list[dict[str, Any]], groups: Mapping[str, Sequence[str]], reps: int = DEFAULT_REPS,
+                     seed: int = 0, baseline: str = BASELINE) -> tuple[list[dict[str, Any]], dict[str, dict]]:
+    """Per scenario group and policy family: IQM and CI of the normalized score, probability of improvement over
+    the baseline, median and mean score, the share of episodes above the baseline, and the IQM of the cost ratio.
+
+    :param rows: the benchmark's episode rows with ``score``, ``family`` and ``run`` (:func:`add_scores`).
+    :param groups: ``group name -> scenario labels`` (e.g. ``{"paper": [...], "random (held out)": [...]}``).
+    :return: ``(table, matrices)``: one summary row per group and family, and ``group -> family -> matrix``.
+    """
+    table: list[dict[str, Any]] = []
+    all_matrices: dict[str, dict[str, np.ndarray]] = {}
+    for group, labels in groups.items():
+        grouped = [r for r in rows if r["scenario"] in labels]
+        if not grouped:
+            continue
+        tasks = sorted({(r["scenario"], r["seed"]) for r in grouped if r["family"] == baseline})
+        families = list(dict.fromkeys(r["family"] for r in grouped))
+        matrices = {f: score_matrix(grouped, f, tasks) for f in families}
+        all_matrices[group] = matrices
+        intervals = iqm_interval(matrices, reps, seed)
+        improvement = probability_of_improvement(matrices, matrices[baseline], reps, seed)
+        for family, matrix in matrices.items():
+            ratio_of = {(r["run"], r["scenario"], r["seed"]): r["cost_ratio"] for r in grouped if r["family"] == family}
+            runs = sorted({k[0] for k in ratio_of}, key=str)
+            ratios = np.array([[ratio_of[(run, *t)] for t in tasks] for run in runs], dtype=float)
+            point, low, high = intervals[family]
+            p, p_low, p_high = improvement[family]
+            table.append({
+                "group": group, "policy": family, "runs": matrix.shape[0], "episodes": matrix.shape[1],
+                "iqm": point, "ci_low": low, "ci_high": high, "median": float(np.median(matrix)),
+                "mean": float(np.mean(matrix)), "min": float(np.min(matrix)),
+                "p_improvement": p, "p_improvement_low": p_low, "p_improvement_high": p_high,
+                "share_better": float(np.mean(matrix > 1.0)),
+                "cost_ratio_iqm": iqm(ratios) if np.all(np.isfinite(ratios)) else math.nan,
+            })
+    return table, all_matrices
+
+
+def statistics_markdown(table: Sequence[dict[str, Any]]) -> str:
+    """The group statistics as a markdown table."""
+    lines = ["| group | policy | runs x episodes | IQM score [95 % CI] | median | min | P(better than adrc-mpc) "
+             "[95 % CI] | episodes above 1 | IQM cost ratio |", "|---|---|---|---|---|---|---|---|---|"]
+    for s in table:
+        lines.append(
+            f"| {s['group']} | {s['policy']} | {s['runs']} x {s['episodes']} | {s['iqm']:.4f} "
+            f"[{s['ci_low']:.4f}, {s['ci_high']:.4f}] | {s['median']:.4f} | {s['min']:.4f} | {s['p_improvement']:.2f} "
+            f"[{s['p_improvement_low']:.2f}, {s['p_improvement_high']:.2f}] | {100 * s['share_better']:.0f} % | "
+            f"{s['cost_ratio_iqm']:.4f} |")
+    return "\n".join(lines) + "\n"
+
+
+def per_scenario_scores(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per scenario label and family: IQM, min and max of the normalized score over runs x episodes."""
+    cells: dict[tuple[str, str], list[float]] = defaultdict(list)
+    for r in rows:
+        cells[(r["scenario"], r["family"])].append(r["score"])
+    return [{"scenario": s, "policy": f, "n": len(v), "iqm": iqm(np.array(v)), "min": float(np.min(v)),
+             "max": float(np.max(v))} for (s, f), v in cells.items()]
+
+
+def plot_performance_profiles(matrices: Mapping[str, np.ndarray], path: str | Path, title: str = "",
+                              taus: np.ndarray = DEFAULT_TAUS) -> Path:
+    """Draw the performance profiles of ``matrices`` to ``path`` (rliable's plot)."""
+    from rliable import plot_utils
+
+    from baselines.plots import _pyplot
+
+    plt = _pyplot()
+    profiles, cis = performance_profiles(matrices, taus)
+    fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
+    plot_utils.plot_performance_profiles(profiles, taus, performance_profile_cis=cis, ax=ax,
+                                         colors=dict(zip(matrices, plt.rcParams["axes.prop_cycle"].by_key()["color"]
+                                                         * 3)),
+                                         xlabel="normalized score (0 = feed-forward, 1 = ADRC+MPC)",
+                                         ylabel="fraction of runs x episodes with score > tau")
+    ax.axvline(1.0, color="k", lw=0.8, ls=":")
+    ax.legend(list(matrices), fontsize=8, loc="lower left")
+    ax.set_title(title)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
