@@ -1,0 +1,546 @@
+"""The robustness benchmark: every policy under model mismatch, sensing noise, latency and torque limits.
+
+Each *condition* breaks one assumption of the model-based controller at a few *levels*, from none to severe, with
+everything else at the paper's setting; one combined "realistic" setting breaks them all at once. Every
+(policy, condition, level) runs the four paper scenarios (the lane change cut to :data:`LANE_CHANGE_DURATION`)
+and a few held-out random references, measured by :func:`baselines.rollout.rollout` and
+:mod:`baselines.metrics`, fanned out through :func:`agents.parallel.run_tasks` (a local process pool or Ray).
+
+=================  ==============================================  ==========================================
+condition          what breaks (env keyword)                       default levels
+=================  ==============================================  ==========================================
+``mass``           the true robot's mass and inertia are heavier   +0, 12.5, 25, 37.5, 50 % on ``m`` and
+                   than the nominal model (``plant_robot``)        ``I0`` together
+``pose_noise``     Gaussian noise on the measured pose the policy  std 0, 1.25, 2.5, 3.75, 5 cm on ``x``, ``y``
+                   sees (``observation_noise``)                    and 0 ... 0.05 rad on ``theta``
+``delay``          the command acts k control steps late           0, 1, 2, 3, 5 steps (0 ... 50 ms)
+                   (``action_delay``)
+``torque_limit``   wheel torque saturation (``torque_limit``)      none, 16, 8, 4, 2 N m
+``realistic``      all of them, moderate (:data:`REALISTIC`)        none, realistic
+=================  ==============================================  ==========================================
+
+The torque levels are set from a measurement: ADRC+MPC's wheel torque peaks at 18.6-19.3 N m in the circle's
+first control step (its 3.6 m start error; about 21 N m in regulation's), and its 99th percentile after 2 s is
+1.6 N m. So 16 N m clips the start only, 2 N m clips it for long and grazes the tracking phase.
+
+The MPC over the PI servo (``inner_loop="pi"``, :data:`PI_SERVO`) runs beside ADRC+MPC under ``mass``, so the
+paper's claim that the ESO rejects model error is measured, not assumed. ADRC+MPC always runs: every ratio is
+against it at the same level.
+
+Outputs in ``out_dir``: ``robustness.csv`` (one row per condition, level, policy and scenario, plus an ``all``
+row over every episode), ``robustness-episodes.csv`` (one row per episode), ``robustness.md`` (per condition: mean
+cost, its ratio to ADRC+MPC, RMSE of each error, failures, max constraint value, solve fallbacks) and
+``<condition>.png`` (cost against level, one line per policy, one panel per scenario). The cost is minus the
+return: the paper's cost (26) integrated over the episode, plus the early-end penalty of a terminated episode.
+The ``all`` row's ratio is of summed costs over the same episodes (so the costly circle and regulation weigh the
+most; the per-scenario rows have the rest).
+
+Command line: ``python -m agents.robustness --policy adrc-mpc --policy terminal --out results/robustness``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import gymnasium as gym
+import numpy as np
+
+from agents.parallel import BACKENDS, run_tasks
+from wmr_gym.model import RobotParams
+from wmr_gym.references import PAPER_SCENARIOS
+
+#: The policy every ratio is against.
+BASELINE = "adrc-mpc"
+#: Seeds of the held-out random references: the first of ``wmr-benchmark``'s held-out seeds (never trained on).
+RANDOM_SEEDS = (20_000, 20_001, 20_002, 20_003)
+#: The lane change (100 s at 1 m/s) is cut to its first lane change (x from 0 to 50 m) to fit the budget.
+LANE_CHANGE_DURATION = 50.0
+NOMINAL = RobotParams()
+
+
+@dataclass(frozen=True)
+class Level:
+    """One level of a condition: a label, the value on the figure's axis and the env keywords it sets."""
+
+    label: str
+    value: float
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Condition:
+    """A condition: a name, a title, the axis label of its figure and its levels, mildest first."""
+
+    name: str
+    title: str
+    axis: str
+    levels: tuple[Level, ...]
+
+
+@dataclass(frozen=True)
+class PolicyVariant:
+    """A policy of the benchmark.
+
+    :param label: its name in tables and figures.
+    :param source: a baseline's name (:data:`baselines.policies.BASELINES`) or a saved agent's directory.
+    :param env_kwargs: env keywords it runs with (e.g. ``{"inner_loop": "pi"}``).
+    :param conditions: the conditions it runs under (None: all).
+    """
+
+    label: str
+    source: str
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    conditions: tuple[str, ...] | None = None
+
+
+@dataclass(frozen=True)
+class ScenarioItem:
+    """One scenario of the suite, run once per seed."""
+
+    label: str
+    scenario: str
+    disturbance: str
+    seeds: tuple[int, ...]
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+
+
+#: ADRC+MPC's outer loop over the PI servo, under model mismatch.
+PI_SERVO = PolicyVariant("mpc over PI servo", BASELINE, {"inner_loop": "pi"}, ("mass",))
+
+#: The combined setting: 15 % heavier than nominal and a further +-5 % per episode on every parameter,
+#: 1 cm / 0.01 rad pose noise and 0.02 m/s, 0.02 rad/s velocity noise, 5 mm/s encoder noise, one step of delay,
+#: 8 N m motors.
+REALISTIC: dict[str, Any] = {
+    "plant_robot": RobotParams(m=NOMINAL.m * 1.15, I0=NOMINAL.I0 * 1.15),
+    "robot_randomization": 0.05,
+    "observation_noise": (0.01, 0.01, 0.01, 0.02, 0.02),
+    "servo_noise": (0.005, 0.005),
+    "action_delay": 1,
+    "torque_limit": 8.0,
+}
+
+
+def _percent(p: float) -> str:
+    return f"+{100 * p:g} %"
+
+
+def make_conditions(
+    mass: Sequence[float] = (0.0, 0.125, 0.25, 0.375, 0.5),
+    pose_noise: Sequence[float] = (0.0, 0.0125, 0.025, 0.0375, 0.05),
+    delay: Sequence[int] = (0, 1, 2, 3, 5),
+    torque_limit: Sequence[float | None] = (None, 16.0, 8.0, 4.0, 2.0),
+    realistic: bool = True,
+) -> list[Condition]:
+    """The conditions with the given levels (an empty sequence drops a condition).
+
+    :param mass: relative excess of the true mass and inertia ``m``, ``I0`` over the nominal robot's.
+    :param pose_noise: std of the pose noise on ``x`` and ``y`` [m]; ``theta``'s is the same number in rad.
+    :param delay: action delays [control steps].
+    :param torque_limit: wheel torque limits [N m] (None: no limit).
+    :param realistic: add the combined :data:`REALISTIC` condition.
+    """
+    conditions = []
+    if mass:
+        conditions.append(Condition("mass", "Model mismatch: heavier robot", "true m and I0 over nominal", tuple(
+            Level(_percent(p), 100 * p, {} if p == 0 else
+                  {"plant_robot": RobotParams(m=NOMINAL.m * (1 + p), I0=NOMINAL.I0 * (1 + p))}) for p in mass)))
+    if pose_noise:
+        conditions.append(Condition("pose_noise", "Pose measurement noise", "pose noise std [cm, 0.01 rad]", tuple(
+            Level(f"{100 * s:g} cm", 100 * s, {} if s == 0 else {"observation_noise": (s, s, s, 0.0, 0.0)})
+            for s in pose_noise)))
+    if delay:
+        conditions.append(Condition("delay", "Command latency", "action delay [control steps of 10 ms]", tuple(
+            Level(f"{k} steps", k, {} if k == 0 else {"action_delay": int(k)}) for k in delay)))
+    if torque_limit:
+        conditions.append(Condition("torque_limit", "Wheel torque limit", "torque limit [N m]", tuple(
+            Level("none" if lim is None else f"{lim:g} N m", math.inf if lim is None else lim,
+                  {} if lim is None else {"torque_limit": float(lim)}) for lim in torque_limit)))
+    if realistic:
+        conditions.append(Condition("realistic", "Combined realistic setting", "setting", (
+            Level("none", 0.0), Level("realistic", 1.0, dict(REALISTIC)))))
+    return conditions
+
+
+def make_suite(random_seeds: Sequence[int] = RANDOM_SEEDS, lane_change_duration: float | None = LANE_CHANGE_DURATION,
+               duration: float | None = None, paper_seeds: Sequence[int] = (0,)) -> list[ScenarioItem]:
+    """The paper's four scenarios (paper disturbance) and the held-out random references (random disturbance).
+
+    :param lane_change_duration: the lane change's duration [s] (None: its full 100 s).
+    :param duration: cut every episode to this many seconds (smoke runs), None: each scenario's own.
+    :param paper_seeds: the paper scenarios' seeds (they are deterministic without noise; with noise each seed is
+        one noise realization).
+    """
+    items = []
+    for name in PAPER_SCENARIOS:
+        extra: dict[str, Any] = {}
+        if name == "double_lane_change" and lane_change_duration is not None:
+            extra["duration"] = float(lane_change_duration)
+        if duration is not None:
+            extra["duration"] = min(float(duration), extra.get("duration", math.inf))
+        items.append(ScenarioItem(name, name, "paper", tuple(paper_seeds), extra))
+    if random_seeds:
+        extra = {} if duration is None else {"duration": float(duration)}
+        items.append(ScenarioItem("random (held out)", "random", "random", tuple(random_seeds), extra))
+    return items
+
+
+def as_variant(policy: str | Path | PolicyVariant) -> PolicyVariant:
+    """A :class:`PolicyVariant` from a baseline's name or an agent's directory (its name is the label)."""
+    if isinstance(policy, PolicyVariant):
+        return policy
+    text = str(policy)
+    from baselines.policies import BASELINES
+
+    if text in BASELINES:
+        return PolicyVariant(text, text)
+    path = Path(text)
+    if not path.exists():
+        raise ValueError(f"policy {text!r} is neither a baseline {list(BASELINES)} nor an existing agent directory")
+    return PolicyVariant(path.name if path.is_dir() else path.parent.name, text)
+
+
+# --- one job: a policy under one setting on one scenario -------------------------------------------------------
+
+
+def _make_policy(source: str, env: Any) -> Any:
+    from baselines.policies import BASELINES, make_baseline
+
+    if source in BASELINES:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # the MPC warns over a non-ADRC servo: that is the point
+            return make_baseline(source, env)
+    from agents.saved import load_agent  # torch and SB3 only when an agent is measured
+
+    return load_agent(source).build(env)
+
+
+class _SaturationCounter(gym.Wrapper):
+    """Counts the steps whose ``info["torque_saturated"]`` is set; everything else passes through."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.saturated = 0
+
+    def reset(self, **kwargs: Any) -> Any:
+        self.saturated = 0
+        return self.env.reset(**kwargs)
+
+    def step(self, action: Any) -> Any:
+        out = self.env.step(action)
+        self.saturated += bool(out[4].get("torque_saturated", False))
+        return out
+
+
+def run_job(variant: PolicyVariant, item: ScenarioItem, env_kwargs: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """Run ``variant`` on every seed of ``item`` with the level's ``env_kwargs``; one metrics row per episode.
+
+    A module-level function, so :func:`agents.parallel.run_tasks` ships it to workers; the policy is built in the
+    worker.
+    """
+    import wmr_gym  # noqa: F401  (registers WMRTrack-v0)
+    from baselines.metrics import episode_metrics
+    from baselines.rollout import rollout
+
+    kwargs = {"scenario": item.scenario, "disturbance": item.disturbance, **item.env_kwargs, **variant.env_kwargs,
+              **env_kwargs}
+    env = gym.make("WMRTrack-v0", **kwargs)
+    counter = _SaturationCounter(env)
+    policy = _make_policy(variant.source, env)
+    rows = []
+    for seed in item.seeds:
+        start = time.perf_counter()
+        traj = rollout(policy, counter, seed=seed, policy_name=variant.label)
+        m = episode_metrics(traj)
+        rows.append({
+            "policy": variant.label, "scenario": item.label, "seed": seed, "cost": -m["return"],
+            "terminated": bool(m["terminated"]), "steps": m["steps"],
+            "rmse_x_e": m["rmse_x_e"], "rmse_y_e": m["rmse_y_e"], "rmse_theta_e": m["rmse_theta_e"],
+            "max_constraint_value": m["max_constraint_value"], "fallbacks": m["fallbacks"],
+            "peak_wheel_torque": float(np.max(np.abs(traj.wheel_torques))) if traj.wheel_torques.size else math.nan,
+            "saturated_steps": counter.saturated, "wall_s": time.perf_counter() - start,
+        })
+    env.close()
+    return rows
+
+
+# --- the whole benchmark ---------------------------------------------------------------------------------------
+
+
+def _key(kwargs: Mapping[str, Any]) -> str:
+    return repr(sorted(kwargs.items()))
+
+
+def plan_jobs(variants: Sequence[PolicyVariant], conditions: Sequence[Condition], suite: Sequence[ScenarioItem]
+              ) -> tuple[list[tuple[PolicyVariant, ScenarioItem, dict[str, Any]]], dict[tuple, int]]:
+    """The distinct jobs, and for each (condition, level index, variant label, scenario label) the index of the
+    job that measures it: a setting shared by several conditions (every condition's "none") runs once."""
+    jobs: list[tuple[PolicyVariant, ScenarioItem, dict[str, Any]]] = []
+    index: dict[tuple, int] = {}
+    where: dict[tuple, int] = {}
+    for condition in conditions:
+        for li, level in enumerate(condition.levels):
+            for variant in variants:
+                if variant.conditions is not None and condition.name not in variant.conditions:
+                    continue
+                for item in suite:
+                    key = (variant.label, item.label, _key(level.env_kwargs))
+                    if key not in index:
+                        index[key] = len(jobs)
+                        jobs.append((variant, item, dict(level.env_kwargs)))
+                    where[(condition.name, li, variant.label, item.label)] = index[key]
+    return jobs, where
+
+
+def _expected_cost(item: ScenarioItem) -> float:
+    """A rough size of a job (simulated seconds), to start the longest first."""
+    default = {"double_lane_change": 100.0, "circle": 30.0, "parallel_parking": 25.0}.get(item.scenario, 20.0)
+    return float(item.env_kwargs.get("duration", default)) * len(item.seeds)
+
+
+def run_robustness(
+    policies: Sequence[str | Path | PolicyVariant] = (BASELINE, "terminal"),
+    out_dir: str | Path = "results/robustness",
+    conditions: Sequence[Condition] | None = None,
+    suite: Sequence[ScenarioItem] | None = None,
+    pi_servo: bool = True,
+    backend: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
+    runner: Callable[..., list[dict[str, Any]]] = run_job,
+    figures: bool = True,
+) -> list[dict[str, Any]]:
+    """Run every policy under every condition and level, and write the tables and figures to ``out_dir``.
+
+    :param policies: baseline names or saved agents' directories (or :class:`PolicyVariant`); ADRC+MPC is added if
+        missing.
+    :param conditions: the conditions and levels (default :func:`make_conditions`).
+    :param suite: the scenarios (default :func:`make_suite`).
+    :param pi_servo: add :data:`PI_SERVO` (the MPC over the PI servo, under ``mass``).
+    :param backend: ``"serial"``, ``"local"`` (a process pool) or ``"ray"`` (:func:`agents.parallel.run_tasks`).
+    :param workers: the pool's size (default: the CPU count), or Ray's CPUs.
+    :param address: a Ray cluster's address (``"auto"``); None starts a local instance.
+    :param runner: the job function (a stand-in in tests); it must be picklable for the process backends.
+    :param figures: write the figures.
+    :return: the aggregated rows (those of ``robustness.csv``).
+    :raises ValueError: an unknown backend or policy.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend={backend!r} is not known; valid choices: {list(BACKENDS)}")
+    variants = [as_variant(p) for p in policies]
+    if BASELINE not in [v.label for v in variants]:
+        variants.insert(0, PolicyVariant(BASELINE, BASELINE))
+    if pi_servo and PI_SERVO.label not in [v.label for v in variants]:
+        variants.append(PI_SERVO)
+    labels = [v.label for v in variants]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"policies must have distinct names, got {labels}")
+    conditions = list(make_conditions() if conditions is None else conditions)
+    suite = list(make_suite() if suite is None else suite)
+    jobs, where = plan_jobs(variants, conditions, suite)
+    order = sorted(range(len(jobs)), key=lambda i: -_expected_cost(jobs[i][1]))
+    results = run_tasks(runner, [jobs[i] for i in order], backend=backend, workers=workers, address=address)
+    by_job = {job: rows for job, rows in zip(order, results)}
+    episodes = []
+    for (condition, li, label, scenario), job in where.items():
+        level = next(c for c in conditions if c.name == condition).levels[li]
+        for row in by_job[job]:
+            episodes.append({"condition": condition, "level": level.label, "level_index": li,
+                             "level_value": level.value, **row})
+    rows = aggregate(episodes, conditions, labels, [item.label for item in suite])
+    write_outputs(out_dir, episodes, rows, conditions, labels, [item.label for item in suite], figures=figures)
+    return rows
+
+
+def aggregate(episodes: Sequence[Mapping[str, Any]], conditions: Sequence[Condition], policies: Sequence[str],
+              scenarios: Sequence[str]) -> list[dict[str, Any]]:
+    """Per condition, level, policy and scenario (and ``all`` scenarios): mean cost, its ratio to ADRC+MPC's on
+    the same episodes, mean RMSE of each error, failures (terminations), max constraint value, fallbacks."""
+    out = []
+    for condition in conditions:
+        for li, level in enumerate(condition.levels):
+            here = [e for e in episodes if e["condition"] == condition.name and e["level_index"] == li]
+            base = {(e["scenario"], e["seed"]): e["cost"] for e in here if e["policy"] == BASELINE}
+            for policy in policies:
+                mine = [e for e in here if e["policy"] == policy]
+                if not mine:
+                    continue
+                for scenario in [*scenarios, "all"]:
+                    group = mine if scenario == "all" else [e for e in mine if e["scenario"] == scenario]
+                    if not group:
+                        continue
+                    paired = [(e["cost"], base[(e["scenario"], e["seed"])]) for e in group
+                              if (e["scenario"], e["seed"]) in base]
+                    base_sum = sum(b for _, b in paired)
+                    ratio = sum(c for c, _ in paired) / base_sum if paired and base_sum > 0 else math.nan
+                    out.append({
+                        "condition": condition.name, "level": level.label, "level_index": li,
+                        "level_value": level.value, "policy": policy, "scenario": scenario, "episodes": len(group),
+                        "cost_mean": float(np.mean([e["cost"] for e in group])),
+                        "cost_ratio": ratio,
+                        "rmse_x_e": float(np.mean([e["rmse_x_e"] for e in group])),
+                        "rmse_y_e": float(np.mean([e["rmse_y_e"] for e in group])),
+                        "rmse_theta_e": float(np.mean([e["rmse_theta_e"] for e in group])),
+                        "failures": int(sum(bool(e["terminated"]) for e in group)),
+                        "max_constraint_value": float(np.max([e["max_constraint_value"] for e in group])),
+                        "fallbacks": int(sum(int(e["fallbacks"]) for e in group)),
+                        "peak_wheel_torque": float(np.max([e["peak_wheel_torque"] for e in group])),
+                        "saturated_steps": int(sum(int(e["saturated_steps"]) for e in group)),
+                    })
+    return out
+
+
+# --- outputs --------------------------------------------------------------------------------------------------
+
+
+def _write_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
+    if not rows:
+        path.write_text("")
+        return
+    columns = list(rows[0])
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: row.get(k) for k in columns})
+
+
+def _fmt(x: float) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "n/a"
+    if x == 0:
+        return "0"
+    return f"{x:.3g}" if 1e-3 <= abs(x) < 1e4 else f"{x:.2e}"
+
+
+def markdown(rows: Sequence[Mapping[str, Any]], conditions: Sequence[Condition]) -> str:
+    """The ``all``-scenario rows as one markdown table per condition."""
+    lines = ["# Robustness", "",
+             "Cost: minus the return (the paper's cost (26) over the episode, plus the early-end penalty of a "
+             "terminated one), mean over the episodes. Ratio: the policy's summed cost over ADRC+MPC's on the same "
+             "episodes at the same level. RMSE: mean over episodes. Failures: terminated episodes. Max constraint: "
+             "largest `|v_c|/a + |w_c|/b`. Fallbacks: MPC solves that fell back to law (28).", ""]
+    for condition in conditions:
+        lines += [f"## {condition.title} (`{condition.name}`)", "",
+                  "| level | policy | mean cost | ratio to ADRC+MPC | RMSE `x_e` [m] | RMSE `y_e` [m] | "
+                  "RMSE `theta_e` [rad] | failures | max constraint | fallbacks |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
+        for row in rows:
+            if row["condition"] != condition.name or row["scenario"] != "all":
+                continue
+            lines.append(
+                f"| {row['level']} | {row['policy']} | {_fmt(row['cost_mean'])} | {_fmt(row['cost_ratio'])} | "
+                f"{_fmt(row['rmse_x_e'])} | {_fmt(row['rmse_y_e'])} | {_fmt(row['rmse_theta_e'])} | "
+                f"{row['failures']}/{row['episodes']} | {row['max_constraint_value']:.3f} | {row['fallbacks']} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _pyplot() -> Any:
+    import os
+
+    import matplotlib
+
+    if "MPLBACKEND" not in os.environ:
+        matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_condition(rows: Sequence[Mapping[str, Any]], condition: Condition, policies: Sequence[str],
+                   scenarios: Sequence[str], path: str | Path) -> Path:
+    """Cost against level, one line per policy, one panel for all episodes and one per scenario."""
+    plt = _pyplot()
+    panels = ["all", *scenarios]
+    cols = 3
+    nrows = math.ceil(len(panels) / cols)
+    fig, axes = plt.subplots(nrows, cols, figsize=(4.2 * cols, 3.2 * nrows), squeeze=False)
+    labels = [level.label for level in condition.levels]
+    for ax, panel in zip(axes.flat, panels):
+        for policy in policies:
+            pts = sorted((r["level_index"], r["cost_mean"]) for r in rows
+                         if r["condition"] == condition.name and r["policy"] == policy and r["scenario"] == panel)
+            if pts:
+                ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=policy)
+        ax.set_yscale("log")
+        ax.set_xticks(range(len(labels)), labels, fontsize=8)
+        ax.set_title("all episodes (mean)" if panel == "all" else panel, fontsize=10)
+        ax.set_ylabel("cost (minus return)", fontsize=8)
+        ax.grid(True, alpha=0.3)
+    for ax in list(axes.flat)[len(panels):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=8)
+    fig.suptitle(f"{condition.title}: {condition.axis}")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_outputs(out_dir: str | Path, episodes: Sequence[Mapping[str, Any]], rows: Sequence[Mapping[str, Any]],
+                  conditions: Sequence[Condition], policies: Sequence[str], scenarios: Sequence[str],
+                  figures: bool = True) -> list[Path]:
+    """``robustness.csv``, ``robustness-episodes.csv``, ``robustness.md`` and one ``<condition>.png`` each."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    _write_csv(out / "robustness.csv", rows)
+    _write_csv(out / "robustness-episodes.csv", episodes)
+    (out / "robustness.md").write_text(markdown(rows, conditions))
+    written = [out / "robustness.csv", out / "robustness-episodes.csv", out / "robustness.md"]
+    if figures:
+        for condition in conditions:
+            written.append(plot_condition(rows, condition, policies, scenarios, out / f"{condition.name}.png"))
+    return written
+
+
+# --- command line ---------------------------------------------------------------------------------------------
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m agents.robustness", description=__doc__.splitlines()[0])
+    p.add_argument("--policy", action="append", default=None,
+                   help="a baseline's name or a saved agent's directory; repeat (default: adrc-mpc, terminal)")
+    p.add_argument("--out", default="results/robustness", help="output directory")
+    p.add_argument("--conditions", nargs="+", default=None,
+                   help="only these conditions (mass, pose_noise, delay, torque_limit, realistic)")
+    p.add_argument("--random-seeds", type=int, nargs="*", default=list(RANDOM_SEEDS),
+                   help="held-out random references' seeds")
+    p.add_argument("--lane-change-duration", type=float, default=LANE_CHANGE_DURATION,
+                   help="the lane change's duration [s] (100 for the full one)")
+    p.add_argument("--duration", type=float, default=None, help="cut every episode to this many seconds (smoke)")
+    p.add_argument("--no-pi-servo", action="store_true", help="leave out the MPC over the PI servo")
+    p.add_argument("--backend", choices=BACKENDS, default="local")
+    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--address", default=None, help="Ray cluster address ('auto')")
+    return p.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = parse_args(argv)
+    conditions = make_conditions()
+    if args.conditions:
+        known = [c.name for c in conditions]
+        unknown = sorted(set(args.conditions) - set(known))
+        if unknown:
+            raise SystemExit(f"--conditions: {unknown} not known; valid choices: {known}")
+        conditions = [c for c in conditions if c.name in args.conditions]
+    suite = make_suite(args.random_seeds, args.lane_change_duration, args.duration)
+    start = time.perf_counter()
+    rows = run_robustness(args.policy or [BASELINE, "terminal"], args.out, conditions, suite,
+                          pi_servo=not args.no_pi_servo, backend=args.backend, workers=args.workers,
+                          address=args.address)
+    print(markdown(rows, conditions))
+    print(f"wrote {args.out}/robustness.md, robustness.csv, robustness-episodes.csv and "
+          f"{len(conditions)} figures in {time.perf_counter() - start:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
