@@ -157,6 +157,7 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
         self._ref_pose: list[list[float]] = []
         self._ref_velocity: list[list[float]] = []
         self._preview = np.zeros((0, 2 * self.observation_layout.preview_steps), np.float32)
+        self._reference_path = np.zeros((0, 3))
         self._disturbance_params: tuple[float, ...] = ()
         self._step = 0
         self._t = 0.0
@@ -180,6 +181,7 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
             self._ref_pose = reference.pose.tolist()
             self._ref_velocity = reference.velocity.tolist()
             self._preview = preview_rows(self.settings, reference)
+            self._reference_path = reference.pose[: self.max_steps + 1]  # one view a reference: the renderer's key
             self._reference_key = key
         (x, y, theta), (v, w) = start.pose, start.velocity
         self.state = PlantState(x=x, y=y, theta=theta, v=v, w=w)
@@ -270,7 +272,7 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
         s = self.state
         x_r, y_r, _ = self._ref_pose[self._step]
         return RenderFrame(t=self._t, pose=(s.x, s.y, s.theta), trail=self._trail,
-                           reference_path=self.reference.pose[: self.max_steps + 1], reference_now=(x_r, y_r),
+                           reference_path=self._reference_path, reference_now=(x_r, y_r),
                            tracking_error=self._error, command=self._command,
                            render_fps=self.metadata["render_fps"])
 

@@ -46,7 +46,16 @@ class Renderer:
     def __init__(self, render_mode: str, robot: RobotParams, size_px: int = 480) -> None:
         import matplotlib
 
-        if render_mode == "rgb_array":
+        # Without a display (matplotlib's Agg backend) 'human' cannot open a window: it warns once and draws
+        # offscreen instead, so code written for a desktop (and Gymnasium's check_env, which tries every mode)
+        # still runs on a server.
+        self.window = render_mode == "human" and matplotlib.get_backend().lower() != "agg"
+        if render_mode == "human" and not self.window:
+            from gymnasium import logger
+
+            logger.warn("render_mode='human' needs a display and matplotlib has none (backend Agg): frames are "
+                        "drawn offscreen and not shown; use render_mode='rgb_array' to get them as arrays")
+        if not self.window:
             from matplotlib.backends.backend_agg import FigureCanvasAgg
             from matplotlib.figure import Figure
 
@@ -55,14 +64,13 @@ class Renderer:
         else:
             import matplotlib.pyplot as plt
 
-            if matplotlib.get_backend().lower() == "agg":
-                raise RuntimeError("render_mode='human' needs a display; use render_mode='rgb_array' here")
             plt.ion()
             self.figure = plt.figure(figsize=(size_px / 100, size_px / 100), dpi=100)
         self.render_mode = render_mode
         self.robot = robot
         self.axes = self.figure.add_subplot(1, 1, 1)
         self._reference: np.ndarray | None = None
+        self._background: Any = None
         self._artists: dict[str, Any] = {}
 
     def _setup(self, frame: RenderFrame) -> None:
@@ -75,19 +83,32 @@ class Renderer:
         (self._artists["target"],) = ax.plot([], [], "o", color="tab:red", ms=5, label="reference now")
         self._artists["text"] = ax.text(0.02, 0.98, "", transform=ax.transAxes, va="top", family="monospace",
                                         fontsize=8)
-        xs = np.concatenate([ref[:, 0], [frame.pose[0]]])
-        ys = np.concatenate([ref[:, 1], [frame.pose[1]]])
-        pad = 1.0
-        ax.set_xlim(xs.min() - pad, xs.max() + pad)
-        ax.set_ylim(ys.min() - pad, ys.max() + pad)
-        ax.set_aspect("equal", adjustable="datalim")
+        # The reference and the robot's start (not its pose now): the same limits whenever the episode's first
+        # frame is drawn.
+        start = frame.trail[0] if len(frame.trail) else frame.pose[:2]
+        xs = np.concatenate([ref[:, 0], [start[0]]])
+        ys = np.concatenate([ref[:, 1], [start[1]]])
+        # Square limits on the square figure: equal scales without matplotlib re-fitting them on every frame.
+        half = 0.5 * max(xs.max() - xs.min(), ys.max() - ys.min()) + 1.0
+        cx, cy = 0.5 * (xs.max() + xs.min()), 0.5 * (ys.max() + ys.min())
+        ax.set_xlim(cx - half, cx + half)
+        ax.set_ylim(cy - half, cy + half)
+        ax.set_aspect("equal", adjustable="box")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         ax.legend(loc="lower right", fontsize=7)
         self._reference = frame.reference_path
+        # Blitting: the axes, the reference and the legend are drawn once per episode; a frame restores them and
+        # draws only the moving artists (about ten times faster than redrawing the figure).
+        for name in ("trail", "body", "target", "text"):
+            self._artists[name].set_animated(True)
+        self.figure.canvas.draw()
+        self._background = self.figure.canvas.copy_from_bbox(self.figure.bbox)
 
     def draw(self, frame: RenderFrame) -> np.ndarray | None:
         """Draw ``frame``: an ``(H, W, 3)`` uint8 image in ``rgb_array`` mode, None in ``human`` mode."""
+        if self.render_mode == "human" and not self.window:
+            return None
         if self._reference is not frame.reference_path:
             self._setup(frame)
         x, y, theta = frame.pose
@@ -107,17 +128,19 @@ class Renderer:
             f"|v_c|/a + |w_c|/b = {value:.3f}"
         )
         canvas = self.figure.canvas
-        if self.render_mode == "rgb_array":
-            canvas.draw()
-            return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+        canvas.restore_region(self._background)
+        for name in ("trail", "body", "target", "text"):
+            self.axes.draw_artist(self._artists[name])
+        if not self.window:
+            return np.asarray(canvas.buffer_rgba())[..., :3].copy() if self.render_mode == "rgb_array" else None
         import matplotlib.pyplot as plt
 
-        canvas.draw_idle()
+        canvas.blit(self.figure.bbox)
         plt.pause(1.0 / frame.render_fps)
         return None
 
     def close(self) -> None:
-        if self.render_mode == "human":
+        if self.window:
             import matplotlib.pyplot as plt
 
             plt.close(self.figure)

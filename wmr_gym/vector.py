@@ -194,6 +194,7 @@ class WMRTrackVectorEnv(VectorEnv):
         self._slot_users = np.zeros(0, dtype=np.intp)
         self._slot_key: list[Any] = []
         self._slot_reference: list[ReferenceTrajectory | None] = []
+        self._slot_path: list[np.ndarray | None] = []
         self._grow_slots(1)
 
     @property
@@ -214,6 +215,7 @@ class WMRTrackVectorEnv(VectorEnv):
         self._slot_users = np.concatenate([self._slot_users, np.zeros(capacity - old, dtype=np.intp)])
         self._slot_key += [None] * (capacity - old)
         self._slot_reference += [None] * (capacity - old)
+        self._slot_path += [None] * (capacity - old)
         self._capacity = capacity
 
     def _assign_reference(self, lane: int, start: Any) -> None:
@@ -236,6 +238,7 @@ class WMRTrackVectorEnv(VectorEnv):
             self._preview[slot * n:(slot + 1) * n] = preview_rows(self.settings, reference)
             self._slot_key[slot] = key
             self._slot_reference[slot] = reference
+            self._slot_path[slot] = reference.pose[: self.max_steps + 1]  # one view a reference: the renderer's key
         self._slot[lane] = slot
         self._slot_users[slot] += 1
 
@@ -455,7 +458,7 @@ class WMRTrackVectorEnv(VectorEnv):
         reference = self.reference(lane)
         return RenderFrame(
             t=float(self._t[lane]), pose=(float(s.x[lane]), float(s.y[lane]), float(s.theta[lane])),
-            trail=self._trails[lane], reference_path=reference.pose[: self.max_steps + 1],
+            trail=self._trails[lane], reference_path=self._slot_path[self._slot[lane]],
             reference_now=(float(reference.pose[step, 0]), float(reference.pose[step, 1])),
             tracking_error=tuple(float(e[lane]) for e in self._error),
             command=(float(self._command[0][lane]), float(self._command[1][lane])),
