@@ -23,28 +23,7 @@ from gymnasium.vector.utils import batch_space
 from wmr_gym.plant import PlantState, advance
 from wmr_gym.references import ReferenceTrajectory
 from wmr_gym.rendering import RenderFrame
-from wmr_gym.rules import (
-    ARRAY_RULES,
-    INFO_FIELDS,
-    EnvSettings,
-    action_to_command,
-    as_actions,
-    check_table_memory,
-    clip_terminal_observation,
-    config_signature,
-    draw_episode,
-    early_end_reward,
-    episode_reference,
-    info_columns,
-    is_terminated,
-    make_config,
-    make_settings,
-    observation_head,
-    preview_rows,
-    reference_key,
-    step_cost,
-    step_reward,
-)
+from wmr_gym import rules
 from wmr_gym.servo import SERVOS
 from wmr_gym.validation import check_whole
 
@@ -153,10 +132,10 @@ class WMRTrackVectorEnv(VectorEnv):
             raise ValueError(f"autoreset_mode={autoreset_mode!r} is not known; valid choices: 'next_step', "
                              "'same_step', 'disabled' (or Gymnasium's 'NextStep', 'SameStep', 'Disabled') or a "
                              "gymnasium.vector.AutoresetMode")
-        settings = make_settings(self.metadata["render_modes"], make_config(kwargs))
+        settings = rules.make_settings(self.metadata["render_modes"], rules.make_config(kwargs))
         # Lanes of a deterministic scenario share one table; a random one's need one each.
-        check_table_memory(settings, 1 if _shares_tables(settings) else n)
-        self.settings: EnvSettings = settings
+        rules.check_table_memory(settings, 1 if _shares_tables(settings) else n)
+        self.settings: rules.EnvSettings = settings
         self.num_envs = n
         self.autoreset_mode = mode
         self.metadata = {**type(self).metadata, "autoreset_mode": mode}
@@ -220,7 +199,7 @@ class WMRTrackVectorEnv(VectorEnv):
 
     def _assign_reference(self, lane: int, start: Any) -> None:
         episode = start.episode
-        key = reference_key(episode)
+        key = rules.reference_key(episode)
         if self._slot[lane] >= 0:
             self._slot_users[self._slot[lane]] -= 1
         if key is not None and key in self._slot_key:
@@ -231,11 +210,11 @@ class WMRTrackVectorEnv(VectorEnv):
                 self._grow_slots(min(self.num_envs, 2 * self._capacity))
                 free = np.flatnonzero(self._slot_users == 0)
             slot = int(free[0])
-            reference = episode_reference(self.settings, episode)
+            reference = rules.episode_reference(self.settings, episode)
             self._table[slot, :, :3] = reference.pose
             self._table[slot, :, 3:] = reference.velocity
             n = self.max_steps + 1
-            self._preview[slot * n:(slot + 1) * n] = preview_rows(self.settings, reference)
+            self._preview[slot * n:(slot + 1) * n] = rules.preview_rows(self.settings, reference)
             self._slot_key[slot] = key
             self._slot_reference[slot] = reference
             self._slot_path[slot] = reference.pose[: self.max_steps + 1]  # one view a reference: the renderer's key
@@ -317,7 +296,7 @@ class WMRTrackVectorEnv(VectorEnv):
         """Start a new episode in each of ``lanes``: draws one lane at a time from its generator (a reset is rare;
         the step has no loop over lanes), then writes the lanes' state with array operations."""
         rngs = self.np_random
-        starts = [draw_episode(self.settings, rngs[i]) for i in lanes]
+        starts = [rules.draw_episode(self.settings, rngs[i]) for i in lanes]
         for i, start in zip(lanes, starts):
             self._assign_reference(int(i), start)
         count = len(starts[0].disturbance_params) if starts else 0
@@ -360,8 +339,8 @@ class WMRTrackVectorEnv(VectorEnv):
             raise RuntimeError(f"envs {np.flatnonzero(pending).tolist()} have ended; with autoreset_mode=DISABLED "
                                "reset them with reset(options={'reset_mask': mask}) before stepping")
         settings, s = self.settings, self.state
-        a = as_actions(actions, (self.num_envs, 2), name="actions")
-        v_c, w_c, changed = action_to_command(a[:, 0], a[:, 1], self.action_mode, self.robot, ARRAY_RULES)
+        a = rules.as_actions(actions, (self.num_envs, 2), name="actions")
+        v_c, w_c, changed = rules.action_to_command(a[:, 0], a[:, 1], self.action_mode, self.robot, rules.ARRAY_RULES)
         cost_start = self._cost(v_c, w_c)
         if self._kernel_plant is not None:
             self._kernel_plant.advance(s, self._params_array, v_c, w_c, self._t, settings.inner_dt, settings.substeps)
@@ -374,8 +353,8 @@ class WMRTrackVectorEnv(VectorEnv):
         if any_pending:  # NEXT_STEP: these lanes were stepped for nothing; their reset overwrites them
             self._reset_lanes(np.flatnonzero(pending))
         x_e, y_e, _ = self._measure()
-        reward = step_reward(cost_start, self._cost(v_c, w_c), settings.control_dt)
-        terminated = is_terminated(x_e, y_e, s.theta, s.v, s.w, settings, ARRAY_RULES)
+        reward = rules.step_reward(cost_start, self._cost(v_c, w_c), settings.control_dt)
+        terminated = rules.is_terminated(x_e, y_e, s.theta, s.v, s.w, settings, rules.ARRAY_RULES)
         truncated = self._step >= self.max_steps
         if any_pending:
             terminated[pending] = False
@@ -383,7 +362,7 @@ class WMRTrackVectorEnv(VectorEnv):
             reward[pending] = 0.0
         if terminated.any():
             truncated &= ~terminated
-            reward[terminated] = early_end_reward(reward[terminated], self._step[terminated], settings, ARRAY_RULES)
+            reward[terminated] = rules.early_end_reward(reward[terminated], self._step[terminated], settings, rules.ARRAY_RULES)
         self._done = terminated | truncated
         if self.render_mode is not None:
             for i in self._lanes:
@@ -407,38 +386,38 @@ class WMRTrackVectorEnv(VectorEnv):
     def _cost(self, v_c: np.ndarray, w_c: np.ndarray) -> np.ndarray:
         x_e, y_e, th_e = self._error
         ref = self._ref
-        return step_cost(x_e, y_e, th_e, ref[:, 3], ref[:, 4], v_c, w_c, self.robot, self.settings.weights,
-                         ARRAY_RULES)
+        return rules.step_cost(x_e, y_e, th_e, ref[:, 3], ref[:, 4], v_c, w_c, self.robot, self.settings.weights,
+                         rules.ARRAY_RULES)
 
     def _measure(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Look up every lane's reference at its step and compute the tracking error (2)-(3)."""
         ref = self._ref = self._table[self._slot, self._step]
         s = self.state
-        self._error = ARRAY_RULES.tracking_error(s.x, s.y, s.theta, ref[:, 0], ref[:, 1], ref[:, 2])
+        self._error = rules.ARRAY_RULES.tracking_error(s.x, s.y, s.theta, ref[:, 0], ref[:, 1], ref[:, 2])
         return self._error
 
     def _observe(self, terminated: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         n = self.num_envs
         s, ref = self.state, self._ref
         obs = np.empty((n, self.observation_layout.size), dtype=np.float32)
-        np.stack(observation_head(self._error, s.v, s.w, ref[:, 3], ref[:, 4], ARRAY_RULES), axis=1,
+        np.stack(rules.observation_head(self._error, s.v, s.w, ref[:, 3], ref[:, 4], rules.ARRAY_RULES), axis=1,
                  out=obs[:, :8], casting="same_kind")
         rows = self._slot * (self.max_steps + 1)
         rows += self._step
         np.take(self._preview, rows, axis=0, out=obs[:, 8:])
         if terminated is not None and terminated.any():
-            obs[terminated] = clip_terminal_observation(obs[terminated], self.single_observation_space)
+            obs[terminated] = rules.clip_terminal_observation(obs[terminated], self.single_observation_space)
 
-        columns = info_columns(self._t, s, ref[:, :3].T, ref[:, 3:].T, self._error, self._command, self.robot)
+        columns = rules.info_columns(self._t, s, ref[:, :3].T, ref[:, 3:].T, self._error, self._command, self.robot)
         if self._has_estimate:
             columns += list(self.servo.disturbance_estimate())
         # One new block per step and views into it: cheap, and nothing a caller keeps is overwritten later.
         block = np.stack(columns, axis=1)
         # Every lane has every key: one new block of True masks, a row each, so no two masks share memory.
-        masks = iter(np.ones((len(INFO_FIELDS) + 2, n), dtype=bool))
+        masks = iter(np.ones((len(rules.INFO_FIELDS) + 2, n), dtype=bool))
         info: dict[str, Any] = {}
         column = 0
-        for key, width in INFO_FIELDS:
+        for key, width in rules.INFO_FIELDS:
             info[key] = block[:, column] if width == 1 else block[:, column:column + width]
             info["_" + key] = next(masks)
             column += width
@@ -497,17 +476,17 @@ class WMRTrackVectorEnv(VectorEnv):
             self._kernel_plant = _kernel_plant(self.servo, self.settings.disturbance, self.robot)
 
 
-WMRTrackVectorEnv.__init__.__signature__ = config_signature([  # type: ignore[attr-defined]
+WMRTrackVectorEnv.__init__.__signature__ = rules.config_signature([  # type: ignore[attr-defined]
     inspect.Parameter("num_envs", inspect.Parameter.POSITIONAL_OR_KEYWORD, default=1, annotation="int"),
     inspect.Parameter("autoreset_mode", inspect.Parameter.POSITIONAL_OR_KEYWORD, default=AutoresetMode.NEXT_STEP,
                       annotation="str | AutoresetMode"),
 ])
 
 
-def _shares_tables(settings: EnvSettings) -> bool:
+def _shares_tables(settings: rules.EnvSettings) -> bool:
     """Whether the scenario's lanes can share one reference table (a deterministic scenario's can)."""
     episode = settings.scenario.draw(np.random.default_rng(0), settings.robot)
-    return reference_key(episode) is not None
+    return rules.reference_key(episode) is not None
 
 
 def _lane_seeds(seed: Any, n: int) -> list[int | None]:
