@@ -64,10 +64,13 @@ class RealTimeIteration:
             self.prepare, self.evaluate, self.cold = (f.expand() for f in (self.prepare, self.evaluate, self.cold))
 
         if qpsol == "hpipm":
-            # "speed" mode: HPIPM's tolerances stay 1e-8 and the step's residuals are checked below, so the
-            # robust mode's extra factorization safeguards buy nothing on this well-conditioned QP.
+            # "speed" mode (the step's residuals are checked below, so the robust mode's safeguards buy nothing on
+            # this well-conditioned QP; "speed_abs" is faster but returns no multipliers of the gaps, which the
+            # check needs), with its stationarity tolerance tightened from 1e-6 to 1e-8: the cost's gradient is
+            # ~1e3 (the slack's penalty) and 1e-6 moved the converged plan by ~5e-6 (measured against qrqp and
+            # IPOPT), at no measurable cost in iterations.
             qp_opts: dict[str, Any] = {**lay.hpipm_structure(), "error_on_fail": False,
-                                       "hpipm": {"mode": "speed", "iter_max": qp_iter_max}}
+                                       "hpipm": {"mode": "speed", "iter_max": qp_iter_max, "res_g_max": 1e-8}}
         elif qpsol == "daqp":
             qp_opts = {"error_on_fail": False, "daqp": {"eps_prox": 1e-6}}
         else:

@@ -30,8 +30,13 @@ def observation(x_e: float, y_e: float, theta_e: float, v_r: float, w_r: float,
 
 
 @pytest.fixture(scope="module")
-def sqp() -> ADRCMPCPolicy:
+def rti() -> ADRCMPCPolicy:
     return ADRCMPCPolicy(ROBOT, LAYOUT, 0.01)
+
+
+@pytest.fixture(scope="module")
+def sqp() -> ADRCMPCPolicy:
+    return ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config=MPCConfig(solver="sqp-rti"))
 
 
 @pytest.fixture(scope="module")
@@ -42,12 +47,12 @@ def ipopt() -> ADRCMPCPolicy:
 # --- the known answer ------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("solver", ["sqp", "ipopt"])
+@pytest.mark.parametrize("solver", ["rti", "sqp", "ipopt"])
 @pytest.mark.parametrize("v_r, w_r", [(1.0, 0.75), (0.5, -0.3), (0.0, 0.0)])
 def test_zero_error_optimum_is_the_reference(solver: str, v_r: float, w_r: float, request) -> None:
     """On the reference with constant u_r, u_c = u_r gives L = 0 and xi_e = 0 along the horizon: J = 0."""
     policy = request.getfixturevalue(solver)
-    atol = 1e-6 if solver == "sqp" else 1e-4  # an interior point stops a little inside the optimum
+    atol = 1e-4 if solver == "ipopt" else 1e-6  # an interior point stops a little inside the optimum
     for episode_start in (True, False):  # cold start, then a warm-started solve
         action, _ = policy.predict(observation(0.0, 0.0, 0.0, v_r, w_r), episode_start=np.array([episode_start]))
         np.testing.assert_allclose(action, velocity_to_diamond(v_r, w_r, ROBOT), atol=atol)
@@ -59,23 +64,25 @@ def test_zero_error_optimum_is_the_reference(solver: str, v_r: float, w_r: float
         assert st.times.shape == (31,) and st.times[-1] == pytest.approx(3.0)
 
 
-def test_sqp_and_ipopt_agree_on_a_transient(sqp: ADRCMPCPolicy, ipopt: ADRCMPCPolicy) -> None:
-    """Off the reference both converge to the same optimum (the SQP's cold solve iterates to convergence)."""
+@pytest.mark.parametrize("solver", ["rti", "sqp"])
+def test_cold_solves_and_ipopt_agree_on_a_transient(solver: str, ipopt: ADRCMPCPolicy, request) -> None:
+    """Off the reference the cold solves (which iterate to convergence) find IPOPT's optimum."""
+    policy = request.getfixturevalue(solver)
     obs = observation(0.5, -0.3, 0.2, 1.0, 0.5)
-    a_sqp, _ = sqp.predict(obs, episode_start=np.array([True]))
+    a_sqp, _ = policy.predict(obs, episode_start=np.array([True]))
     a_ipopt, _ = ipopt.predict(obs, episode_start=np.array([True]))
-    assert not sqp.last_stats[0].fallback and not ipopt.last_stats[0].fallback
+    assert not policy.last_stats[0].fallback and not ipopt.last_stats[0].fallback
     np.testing.assert_allclose(a_sqp, a_ipopt, atol=1e-4)
     # IPOPT relaxes the slack's bound sigma >= 0 by 1e-8, worth 1e-5 of the penalty 1e3 sigma.
-    assert sqp.last_stats[0].cost == pytest.approx(ipopt.last_stats[0].cost, abs=3e-5)
+    assert policy.last_stats[0].cost == pytest.approx(ipopt.last_stats[0].cost, abs=3e-5)
     # The plan honours the terminal constraint (33).
     assert np.hypot(*ipopt.last_stats[0].states[-1, :2]) <= ipopt.epsilon + 1e-6
 
 
-def test_epsilon_from_theorem_4(sqp: ADRCMPCPolicy) -> None:
-    assert sqp.rho == pytest.approx(ROBOT.rho)
-    assert sqp.epsilon == pytest.approx(ROBOT.rho * math.exp(-2 * 1.5 * 0.01))
-    assert sqp.epsilon < sqp.rho and 2 * 1.5 * 0.01 >= math.log(sqp.rho / sqp.epsilon) - 1e-12
+def test_epsilon_from_theorem_4(rti: ADRCMPCPolicy) -> None:
+    assert rti.rho == pytest.approx(ROBOT.rho)
+    assert rti.epsilon == pytest.approx(ROBOT.rho * math.exp(-2 * 1.5 * 0.01))
+    assert rti.epsilon < rti.rho and 2 * 1.5 * 0.01 >= math.log(rti.rho / rti.epsilon) - 1e-12
 
 
 def test_interpolated_preview_grid() -> None:
@@ -106,11 +113,13 @@ def _rk4_rollout(x0: np.ndarray, commands: np.ndarray, v_r: float, w_r: float, d
     return np.array(xs)
 
 
-def test_plan_decodes_to_the_model_rollout(sqp: ADRCMPCPolicy) -> None:
+@pytest.mark.parametrize("solver", ["rti", "sqp"])
+def test_plan_decodes_to_the_model_rollout(solver: str, request) -> None:
     """states/commands read the right entries of the stage-wise vector: the states are RK4 of (4)-(5) under the
     commands (the cold solve converges, so the shooting gaps are closed)."""
-    sqp.predict(observation(0.5, -0.3, 0.2, 1.0, 0.5), episode_start=np.array([True]))
-    st = sqp.last_stats[0]
+    policy = request.getfixturevalue(solver)
+    policy.predict(observation(0.5, -0.3, 0.2, 1.0, 0.5), episode_start=np.array([True]))
+    st = policy.last_stats[0]
     assert st.states.shape == (31, 3) and st.commands.shape == (30, 2)
     np.testing.assert_allclose(st.states[0], (0.5, -0.3, 0.2), atol=1e-6)  # float32 observation
     np.testing.assert_allclose(st.states, _rk4_rollout(st.states[0], st.commands, 1.0, 0.5, 0.1), atol=1e-8)
@@ -142,10 +151,12 @@ def test_warm_start_shift_moves_the_plan_by_h(horizon_dt: float) -> None:
         np.testing.assert_array_equal(ws[lay.u[:-1]], w[lay.u[1:]])
 
 
-def test_hpipm_and_qrqp_agree_in_closed_loop() -> None:
-    """The two QP solvers of the SQP give the same commands along a short closed loop (cold, then RTI steps)."""
+@pytest.mark.parametrize("solver", ["rti", "sqp"])
+def test_hpipm_and_qrqp_agree_in_closed_loop(solver: str) -> None:
+    """The two QP solvers give the same commands along a short closed loop (cold, then RTI steps; the cold solve
+    iterated tightly, so both start from the same optimum)."""
     env = gym.make("WMRTrack-v0", scenario="circle", duration=0.3)
-    policies = [ADRCMPCPolicy.from_env(env, qpsol=q) for q in ("hpipm", "qrqp")]
+    policies = [ADRCMPCPolicy.from_env(env, qpsol=q, solver=solver, tol=1e-10) for q in ("hpipm", "qrqp")]
     assert [p.qpsol for p in policies] == ["hpipm", "qrqp"]
     obs, _ = env.reset(seed=0)
     done = False
@@ -164,8 +175,9 @@ def test_hpipm_and_qrqp_agree_in_closed_loop() -> None:
 # --- the fallback ------------------------------------------------------------------------------------------------
 
 
-def test_fallback_on_time_budget_overrun() -> None:
-    policy = ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config=MPCConfig(time_budget=1e-9))
+@pytest.mark.parametrize("solver", ["rti", "sqp"])
+def test_fallback_on_time_budget_overrun(solver: str) -> None:
+    policy = ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config=MPCConfig(solver=solver, time_budget=1e-9))
     obs = observation(1.0, 2.0, 0.5, 1.0, 0.75)
     for _ in range(3):
         action, _ = policy.predict(obs)
@@ -176,7 +188,7 @@ def test_fallback_on_time_budget_overrun() -> None:
     assert policy.solves == 3 and policy.fallbacks == 3 and policy.fallback_rate == 1.0
 
 
-@pytest.mark.parametrize("solver", ["sqp", "ipopt"])
+@pytest.mark.parametrize("solver", ["rti", "sqp", "ipopt"])
 def test_fallback_on_an_infeasible_problem(solver: str) -> None:
     """A hard terminal set of 1 mm, 9 m behind a reference that runs away: no command reaches it."""
     config = MPCConfig(solver=solver, terminal_constraint="hard", epsilon=1e-3, cold_max_iter=20, max_iter=20)
@@ -190,8 +202,7 @@ def test_fallback_on_an_infeasible_problem(solver: str) -> None:
 
 def test_soft_terminal_constraint_stays_solvable() -> None:
     """The same start with the default soft (33): a plan, with the slack reporting the violation."""
-    config = MPCConfig(epsilon=1e-3)
-    policy = ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config=config)
+    policy = ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config=MPCConfig(epsilon=1e-3))
     policy.predict(observation(9.0, 0.0, 0.0, 1.0, 0.0))
     st = policy.last_stats[0]
     assert not st.fallback and st.slack > 0 and policy.slack_active == 1
@@ -200,10 +211,11 @@ def test_soft_terminal_constraint_stays_solvable() -> None:
 # --- the predict surface ------------------------------------------------------------------------------------------
 
 
-def test_batched_predict_equals_per_env_predict() -> None:
+@pytest.mark.parametrize("solver", ["rti", "sqp"])
+def test_batched_predict_equals_per_env_predict(solver: str) -> None:
     envs = [gym.make("WMRTrack-v0", scenario=s, duration=0.5) for s in ("circle", "parallel_parking")]
-    batch_policy = ADRCMPCPolicy.from_env(envs[0])
-    singles = [ADRCMPCPolicy.from_env(env) for env in envs]
+    batch_policy = ADRCMPCPolicy.from_env(envs[0], batch="loop", solver=solver)
+    singles = [ADRCMPCPolicy.from_env(env, solver=solver) for env in envs]
     obs = np.stack([env.reset(seed=0)[0] for env in envs])
     starts = np.ones(2, dtype=bool)
     for _ in range(20):
@@ -219,13 +231,15 @@ def test_batched_predict_equals_per_env_predict() -> None:
     assert batch_policy.solves == 40 and batch_policy.fallbacks == 0
 
 
-def test_mapped_batch_equals_per_env_predict() -> None:
+@pytest.mark.parametrize("solver", ["rti", "sqp"])
+def test_mapped_batch_equals_per_env_predict(solver: str) -> None:
     """batch="map": one mapped CasADi call for the batch gives the per-env loop's commands, plans and counters,
-    with per-env warm starts (one env restarts its episode half-way)."""
+    with per-env warm starts (one env restarts its episode half-way). The RTI's map reports the loop's statistics;
+    sqpmethod's cannot (no solver status from inside a map)."""
     scenarios = ("circle", "parallel_parking", "regulation")
     envs = [gym.make("WMRTrack-v0", scenario=s, duration=0.5) for s in scenarios]
-    mapped = ADRCMPCPolicy.from_env(envs[0], batch="map")
-    singles = [ADRCMPCPolicy.from_env(env) for env in envs]
+    mapped = ADRCMPCPolicy.from_env(envs[0], batch="map", solver=solver)
+    singles = [ADRCMPCPolicy.from_env(env, solver=solver) for env in envs]
     obs = np.stack([env.reset(seed=0)[0] for env in envs])
     starts = np.ones(3, dtype=bool)
     for step in range(20):
@@ -239,22 +253,30 @@ def test_mapped_batch_equals_per_env_predict() -> None:
             np.testing.assert_allclose(actions[i], single, atol=1e-7)
             st, ref = mapped.last_stats[i], policy.last_stats[0]
             assert st.cold_start == ref.cold_start == bool(starts[i])
-            assert st.fallback == ref.fallback and st.iterations == -1 and st.status == "mapped"
+            if solver == "rti":
+                assert (st.fallback, st.iterations, st.status) == (ref.fallback, ref.iterations, ref.status)
+                assert (st.qp_primal, st.qp_dual, st.step) == (ref.qp_primal, ref.qp_dual, ref.step)
+            else:
+                assert st.fallback == ref.fallback and st.iterations == -1 and st.status == "mapped"
             assert st.cost == pytest.approx(ref.cost, abs=1e-9)
             np.testing.assert_allclose(st.states, ref.states, atol=1e-9)
             np.testing.assert_allclose(st.commands, ref.commands, atol=1e-9)
         obs = np.stack([env.step(a)[0] for env, a in zip(envs, actions)])
         starts[:] = False
     assert mapped.solves == 60 and mapped.fallbacks == 0
-    assert list(mapped._mapped) == [3]  # built once for the batch size
-    # A single observation goes through the same mapped path (a batch of one).
+    if solver == "sqp":
+        assert list(mapped._mapped) == [3]  # built once for the batch size
+    # A single observation goes through the same mapped path (a batch of one) for sqpmethod, the per-env call for
+    # the RTI.
     action, _ = mapped.predict(obs[0])
     assert action.shape == (2,) and mapped.solves == 61
 
 
-def test_mapped_batch_falls_back_per_env() -> None:
+@pytest.mark.parametrize("solver", ["rti", "sqp"])
+def test_mapped_batch_falls_back_per_env(solver: str) -> None:
     """In one mapped call an infeasible hard problem falls back to (28) while its neighbour keeps its plan."""
-    config = MPCConfig(terminal_constraint="hard", epsilon=1e-3, cold_max_iter=20, max_iter=20, batch="map")
+    config = MPCConfig(terminal_constraint="hard", epsilon=1e-3, cold_max_iter=20, max_iter=20, batch="map",
+                       solver=solver)
     policy = ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config=config)
     obs = np.stack([observation(9.0, 0.0, 0.0, 1.0, 0.0), observation(0.0, 0.0, 0.0, 1.0, 0.75)])
     actions, _ = policy.predict(obs)
@@ -265,13 +287,15 @@ def test_mapped_batch_falls_back_per_env() -> None:
     assert policy.fallbacks == 1 and policy.solves == 2
 
 
-def test_episode_start_resets_the_warm_start(sqp: ADRCMPCPolicy) -> None:
+def test_episode_start_resets_the_warm_start(rti: ADRCMPCPolicy) -> None:
     obs = np.stack([observation(0.3, 0.1, 0.0, 1.0, 0.0)] * 2)
-    sqp.predict(obs, episode_start=np.array([True, True]))
-    sqp.predict(obs)
-    assert [st.cold_start for st in sqp.last_stats] == [False, False]
-    sqp.predict(obs, episode_start=np.array([False, True]))
-    assert [st.cold_start for st in sqp.last_stats] == [False, True]
+    rti.predict(obs, episode_start=np.array([True, True]))
+    rti.predict(obs)
+    assert [st.cold_start for st in rti.last_stats] == [False, False]
+    rti.predict(obs, episode_start=np.array([False, True]))
+    assert [st.cold_start for st in rti.last_stats] == [False, True]
+    rti.predict(obs, episode_start=[0, 1])  # 0/1 are bools too
+    assert [st.cold_start for st in rti.last_stats] == [False, True]
 
 
 def test_evaluate_policy_runs_unchanged() -> None:
@@ -316,6 +340,16 @@ def test_short_closed_loop_stays_in_the_diamond() -> None:
     ({"qpsol": "osqp"}, "qpsol='osqp'.*valid choices"),
     ({"batch": "vector"}, "batch='vector'.*valid choices"),
     ({"batch_threads": 0}, "batch_threads"),
+    ({"tol": True}, "MPCConfig.tol"),
+    ({"horizon_steps": True}, "MPCConfig.horizon_steps"),
+    ({"horizon_steps": 30.0}, "MPCConfig.horizon_steps"),
+    ({"horizon_dt": "0.1"}, "MPCConfig.horizon_dt"),
+    ({"max_iter": False}, "MPCConfig.max_iter"),
+    ({"k1": complex(1, 1)}, "MPCConfig.k1"),
+    ({"slack_weight": float("nan")}, "MPCConfig.slack_weight"),
+    ({"codegen": "yes"}, "codegen='yes'.*valid choices"),
+    ({"solver": ["rti"]}, "MPCConfig.solver"),
+    ({"qp_tol": -1.0}, "MPCConfig.qp_tol"),
 ])
 def test_bad_config(kwargs: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
@@ -327,13 +361,31 @@ def test_bad_epsilon() -> None:
         ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config=MPCConfig(epsilon=3.0))
 
 
-def test_bad_observation(sqp: ADRCMPCPolicy) -> None:
+def test_bad_observation(rti: ADRCMPCPolicy) -> None:
     with pytest.raises(ValueError, match="observation must have shape"):
-        sqp.predict(np.zeros(LAYOUT.size - 2))
+        rti.predict(np.zeros(LAYOUT.size - 2))
     with pytest.raises(ValueError, match="observation must have shape"):
-        sqp.predict(np.zeros((2, 3, LAYOUT.size)))
+        rti.predict(np.zeros((2, 3, LAYOUT.size)))
     with pytest.raises(ValueError, match="episode_start"):
-        sqp.predict(np.zeros((2, LAYOUT.size)), episode_start=np.array([True, False, True]))
+        rti.predict(np.zeros((2, LAYOUT.size)), episode_start=np.array([True, False, True]))
+    good = observation(0.1, 0.2, 0.0, 1.0, 0.0)
+    for bad in (good.astype(complex) + 1j, [str(x) for x in good], "abc", None, {"a": 1}, good.astype(object)):
+        with pytest.raises(ValueError, match="observation"):
+            rti.predict(bad)
+    for start in (["yes"], "yes", [2], [object()]):
+        with pytest.raises(ValueError, match="episode_start"):
+            rti.predict(good, episode_start=start)
+
+
+def test_bad_policy_arguments() -> None:
+    with pytest.raises(ValueError, match="control_dt"):
+        ADRCMPCPolicy(ROBOT, LAYOUT, True)
+    with pytest.raises(ValueError, match="control_dt"):
+        ADRCMPCPolicy(ROBOT, LAYOUT, "0.01")
+    with pytest.raises(ValueError, match="robot"):
+        ADRCMPCPolicy("robot", LAYOUT, 0.01)
+    with pytest.raises(ValueError, match="config"):
+        ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config={"solver": "rti"})
 
 
 def test_preview_shorter_than_the_horizon() -> None:
