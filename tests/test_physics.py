@@ -1,6 +1,7 @@
 """Physics checks with known answers: kinematics, references, the ADRC servo against the paper's disturbance."""
 
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -399,3 +400,24 @@ def test_lanes_of_the_array_path_equal_single_float_robots_with_every_option(nam
                                            "tau_r")]
         assert np.allclose(got, values[:, k], rtol=1e-11, atol=1e-11)
         assert np.allclose(servo.get_state(), z[:, k], rtol=1e-11, atol=1e-11)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_lane_normals_draw_what_each_lanes_generator_draws(compiled, monkeypatch):
+    if compiled and not kernel.AVAILABLE:
+        pytest.skip("numba not installed")
+    gens = [np.random.default_rng(10 + i) for i in range(5)]
+    draws = kernel.LaneNormals(gens)
+    if not compiled:
+        monkeypatch.setattr(draws, "_typed", None)
+    out = np.zeros((5, 7))
+    draws.fill(out[:, :], np.array([True, False, True, True, True]))
+    twins = [np.random.default_rng(10 + i) for i in range(5)]
+    expected = np.array([g.standard_normal(7) if i != 1 else np.zeros(7) for i, g in enumerate(twins)])
+    assert np.array_equal(out, expected)
+    # The caller's generators advanced exactly as numpy's own draws would have (lane 1 drew nothing).
+    assert all(np.array_equal(g.normal(0.0, 0.3, 4), t.normal(0.0, 0.3, 4)) for g, t in zip(gens, twins))
+    clone = pickle.loads(pickle.dumps(draws))
+    assert np.array_equal(clone.fill(np.zeros((5, 3))), draws.fill(np.zeros((5, 3))))
+    with pytest.raises(ValueError, match="out must be"):
+        draws.fill(np.zeros((4, 3)))

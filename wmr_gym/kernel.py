@@ -2,10 +2,14 @@
 
 Why it exists: with numpy arrays, one control step of 256 robots in :func:`~wmr_gym.plant.advance` costs about
 740 us (about 100 numpy operations per inner step, each a Python call and a pass over 256 floats, times 10 inner
-steps), which held the native vector env at 250,000-290,000 env-steps/s against the 500,000 of issue 5. One
-compiled loop over robots and inner steps does the same arithmetic in about 230 us. Measured with
-``benchmarks/env_throughput.py`` on the 2-core reference machine (ADRC servo, paper disturbance, 256 robots,
-medians of several runs): 268,000 env-steps/s on numpy, 624,000 (585,000-640,000) with this kernel.
+steps), which held the native vector env at 250,000-290,000 env-steps/s. One compiled loop over robots and inner
+steps does the same arithmetic in about 230 us. Measured with ``benchmarks/env_throughput.py`` on the 2-core
+reference machine (ADRC servo, paper disturbance, 256 robots, medians of several runs): 268,000 env-steps/s on
+numpy, 624,000 (585,000-640,000) with this kernel.
+
+The plant's options (:mod:`wmr_gym.plant`: per-lane true plant parameters, wheel torque limits, servo noise) are
+the kernel's too, with the same arithmetic in the same order; off, the kernel does exactly what it did without
+them. :class:`LaneNormals` draws the options' Gaussian noise from each lane's own generator, compiled.
 
 No equation is written here. The kernel calls the pure functions of :mod:`wmr_gym.model` (the dynamics (7), the
 disturbance map, the exact pose step of (1)), :mod:`wmr_gym.servo` (ESO (12)-(13), NLSEF (20), the PI loop) and
@@ -312,3 +316,65 @@ class KernelPlant:
                      np.ascontiguousarray(t0, dtype=np.float64), np.ascontiguousarray(params, dtype=np.float64),
                      float(dt), int(substeps), self.robot, self.servo_kind, self.gains, self.disturbance_kind,
                      self.constants, has_plant, *plant_arrays, limited, limit_l, limit_r, noisy, noise)
+
+
+# --- per-lane Gaussian draws for the robustness options' noise ----------------------------------------------
+
+_FILL: Any = None
+
+
+def _fill_kernel() -> Any:
+    global _FILL
+    if _FILL is None:
+        @numba.njit(cache=True)
+        def fill(generators, out, active):  # pragma: no cover - compiled
+            for i in range(out.shape[0]):
+                if active[i]:
+                    g = generators[i]
+                    for j in range(out.shape[1]):
+                        out[i, j] = g.standard_normal()
+
+        _FILL = fill
+    return _FILL
+
+
+class LaneNormals:
+    """Standard normal draws, each lane from its own generator, in one compiled call.
+
+    ``fill(out, active)`` sets ``out[i] = generators[i].standard_normal(out.shape[1])`` for every active lane, the
+    same numbers (bit for bit) and the same advance of each generator's state as numpy's own call, so lane ``i`` of
+    a vector env draws what a single env seeded alike draws. numpy's ``normal(0, std, size)`` is ``std *
+    standard_normal(size)`` to the bit (``0 + x = x``), and a draw of ``a`` numbers then ``b`` equals one of
+    ``a + b``. With numba, 256 lanes of 25 draws take about 45 us, against about 250 us for a Python loop of numpy
+    calls (the loop is the fallback without numba).
+
+    The generators are the caller's objects (their states advance); build a new ``LaneNormals`` when they are
+    replaced (a reseed). Building costs about 3 ms for 256 lanes (numba's typed list).
+    """
+
+    def __init__(self, generators: Any) -> None:
+        self.generators = list(generators)
+        self._typed = None
+        if AVAILABLE:
+            from numba.typed import List
+
+            self._typed = List(self.generators)
+            self._fill = _fill_kernel()
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return type(self), (self.generators,)
+
+    def fill(self, out: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
+        """Fill ``out`` (a C-contiguous float64 array of shape ``(num_lanes, k)``) in place and return it; lanes
+        where ``active`` (a bool array, default all) is False are left untouched and draw nothing."""
+        n = len(self.generators)
+        if not (isinstance(out, np.ndarray) and out.dtype == np.float64 and out.ndim == 2 and out.shape[0] == n
+                and out.flags.c_contiguous and out.flags.writeable):
+            raise ValueError(f"out must be a writeable C-contiguous float64 array of shape ({n}, k)")
+        mask = np.ones(n, dtype=bool) if active is None else np.ascontiguousarray(active, dtype=bool)
+        if self._typed is not None:
+            self._fill(self._typed, out, mask)
+        else:
+            for i in np.flatnonzero(mask):
+                self.generators[i].standard_normal(out=out[i])
+        return out
