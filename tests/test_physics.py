@@ -421,3 +421,10 @@ def test_lane_normals_draw_what_each_lanes_generator_draws(compiled, monkeypatch
     assert np.array_equal(clone.fill(np.zeros((5, 3))), draws.fill(np.zeros((5, 3))))
     with pytest.raises(ValueError, match="out must be"):
         draws.fill(np.zeros((4, 3)))
+
+
+def test_plant_state_zeros_has_an_array_for_every_field():
+    state = PlantState.zeros(3)
+    assert all(isinstance(v, np.ndarray) and v.shape == (3,) for v in vars(state).values())
+    assert state.saturated.dtype == bool and state.tau_l.dtype == np.float64
+    assert len({id(v) for v in vars(state).values()}) == len(vars(state))  # no two fields share memory

@@ -95,6 +95,12 @@ class PlantState:
     tau_r: Any = 0.0
     saturated: Any = False
 
+    @classmethod
+    def zeros(cls, n: int) -> "PlantState":
+        """A state of ``n`` robots at rest at the origin: float64 arrays of shape ``(n,)`` for every field and a bool
+        array for ``saturated`` (what :class:`wmr_gym.kernel.KernelPlant` writes in place)."""
+        return cls(*(np.zeros(n) for _ in range(11)), saturated=np.zeros(n, dtype=bool))
+
 
 def _noise_columns(servo_noise: Any, substeps: int) -> tuple[Any, Any]:
     """Inner step ``i``'s noise on ``v`` and on ``w`` as ``nv[i]``, ``nw[i]`` (floats for one robot, lane
