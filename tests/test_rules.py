@@ -230,10 +230,18 @@ _ARGUMENTS = {
     "initial_velocity": st.one_of(st.lists(st.floats(-200, 200), min_size=2, max_size=2), _junk),
     "max_tracking_error": st.one_of(st.floats(0, 1e7), _junk),
     "action_mode": st.one_of(st.sampled_from(["normalized", "velocity"]), _junk),
+    "plant_robot": st.one_of(st.just(RobotParams(m=5.0)), _junk),
+    "robot_randomization": st.one_of(st.floats(-0.5, 1.5), st.dictionaries(
+        st.sampled_from(["m", "I0", "r", "d", "L", "x"]), st.floats(-0.5, 1.0), max_size=3), _junk),
+    "observation_noise": st.one_of(st.floats(-0.1, 200), st.lists(st.floats(-0.1, 1), min_size=5, max_size=5), _junk),
+    "servo_noise": st.one_of(st.floats(-0.1, 200), st.lists(st.floats(-0.1, 1), min_size=2, max_size=2), _junk),
+    "action_delay": st.one_of(st.integers(-2, 2000), _junk),
+    "torque_limit": st.one_of(st.none(), st.floats(-1, 1e7), st.lists(st.floats(-1, 50), min_size=2, max_size=2),
+                              _junk),
 }
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.fixed_dictionaries({}, optional=_ARGUMENTS))
 def test_every_argument_works_or_raises_a_value_error_naming_it(kwargs):
     start = time.perf_counter()

@@ -376,3 +376,32 @@ def test_user_servo_state_or_disturbance_keeps_the_numpy_path():
 
     assert _make_vec(2, disturbance=Push()).physics_backend == "numpy"
     assert _make_vec(2, inner_loop="ideal").physics_backend == "numpy"
+
+
+ROBUSTNESS_OPTIONS = {
+    "plant_robot": dict(plant_robot=RobotParams(m=5.0, I0=2.2)),
+    "robot_randomization": dict(robot_randomization={"m": 0.3, "I0": 0.3, "r": 0.1, "d": 0.1, "L": 0.1}),
+    "observation_noise": dict(observation_noise=[0.02, 0.02, 0.01, 0.05, 0.05]),
+    "servo_noise": dict(servo_noise=0.02),
+    "action_delay": dict(action_delay=3),
+    "torque_limit": dict(torque_limit=(4.0, 5.0)),
+}
+EVERY_OPTION = {k: v for option in ROBUSTNESS_OPTIONS.values() for k, v in option.items() if k != "plant_robot"}
+
+
+@pytest.mark.parametrize("option", list(ROBUSTNESS_OPTIONS) + ["all"])
+@pytest.mark.parametrize("inner_loop", list(SERVOS))
+@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
+def test_same_trajectories_as_single_envs_with_robustness_options(option, inner_loop, mode):
+    """Each robustness option, and all of them at once, over autoresets (0.2 s episodes, so noise blocks and
+    randomized plants are drawn again per episode)."""
+    options = EVERY_OPTION if option == "all" else ROBUSTNESS_OPTIONS[option]
+    kwargs = dict(scenario="random", disturbance="random", inner_loop=inner_loop, duration=0.2,
+                  initial_pose_noise=0.2, **options)
+    assert _compare(kwargs, steps=45, autoreset_mode=mode) == 2 * 3
+
+
+@pytest.mark.parametrize("inner_loop", ["adrc", "pi"])
+def test_numba_kernel_and_numpy_path_agree_with_every_option(monkeypatch, inner_loop):
+    _compare_backends(monkeypatch, dict(scenario="random", inner_loop=inner_loop, disturbance="random",
+                                        duration=1.5, initial_pose_noise=0.2, **EVERY_OPTION), steps=400)

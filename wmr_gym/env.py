@@ -13,18 +13,21 @@ import gymnasium as gym
 import numpy as np
 
 from wmr_gym.model import constraint_value
-from wmr_gym.plant import PlantState, advance
+from wmr_gym.plant import PlantState, advance, plant_params
 from wmr_gym.references import ReferenceTrajectory
 from wmr_gym.rendering import RenderFrame
 from wmr_gym.rules import (
     INFO_FIELDS,
+    NOISE_BLOCK,
     SCALAR_RULES,
+    CommandDelay,
     EnvSettings,
     action_to_command,
     as_action_pair,
     clip_terminal_observation,
     config_signature,
     draw_episode,
+    draw_noise_block,
     early_end_reward,
     episode_reference,
     info_columns,
@@ -32,6 +35,7 @@ from wmr_gym.rules import (
     make_config,
     make_settings,
     observation_head,
+    plant_info,
     preview_rows,
     reference_key,
     step_cost,
@@ -120,7 +124,32 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
     | ``reward_weights`` | ``CostWeights()`` | ``P`` and ``R`` of (26) |
     | ``max_tracking_error`` | 10 | termination bound on ``||xi_e||`` [m] |
     | ``action_mode`` | ``"normalized"`` | ``normalized`` or ``velocity`` |
-    | ``render_mode`` | None | ``human`` or ``rgb_array`` |
+    | ``render_mode`` | None | ``human`` or ``rgb_array`` (``human`` without a display warns and draws nothing) |
+
+    Robustness conditions, each off by default (and then the paper's plant, bit for bit). ``robot`` stays the
+    nominal model that the action map (the diamond (25) with the nominal ``a``, ``b``), the observation bounds,
+    the reward and the servo's gains use; the plant integrates the true parameters.
+
+    | argument | default | meaning |
+    |---|---|---|
+    | ``plant_robot`` | None | the true plant's ``RobotParams`` (None: the nominal ``robot``) |
+    | ``robot_randomization`` | 0 | relative spread ``s`` of a per-episode uniform draw ``p (1 + U(-s, s))`` of the true ``m``, ``I0``, ``r``, ``d``, ``L`` around ``plant_robot`` (or ``robot``): one number for all, or a mapping per parameter; ``s < 0.9`` and ``I0 > m d^2`` for every draw |
+    | ``observation_noise`` | 0 | standard deviations of zero-mean Gaussian noise (truncated at 6 sigma) on the measured ``x`` [m], ``y`` [m], ``theta`` [rad], ``v`` [m/s], ``w`` [rad/s] the policy sees: one number or five. The observation's errors come from the noisy pose; reward, termination and ``info`` use the true state |
+    | ``servo_noise`` | 0 | standard deviations of Gaussian encoder noise on the ``v`` [m/s], ``w`` [rad/s] the servo measures at each inner step (the ESO filters it): one number or two |
+    | ``action_delay`` | 0 | whole control steps ``k``: the command applied during step ``t`` is the action given at step ``t - k``; the first ``k`` steps of an episode apply the stop command ``(0, 0)``. The observation does not show the commands in flight |
+    | ``torque_limit`` | None | wheel torque saturation [N m], one number or ``(left, right)``: the servo's torques are clipped before they act, and ADRC's observer is fed the applied torque (no wind-up) |
+
+    All their draws come from the env's ``np_random``: the plant's parameters at reset, and a generator for the
+    episode's noise seeded from it (drawn in blocks of 128 steps), so a seed repeats an episode bit for bit and
+    the vector env's lanes draw what single envs draw.
+
+    ## Info
+
+    ``t``, ``pose``, ``reference_pose``, ``reference_velocity``, ``tracking_error`` (true, ``theta_e`` wrapped to
+    ``(-pi, pi]``), ``command`` (the command applied, after any delay), ``constraint_value``, ``velocity`` (true),
+    ``wheel_torques`` (applied, [N m]), ``torque_saturated``, ``disturbance`` (the true ``varpi``),
+    ``action_clipped`` or ``command_projected``, with the ADRC servo ``disturbance_estimate`` (the ESO's ``z2``),
+    and with ``plant_robot`` or ``robot_randomization`` set ``plant_robot``: the true ``(m, I0, r, d, L)``.
 
     ## Version History
 
@@ -167,6 +196,13 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
         self._episode_ready = False
         self._trail: list[tuple[float, float]] = []
         self._renderer: Any = None
+        # Robustness conditions (None where off): the true plant, the episode's noise, the commands in flight.
+        self._plant: Any = None
+        self._plant_info: list[float] = []
+        self._noise_rng: np.random.Generator | None = None
+        self._observation_noise: np.ndarray | None = None
+        self._servo_noise: np.ndarray | None = None
+        self._delay = CommandDelay(settings.action_delay) if settings.action_delay else None
 
     # --- reset ---------------------------------------------------------------------------------------------
 
@@ -186,6 +222,14 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
         (x, y, theta), (v, w) = start.pose, start.velocity
         self.state = PlantState(x=x, y=y, theta=theta, v=v, w=w)
         self.servo.reset(v, w)
+        if self.settings.plant_differs:
+            self._plant = plant_params(start.plant_robot)
+            self._plant_info = plant_info(start.plant_robot)
+        self._noise_rng = start.noise_rng
+        if self._noise_rng is not None:
+            self._observation_noise, self._servo_noise = draw_noise_block(self.settings, self._noise_rng)
+        if self._delay is not None:
+            self._delay.clear()
         self._step = 0
         self._t = 0.0
         self._command = (0.0, 0.0)
@@ -203,17 +247,23 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
         settings, s = self.settings, self.state
         s1, s2 = as_action_pair(action)
         v_c, w_c, self._action_changed = action_to_command(s1, s2, self.action_mode, self.robot, SCALAR_RULES)
+        if self._delay is not None:
+            v_c, w_c = self._delay.push(v_c, w_c, self._step)
         self._command = (v_c, w_c)
         cost_start = self._cost(self._step, v_c, w_c)
+        servo_noise = None if self._servo_noise is None else self._servo_noise[self._step % NOISE_BLOCK]
         try:
             advance(s, self.servo, self.disturbance, self._disturbance_params, v_c, w_c, self._t,
-                    self.inner_dt, self.substeps, self.robot, SCALAR_RULES)
+                    self.inner_dt, self.substeps, self.robot, SCALAR_RULES, plant=self._plant,
+                    torque_limit=settings.torque_limit, servo_noise=servo_noise)
         except (ValueError, OverflowError):
             # math's sin and cos raise on an infinite angle: the state has diverged, so the episode ends below
             # as a non-finite one, as the vector env's numpy would have it.
             s.x = s.y = s.theta = s.v = s.w = math.nan
         self._step += 1
         self._t = self._step * self.control_dt
+        if self._noise_rng is not None and self._step % NOISE_BLOCK == 0:
+            self._observation_noise, self._servo_noise = draw_noise_block(settings, self._noise_rng)
         self._error = self._tracking_error(self._step)
         reward = step_reward(cost_start, self._cost(self._step, v_c, w_c), self.control_dt)
         terminated = is_terminated(self._error[0], self._error[1], s.theta, s.v, s.w, settings, SCALAR_RULES)
@@ -245,8 +295,15 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
     def _observation(self) -> np.ndarray:
         obs = np.empty(self.observation_layout.size, dtype=np.float32)
         s = self.state
+        x_r, y_r, th_r = self._ref_pose[self._step]
         v_r, w_r = self._ref_velocity[self._step]
-        obs[:8] = observation_head(self._error, s.v, s.w, v_r, w_r, SCALAR_RULES)
+        if self._observation_noise is None:
+            obs[:8] = observation_head(self._error, s.v, s.w, v_r, w_r, SCALAR_RULES)
+        else:
+            # What the policy sees: the error of the measured pose and the measured velocities.
+            nx, ny, nth, nv, nw = self._observation_noise[self._step % NOISE_BLOCK].tolist()
+            error = SCALAR_RULES.tracking_error(s.x + nx, s.y + ny, s.theta + nth, x_r, y_r, th_r)
+            obs[:8] = observation_head(error, s.v + nv, s.w + nw, v_r, w_r, SCALAR_RULES)
         obs[8:] = self._preview[self._step]
         return obs
 
@@ -259,6 +316,9 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
             info[key] = values[column] if width == 1 else np.array(values[column:column + width])
             column += width
         info[self.settings.flag_key] = bool(self._action_changed)
+        info["torque_saturated"] = bool(self.state.saturated)
+        if self.settings.plant_differs:
+            info["plant_robot"] = np.array(self._plant_info)
         if self.servo.has_estimate:
             info["disturbance_estimate"] = np.array(self.servo.disturbance_estimate())
         return info

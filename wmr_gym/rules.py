@@ -20,7 +20,7 @@ import inspect
 import math
 import operator
 import types
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -31,6 +31,7 @@ from gymnasium import spaces
 from wmr_gym.disturbances import make_disturbance
 from wmr_gym.model import (
     CostWeights,
+    clip_scalar,
     RobotParams,
     constraint_value,
     diamond_to_velocity,
@@ -38,7 +39,6 @@ from wmr_gym.model import (
     project_onto_diamond,
     stage_cost,
     tracking_error,
-    wheel_torques,
     wrap_angle,
     wrap_angle_scalar,
 )
@@ -49,6 +49,7 @@ from wmr_gym.validation import (
     check_ceiling,
     check_choice,
     check_instance,
+    check_number,
     check_positive,
     check_vector,
     check_whole,
@@ -77,6 +78,20 @@ MAX_TABLE_BYTES = 1 << 30
 MAX_DISTANCE = 1e6
 #: Longest control step [s].
 MAX_CONTROL_DT = 10.0
+#: Largest observation or servo noise standard deviation (m, rad, m/s, rad/s alike).
+MAX_NOISE = 100.0
+#: Longest action delay [control steps].
+MAX_ACTION_DELAY = 1_000
+#: Largest wheel torque limit [N m].
+MAX_TORQUE = 1e6
+#: Largest relative spread of ``robot_randomization`` (a parameter stays positive).
+MAX_SPREAD = 0.9
+#: The parameters ``robot_randomization`` draws, in the order they are drawn.
+RANDOMIZED_PARAMETERS = ("m", "I0", "r", "d", "L")
+#: The measured values (pose, velocities) are clipped this many standard deviations from the true ones.
+NOISE_SIGMAS = 6.0
+#: Control steps of noise drawn at once per robot (the vector env draws every lane in the same blocks).
+NOISE_BLOCK = 128
 
 
 @dataclass(frozen=True)
@@ -104,6 +119,13 @@ class EnvConfig:
     max_tracking_error: float = 10.0
     action_mode: str = "normalized"
     render_mode: str | None = None
+    # Robustness conditions; each off by default, and off exactly (the paper's plant, bit for bit).
+    plant_robot: RobotParams | None = None
+    robot_randomization: float | Mapping[str, float] = 0.0
+    observation_noise: float | Sequence[float] = 0.0
+    servo_noise: float | Sequence[float] = 0.0
+    action_delay: int = 0
+    torque_limit: float | Sequence[float] | None = None
 
 
 CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(EnvConfig))
@@ -158,6 +180,22 @@ class EnvSettings:
     action_mode: str
     render_mode: str | None
     observation_layout: ObservationLayout
+    plant_robot: RobotParams | None = None
+    robot_randomization: tuple[tuple[str, float], ...] = ()
+    observation_noise: np.ndarray | None = None
+    servo_noise: np.ndarray | None = None
+    action_delay: int = 0
+    torque_limit: tuple[float, float] | None = None
+
+    @property
+    def plant_differs(self) -> bool:
+        """Whether the true plant may differ from the nominal ``robot`` (``plant_robot`` or a randomization)."""
+        return self.plant_robot is not None or bool(self.robot_randomization)
+
+    @property
+    def noisy(self) -> bool:
+        """Whether the episode draws noise (on the observation or on the servo's measurement)."""
+        return self.observation_noise is not None or self.servo_noise is not None
 
     @property
     def termination_cost_rate(self) -> float:
@@ -184,7 +222,12 @@ class EnvSettings:
         # The error norm grows at most (|v| + |v_r| + d |w| + d |w_r|) <= 22 a within the velocity bounds, so
         # even the step that ends an episode stays inside the box.
         error = self.max_tracking_error + 22.0 * a * self.control_dt
-        head = [error, error, 1.0, 1.0, VELOCITY_BOUND * a, VELOCITY_BOUND * b, a, b]
+        speed, turn = VELOCITY_BOUND * a, VELOCITY_BOUND * b
+        if self.observation_noise is not None:
+            # Measured values lie NOISE_SIGMAS standard deviations beyond the true ones at most (clipped there).
+            sx, sy, _, sv, sw = NOISE_SIGMAS * self.observation_noise
+            error, speed, turn = error + math.hypot(sx, sy), speed + sv, turn + sw
+        head = [error, error, 1.0, 1.0, speed, turn, a, b]
         return np.array(head + [a, b] * self.observation_layout.preview_steps, dtype=np.float32)
 
     def observation_space(self) -> spaces.Box:
@@ -253,13 +296,60 @@ def make_settings(render_modes: Sequence[str], config: EnvConfig | None = None, 
         velocity = tuple(check_vector("initial_velocity", c.initial_velocity, 2, "(v [m/s], w [rad/s])",
                                       low=-VELOCITY_BOUND * robot.b, high=VELOCITY_BOUND * robot.b).tolist())
     max_error = check_positive("max_tracking_error", c.max_tracking_error, high=MAX_DISTANCE, unit="m")
+    plant_robot = None
+    if c.plant_robot is not None:
+        plant_robot = check_instance("plant_robot", c.plant_robot, RobotParams, "None or a wmr_gym.RobotParams")
+    spreads = _check_randomization(c.robot_randomization, plant_robot or robot)
+    observation_noise = check_vector("observation_noise", c.observation_noise, 5,
+                                     "(standard deviations of x [m], y [m], theta [rad], v [m/s], w [rad/s]) >= 0",
+                                     low=0.0, high=MAX_NOISE, broadcast=True)
+    servo_noise = check_vector("servo_noise", c.servo_noise, 2, "(standard deviations of v [m/s], w [rad/s]) >= 0",
+                               low=0.0, high=MAX_NOISE, broadcast=True)
+    delay = check_whole("action_delay", c.action_delay, low=0, high=MAX_ACTION_DELAY)
+    torque_limit = None
+    if c.torque_limit is not None:
+        limits = check_vector("torque_limit", c.torque_limit, 2, "(left, right wheel torque limits [N m]) > 0",
+                              low=0.0, high=MAX_TORQUE, broadcast=True)
+        if np.any(limits <= 0):
+            raise ValueError(f"torque_limit must be None or positive wheel torque limits [N m] (one number or "
+                             f"(left, right)), got {c.torque_limit!r}")
+        torque_limit = (float(limits[0]), float(limits[1]))
     return EnvSettings(
         config=c, scenario=scenario, disturbance=disturbance, inner_loop=inner_loop, robot=robot, weights=weights,
         control_dt=control_dt, inner_dt=inner_dt, substeps=substeps, preview_stride=preview_stride,
         duration=duration, max_steps=steps, initial_pose=pose, initial_pose_noise=noise, initial_velocity=velocity,
         max_tracking_error=max_error, action_mode=action_mode, render_mode=render_mode,
         observation_layout=ObservationLayout(preview_steps, preview_dt),
+        plant_robot=plant_robot, robot_randomization=spreads,
+        observation_noise=observation_noise if np.any(observation_noise > 0) else None,
+        servo_noise=servo_noise if np.any(servo_noise > 0) else None, action_delay=delay, torque_limit=torque_limit,
     )
+
+
+def _check_randomization(value: Any, robot: RobotParams) -> tuple[tuple[str, float], ...]:
+    """``robot_randomization`` as ``((name, spread), ...)`` in the order of :data:`RANDOMIZED_PARAMETERS`, spreads
+    > 0 only.
+
+    :raises ValueError: for spreads outside ``[0, 1)``, unknown names, or spreads that can make the reduced
+        inertia ``I0 - m d^2`` non-positive.
+    """
+    names = RANDOMIZED_PARAMETERS
+    if isinstance(value, Mapping):
+        unknown = sorted(set(map(str, value)) - set(names))
+        if unknown:
+            raise ValueError(f"robot_randomization has unknown parameter(s) {unknown}; valid choices: {list(names)}")
+        spreads = {name: check_number(f"robot_randomization[{name!r}]", value[name], 0.0, MAX_SPREAD,
+                                      "a relative spread") for name in value}
+    else:
+        spread = check_number("robot_randomization", value, 0.0, MAX_SPREAD,
+                              "a relative spread (one number, or a mapping over m, I0, r, d, L)")
+        spreads = {name: spread for name in names}
+    low = {name: 1.0 - spreads.get(name, 0.0) for name in names}
+    high = {name: 1.0 + spreads.get(name, 0.0) for name in names}
+    if robot.I0 * low["I0"] <= robot.m * high["m"] * (robot.d * high["d"]) ** 2:
+        raise ValueError(f"robot_randomization={value!r} can draw I0 <= m d^2 (no positive reduced inertia) for "
+                         f"{robot}: narrow the spreads of m, I0 or d")
+    return tuple((name, spreads[name]) for name in names if spreads.get(name, 0.0) > 0)
 
 
 def check_table_memory(settings: EnvSettings, tables: int, name: str = "num_envs") -> None:
@@ -281,19 +371,23 @@ def check_table_memory(settings: EnvSettings, tables: int, name: str = "num_envs
 @dataclass(frozen=True)
 class EpisodeStart:
     """One robot's episode as drawn at reset (see :func:`draw_episode`): the scenario's draw, the disturbance's
-    parameters and the robot's start pose and velocity."""
+    parameters, the robot's start pose and velocity, the true plant (None: the nominal robot) and the generator
+    of the episode's noise (None: no noise)."""
 
     episode: Episode
     disturbance_params: np.ndarray
     pose: tuple[float, float, float]
     velocity: tuple[float, float]
+    plant_robot: RobotParams | None = None
+    noise_rng: np.random.Generator | None = None
 
 
 def draw_episode(settings: EnvSettings, rng: np.random.Generator) -> EpisodeStart:
     """Draw one robot's episode from its own generator.
 
-    Both envs call this, so the draws come in one order (scenario, disturbance, start noise) and a seed gives
-    the same episode in the single env and in any lane of the vector env.
+    Both envs call this, so the draws come in one order (scenario, disturbance, start noise, then, only where
+    the option is on, the plant's parameters and the seed of the episode's noise) and a seed gives the same
+    episode in the single env and in any lane of the vector env.
     """
     episode = settings.scenario.draw(rng, settings.robot)
     params = np.asarray(settings.disturbance.sample_parameters(rng), dtype=float)
@@ -301,8 +395,67 @@ def draw_episode(settings: EnvSettings, rng: np.random.Generator) -> EpisodeStar
     if np.any(settings.initial_pose_noise > 0):
         pose = pose + rng.uniform(-settings.initial_pose_noise, settings.initial_pose_noise)
     velocity = settings.initial_velocity if settings.initial_velocity is not None else episode.robot_velocity
+    plant = settings.plant_robot
+    if settings.robot_randomization:
+        base = plant or settings.robot
+        factors = rng.uniform(-1.0, 1.0, len(settings.robot_randomization))
+        plant = dataclasses.replace(base, **{name: getattr(base, name) * (1.0 + spread * factor)
+                                             for (name, spread), factor in zip(settings.robot_randomization, factors)})
+    # The noise has a generator of its own, seeded from the episode's: its draws, in blocks, never shift the
+    # next episode's draws, and a lane of the vector env draws the same noise as the single env.
+    noise_rng = np.random.default_rng(int(rng.integers(2**63))) if settings.noisy else None
     return EpisodeStart(episode, params, (float(pose[0]), float(pose[1]), float(pose[2])),
-                        (float(velocity[0]), float(velocity[1])))
+                        (float(velocity[0]), float(velocity[1])), plant, noise_rng)
+
+
+def draw_noise_block(settings: EnvSettings, rng: np.random.Generator) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The next :data:`NOISE_BLOCK` control steps of an episode's noise: zero-mean Gaussian, truncated at
+    :data:`NOISE_SIGMAS` standard deviations.
+
+    :return: ``(observation, servo)``: ``(NOISE_BLOCK, 5)`` noise on the measured ``x, y, theta, v, w`` (or None)
+        and ``(NOISE_BLOCK, substeps, 2)`` noise on the servo's measured ``v, w`` at each inner step (or None),
+        drawn in that order.
+    """
+    observation = servo = None
+    if settings.observation_noise is not None:
+        observation = np.clip(rng.standard_normal((NOISE_BLOCK, 5)), -NOISE_SIGMAS, NOISE_SIGMAS)
+        observation *= settings.observation_noise
+    if settings.servo_noise is not None:
+        servo = np.clip(rng.standard_normal((NOISE_BLOCK, settings.substeps, 2)), -NOISE_SIGMAS, NOISE_SIGMAS)
+        servo *= settings.servo_noise
+    return observation, servo
+
+
+class CommandDelay:
+    """The commands in flight when actions act ``delay`` control steps late: the command applied during step
+    ``t`` is the one given at step ``t - delay``; the first ``delay`` steps apply the stop command ``(0, 0)``.
+
+    A ring of ``delay`` commands, for one robot (``lanes=None``) or per lane of the vector env.
+    """
+
+    def __init__(self, delay: int, lanes: int | None = None) -> None:
+        self.delay = delay
+        self.queue = np.zeros((delay, 2) if lanes is None else (lanes, delay, 2))
+        self._rows = None if lanes is None else np.arange(lanes)
+
+    def clear(self, lanes: Any = None) -> None:
+        """Empty the ring (of ``lanes`` only, in the vector env): a new episode starts with nothing in flight."""
+        if lanes is None:
+            self.queue[...] = 0.0
+        else:
+            self.queue[lanes] = 0.0
+
+    def push(self, v_c: Any, w_c: Any, step: Any) -> tuple[Any, Any]:
+        """Queue the command given at ``step`` (an int, or per-lane steps) and return the one to apply now."""
+        slot = step % self.delay
+        if self._rows is None:
+            applied = float(self.queue[slot, 0]), float(self.queue[slot, 1])
+            self.queue[slot] = v_c, w_c
+            return applied
+        out = self.queue[self._rows, slot]
+        self.queue[self._rows, slot, 0] = v_c
+        self.queue[self._rows, slot, 1] = w_c
+        return out[:, 0], out[:, 1]
 
 
 def reference_key(episode: Episode) -> Any:
@@ -364,13 +517,13 @@ def _array_tracking_error(x: Any, y: Any, theta: Any, x_r: Any, y_r: Any, th_r: 
 #: The rules' operations on Python floats (one robot): ``math`` is several times faster than numpy on scalars.
 SCALAR_RULES = types.SimpleNamespace(
     cos=math.cos, sin=math.sin, fmax=max, fmin=min, isfinite=math.isfinite, hypot=math.hypot,
-    any=bool, logical_not=operator.not_, where=lambda condition, yes, no: yes if condition else no,
+    clip=clip_scalar, any=bool, logical_not=operator.not_, where=lambda condition, yes, no: yes if condition else no,
     tracking_error=_scalar_tracking_error,
 )
 #: The rules' operations on numpy arrays of shape ``(num_envs,)``.
 ARRAY_RULES = types.SimpleNamespace(
     cos=np.cos, sin=np.sin, fmax=np.fmax, fmin=np.fmin, isfinite=np.isfinite, hypot=np.hypot,
-    any=np.any, logical_not=np.logical_not, where=np.where, tracking_error=_array_tracking_error,
+    clip=np.clip, any=np.any, logical_not=np.logical_not, where=np.where, tracking_error=_array_tracking_error,
 )
 
 
@@ -427,7 +580,7 @@ def early_end_reward(reward: Any, steps_done: Any, settings: EnvSettings, ops: A
 
 def observation_head(error: tuple[Any, Any, Any], v: Any, w: Any, v_r: Any, w_r: Any, ops: Any) -> tuple[Any, ...]:
     """The observation's first 8 entries (see :class:`~wmr_gym.observation.ObservationLayout`):
-    ``x_e, y_e, sin theta_e, cos theta_e, v, w, v_r, w_r``."""
+    ``x_e, y_e, sin theta_e, cos theta_e, v, w, v_r, w_r``, from the measured error and velocities."""
     x_e, y_e, th_e = error
     return x_e, y_e, ops.sin(th_e), ops.cos(th_e), v, w, v_r, w_r
 
@@ -438,8 +591,10 @@ def clip_terminal_observation(observation: np.ndarray, space: spaces.Box) -> np.
     return np.clip(np.nan_to_num(observation, nan=0.0), space.low, space.high)
 
 
-#: The info fields that are numbers, in order, with their widths (1 = a scalar); then come the action's flag
-#: (``action_clipped`` or ``command_projected``) and, with the ADRC servo, ``disturbance_estimate``.
+#: The info fields that are numbers, in order, with their widths (1 = a scalar); then come the bools (the
+#: action's flag, ``action_clipped`` or ``command_projected``, and ``torque_saturated``), with the ADRC servo
+#: ``disturbance_estimate``, and where the plant may differ from the nominal robot ``plant_robot``
+#: (:data:`RANDOMIZED_PARAMETERS` of the episode's true plant).
 INFO_FIELDS: tuple[tuple[str, int], ...] = (
     ("t", 1), ("pose", 3), ("reference_pose", 3), ("reference_velocity", 2), ("tracking_error", 3),
     ("command", 2), ("constraint_value", 1), ("velocity", 2), ("wheel_torques", 2), ("disturbance", 2),
@@ -453,9 +608,14 @@ def info_columns(t: Any, state: Any, reference_pose: Sequence[Any], reference_ve
     :param state: the :class:`~wmr_gym.plant.PlantState`.
     """
     v_c, w_c = command
-    tau_l, tau_r = wheel_torques(state.tau1, state.tau2, robot)
     return [t, state.x, state.y, state.theta, *reference_pose, *reference_velocity, *error, v_c, w_c,
-            constraint_value(v_c, w_c, robot), state.v, state.w, tau_l, tau_r, state.varpi1, state.varpi2]
+            constraint_value(v_c, w_c, robot), state.v, state.w, state.tau_l, state.tau_r, state.varpi1,
+            state.varpi2]
+
+
+def plant_info(plant: RobotParams) -> list[float]:
+    """``info["plant_robot"]``: the true plant's :data:`RANDOMIZED_PARAMETERS` (``m, I0, r, d, L``)."""
+    return [float(getattr(plant, name)) for name in RANDOMIZED_PARAMETERS]
 
 
 # --- strict actions ---------------------------------------------------------------------------------------------

@@ -20,7 +20,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from wmr_gym.plant import PlantState, advance
+from wmr_gym.plant import PlantParams, PlantState, advance, plant_params
 from wmr_gym.references import ReferenceTrajectory
 from wmr_gym.rendering import RenderFrame
 from wmr_gym import rules
@@ -278,8 +278,8 @@ class WMRTrackVectorEnv(VectorEnv):
         return obs, info
 
     def _start_state(self) -> None:
-        n = self.num_envs
-        self.state = PlantState(*(np.zeros(n) for _ in range(9)))
+        n, settings = self.num_envs, self.settings
+        self.state = PlantState(*(np.zeros(n) for _ in range(11)), saturated=np.zeros(n, dtype=bool))
         self.servo.reset(self.state.v, self.state.w)
         self._step = np.zeros(n, dtype=np.intp)
         self._t = np.zeros(n)
@@ -288,9 +288,27 @@ class WMRTrackVectorEnv(VectorEnv):
         self._done = np.zeros(n, dtype=bool)
         self._params_array = np.zeros((0, n))
         self._params: tuple[np.ndarray, ...] = ()
+        # Robustness conditions (None where off): per-lane true plants, noise blocks and commands in flight.
+        self._plant = PlantParams(*(np.zeros(n) for _ in PlantParams._fields)) if settings.plant_differs else None
+        self._plant_info = np.zeros((n, len(rules.RANDOMIZED_PARAMETERS)))
+        self._noise_rngs: list[np.random.Generator | None] = [None] * n
+        self._observation_noise = (np.zeros((n, rules.NOISE_BLOCK, 5)) if settings.observation_noise is not None
+                                   else None)
+        self._servo_noise = (np.zeros((n, rules.NOISE_BLOCK, settings.substeps, 2)) if settings.servo_noise is not None
+                             else None)
+        self._delay = rules.CommandDelay(settings.action_delay, n) if settings.action_delay else None
         # Lanes hold no slot until their reset; the tables stay, so a deterministic reference is not re-tabulated.
         self._slot[:] = -1
         self._slot_users[:] = 0
+
+    def _draw_noise(self, lanes: Any) -> None:
+        """The next block of each lane's noise, from the lane's own noise generator (the single env's blocks)."""
+        for i in lanes:
+            observation, servo = rules.draw_noise_block(self.settings, self._noise_rngs[i])
+            if observation is not None:
+                self._observation_noise[i] = observation
+            if servo is not None:
+                self._servo_noise[i] = servo
 
     def _reset_lanes(self, lanes: np.ndarray) -> None:
         """Start a new episode in each of ``lanes``: draws one lane at a time from its generator (a reset is rare;
@@ -318,6 +336,19 @@ class WMRTrackVectorEnv(VectorEnv):
         fresh.reset(velocity[:, 0].copy(), velocity[:, 1].copy())
         for live, new in zip(self.servo.get_state(), fresh.get_state()):
             live[lanes] = new
+        if self._plant is not None:
+            for i, start in zip(lanes, starts):
+                for field, value in zip(PlantParams._fields, plant_params(start.plant_robot)):
+                    getattr(self._plant, field)[i] = value
+                self._plant_info[i] = rules.plant_info(start.plant_robot)
+        if self.settings.noisy:
+            for i, start in zip(lanes, starts):
+                self._noise_rngs[i] = start.noise_rng
+            self._draw_noise(lanes)
+        if self._delay is not None:
+            self._delay.clear(lanes)
+        s.tau_l[lanes] = s.tau_r[lanes] = 0.0
+        s.saturated[lanes] = False
         self._step[lanes] = 0
         self._t[lanes] = 0.0
         self._command[0][lanes] = 0.0
@@ -341,14 +372,25 @@ class WMRTrackVectorEnv(VectorEnv):
         settings, s = self.settings, self.state
         a = rules.as_actions(actions, (self.num_envs, 2), name="actions")
         v_c, w_c, changed = rules.action_to_command(a[:, 0], a[:, 1], self.action_mode, self.robot, rules.ARRAY_RULES)
+        if self._delay is not None:
+            v_c, w_c = self._delay.push(v_c, w_c, self._step)
         cost_start = self._cost(v_c, w_c)
+        servo_noise = None
+        if self._servo_noise is not None:
+            servo_noise = self._servo_noise[self._lanes, self._step % rules.NOISE_BLOCK]
+        options = dict(plant=self._plant, torque_limit=settings.torque_limit, servo_noise=servo_noise)
         if self._kernel_plant is not None:
-            self._kernel_plant.advance(s, self._params_array, v_c, w_c, self._t, settings.inner_dt, settings.substeps)
+            self._kernel_plant.advance(s, self._params_array, v_c, w_c, self._t, settings.inner_dt, settings.substeps,
+                                       **options)
         else:
             advance(s, self.servo, settings.disturbance, self._params, v_c, w_c, self._t,
-                    settings.inner_dt, settings.substeps, self.robot, np)
+                    settings.inner_dt, settings.substeps, self.robot, np, **options)
         self._step += 1
         np.multiply(self._step, settings.control_dt, out=self._t)
+        if settings.noisy:
+            due = np.flatnonzero(self._step % rules.NOISE_BLOCK == 0)
+            if len(due):
+                self._draw_noise(due)
         self._command, self._action_changed = (v_c, w_c), changed
         if any_pending:  # NEXT_STEP: these lanes were stepped for nothing; their reset overwrites them
             self._reset_lanes(np.flatnonzero(pending))
@@ -400,8 +442,16 @@ class WMRTrackVectorEnv(VectorEnv):
         n = self.num_envs
         s, ref = self.state, self._ref
         obs = np.empty((n, self.observation_layout.size), dtype=np.float32)
-        np.stack(rules.observation_head(self._error, s.v, s.w, ref[:, 3], ref[:, 4], rules.ARRAY_RULES), axis=1,
-                 out=obs[:, :8], casting="same_kind")
+        if self._observation_noise is None:
+            head = rules.observation_head(self._error, s.v, s.w, ref[:, 3], ref[:, 4], rules.ARRAY_RULES)
+        else:
+            # What the policy sees: the error of the measured pose and the measured velocities.
+            noise = self._observation_noise[self._lanes, self._step % rules.NOISE_BLOCK]
+            error = rules.ARRAY_RULES.tracking_error(s.x + noise[:, 0], s.y + noise[:, 1], s.theta + noise[:, 2],
+                                                     ref[:, 0], ref[:, 1], ref[:, 2])
+            head = rules.observation_head(error, s.v + noise[:, 3], s.w + noise[:, 4], ref[:, 3], ref[:, 4],
+                                          rules.ARRAY_RULES)
+        np.stack(head, axis=1, out=obs[:, :8], casting="same_kind")
         rows = self._slot * (self.max_steps + 1)
         rows += self._step
         np.take(self._preview, rows, axis=0, out=obs[:, 8:])
@@ -411,10 +461,12 @@ class WMRTrackVectorEnv(VectorEnv):
         columns = rules.info_columns(self._t, s, ref[:, :3].T, ref[:, 3:].T, self._error, self._command, self.robot)
         if self._has_estimate:
             columns += list(self.servo.disturbance_estimate())
+        if self._plant is not None:
+            columns += list(self._plant_info.T)
         # One new block per step and views into it: cheap, and nothing a caller keeps is overwritten later.
         block = np.stack(columns, axis=1)
         # Every lane has every key: one new block of True masks, a row each, so no two masks share memory.
-        masks = iter(np.ones((len(rules.INFO_FIELDS) + 2, n), dtype=bool))
+        masks = iter(np.ones((len(rules.INFO_FIELDS) + 4, n), dtype=bool))
         info: dict[str, Any] = {}
         column = 0
         for key, width in rules.INFO_FIELDS:
@@ -423,8 +475,12 @@ class WMRTrackVectorEnv(VectorEnv):
             column += width
         flag_key = self.settings.flag_key
         info[flag_key], info["_" + flag_key] = self._action_changed.copy(), next(masks)
+        info["torque_saturated"], info["_torque_saturated"] = s.saturated.copy(), next(masks)
         if self._has_estimate:
-            info["disturbance_estimate"], info["_disturbance_estimate"] = block[:, column:], next(masks)
+            info["disturbance_estimate"], info["_disturbance_estimate"] = block[:, column:column + 2], next(masks)
+            column += 2
+        if self._plant is not None:
+            info["plant_robot"], info["_plant_robot"] = block[:, column:], next(masks)
         return obs, info
 
     # --- rendering -----------------------------------------------------------------------------------------
