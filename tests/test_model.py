@@ -208,3 +208,14 @@ def test_disturbances_pickle_into_the_same_forces(name):
                                                                                           SCALAR_OPS)
     assert repr(RandomDisturbance(0.5)) == "RandomDisturbance(scale=0.5)"
     assert isinstance(make_disturbance(NoDisturbance()), NoDisturbance)
+
+
+def test_clip_torque_clips_floats_and_arrays_alike_and_keeps_nan():
+    from wmr_gym.model import clip_scalar, clip_torque
+
+    values = [-5.0, -2.0, 0.5, 2.0, 7.0]
+    expected = [-2.0, -2.0, 0.5, 2.0, 2.0]
+    assert [clip_torque(v, 2.0, SCALAR_OPS) for v in values] == expected
+    assert [clip_scalar(v, -2.0, 2.0) for v in values] == expected  # the plant's inlined form
+    assert clip_torque(np.array(values), 2.0, np).tolist() == expected
+    assert math.isnan(clip_torque(math.nan, 2.0, SCALAR_OPS)) and np.isnan(clip_torque(np.array([np.nan]), 2.0, np))[0]

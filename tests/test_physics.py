@@ -245,11 +245,10 @@ def test_torque_limit_is_never_exceeded_and_saturation_is_flagged(name):
         flags.append(state.saturated)
     assert worst[0] <= limit[0] and worst[1] <= limit[1]
     assert flags[0] and worst == [4.0, 3.0]
-    # A limit above anything the servo asks for changes nothing but rounding and flags nothing.
+    # A limit above anything the servo asks for changes nothing at all and flags nothing.
     free, _ = _float_run(name, 300, torque_limit=(1e6, 1e6))
     off, _ = _float_run(name, 300)
-    assert free.saturated is False
-    assert (free.x, free.v, free.w) == pytest.approx((off.x, off.v, off.w), abs=1e-11)
+    assert vars(free) == vars(off)
 
 
 def test_the_eso_sees_the_applied_torque_under_saturation_so_it_does_not_wind_up():

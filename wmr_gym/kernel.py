@@ -127,10 +127,11 @@ def _make_kernel(source_hash: str) -> Any:
                     if limited:
                         clipped_l = clip_torque(tau_l, limit_l, NB_OPS)
                         clipped_r = clip_torque(tau_r, limit_r, NB_OPS)
-                        saturated = saturated or clipped_l != tau_l or clipped_r != tau_r
-                        tau_l, tau_r = clipped_l, clipped_r
-                        tau1, tau2 = generalized_forces(tau_l, tau_r, robot)
-                        f1, f2 = tau1, tau2
+                        if clipped_l != tau_l or clipped_r != tau_r:
+                            saturated = True
+                            tau_l, tau_r = clipped_l, clipped_r
+                            tau1, tau2 = generalized_forces(tau_l, tau_r, robot)
+                            f1, f2 = tau1, tau2
                     if has_plant:
                         f1, f2 = generalized_forces(tau_l, tau_r, true)
                 if disturbance_kind == 0:

@@ -14,8 +14,9 @@ without them, so bit-identical trajectories):
   controller's own conversion), and the true plant feels those wheel torques through its own ``r``, ``L``; its
   mass, inertia and ``d`` set the dynamics (7), the disturbance's map and the kinematics (1).
 - ``torque_limit``: ``(left, right)`` wheel torque saturation [N m]. The wheel torques are clipped before they
-  act; the servo's ``update`` (ADRC: the ESO) gets the applied, clipped torques back in nominal generalized
-  coordinates, so the observer does not wind up (the PI servo's integral has no anti-windup).
+  act; in an inner step where the limit binds, the servo's ``update`` (ADRC: the ESO) gets the applied, clipped
+  torques back in nominal generalized coordinates, so the observer does not wind up (the PI servo's integral has
+  no anti-windup); where it does not bind nothing changes, so a limit that never binds is bit-identical to none.
   ``PlantState.saturated`` says whether the limit bound in any inner step of the control step.
 - ``servo_noise``: pre-drawn measurement noise added to the ``(v, w)`` the servo sees (encoder noise) in each
   inner step; the plant itself integrates the true velocity. The caller draws it (from the env's generators):
@@ -35,7 +36,6 @@ import numpy as np
 
 from wmr_gym.model import (
     RobotParams,
-    clip_torque,
     disturbance_acceleration,
     generalized_forces,
     pose_step,
@@ -174,6 +174,9 @@ def advance(
     limited = torque_limit is not None
     if limited:
         limit_l, limit_r = torque_limit
+        low_l, low_r = -limit_l, -limit_r
+        clip = ops.clip
+    scalar = ops is not np
     convert = limited or plant is not None
     saturated: Any = np.zeros(np.shape(x), bool) if ops is np else False
     tau_l = tau_r = 0.0
@@ -189,10 +192,22 @@ def advance(
             # The controller's conversion to wheel torques (nominal r, L), the motors' limit, the true wheels.
             tau_l, tau_r = wheel_torques(tau1, tau2, robot)
             if limited:
-                clipped_l, clipped_r = clip_torque(tau_l, limit_l, ops), clip_torque(tau_r, limit_r, ops)
-                saturated = saturated | (clipped_l != tau_l) | (clipped_r != tau_r)
-                tau_l, tau_r = clipped_l, clipped_r
-                tau1, tau2 = f1, f2 = generalized_forces(tau_l, tau_r, robot)  # applied, servo's coordinates
+                # model.clip_torque, inlined (this runs 1000 times per simulated second; a test holds them equal).
+                clipped_l, clipped_r = clip(tau_l, low_l, limit_l), clip(tau_r, low_r, limit_r)
+                # Where the limit bound, the applied forces in the servo's coordinates (what its update gets);
+                # elsewhere the servo's own, untouched: a limit that never binds changes nothing.
+                if scalar:
+                    if clipped_l != tau_l or clipped_r != tau_r:
+                        saturated = True
+                        tau_l, tau_r = clipped_l, clipped_r
+                        tau1, tau2 = f1, f2 = generalized_forces(tau_l, tau_r, robot)
+                else:
+                    hit = (clipped_l != tau_l) | (clipped_r != tau_r)
+                    if hit.any():
+                        saturated = saturated | hit
+                        applied1, applied2 = generalized_forces(clipped_l, clipped_r, robot)
+                        tau1, tau2 = f1, f2 = np.where(hit, applied1, tau1), np.where(hit, applied2, tau2)
+                        tau_l, tau_r = clipped_l, clipped_r
             if plant is not None:
                 f1, f2 = generalized_forces(tau_l, tau_r, true)
         g1, g2, g3 = force(t, th, v_c, w_c, params, ops)
