@@ -47,14 +47,14 @@ class Renderer:
         import matplotlib
 
         # Without a display (matplotlib's Agg backend) 'human' cannot open a window: it warns once and draws
-        # offscreen instead, so code written for a desktop (and Gymnasium's check_env, which tries every mode)
-        # still runs on a server.
+        # nothing, so code written for a desktop (and Gymnasium's check_env, which tries every mode) still runs
+        # on a server.
         self.window = render_mode == "human" and matplotlib.get_backend().lower() != "agg"
         if render_mode == "human" and not self.window:
             from gymnasium import logger
 
-            logger.warn("render_mode='human' needs a display and matplotlib has none (backend Agg): frames are "
-                        "drawn offscreen and not shown; use render_mode='rgb_array' to get them as arrays")
+            logger.warn("render_mode='human' needs a display and matplotlib has none (backend Agg): nothing is "
+                        "drawn; use render_mode='rgb_array' to get the frames as arrays")
         if not self.window:
             from matplotlib.backends.backend_agg import FigureCanvasAgg
             from matplotlib.figure import Figure
