@@ -137,3 +137,20 @@ def test_error_step_takes_mx_and_differentiates():
 def test_bad_arguments_raise_value_errors_naming_them(call, match):
     with pytest.raises(ValueError, match=match):
         call()
+
+
+def test_error_step_residuals_square_to_the_cost():
+    step = symbolic.error_step(0.1, ROBOT, WEIGHTS, "normalized", residuals=True)
+    assert step.name_out() == ["q_e_next", "cost", "r"] and step.size1_out(2) == 16
+    plain = symbolic.error_step(0.1, ROBOT, WEIGHTS, "normalized")
+    for _ in range(POINTS):
+        args = [RNG.normal(size=3), RNG.uniform(-1, 1, size=2), RNG.normal(size=2), RNG.normal(size=2)]
+        x_next, cost, r = step(*args)
+        assert float(cost) == pytest.approx(float(ca.sumsqr(r)), rel=1e-13)
+        assert _f(x_next).tolist() == _f(plain(*args)[0]).tolist() and float(cost) == float(plain(*args)[1])
+    # The first RK4 point's residual is sqrt(dt/6) sqrt(W) (x_e, y_e, u_e1, u_e2) at the start.
+    q_e, s = np.array([0.2, -0.1, 0.3]), np.array([0.4, 0.1])
+    v_c, w_c = diamond_to_velocity(*s, ROBOT)
+    u_e = kinematic_error_control(q_e[2], v_c, w_c, 1.0, 0.2, ROBOT.d, math)
+    z = np.array([q_e[0], q_e[1], *u_e]) * np.sqrt([*WEIGHTS.P, *WEIGHTS.R]) * math.sqrt(0.1 / 6)
+    assert _f(step(q_e, s, [1.0, 0.2], [1.0, 0.2])[2])[:4] == pytest.approx(z, rel=1e-14)

@@ -6,22 +6,16 @@ the symbolic model and the simulated plant are the same equations, not two copie
 as constants. All Functions are built on ``SX`` and take ``SX``, ``MX``, ``DM`` or numpy arguments; each input and
 output has a name (``f.name_in()``, ``f.name_out()``), so they can also be called with keywords.
 
-==================================  =========================================================  ======================
-Function (name)                     inputs -> outputs                                          equation
-==================================  =========================================================  ======================
-:func:`dynamics`                    ``q[3], eta[2], tau[2], varpi[2] -> q_dot[3], eta_dot[2]``   (1) and (7)
-(``wmr_dynamics``)
-:func:`dynamics_step`               ``q[3], eta[2], tau[2], varpi[2] -> q_next[3], eta_next[2]`` RK4 of the above
-(``wmr_dynamics_step``)
-:func:`tracking_error`              ``q[3], q_r[3] -> q_e[3]``                                  (2)-(3)
-(``wmr_tracking_error``)
-:func:`error_dynamics`              ``q_e[3], u[2], u_r[2] -> q_e_dot[3]``                      (4)-(5)
-(``wmr_error_dynamics``)
-:func:`stage_cost`                  ``q_e[3], u[2], u_r[2] -> L[1]``                           (26)
-(``wmr_stage_cost``)
-:func:`error_step`                  ``q_e[3], u[2], u_r0[2], u_r1[2] -> q_e_next[3], cost[1]``   RK4 of (4)-(5), (26)
-(``wmr_error_step``)
-==================================  =========================================================  ======================
+The Functions (CasADi name in parentheses), inputs -> outputs:
+
+- :func:`dynamics` (``wmr_dynamics``): ``q[3], eta[2], tau[2], varpi[2] -> q_dot[3], eta_dot[2]``, kinematics (1)
+  and reduced dynamics (7);
+- :func:`dynamics_step` (``wmr_dynamics_step``): the same inputs ``-> q_next[3], eta_next[2]``, one RK4 step;
+- :func:`tracking_error` (``wmr_tracking_error``): ``q[3], q_r[3] -> q_e[3]``, the error (2)-(3);
+- :func:`error_dynamics` (``wmr_error_dynamics``): ``q_e[3], u[2], u_r[2] -> q_e_dot[3]``, (4)-(5);
+- :func:`stage_cost` (``wmr_stage_cost``): ``q_e[3], u[2], u_r[2] -> L[1]``, (26);
+- :func:`error_step` (``wmr_error_step``): ``q_e[3], u[2], u_r0[2], u_r1[2] -> q_e_next[3], cost[1]`` (with
+  ``residuals=True`` also ``r[16]``, ``cost = ||r||^2``), RK4 of (4)-(5) with (26) integrated alongside.
 
 The vectors, in this order:
 
@@ -52,16 +46,18 @@ Example, a one-step prediction and its Jacobian::
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import casadi as ca
+import numpy as np
 
 from wmr_gym import model
 from wmr_gym.model import CostWeights, RobotParams
 from wmr_gym.validation import check_choice, check_instance, check_positive
 
 __all__ = [
-    "COMMANDS", "SymbolicModel", "dynamics", "dynamics_step", "error_dynamics", "error_step", "stage_cost",
+    "COMMANDS", "RK4_WEIGHTS", "SymbolicModel", "dynamics", "dynamics_step", "error_dynamics", "error_step", "stage_cost",
     "symbolic_model", "tracking_error",
 ]
 
@@ -165,14 +161,22 @@ def stage_cost(robot: RobotParams | None = None, weights: CostWeights | None = N
     return ca.Function("wmr_stage_cost", [q_e, u, u_r], [cost], ["q_e", "u", "u_r"], ["L"])
 
 
+#: RK4's quadrature weights (times ``dt``) of its four evaluation points.
+RK4_WEIGHTS = (1.0 / 6.0, 2.0 / 6.0, 2.0 / 6.0, 1.0 / 6.0)
+
+
 def error_step(dt: float, robot: RobotParams | None = None, weights: CostWeights | None = None,
-               command: str = "velocity") -> ca.Function:
+               command: str = "velocity", residuals: bool = False) -> ca.Function:
     """``wmr_error_step``: ``(q_e[3], u[2], u_r0[2], u_r1[2]) -> (q_e_next[3], cost[1])``, one RK4 step of ``dt``
     [s] of :func:`error_dynamics` with ``u`` held and ``u_r`` linear from ``u_r0`` (start) to ``u_r1`` (end),
     and the integral of :func:`stage_cost` over the step by the same RK4 (a quadrature state).
 
     This is the baseline MPC's stage (its prediction (30) over one shooting interval), the same arithmetic in the
     same order: an MPC over ``N`` stages chains it ``N`` times with ``u_r`` at the ``N + 1`` nodes.
+
+    :param residuals: add a third output ``r[16]``, the cost's least-squares residuals with ``cost = ||r||^2``:
+        at each RK4 point ``i`` (in order), ``sqrt(dt c_i) (sqrt(P1) x_e, sqrt(P2) y_e, sqrt(R1) u_e1, sqrt(R2)
+        u_e2)`` with ``c = (1, 2, 2, 1)/6`` (:data:`RK4_WEIGHTS`), for a Gauss-Newton Hessian ``2 J_r^T J_r``.
     """
     dt = check_positive("dt", dt, unit="s")
     robot, weights = _robot(robot), _weights(weights)
@@ -181,20 +185,26 @@ def error_step(dt: float, robot: RobotParams | None = None, weights: CostWeights
     ur0, ur1 = ca.SX.sym("u_r0", 2), ca.SX.sym("u_r1", 2)
     v_c, w_c = _command(u, command, robot)
 
-    def rate(x: ca.SX, ur: ca.SX) -> tuple[ca.SX, ca.SX]:
+    def rate(x: ca.SX, ur: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
         dx = model.error_dynamics(x[0], x[1], x[2], v_c, w_c, ur[0], ur[1], d, ca)
         u_e1, u_e2 = model.kinematic_error_control(x[2], v_c, w_c, ur[0], ur[1], d, ca)
-        return ca.vertcat(*dx), model.stage_cost(x[0], x[1], u_e1, u_e2, weights.P, weights.R)
+        return (ca.vertcat(*dx), model.stage_cost(x[0], x[1], u_e1, u_e2, weights.P, weights.R),
+                ca.vertcat(x[0], x[1], u_e1, u_e2))
 
     urm = 0.5 * (ur0 + ur1)
-    k1, q1 = rate(xs, ur0)
-    k2, q2 = rate(xs + 0.5 * dt * k1, urm)
-    k3, q3 = rate(xs + 0.5 * dt * k2, urm)
-    k4, q4 = rate(xs + dt * k3, ur1)
+    k1, q1, z1 = rate(xs, ur0)
+    k2, q2, z2 = rate(xs + 0.5 * dt * k1, urm)
+    k3, q3, z3 = rate(xs + 0.5 * dt * k2, urm)
+    k4, q4, z4 = rate(xs + dt * k3, ur1)
     x_next = xs + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
     q = dt / 6.0 * (q1 + 2 * q2 + 2 * q3 + q4)
-    return ca.Function("wmr_error_step", [xs, u, ur0, ur1], [x_next, q], ["q_e", "u", "u_r0", "u_r1"],
-                       ["q_e_next", "cost"])
+    outputs, names = [x_next, q], ["q_e_next", "cost"]
+    if residuals:
+        # stage_cost is sum_j W_j z_j^2 with W = (P1, P2, R1, R2): its residual is sqrt(W) z.
+        scale = ca.DM(np.sqrt(np.array([*weights.P, *weights.R], dtype=float)))
+        outputs.append(ca.vertcat(*[math.sqrt(dt * c) * scale * z for c, z in zip(RK4_WEIGHTS, (z1, z2, z3, z4))]))
+        names.append("r")
+    return ca.Function("wmr_error_step", [xs, u, ur0, ur1], outputs, ["q_e", "u", "u_r0", "u_r1"], names)
 
 
 class SymbolicModel(NamedTuple):
