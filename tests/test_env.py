@@ -296,3 +296,11 @@ def test_a_diverging_state_terminates_the_episode_with_a_finite_observation(valu
     obs, reward, terminated, truncated, _ = env.step(np.zeros(2, np.float32))
     assert terminated and not truncated
     assert env.observation_space.contains(obs) and math.isfinite(reward) and reward < 0
+
+
+def test_docstring_example_runs():
+    import doctest
+
+    import wmr_gym.env
+
+    assert doctest.testmod(wmr_gym.env).failed == 0

@@ -76,14 +76,23 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
     plus the most the error can grow in one step for the errors, 1 for ``sin``/``cos``, ``10 (a, b)`` for the
     measured velocities (beyond it the episode terminates) and ``(a, b)`` for the reference velocities.
 
-    | index          | field                     | unit      |
-    |----------------|---------------------------|-----------|
-    | 0, 1           | ``x_e``, ``y_e`` (2)       | m         |
-    | 2, 3           | ``sin``, ``cos theta_e``  |           |
-    | 4, 5           | measured ``v``, ``w``     | m/s, rad/s|
-    | 6, 7           | ``v_r``, ``w_r`` now      | m/s, rad/s|
-    | 8 + 2(k-1)     | ``v_r(t + k preview_dt)`` | m/s       |
-    | 9 + 2(k-1)     | ``w_r(t + k preview_dt)`` | rad/s     |
+    | index      | field                     | min               | max              | unit       |
+    |------------|---------------------------|-------------------|------------------|------------|
+    | 0, 1       | ``x_e``, ``y_e`` (2)      | ``-e_max - 22 a h`` | ``e_max + 22 a h`` | m          |
+    | 2, 3       | ``sin``, ``cos theta_e``  | -1                | 1                |            |
+    | 4, 5       | measured ``v``, ``w``     | ``-10 (a, b)``    | ``10 (a, b)``    | m/s, rad/s |
+    | 6, 7       | ``v_r``, ``w_r`` now      | ``-(a, b)``       | ``(a, b)``       | m/s, rad/s |
+    | 8 + 2(k-1) | ``v_r(t + k preview_dt)`` | ``-a``            | ``a``            | m/s        |
+    | 9 + 2(k-1) | ``w_r(t + k preview_dt)`` | ``-b``            | ``b``            | rad/s      |
+
+    (``e_max = max_tracking_error``, ``h = control_dt``; with ``observation_noise`` the error and velocity
+    bounds widen by 6 standard deviations.)
+
+    >>> import gymnasium as gym, wmr_gym
+    >>> env = gym.make("WMRTrack-v0", scenario="circle")
+    >>> obs, info = env.reset(seed=0)
+    >>> obs.shape, env.unwrapped.observation_layout.unpack(obs)["tracking_error"].round(2).tolist()
+    ((68,), [3.0, -2.0])
 
     ## Rewards
 

@@ -175,6 +175,10 @@ class WMRTrackVectorEnv(VectorEnv):
         self._slot_reference: list[ReferenceTrajectory | None] = []
         self._slot_path: list[np.ndarray | None] = []
         self._grow_slots(1)
+        # Every lane's state exists from here on (at rest, no episode yet): reset() starts the episodes.
+        self._start_state()
+        self._ref = self._table[0, np.zeros(n, dtype=np.intp)]
+        self._error = (np.zeros(n), np.zeros(n), np.zeros(n))
 
     @property
     def reference_slots(self) -> int:
@@ -279,7 +283,7 @@ class WMRTrackVectorEnv(VectorEnv):
 
     def _start_state(self) -> None:
         n, settings = self.num_envs, self.settings
-        self.state = PlantState(*(np.zeros(n) for _ in range(11)), saturated=np.zeros(n, dtype=bool))
+        self.state = PlantState.zeros(n)
         self.servo.reset(self.state.v, self.state.w)
         self._step = np.zeros(n, dtype=np.intp)
         self._t = np.zeros(n)
