@@ -51,6 +51,7 @@ from wmr_gym.validation import (
     check_instance,
     check_number,
     check_positive,
+    check_real_array,
     check_vector,
     check_whole,
     whole_ratio,
@@ -630,16 +631,7 @@ def as_actions(action: Any, shape: tuple[int, ...], name: str = "action") -> np.
     if type(action) is np.ndarray and action.dtype.kind == "f":  # the fast path of every vector step
         array = action
     else:
-        if isinstance(action, (str, bytes, dict, set, frozenset)) or inspect.isgenerator(action):
-            raise ValueError(f"{name} must be an array of {shape} real numbers, got {type(action).__name__} "
-                             f"{action!r:.80}")
-        try:
-            array = np.asarray(action)
-        except (TypeError, ValueError) as error:
-            raise ValueError(f"{name} must be an array of {shape} real numbers, got {action!r:.80} ({error})") from None
-        if array.dtype.kind not in "iuf":
-            raise ValueError(f"{name} must be an array of {shape} real numbers, got {array.dtype} entries: "
-                             f"{action!r:.80}")
+        array = check_real_array(name, action, str(shape))
     if array.shape != shape:
         label = "(num_envs, 2) = " if len(shape) == 2 else ""
         raise ValueError(f"{name} must have shape {label}{shape}, got shape {array.shape}: {action!r:.80}")

@@ -15,6 +15,7 @@ the models.
 
 from __future__ import annotations
 
+import inspect
 import math
 import numbers
 from collections.abc import Mapping, Sequence
@@ -24,7 +25,7 @@ import numpy as np
 
 __all__ = [
     "as_float", "check_choice", "check_ceiling", "check_instance", "check_nonnegative", "check_number", "check_positive",
-    "check_vector", "check_whole", "is_real_number", "whole_ratio",
+    "check_real_array", "check_vector", "check_whole", "is_real_number", "whole_ratio",
 ]
 
 
@@ -160,6 +161,31 @@ def check_vector(name: str, value: Any, length: int, what: str, low: float | Non
     if (low is not None and np.any(array < low)) or (high is not None and np.any(array > high)):
         bounds = f"[{low if low is not None else '-inf'}, {high if high is not None else 'inf'}]"
         raise ValueError(f"{name} must be {expected} in {bounds}, got {_describe(value)}")
+    return array
+
+
+def check_real_array(name: str, value: Any, shape_text: str) -> np.ndarray:
+    """``value`` as a numpy array of real numbers (integers or floats, any shape), if it is an array or a (nested)
+    sequence of them.
+
+    :param shape_text: the expected shape, for the message (``"(2,)"``, ``"(n_envs, 68)"``).
+    :raises ValueError: naming ``name``, for strings, bytes, mappings, sets, generators, ragged nesting, and
+        entries that are not real numbers (strings, complex numbers, bools, objects).
+    """
+    if isinstance(value, np.ndarray):
+        array = value
+    else:
+        if isinstance(value, (str, bytes, Mapping, set, frozenset)) or inspect.isgenerator(value) or value is None:
+            raise ValueError(f"{name} must be an array of real numbers of shape {shape_text}, got "
+                             f"{type(value).__name__} {_describe(value)}")
+        try:
+            array = np.asarray(value)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"{name} must be an array of real numbers of shape {shape_text}, got "
+                             f"{_describe(value)} ({error})") from None
+    if array.dtype.kind not in "iuf":
+        raise ValueError(f"{name} must be an array of real numbers of shape {shape_text}, got {array.dtype} "
+                         f"entries: {_describe(value)}")
     return array
 
 
