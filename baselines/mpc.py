@@ -15,8 +15,8 @@ The optimal control problem (:mod:`baselines.mpc_problem`), transcribed once by 
   ``u_r`` linear within the stage; the stage cost ``L`` of (26) integrated by the same RK4 as a quadrature state;
 - cost (26): ``sum_k int L + 1/2 ||xi_e(t+T)||^2`` (+ the slack's penalty);
 - (32) ``||xi_e(t + k dt)||^2 <= (rho T / (k dt))^2 + sigma`` at every node ``k >= 1``;
-- (33) ``||xi_e(t+T)||^2 <= eps^2 + sigma``, ``eps = rho exp(-2 min(k1, k2) h)`` by Theorem 4's condition as
-  printed (see the README on the factor 2).
+- (33) ``||xi_e(t+T)||^2 <= eps^2 + sigma``, ``eps`` the smallest radius Theorems 3 and 4 allow (Theorem 4's
+  condition corrected by a factor 2, see :func:`terminal_radius`).
 
 ``sigma >= 0`` softens (32)-(33) by an exact (L1) penalty: while the hard problem is feasible and the penalty
 exceeds the constraint's multiplier the optimum is the hard optimum (``sigma = 0``); when no command can meet
@@ -94,8 +94,11 @@ class MPCConfig:
     :param terminal_constraint: ``"soft"`` (default: (32)-(33) with an exact penalty slack), ``"hard"`` or ``"none"``
         (drops (32)-(33), keeps the terminal penalty).
     :param slack_weight: weight of the L1 penalty on the slack ``sigma`` [1/m^2].
-    :param epsilon: radius ``eps`` of the terminal set (33) [m]; ``None``: ``rho exp(-2 min(k1, k2) h)``, Theorem
-        4's condition ``2 k h >= ln(rho / eps)`` as printed.
+    :param epsilon: radius ``eps`` of the terminal set (33) [m]; ``None``: the smallest radius both recursive-
+        feasibility conditions allow, ``max(rho (T - h) / T, rho exp(-k h))`` with ``k = min(k1, k2)``: Theorem 3's
+        ``eps >= rho (T - h) / T`` and Theorem 4's condition corrected to ``k h >= ln(rho / eps)`` (the paper prints
+        ``2 k h``, but ``g' <= -2 k g`` with ``g = ||xi_e||^2 / 2`` bounds the norm by ``e^(-k t)``). 2.9007 m on
+        the paper's settings; the printed condition's 2.8244 m is available as ``epsilon=rho * exp(-2 k h)``.
     :param k1: gain ``k_1`` of the terminal controller (28) (fallback, and ``k`` of Theorem 4).
     :param k2: gain ``k_2`` of (28).
     :param qpsol: QP solver: ``"hpipm"`` (Riccati-based interior point on the stage structure), ``"qrqp"``
@@ -192,6 +195,24 @@ class MPCConfig:
         """The real-time iteration's machinery run to convergence every step (up to 50 Gauss-Newton QP steps,
         stopping when a step's inf-norm is below 1e-8): the NLP's optimum, at several times the time."""
         return cls(**{"solver": "rti", "max_iter": 50, "tol": 1e-8, **overrides})
+
+
+def terminal_radius(rho: float, horizon: float, control_dt: float, k: float) -> float:
+    """The default radius ``eps`` of the terminal set (33): the smallest that both recursive-feasibility conditions
+    allow.
+
+    - Theorem 3 (the shifted plan stays within (32) at ``t + h``): ``rho > eps >= rho (T - h) / T``;
+    - Theorem 4 (law (28) takes ``Omega_rho`` into ``Omega_eps`` in one step ``h``): from (40),
+      ``g' <= -2 k g`` with ``g = ||xi_e||^2 / 2``, so ``||xi_e||`` decays like ``e^(-k t)`` (the paper's (41)
+      writes ``e^(-2 k t)``, a factor 2 off) and the condition is ``k h >= ln(rho / eps)``, ``eps >= rho e^(-k h)``.
+
+    :param rho: ``rho = ab / sqrt(a^2 + b^2)`` of (32) [m].
+    :param horizon: ``T`` [s].
+    :param control_dt: ``h`` [s].
+    :param k: ``min(k1, k2)`` of (28).
+    :return: ``max(rho (T - h) / T, rho e^(-k h))`` [m], below ``rho``.
+    """
+    return max(rho * (horizon - control_dt) / horizon, rho * math.exp(-k * control_dt))
 
 
 class SolveStats:
@@ -359,7 +380,7 @@ class ADRCMPCPolicy:
         self.rho = robot.rho
         k = min(config.k1, config.k2)
         self.epsilon = config.epsilon if config.epsilon is not None else \
-            self.rho * math.exp(-2.0 * k * self.control_dt)
+            terminal_radius(self.rho, config.horizon, self.control_dt, k)
         if config.terminal_constraint != "none" and not self.epsilon < self.rho:
             raise ValueError(f"MPCConfig.epsilon={self.epsilon} must be below rho={self.rho:.6g} ((33) needs eps < rho)")
 

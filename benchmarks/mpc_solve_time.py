@@ -1,11 +1,21 @@
-"""MPC solve time over a whole circle scenario, and the real-time factor of a 30 s circle episode.
+"""MPC speed and optimality: predict time over a whole circle scenario, the batched MPC-in-the-loop throughput, and
+the closed-loop cost of each setting against the converged NMPC.
 
-Run: ``.venv/bin/python benchmarks/mpc_solve_time.py [--settings default ipopt paper ...]``. Prints, per setting,
-the solve wall time median/p95/p99/max (the solver call with its warm-start shift, measured by the policy), the
-fallback count, and the real-time factor ``episode duration / wall time of the episode`` with the policy in the
-loop (env steps included); then the batched-predict throughput, one solver call per env (loop) against one mapped
-CasADi call (map), for 1, 8 and 32 envs. Targets (issue 3): 30 stages median <= 1 ms and p99 <= 5 ms; 300 stages median <= 10 ms;
-real-time factor >= 10. Timings on a shared machine vary: quote medians.
+Run: ``.venv/bin/python benchmarks/mpc_solve_time.py [--settings default sqp-rti paper ...] [--repeat 3]
+[--batch 1 8 64] [--optimality]``.
+
+- Per setting: ``predict`` wall time median/p99 (the whole call from Python: input checks, the solve, its
+  statistics), the solver's own median, the fallback count, the real-time factor ``episode duration / wall time``
+  with the policy and the env in the loop, and the ratio of the median predict time to the former default
+  (``sqp-rti``: ``sqpmethod`` capped at one iteration) measured in the same run.
+- Batch (``--batch``): env-steps/s of a native vector env of N robots with the policy in the loop, the policy's
+  batched ``predict`` looping over the envs (``loop``) or one call mapped over 2 threads (``map``).
+- Optimality (``--optimality``): per paper scenario (circle, parking, regulation), the closed-loop cost
+  (minus the episode return) of each setting against IPOPT solved to 1e-8 every step, and its median predict time.
+
+Targets (issue 9): 30 stages median predict <= 0.25 ms and p99 <= 0.6 ms; 300 stages median <= 3 ms; cost within
+0.5 % of the converged IPOPT setting; >= 3,000 env-steps/s at 64 envs. Timings on a shared machine vary: quote
+medians of repeated runs, and ratios within one run.
 """
 
 from __future__ import annotations
@@ -23,100 +33,142 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import wmr_gym  # noqa: E402,F401
 from baselines.mpc import ADRCMPCPolicy, MPCConfig  # noqa: E402
 
+PAPER_GRID = {"preview_steps": 300, "preview_dt": 0.01}
+
 SETTINGS: dict[str, tuple[MPCConfig, dict]] = {
     # name: (config, env kwargs)
-    "default": (MPCConfig(), {}),  # SQP (1 iteration, RTI-like) + HPIPM
+    "default": (MPCConfig(), {}),  # the real-time iteration: one Gauss-Newton QP step, HPIPM
+    "rti-2": (MPCConfig(max_iter=2), {}),
+    "rti-3": (MPCConfig(max_iter=3), {}),
+    "converged": (MPCConfig.converged(), {}),  # the RTI's machinery to convergence
+    "vm": (MPCConfig(codegen="vm"), {}),  # the RTI without compiled code
     "qrqp": (MPCConfig(qpsol="qrqp"), {}),
-    "sqp-2iter": (MPCConfig(max_iter=2), {}),
+    "sqp-rti": (MPCConfig(solver="sqp-rti"), {}),  # the former default: sqpmethod, one iteration, HPIPM
     "ipopt": (MPCConfig(solver="ipopt"), {}),
+    "ipopt-1e-8": (MPCConfig(solver="ipopt", tol=1e-8), {}),  # the converged reference of --optimality
     # The paper's grid, 300 x 0.01 s, from an env whose preview has the same grid (no interpolation).
-    "paper": (MPCConfig.paper(), {"preview_steps": 300, "preview_dt": 0.01}),
-    "paper-qrqp": (MPCConfig.paper(qpsol="qrqp"), {"preview_steps": 300, "preview_dt": 0.01}),
-    "paper-ipopt": (MPCConfig.paper(solver="ipopt"), {"preview_steps": 300, "preview_dt": 0.01}),
+    "paper": (MPCConfig.paper(), PAPER_GRID),
+    "paper-sqp-rti": (MPCConfig.paper(solver="sqp-rti"), PAPER_GRID),
+    "paper-ipopt": (MPCConfig.paper(solver="ipopt"), PAPER_GRID),
 }
+
+#: The setting each one's speed is compared with in the same run (the former default on the same grid).
+BASELINE = {name: ("paper-sqp-rti" if name.startswith("paper") else "sqp-rti") for name in SETTINGS}
 
 
 def run(name: str, scenario: str = "circle") -> dict:
+    """One whole episode of ``scenario`` with the setting ``name`` in the loop."""
     config, env_kwargs = SETTINGS[name]
     env = gym.make("WMRTrack-v0", scenario=scenario, disturbance="paper", **env_kwargs)
     t0 = time.perf_counter()
     policy = ADRCMPCPolicy.from_env(env, config)
     build = time.perf_counter() - t0
     obs, _ = env.reset(seed=0)
-    walls, constraint = [], 0.0
+    solves, predicts, constraint, cost = [], [], 0.0, 0.0
     done = False
     t0 = time.perf_counter()
     while not done:
+        start = time.perf_counter()
         action, _ = policy.predict(obs)
-        walls.append(policy.last_stats[0].wall_time)
-        obs, _, terminated, truncated, info = env.step(action)
+        predicts.append(time.perf_counter() - start)
+        solves.append(policy.last_stats[0].wall_time)
+        obs, reward, terminated, truncated, info = env.step(action)
+        cost -= reward
         constraint = max(constraint, info["constraint_value"])
         done = terminated or truncated
     episode_wall = time.perf_counter() - t0
-    ms = np.asarray(walls) * 1e3
+    ms, solve_ms = np.asarray(predicts[1:]) * 1e3, np.asarray(solves[1:]) * 1e3  # without the cold first solve
     env.close()
     return {
-        "setting": name, "stages": config.horizon_steps, "solver": config.solver, "build_s": build,
-        "median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)),
-        "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
-        "steady_max_ms": float(ms[1:].max()),  # without the cold first solve
-        "fallbacks": policy.fallbacks, "solves": policy.solves, "max_constraint": constraint,
-        "rtf": len(ms) * env.unwrapped.control_dt / episode_wall,
+        "setting": name, "stages": config.horizon_steps, "solver": config.resolved_solver, "build_s": build,
+        "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
+        "solve_median_ms": float(np.median(solve_ms)), "first_ms": predicts[0] * 1e3,
+        "fallbacks": policy.fallbacks, "solves": policy.solves, "max_constraint": constraint, "cost": cost,
+        "rtf": len(predicts) * env.unwrapped.control_dt / episode_wall, "compiled": policy.compiled,
     }
 
 
-def run_batch(n_envs: int, batch: str, steps: int = 100, setting: str = "default") -> dict:
-    """Throughput of one policy on ``n_envs`` circle envs: ``predict`` on the stacked observations (``batch="loop"``:
-    one solver call per env from Python; ``"map"``: one mapped CasADi call). Only ``predict`` is timed."""
-    config, env_kwargs = SETTINGS[setting]
-    envs = [gym.make("WMRTrack-v0", scenario="circle", disturbance="paper", **env_kwargs) for _ in range(n_envs)]
-    policy = ADRCMPCPolicy.from_env(envs[0], config, batch=batch)
-    obs = np.stack([env.reset(seed=i)[0] for i, env in enumerate(envs)])
-    policy.predict(obs)  # the cold solves (and, for "map", building the mapped Function) are not timed
-    obs = np.stack([env.step(a)[0] for env, a in zip(envs, policy.predict(obs)[0])])
-    wall = 0.0
+def run_batch(n_envs: int, batch: str, steps: int = 100) -> dict:
+    """MPC in the loop of a native vector env of ``n_envs`` random references: env-steps/s of ``predict`` plus the
+    vector env's step (``batch="loop"``: one solver call per env from Python; ``"map"``: one mapped call)."""
+    vec = gym.make_vec("WMRTrack-v0", num_envs=n_envs, vectorization_mode="vector_entry_point", scenario="random",
+                       disturbance="random")
+    policy = ADRCMPCPolicy.from_env(vec, batch=batch)
+    obs, _ = vec.reset(seed=0)
+    for _ in range(2):  # the cold solves (and building the mapped Functions) are not timed
+        obs = vec.step(policy.predict(obs)[0])[0]
+    t0 = time.perf_counter()
     for _ in range(steps):
-        t0 = time.perf_counter()
         actions, _ = policy.predict(obs)
-        wall += time.perf_counter() - t0
-        obs = np.stack([env.step(a)[0] for env, a in zip(envs, actions)])
-    for env in envs:
-        env.close()
-    return {"n_envs": n_envs, "batch": batch, "solves_per_s": n_envs * steps / wall,
-            "ms_per_batch": wall / steps * 1e3, "fallbacks": policy.fallbacks}
+        obs = vec.step(actions)[0]
+    wall = time.perf_counter() - t0
+    vec.close()
+    return {"n_envs": n_envs, "batch": batch, "steps_per_s": n_envs * steps / wall, "fallbacks": policy.fallbacks}
+
+
+def median_run(name: str, repeat: int, scenario: str = "circle") -> dict:
+    """The run with the median ``median_ms`` of ``repeat`` runs, with the median RTF."""
+    results = [run(name, scenario) for _ in range(repeat)]
+    r = dict(results[int(np.argsort([x["median_ms"] for x in results])[len(results) // 2])])
+    r["rtf"] = float(np.median([x["rtf"] for x in results]))
+    return r
+
+
+def speed_table(names: list[str], repeat: int) -> None:
+    print(f"{'setting':<14} {'N':>4} {'solver':<8} {'predict':>8} {'p99':>7} {'max':>7} {'solve':>7} {'first':>7} "
+          f"{'ratio':>6} {'fallback':>9} {'max c(u)':>9} {'RTF':>6}  (ms; whole 30 s circle, paper disturbance; "
+          f"ratio: median predict / the former default's ({'/'.join(sorted(set(BASELINE[n] for n in names)))}) "
+          "in this run)")
+    needed = list(dict.fromkeys([BASELINE[n] for n in names] + names))
+    results = {name: median_run(name, repeat) for name in needed}
+    for name in names:
+        r, base = results[name], results[BASELINE[name]]
+        print(f"{name:<14} {r['stages']:>4} {r['solver']:<8} {r['median_ms']:>8.3f} {r['p99_ms']:>7.3f} "
+              f"{r['max_ms']:>7.2f} {r['solve_median_ms']:>7.3f} {r['first_ms']:>7.2f} "
+              f"{r['median_ms'] / base['median_ms']:>6.2f} {r['fallbacks']:>4}/{r['solves']:<4} "
+              f"{r['max_constraint']:>9.6f} {r['rtf']:>6.1f}", flush=True)
+
+
+def optimality_table(names: list[str], repeat: int) -> None:
+    scenarios = ("circle", "parallel_parking", "regulation")
+    print(f"\n{'setting':<12} " + " ".join(f"{s + ' cost gap':>24}" for s in scenarios) +
+          f" {'median predict (circle)':>24}   (cost gap: closed-loop cost over ipopt-1e-8's, minus 1)")
+    reference = {s: run("ipopt-1e-8", s) for s in scenarios}
+    for name in ["ipopt-1e-8", *names]:
+        rows = {s: (reference[s] if name == "ipopt-1e-8" else run(name, s)) for s in scenarios}
+        timing = median_run(name, repeat)["median_ms"]
+        gaps = [rows[s]["cost"] / reference[s]["cost"] - 1.0 for s in scenarios]
+        print(f"{name:<12} " + " ".join(f"{100 * g:>+23.3f}%" for g in gaps) + f" {timing:>21.3f} ms", flush=True)
+    print("reference costs: " + ", ".join(f"{s} {reference[s]['cost']:.6g}" for s in scenarios))
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--settings", nargs="*", default=["default", "qrqp", "ipopt", "paper", "paper-qrqp"],
+    parser.add_argument("--settings", nargs="*", default=["default", "sqp-rti", "ipopt", "paper", "paper-sqp-rti"],
                         choices=list(SETTINGS))
-    parser.add_argument("--repeat", type=int, default=1, help="episodes per setting (the median RTF is printed)")
-    parser.add_argument("--batch", nargs="*", type=int, default=[1, 8, 32],
+    parser.add_argument("--repeat", type=int, default=3, help="episodes per setting (medians are printed)")
+    parser.add_argument("--batch", nargs="*", type=int, default=[1, 8, 64],
                         help="batch sizes of the loop-versus-map throughput table (none: skip it)")
-    parser.add_argument("--batch-steps", type=int, default=100, help="timed predict calls per batch run")
+    parser.add_argument("--batch-steps", type=int, default=100, help="timed steps per batch run")
+    parser.add_argument("--optimality", action="store_true",
+                        help="also the cost-gap table against IPOPT to 1e-8 (several minutes)")
+    parser.add_argument("--optimality-settings", nargs="*",
+                        default=["default", "rti-2", "rti-3", "converged", "sqp-rti", "ipopt"], choices=list(SETTINGS))
     args = parser.parse_args()
     if args.settings:
-        print(f"{'setting':<12} {'N':>4} {'solver':<6} {'qp':<6} {'median':>8} {'p95':>8} {'p99':>8} {'max':>8} "
-              f"{'max>0':>8} {'fallback':>9} {'max c(u)':>9} {'RTF':>6}   (ms; whole 30 s circle episode, paper "
-              "disturbances)")
-    for name in args.settings:
-        results = [run(name) for _ in range(args.repeat)]
-        r = results[int(np.argsort([x["median_ms"] for x in results])[len(results) // 2])]
-        rtf = float(np.median([x["rtf"] for x in results]))
-        qp = SETTINGS[name][0].resolved_qpsol if r["solver"] == "sqp" else "-"
-        print(f"{r['setting']:<12} {r['stages']:>4} {r['solver']:<6} {qp:<6} {r['median_ms']:>8.3f} "
-              f"{r['p95_ms']:>8.3f} {r['p99_ms']:>8.3f} {r['max_ms']:>8.2f} {r['steady_max_ms']:>8.2f} "
-              f"{r['fallbacks']:>4}/{r['solves']:<4} {r['max_constraint']:>9.6f} {rtf:>6.1f}", flush=True)
+        speed_table(args.settings, args.repeat)
     if args.batch:
-        print(f"\n{'envs':>5} {'loop solves/s':>14} {'map solves/s':>13} {'speed-up':>9} {'loop ms/batch':>14} "
-              f"{'map ms/batch':>13}   (default setting, circle, {args.batch_steps} predict calls; map: 2 threads)")
+        print(f"\n{'envs':>5} {'loop env-steps/s':>17} {'map env-steps/s':>16} {'map/loop':>9}   (default setting, "
+              f"native vector env, random references and disturbances, {args.batch_steps} steps; map: 2 threads)")
     for n_envs in args.batch:
         loop = [run_batch(n_envs, "loop", args.batch_steps) for _ in range(args.repeat)]
         mapped = [run_batch(n_envs, "map", args.batch_steps) for _ in range(args.repeat)]
-        lo = float(np.median([x["solves_per_s"] for x in loop]))
-        ma = float(np.median([x["solves_per_s"] for x in mapped]))
-        print(f"{n_envs:>5} {lo:>14.0f} {ma:>13.0f} {ma / lo:>8.2f}x {n_envs / lo * 1e3:>14.2f} "
-              f"{n_envs / ma * 1e3:>13.2f}", flush=True)
+        lo = float(np.median([x["steps_per_s"] for x in loop]))
+        ma = float(np.median([x["steps_per_s"] for x in mapped]))
+        print(f"{n_envs:>5} {lo:>17.0f} {ma:>16.0f} {ma / lo:>8.2f}x   fallbacks {loop[0]['fallbacks']}/"
+              f"{mapped[0]['fallbacks']}", flush=True)
+    if args.optimality:
+        optimality_table(args.optimality_settings, args.repeat)
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import wmr_gym  # noqa: F401  (registers WMRTrack-v0)
-from baselines.mpc import ADRCMPCPolicy, MPCConfig
+from baselines.mpc import ADRCMPCPolicy, MPCConfig, terminal_radius
 from baselines.terminal_controller import terminal_action
 from wmr_gym.model import RobotParams, constraint_value, diamond_to_velocity, velocity_to_diamond
 from wmr_gym.observation import ObservationLayout
@@ -79,10 +79,19 @@ def test_cold_solves_and_ipopt_agree_on_a_transient(solver: str, ipopt: ADRCMPCP
     assert np.hypot(*ipopt.last_stats[0].states[-1, :2]) <= ipopt.epsilon + 1e-6
 
 
-def test_epsilon_from_theorem_4(rti: ADRCMPCPolicy) -> None:
-    assert rti.rho == pytest.approx(ROBOT.rho)
-    assert rti.epsilon == pytest.approx(ROBOT.rho * math.exp(-2 * 1.5 * 0.01))
-    assert rti.epsilon < rti.rho and 2 * 1.5 * 0.01 >= math.log(rti.rho / rti.epsilon) - 1e-12
+def test_epsilon_from_theorems_3_and_4(rti: ADRCMPCPolicy) -> None:
+    """The default eps is the smallest both conditions allow: Theorem 3's eps >= rho (T - h)/T and Theorem 4's,
+    corrected, k h >= ln(rho / eps); on the paper's settings Theorem 3's is the larger."""
+    rho, T, h, k = ROBOT.rho, 3.0, 0.01, 1.5
+    assert rti.rho == pytest.approx(ROBOT.rho) and rho == pytest.approx(36 / math.sqrt(153))
+    assert rti.epsilon == pytest.approx(rho * (T - h) / T) == pytest.approx(2.9007, abs=1e-4)
+    assert rti.epsilon < rti.rho and k * h >= math.log(rti.rho / rti.epsilon) - 1e-12
+    assert rho * math.exp(-k * h) == pytest.approx(2.8671, abs=1e-4)
+    assert rho * math.exp(-k * h) < rti.epsilon
+    # The printed condition (2 k h) would allow 2.8244 m, which Theorem 3 does not.
+    assert rho * math.exp(-2 * k * h) < rho * (T - h) / T
+    # Below T = h / (1 - e^(-k h)) (0.67 s here) Theorem 4's bound is the larger one.
+    assert terminal_radius(rho, 0.5, h, k) == pytest.approx(rho * math.exp(-k * h))
 
 
 def test_interpolated_preview_grid() -> None:
