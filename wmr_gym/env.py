@@ -319,10 +319,12 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
     def _info(self) -> dict[str, Any]:
         values = info_columns(self._t, self.state, self._ref_pose[self._step], self._ref_velocity[self._step],
                               self._error, self._command, self.robot)
+        # One new array per step and views into it (one numpy call instead of eight; the fields do not overlap).
+        block = np.array(values)
         info: dict[str, Any] = {}
         column = 0
         for key, width in INFO_FIELDS:
-            info[key] = values[column] if width == 1 else np.array(values[column:column + width])
+            info[key] = values[column] if width == 1 else block[column:column + width]
             column += width
         info[self.settings.flag_key] = bool(self._action_changed)
         info["torque_saturated"] = bool(self.state.saturated)
