@@ -50,4 +50,7 @@ def test_baseline_keeps_the_tracking_bounds(scenario):
     worst = float(traj.constraint_value.max())
     if worst > bounds["max_constraint"]:
         failures.append(f"constraint value {worst!r} > {bounds['max_constraint']}")
+    cost = -traj.episode_return
+    if "max_cost" in bounds and cost > bounds["max_cost"]:
+        failures.append(f"closed-loop cost {cost:.6g} > {bounds['max_cost']} (the converged NMPC's + 0.5 %)")
     assert not failures, f"{scenario}: " + "; ".join(failures)
