@@ -9,19 +9,23 @@ and a few held-out random references, measured by :func:`baselines.rollout.rollo
 =================  ==============================================  ==========================================
 condition          what breaks (env keyword)                       default levels
 =================  ==============================================  ==========================================
-``mass``           the true robot's mass and inertia are heavier   +0, 12.5, 25, 37.5, 50 % on ``m`` and
-                   than the nominal model (``plant_robot``)        ``I0`` together
-``pose_noise``     Gaussian noise on the measured pose the policy  std 0, 1.25, 2.5, 3.75, 5 cm on ``x``, ``y``
-                   sees (``observation_noise``)                    and 0 ... 0.05 rad on ``theta``
-``delay``          the command acts k control steps late           0, 1, 2, 3, 5 steps (0 ... 50 ms)
+``mass``           the true robot's mass and inertia are heavier   +0, 15, 30, 50 % on ``m`` and ``I0``
+                   than the nominal model (``plant_robot``)        together
+``pose_noise``     Gaussian noise on the measured pose the policy  std 0, 1, 2.5, 5 cm on ``x``, ``y`` and
+                   sees (``observation_noise``)                    0, 0.01, 0.025, 0.05 rad on ``theta``
+``delay``          the command acts k control steps late           0, 1, 3, 5 steps (0 ... 50 ms)
                    (``action_delay``)
-``torque_limit``   wheel torque saturation (``torque_limit``)      none, 16, 8, 4, 2 N m
+``torque_limit``   wheel torque saturation (``torque_limit``)      none, 16, 6, 2 N m
 ``realistic``      all of them, moderate (:data:`REALISTIC`)        none, realistic
 =================  ==============================================  ==========================================
 
 The torque levels are set from a measurement: ADRC+MPC's wheel torque peaks at 18.6-19.3 N m in the circle's
 first control step (its 3.6 m start error; about 21 N m in regulation's), and its 99th percentile after 2 s is
 1.6 N m. So 16 N m clips the start only, 2 N m clips it for long and grazes the tracking phase.
+
+Four levels per condition, two random references and a 40 s lane change keep a run of ADRC+MPC, the terminal
+controller and the PI-servo variant to about 20 CPU minutes (the shared 2-core machine's budget); every number
+is an argument.
 
 The MPC over the PI servo (``inner_loop="pi"``, :data:`PI_SERVO`) runs beside ADRC+MPC under ``mass``, so the
 paper's claim that the ESO rejects model error is measured, not assumed. ADRC+MPC always runs: every ratio is
@@ -59,9 +63,10 @@ from wmr_gym.references import PAPER_SCENARIOS
 #: The policy every ratio is against.
 BASELINE = "adrc-mpc"
 #: Seeds of the held-out random references: the first of ``wmr-benchmark``'s held-out seeds (never trained on).
-RANDOM_SEEDS = (20_000, 20_001, 20_002, 20_003)
-#: The lane change (100 s at 1 m/s) is cut to its first lane change (x from 0 to 50 m) to fit the budget.
-LANE_CHANGE_DURATION = 50.0
+RANDOM_SEEDS = (20_000, 20_001)
+#: The lane change (100 s at 1 m/s) is cut to 40 s to fit the budget: x from 0 to 40 m, the approach and the rise
+#: of the first lane change, its steepest part included.
+LANE_CHANGE_DURATION = 40.0
 NOMINAL = RobotParams()
 
 
@@ -132,10 +137,10 @@ def _percent(p: float) -> str:
 
 
 def make_conditions(
-    mass: Sequence[float] = (0.0, 0.125, 0.25, 0.375, 0.5),
-    pose_noise: Sequence[float] = (0.0, 0.0125, 0.025, 0.0375, 0.05),
-    delay: Sequence[int] = (0, 1, 2, 3, 5),
-    torque_limit: Sequence[float | None] = (None, 16.0, 8.0, 4.0, 2.0),
+    mass: Sequence[float] = (0.0, 0.15, 0.3, 0.5),
+    pose_noise: Sequence[float] = (0.0, 0.01, 0.025, 0.05),
+    delay: Sequence[int] = (0, 1, 3, 5),
+    torque_limit: Sequence[float | None] = (None, 16.0, 6.0, 2.0),
     realistic: bool = True,
 ) -> list[Condition]:
     """The conditions with the given levels (an empty sequence drops a condition).

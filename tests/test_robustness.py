@@ -50,12 +50,12 @@ def test_conditions_and_levels_are_the_documented_data():
     for condition in by_name.values():
         assert condition.levels[0].env_kwargs == {}  # every condition starts from the paper's setting
     mass = by_name["mass"].levels
-    assert [lv.value for lv in mass] == [0, 12.5, 25, 37.5, 50]
+    assert [lv.value for lv in mass] == [0, 15, 30, 50]
     heavy = mass[-1].env_kwargs["plant_robot"]
     assert (heavy.m, heavy.I0) == (pytest.approx(6.0), pytest.approx(3.75))
     assert by_name["pose_noise"].levels[-1].env_kwargs == {"observation_noise": (0.05, 0.05, 0.05, 0.0, 0.0)}
-    assert [lv.env_kwargs.get("action_delay", 0) for lv in by_name["delay"].levels] == [0, 1, 2, 3, 5]
-    assert [lv.env_kwargs.get("torque_limit") for lv in by_name["torque_limit"].levels] == [None, 16, 8, 4, 2]
+    assert [lv.env_kwargs.get("action_delay", 0) for lv in by_name["delay"].levels] == [0, 1, 3, 5]
+    assert [lv.env_kwargs.get("torque_limit") for lv in by_name["torque_limit"].levels] == [None, 16, 6, 2]
     assert by_name["realistic"].levels[1].env_kwargs == REALISTIC
     assert set(REALISTIC) == {"plant_robot", "robot_randomization", "observation_noise", "servo_noise",
                               "action_delay", "torque_limit"}
@@ -82,6 +82,7 @@ def test_the_shared_nominal_level_runs_once():
     assert len(jobs) == (2 * distinct + len(conditions[0].levels)) * len(suite)
     # The PI servo runs under mass only; its "none" is its own job (a different env).
     assert ("mass", 2, PI_SERVO.label, "circle") in where and ("delay", 2, PI_SERVO.label, "circle") not in where
+    assert ("delay", 3, BASELINE, "circle") in where
     assert where[("mass", 0, BASELINE, "circle")] == where[("delay", 0, BASELINE, "circle")]
 
 
