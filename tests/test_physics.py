@@ -427,3 +427,23 @@ def test_plant_state_zeros_has_an_array_for_every_field():
     assert all(isinstance(v, np.ndarray) and v.shape == (3,) for v in vars(state).values())
     assert state.saturated.dtype == bool and state.tau_l.dtype == np.float64
     assert len({id(v) for v in vars(state).values()}) == len(vars(state))  # no two fields share memory
+
+
+def _env_velocity_iae(inner_loop, plant_robot):
+    """``int |v_c - v| dt`` over the first second of a 1 m/s step from rest, at the control steps."""
+    kwargs = {} if plant_robot is None else {"plant_robot": plant_robot}
+    env = WMRTrackEnv(scenario="regulation", disturbance="none", inner_loop=inner_loop, initial_pose=(0, 0, 0),
+                      max_tracking_error=100.0, **kwargs)
+    env.reset(seed=0)
+    v = np.array([info["velocity"][0] for info in _hold(env, 1.0, 0.0, 100)])
+    return float(np.sum(np.abs(1.0 - v)) * env.control_dt)
+
+
+def test_through_the_env_a_heavier_plant_slows_the_pi_servo_more_than_adrc():
+    """The issue's known answer, measured on the env: 50 % more mass and inertia than the nominal model the
+    servos are tuned for. ADRC's ESO absorbs the model error and keeps its step response (velocity IAE +5 %);
+    the PI loop's bandwidth falls with the mass (+45 %)."""
+    heavy = RobotParams(m=6.0, I0=3.75)
+    slowdown = {name: _env_velocity_iae(name, heavy) / _env_velocity_iae(name, None) for name in ("adrc", "pi")}
+    assert slowdown["adrc"] < 1.1
+    assert slowdown["pi"] > 1.35
