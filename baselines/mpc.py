@@ -403,6 +403,7 @@ class ADRCMPCPolicy:
         self._lbx, self._ubx = self._problem.lbx, self._problem.ubx
         self._lbg, self._ubg = self._problem.lbg, self._problem.ubg
         self._rti: RealTimeIteration | None = None
+        self._zeros = np.zeros(self._nw)
         if self.solver == "rti":
             horizon = build_horizon(robot, weights, n, dt, config.slack_weight, config.k1, config.k2)
             self._rti = RealTimeIteration(self._problem, horizon, stage_function(robot, weights, dt),
@@ -428,16 +429,20 @@ class ADRCMPCPolicy:
                 for ws in self._warm]
         return {"args": (self.robot, self.layout, self.control_dt, self.weights, self.config), "warm": warm,
                 "stack": [np.asarray(m) for m in self._stack], "stack_cold": self._stack_cold.copy(),
+                "rti_plans": self._rti_plans.copy(),
                 "counters": (self.solves, self.fallbacks, self.slack_active)}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__init__(*state["args"])
         self.reset(len(state["warm"]))
         for ws, (w, lam_x, lam_g, cold) in zip(self._warm, state["warm"]):
-            ws.w, ws.lam_x, ws.lam_g, ws.cold = ca.DM(w), ca.DM(lam_x), ca.DM(lam_g), cold
+            # The RTI keeps its plans in numpy arrays (bound to its Functions' buffers), the others in DMs.
+            ws.w = np.array(w) if self._rti is not None else ca.DM(w)
+            ws.lam_x, ws.lam_g, ws.cold = ca.DM(lam_x), ca.DM(lam_g), cold
         if len(state["stack_cold"]) == len(self._warm):
             self._stack = [ca.DM(m) for m in state["stack"]]
             self._stack_cold = state["stack_cold"].copy()
+            self._rti_plans = state["rti_plans"].copy()
         self.solves, self.fallbacks, self.slack_active = state["counters"]
 
     # --- construction -------------------------------------------------------------------------------------
@@ -577,6 +582,7 @@ class ADRCMPCPolicy:
         # The mapped path's memory: the warm starts stacked column-wise, and which env starts cold.
         self._stack = [ca.DM.zeros(self._nw, count), ca.DM.zeros(self._nw, count), ca.DM.zeros(self._ng, count)]
         self._stack_cold = np.ones(count, dtype=bool)
+        self._rti_plans = np.zeros((count, self._nw))  # the RTI's mapped path: one plan per row
 
     def predict(
         self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True,
@@ -635,14 +641,15 @@ class ADRCMPCPolicy:
         the QP) and the new plan's primal infeasibility is below ``max_infeasibility``.
         """
         cfg = self.config
-        if not np.all(np.isfinite(info)):
+        values = info.tolist()  # Python floats: cheaper to test than numpy scalars, this runs every step
+        if not all(map(math.isfinite, values)):
             return "QP step rejected: non-finite step", False
-        if info[5] > cfg.qp_tol or info[6] > cfg.qp_tol:
-            return (f"QP step rejected: QP residuals primal {info[5]:.2e}, dual {info[6]:.2e} > qp_tol "
+        if values[5] > cfg.qp_tol or values[6] > cfg.qp_tol:
+            return (f"QP step rejected: QP residuals primal {values[5]:.2e}, dual {values[6]:.2e} > qp_tol "
                     f"{cfg.qp_tol:.0e}"), False
-        if not info[3] <= cfg.max_infeasibility:
+        if not values[3] <= cfg.max_infeasibility:
             # Not yet feasible but the QP was solved: the next step continues from it.
-            return f"infeasible iterate ({info[3]:.2e} > max_infeasibility)", True
+            return f"infeasible iterate ({values[3]:.2e} > max_infeasibility)", True
         if cfg.time_budget is not None and wall > cfg.time_budget:
             return f"time budget overrun ({wall * 1e3:.2f} ms > {cfg.time_budget * 1e3:.2f} ms)", True
         return None, True
@@ -675,8 +682,8 @@ class ADRCMPCPolicy:
         cfg = self.config
         cold = warm.cold
         t0 = time.perf_counter()
-        plan, info, steps = self._rti.solve_one(warm.w, ca.DM(p), cold, cfg.max_iter or 1, cfg.cold_max_iter or 50,
-                                                cfg.tol)
+        w_prev = warm.w if isinstance(warm.w, np.ndarray) else self._zeros
+        plan, info, steps = self._rti.solve_one(w_prev, p, cold, cfg.max_iter or 1, cfg.cold_max_iter or 50, cfg.tol)
         wall = time.perf_counter() - t0
         st, usable = self._rti_stats(i, plan, info, steps, wall, cold, p)
         if usable:
@@ -692,34 +699,27 @@ class ADRCMPCPolicy:
         n_envs = len(obs)
         p = self._parameters(obs)
         cold = self._stack_cold.copy()
-        p_dm = ca.DM(p.T)
+        plans_prev = self._rti_plans if self._rti_plans.shape == (n_envs, self._nw) else np.zeros((n_envs, self._nw))
         t0 = time.perf_counter()
-        plans, info = rti.mapped("any", n_envs, cfg.batch_threads).call(
-            [ca.DM(cold.astype(float)).T, self._stack[0], p_dm])
-        info = np.asarray(info)
+        plans, info = rti.mapped("any", n_envs, cfg.batch_threads)(cold, plans_prev, p)
         steps = np.ones(n_envs, dtype=int)
         caps = np.where(cold, cfg.cold_max_iter or 50, cfg.max_iter or 1)
-        active = (steps < caps) & (info[7] > cfg.tol) & np.all(np.isfinite(info), axis=0)
+        active = (steps < caps) & (info[:, 7] > cfg.tol) & np.all(np.isfinite(info), axis=1)
         if active.any():
-            plans_np = np.asarray(plans)
             iterate = rti.mapped("iterate", n_envs, cfg.batch_threads)
             while active.any():
-                more, more_info = iterate.call([ca.DM(plans_np), p_dm])
-                more_info = np.asarray(more_info)
-                plans_np[:, active] = np.asarray(more)[:, active]
-                info[:, active] = more_info[:, active]
+                more, more_info = iterate(plans, p)
+                plans[active], info[active] = more[active], more_info[active]
                 steps[active] += 1
-                active &= (steps < caps) & (info[7] > cfg.tol) & np.all(np.isfinite(info), axis=0)
-            plans = ca.DM(plans_np)
+                active &= (steps < caps) & (info[:, 7] > cfg.tol) & np.all(np.isfinite(info), axis=1)
         wall = time.perf_counter() - t0
-        plans_np = np.asarray(plans)
         actions = np.empty((n_envs, 2))
         usable = np.zeros(n_envs, dtype=bool)
         share = wall / n_envs
         for i in range(n_envs):
-            st, usable[i] = self._rti_stats(i, plans_np[:, i], info[:, i], int(steps[i]), share, bool(cold[i]), p[i])
-            actions[i] = info[:2, i] if st.success else self._fallback_action(p[i])
-        self._stack[0] = plans
+            st, usable[i] = self._rti_stats(i, plans[i], info[i], int(steps[i]), share, bool(cold[i]), p[i])
+            actions[i] = info[i, :2] if st.success else self._fallback_action(p[i])
+        self._rti_plans = plans
         self._stack_cold = ~usable
         return actions
 
@@ -785,8 +785,17 @@ class ADRCMPCPolicy:
             actions[rejected] = self._fallback_action(p[rejected])
         return actions
 
+    def _parameters_one(self, obs: np.ndarray) -> np.ndarray:
+        """:meth:`_parameters` of one observation, in fewer numpy calls (it runs every control step)."""
+        h0 = self.layout.heading_error.start
+        ur = obs[self._ur_slice]
+        if self._interp is not None:
+            ur = (self._interp @ ur.reshape(-1, 2)).ravel()
+        e0 = self.layout.tracking_error.start
+        return np.concatenate((obs[e0:e0 + 2], (math.atan2(obs[h0], obs[h0 + 1]),), ur))
+
     def _solve_one(self, obs: np.ndarray, i: int) -> np.ndarray:
-        p = self._parameters(obs[None, :])[0]
+        p = self._parameters_one(obs)
         if self._rti is not None:
             return self._solve_one_rti(p, i)
         warm = self._warm[i]

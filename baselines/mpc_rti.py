@@ -32,6 +32,40 @@ from baselines.mpc_problem import HorizonExpressions, PlanLayout, Problem, shift
 INFO_FIELDS = ("s0", "s1", "cost", "infeasibility", "sigma", "qp_primal", "qp_dual", "step")
 
 
+class BoundCall:
+    """A CasADi Function bound to numpy arrays through its buffer interface: a call copies the inputs into the bound
+    arrays and evaluates, with no ``DM`` conversion (a ``DM`` from a numpy vector costs ~15 us, a ``Function.call``
+    ~10 us more; this ~1 us).
+
+    :param fn: the Function; its inputs and outputs dense.
+    :param columns: for a mapped Function, the number of columns (one env per column): the arrays are then
+        ``(columns, rows)`` in C order, which is CasADi's column-major ``(rows, columns)``.
+    """
+
+    def __init__(self, fn: ca.Function, columns: int | None = None) -> None:
+        def shape(sp: ca.Sparsity) -> tuple[int, ...]:
+            rows = sp.size1()
+            return (rows,) if columns is None else (sp.size2(), rows)
+
+        self.args = [np.zeros(shape(fn.sparsity_in(i))) for i in range(fn.n_in())]
+        self.res = [np.zeros(shape(fn.sparsity_out(i))) for i in range(fn.n_out())]
+        self._fn = fn  # the buffer refers to the Function: keep it alive
+        self._buffer, self._trigger = fn.buffer()
+        for i, a in enumerate(self.args):
+            self._buffer.set_arg(i, memoryview(a))
+        for i, r in enumerate(self.res):
+            self._buffer.set_res(i, memoryview(r))
+
+    def __call__(self, *inputs: Any) -> list[np.ndarray]:
+        """Evaluate at ``inputs``; return copies of the outputs (NaN where the evaluation failed)."""
+        for a, x in zip(self.args, inputs):
+            a[...] = np.reshape(x, a.shape)
+        self._trigger()
+        if self._buffer.ret() != 0:
+            return [np.full_like(r, np.nan) for r in self.res]
+        return [r.copy() for r in self.res]
+
+
 class RealTimeIteration:
     """The compiled preparation, the QP and the step Functions of one problem.
 
@@ -84,7 +118,9 @@ class RealTimeIteration:
         self.cold_step = self._step("cold", f"{name}_cold")
         # The batched path: the warm (0) or the cold (1) step per column, mapped over the batch.
         self.any = ca.Function.conditional(f"{name}_any", [self.warm], self.cold_step)
-        self._mapped: dict[tuple[str, int, int], ca.Function] = {}
+        self._bound = {kind: BoundCall(fn) for kind, fn in
+                       (("warm", self.warm), ("iterate", self.iterate), ("cold", self.cold_step))}
+        self._mapped: dict[tuple[str, int, int], BoundCall] = {}
 
     @staticmethod
     def _prepare_function(lay: PlanLayout, horizon: HorizonExpressions, stage: ca.Function,
@@ -212,30 +248,29 @@ class RealTimeIteration:
                           ca.mmax(ca.fabs(dw)))
         return ca.Function(name, [w_in, p], [w_new, info], ["w_in", "p"], ["w", "info"])
 
-    def mapped(self, kind: str, n: int, threads: int) -> ca.Function:
+    def mapped(self, kind: str, n: int, threads: int) -> BoundCall:
         """The step ``kind`` (``"any"``: the conditional warm/cold step, flag first; ``"iterate"``) mapped over
-        ``n`` columns on ``threads`` threads, built once per size."""
+        ``n`` envs on ``threads`` threads and bound to ``(n, ...)`` arrays, built once per size."""
         key = (kind, n, threads)
-        fn = self._mapped.get(key)
-        if fn is None:
+        call = self._mapped.get(key)
+        if call is None:
             base = self.any if kind == "any" else self.iterate
             fn = base.map(n, "thread", threads) if threads > 1 and n > 1 else base.map(n, "serial")
-            self._mapped[key] = fn
-        return fn
+            call = BoundCall(fn, columns=n)
+            self._mapped[key] = call
+        return call
 
-    def solve_one(self, w_prev: Any, p: ca.DM, cold: bool, max_iter: int, cold_max_iter: int,
-                  tol: float) -> tuple[Any, np.ndarray, int]:
+    def solve_one(self, w_prev: np.ndarray, p: np.ndarray, cold: bool, max_iter: int, cold_max_iter: int,
+                  tol: float) -> tuple[np.ndarray, np.ndarray, int]:
         """The step of one env: cold (law (28) rolled out) or warm (the shifted previous plan), then more iterations at
         the same time while the step's inf-norm exceeds ``tol``, at most ``max_iter`` (``cold_max_iter``) in all.
 
-        :return: the plan (DM), its :data:`INFO_FIELDS` and the number of QP steps taken.
+        :return: the plan, its :data:`INFO_FIELDS` and the number of QP steps taken.
         """
-        w, info = (self.cold_step if cold else self.warm).call([w_prev, p])
-        info = np.asarray(info).ravel()
+        w, info = self._bound["cold" if cold else "warm"](w_prev, p)
         cap = cold_max_iter if cold else max_iter
         count = 1
         while count < cap and info[7] > tol and np.all(np.isfinite(info)):
-            w, info = self.iterate.call([w, p])
-            info = np.asarray(info).ravel()
+            w, info = self._bound["iterate"](w, p)
             count += 1
         return w, info, count

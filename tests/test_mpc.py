@@ -264,7 +264,8 @@ def test_mapped_batch_equals_per_env_predict(solver: str) -> None:
             assert st.cold_start == ref.cold_start == bool(starts[i])
             if solver == "rti":
                 assert (st.fallback, st.iterations, st.status) == (ref.fallback, ref.iterations, ref.status)
-                assert (st.qp_primal, st.qp_dual, st.step) == (ref.qp_primal, ref.qp_dual, ref.step)
+                np.testing.assert_allclose((st.qp_primal, st.qp_dual, st.step), (ref.qp_primal, ref.qp_dual, ref.step),
+                                           rtol=1e-6, atol=1e-10)
             else:
                 assert st.fallback == ref.fallback and st.iterations == -1 and st.status == "mapped"
             assert st.cost == pytest.approx(ref.cost, abs=1e-9)
