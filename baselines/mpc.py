@@ -792,7 +792,9 @@ class ADRCMPCPolicy:
         if self._interp is not None:
             ur = (self._interp @ ur.reshape(-1, 2)).ravel()
         e0 = self.layout.tracking_error.start
-        return np.concatenate((obs[e0:e0 + 2], (math.atan2(obs[h0], obs[h0 + 1]),), ur))
+        # np.arctan2, not math.atan2: the batch path's vectorized arctan2 and math.atan2 differ in the last bit in ~7 %
+        # of cases, and per-env and batched plans must be equal.
+        return np.concatenate((obs[e0:e0 + 2], (np.arctan2(obs[h0], obs[h0 + 1]),), ur))
 
     def _solve_one(self, obs: np.ndarray, i: int) -> np.ndarray:
         p = self._parameters_one(obs)
