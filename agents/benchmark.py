@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -129,6 +130,10 @@ class PolicySpec:
             from agents.saved import load_agent  # torch and SB3 only when an agent is benchmarked
 
             self.agent = load_agent(text)
+            directory = Path(text) if Path(text).is_dir() else Path(text).parent
+            if family is None and re.fullmatch(r"seed\d+", directory.name) and directory.parent.name:
+                # One seed of a family, given on its own: named and grouped like the family's expansion.
+                family, run = directory.parent.name, directory.name
             self.name = self.agent.name if family is None else f"{family}/{run}"
         #: The statistics' grouping: the family (an agent's seeds together) and this spec's run in it.
         self.family = family or self.name
@@ -216,7 +221,7 @@ def expand_policies(policies: Sequence[str | Path | PolicySpec]) -> list[PolicyS
 
 #: The table's columns: (metric, header, format).
 TABLE_COLUMNS = (
-    ("score", "normalized score", ".4f"), ("return", "return", ".5g"),
+    ("score", "normalized score", ".5f"), ("return", "return", ".5g"),
     ("mean_cost_ratio", "mean cost / adrc-mpc's", ".3f"),
     ("sse_x_e", "SSE x_e", ".4g"), ("sse_y_e", "SSE y_e", ".4g"), ("sse_theta_e", "SSE θ_e", ".4g"),
     ("rmse_x_e", "RMSE x_e", ".4f"), ("rmse_y_e", "RMSE y_e", ".4f"), ("rmse_theta_e", "RMSE θ_e", ".4f"),
@@ -422,9 +427,9 @@ def scores_markdown(cells: Sequence[dict[str, Any]], scenarios: Sequence[str]) -
             if c is None:
                 out.append("-")
             elif c["n"] > 1:
-                out.append(f"{c['iqm']:.4f} (min {c['min']:.4f})")
+                out.append(f"{c['iqm']:.5f} (min {c['min']:.5f})")
             else:
-                out.append(f"{c['iqm']:.4f}")
+                out.append(f"{c['iqm']:.5f}")
         lines.append(f"| {f} | " + " | ".join(out) + " |")
     return "\n".join(lines) + "\n"
 

@@ -1,7 +1,15 @@
-"""Copy a trained run's model into ``agents/models/<name>/``: only what loading and the benchmark need.
+"""Copy trained runs into ``agents/models/``: only what loading, the benchmark and the record need.
 
-``python -m agents.ship runs/ppo-residual ppo-residual-mpc`` writes ``model.zip``, ``vecnormalize.pkl``,
-``config.json`` and ``eval/evaluations.npz`` (the learning curve), a few hundred kB in all.
+``python -m agents.ship runs/ppo-residual ppo-residual-mpc`` ships one run as ``agents/models/ppo-residual-mpc/``;
+``python -m agents.ship runs/b1/ppo-residual-mpc ppo-residual-mpc`` ships a directory of seed runs
+(``seed0``, ``seed1``, ...) as one family, ``agents/models/ppo-residual-mpc/seed<k>/``, which ``wmr-benchmark``
+treats as one policy with the seeds as runs.
+
+Each shipped run gets ``model.zip``, ``vecnormalize.pkl``, ``config.json`` (seed, resolved config, env steps and
+wall time), ``eval/evaluations.npz`` (the learning curve), ``eval/baselines.json`` (the baselines' level on the same
+evaluation episodes), ``tensorboard.json`` (every TensorBoard scalar: first, last, min, max and 20 points) and
+``recorded.json`` (the returns of two short check episodes at ship time, which the tests reproduce after
+reloading); a family gets ``README.md``, a table of its seeds. A run is a few hundred kB.
 """
 
 from __future__ import annotations
@@ -10,14 +18,58 @@ import argparse
 import json
 import shutil
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 from agents.benchmark import MODELS_DIR
 from agents.saved import WHICH, _model_files
 
+#: The check episodes of ``recorded.json``: (label, gym.make kwargs, reset seed).
+CHECK_EPISODES: tuple[tuple[str, dict[str, Any], int], ...] = (
+    ("circle-2s", {"scenario": "circle", "disturbance": "paper", "duration": 2.0}, 0),
+    ("random-2s", {"scenario": "random", "disturbance": "random", "duration": 2.0}, 20_000),
+)
+
+
+def tensorboard_summary(tb_dir: Path, points: int = 20) -> dict[str, Any]:
+    """Every scalar of the TensorBoard logs under ``tb_dir``: steps, first, last, min, max, and ``points`` evenly
+    spaced ``(step, value)`` pairs."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out: dict[str, Any] = {}
+    for events in sorted(tb_dir.rglob("events.out.tfevents.*")):
+        acc = EventAccumulator(str(events.parent), size_guidance={"scalars": 0})
+        acc.Reload()
+        for tag in acc.Tags().get("scalars", []):
+            series = acc.Scalars(tag)
+            if not series:
+                continue
+            values = [e.value for e in series]
+            stride = max(1, len(series) // points)
+            out[tag] = {"n": len(series), "first": values[0], "last": values[-1], "min": min(values),
+                        "max": max(values), "first_step": series[0].step, "last_step": series[-1].step,
+                        "points": [[e.step, e.value] for e in series[::stride]]}
+    return out
+
+
+def record_checks(directory: Path) -> dict[str, float]:
+    """The shipped agent's return on each of :data:`CHECK_EPISODES` (its best model, as loaded)."""
+    import gymnasium as gym
+
+    import wmr_gym  # noqa: F401
+    from agents.saved import load_agent
+    from baselines.rollout import rollout
+
+    agent = load_agent(directory)
+    returns = {}
+    for label, kwargs, seed in CHECK_EPISODES:
+        env = gym.make("WMRTrack-v0", **kwargs)
+        returns[label] = float(rollout(agent.build(env), env, seed=seed).reward.sum())
+        env.close()
+    return returns
+
 
 def ship_run(run_dir: str | Path, name: str, which: str = "best", models_dir: str | Path = MODELS_DIR) -> Path:
-    """Copy the ``which`` model of ``run_dir`` (with its statistics, config and learning curve) to
+    """Copy the ``which`` model of ``run_dir`` (with its statistics, config, learning curve and summaries) to
     ``models_dir/name``.
 
     :raises ValueError: ``run_dir`` is not a finished run.
@@ -34,20 +86,61 @@ def ship_run(run_dir: str | Path, name: str, which: str = "best", models_dir: st
     config = json.loads((run / "config.json").read_text())
     config["shipped_from"] = {"run": str(run), "model": model.name}
     (dest / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
-    curve = run / "eval" / "evaluations.npz"
-    if curve.is_file():
-        shutil.copy2(curve, dest / "eval" / "evaluations.npz")
+    for file in ("evaluations.npz", "baselines.json"):
+        if (run / "eval" / file).is_file():
+            shutil.copy2(run / "eval" / file, dest / "eval" / file)
+    if (run / "tb").is_dir():
+        (dest / "tensorboard.json").write_text(json.dumps(tensorboard_summary(run / "tb"), indent=1) + "\n")
+    (dest / "recorded.json").write_text(json.dumps(record_checks(dest), indent=2) + "\n")
+    return dest
+
+
+def family_readme(dest: Path) -> str:
+    """A markdown table of a family's shipped seeds: seed, env steps, wall time, steps/s, evaluation returns."""
+    lines = [f"# {dest.name}", "", "| run | seed | env steps | wall time [s] | steps/s | best eval return | "
+             "adrc-mpc on the same episodes | config |", "|---|---|---|---|---|---|---|---|"]
+    for run in sorted(d for d in dest.iterdir() if (d / "config.json").is_file()):
+        c = json.loads((run / "config.json").read_text())
+        t = c.get("training", {})
+        levels = {}
+        if (run / "eval" / "baselines.json").is_file():
+            levels = json.loads((run / "eval" / "baselines.json").read_text())["mean_return"]
+        source = Path(c.get("config_file", "?")).name
+        lines.append(f"| {run.name} | {c.get('seed')} | {t.get('timesteps')} | {t.get('wall_time_s')} | "
+                     f"{t.get('steps_per_s')} | {t.get('best_eval_mean_return', float('nan')):.4f} | "
+                     f"{levels.get('adrc-mpc', float('nan')):.4f} | {source} |")
+    return "\n".join(lines) + "\n"
+
+
+def ship_family(runs_dir: str | Path, name: str, which: str = "best", models_dir: str | Path = MODELS_DIR) -> Path:
+    """Ship every seed run (a subdirectory with ``config.json``) of ``runs_dir`` as ``models_dir/name/<seed dir>``.
+
+    :raises ValueError: no seed runs in ``runs_dir``.
+    """
+    runs = sorted(d for d in Path(runs_dir).iterdir() if (d / "config.json").is_file())
+    if not runs:
+        raise ValueError(f"{str(runs_dir)!r} has no run directories (with config.json) to ship")
+    dest = Path(models_dir) / name
+    if dest.is_dir():
+        shutil.rmtree(dest)
+    for run in runs:
+        ship_run(run, f"{name}/{run.name}", which, models_dir)
+    (dest / "README.md").write_text(family_readme(dest))
     return dest
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="python -m agents.ship", description=__doc__.split("\n\n")[0])
-    p.add_argument("run_dir", help="a run directory written by wmr-train")
-    p.add_argument("name", help="the model's directory name under agents/models")
+    p.add_argument("run_dir", help="a run directory written by wmr-train, or a directory of seed runs")
+    p.add_argument("name", help="the model's (or family's) directory name under agents/models")
     p.add_argument("--which", choices=WHICH, default="best", help="best (EvalCallback's) or final model")
     args = p.parse_args(argv)
     try:
-        print(ship_run(args.run_dir, args.name, args.which))
+        run = Path(args.run_dir)
+        if (run / "config.json").is_file():
+            print(ship_run(run, args.name, args.which))
+        else:
+            print(ship_family(run, args.name, args.which))
     except ValueError as exc:
         p.error(str(exc))
 

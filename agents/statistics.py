@@ -108,14 +108,20 @@ def _random_state(seed: int) -> np.random.RandomState:
     return np.random.RandomState(seed)
 
 
-def _quiet(fn: Any, *args: Any, **kwargs: Any) -> Any:
-    """Call rliable without arch's FutureWarning about ``random_state`` (rliable 1.2 passes one; fixed seeds are
-    what make the intervals reproducible)."""
+def _quiet(fn: Any, *args: Any, seed: int = 0, **kwargs: Any) -> Any:
+    """Call rliable reproducibly: its stratified bootstrap draws its indices from numpy's *global* generator
+    (``np.random.choice``, whatever ``random_state`` says), so that generator is seeded with ``seed`` for the call
+    and restored after it; arch's FutureWarning about ``random_state`` (which rliable 1.2 passes) is silenced."""
     import warnings
 
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", category=FutureWarning, module="arch")
-        return fn(*args, **kwargs)
+    saved = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", category=FutureWarning, module="arch")
+            return fn(*args, **kwargs)
+    finally:
+        np.random.set_state(saved)
 
 
 def iqm_interval(matrices: Mapping[str, np.ndarray], reps: int = DEFAULT_REPS, seed: int = 0,
@@ -131,9 +137,8 @@ def iqm_interval(matrices: Mapping[str, np.ndarray], reps: int = DEFAULT_REPS, s
     def aggregate(x: np.ndarray) -> np.ndarray:
         return np.array([metrics.aggregate_iqm(x)])
 
-    points, intervals = _quiet(rly.get_interval_estimates, dict(matrices), aggregate, reps=reps,
-                                                   confidence_interval_size=confidence,
-                                                   random_state=_random_state(seed))
+    points, intervals = _quiet(rly.get_interval_estimates, dict(matrices), aggregate, seed=seed, reps=reps,
+                               confidence_interval_size=confidence, random_state=_random_state(seed))
     return {k: (float(points[k][0]), float(intervals[k][0, 0]), float(intervals[k][1, 0])) for k in matrices}
 
 
@@ -150,19 +155,18 @@ def probability_of_improvement(matrices: Mapping[str, np.ndarray], reference: np
 
     pairs = {k: (np.asarray(x, float), np.broadcast_to(np.asarray(reference, float)[:1], np.shape(x)).copy())
              for k, x in matrices.items()}
-    points, intervals = _quiet(rly.get_interval_estimates, pairs, metrics.probability_of_improvement, reps=reps,
-                                                   confidence_interval_size=confidence,
-                                                   random_state=_random_state(seed))
+    points, intervals = _quiet(rly.get_interval_estimates, pairs, metrics.probability_of_improvement, seed=seed,
+                               reps=reps, confidence_interval_size=confidence, random_state=_random_state(seed))
     return {k: (float(points[k]), float(intervals[k][0, 0]), float(intervals[k][1, 0])) for k in matrices}
 
 
 def performance_profiles(matrices: Mapping[str, np.ndarray], taus: np.ndarray = DEFAULT_TAUS,
-                         reps: int = DEFAULT_REPS) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+                         reps: int = DEFAULT_REPS, seed: int = 0) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Score-distribution performance profiles (fraction of runs x tasks with score > tau) and their intervals
     (``rliable.library.create_performance_profile``)."""
     from rliable import library as rly
 
-    return _quiet(rly.create_performance_profile, dict(matrices), taus, reps=reps)
+    return _quiet(rly.create_performance_profile, dict(matrices), taus, seed=seed, reps=reps)
 
 
 def group_statistics(rows: list[dict[str, Any]], groups: Mapping[str, Sequence[str]], reps: int = DEFAULT_REPS,
@@ -209,8 +213,8 @@ def statistics_markdown(table: Sequence[dict[str, Any]]) -> str:
              "[95 % CI] | episodes above 1 | IQM cost ratio |", "|---|---|---|---|---|---|---|---|---|"]
     for s in table:
         lines.append(
-            f"| {s['group']} | {s['policy']} | {s['runs']} x {s['episodes']} | {s['iqm']:.4f} "
-            f"[{s['ci_low']:.4f}, {s['ci_high']:.4f}] | {s['median']:.4f} | {s['min']:.4f} | {s['p_improvement']:.2f} "
+            f"| {s['group']} | {s['policy']} | {s['runs']} x {s['episodes']} | {s['iqm']:.5f} "
+            f"[{s['ci_low']:.5f}, {s['ci_high']:.5f}] | {s['median']:.5f} | {s['min']:.5f} | {s['p_improvement']:.2f} "
             f"[{s['p_improvement_low']:.2f}, {s['p_improvement_high']:.2f}] | {100 * s['share_better']:.0f} % | "
             f"{s['cost_ratio_iqm']:.4f} |")
     return "\n".join(lines) + "\n"

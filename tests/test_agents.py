@@ -161,7 +161,10 @@ def test_benchmark_runs_on_a_tiny_suite(tmp_path: Path) -> None:
                     "--seeds", "20000", "--out", str(tmp_path)])
     with open(tmp_path / "summary.csv") as f:
         summary = list(csv.DictReader(f))
-    assert {r["policy"] for r in summary} == {"terminal", models[0].name}
+    names = {r["policy"] for r in summary}
+    # adrc-mpc and the feed-forward always run: the normalized score's 1 and 0.
+    assert {"terminal", "adrc-mpc", "feedforward"} <= names and len(names) >= 4
+    assert (tmp_path / "statistics.md").is_file() and (tmp_path / "scores.md").is_file()
     for key, header, _ in TABLE_COLUMNS:
         assert key in summary[0] or (f"{key}_mean" in summary[0] and f"{key}_std" in summary[0]), key
         assert header in (tmp_path / "summary.md").read_text()
@@ -170,10 +173,12 @@ def test_benchmark_runs_on_a_tiny_suite(tmp_path: Path) -> None:
 
 def test_shipped_models_evaluate_on_the_paper_scenarios(tmp_path: Path) -> None:
     models = shipped_models()
-    assert {json.loads((m / "config.json").read_text())["mode"] for m in models} >= {"command", "residual"}
+    configs = [m / "config.json" if (m / "config.json").is_file() else next(m.glob("*/config.json")) for m in models]
+    assert {json.loads(c.read_text())["mode"] for c in configs} >= {"command", "residual"}
     rows = run_benchmark([str(m) for m in models], named_suite("paper", duration=0.5), tmp_path, figures=False,
                          backend="serial")
-    assert len(rows) == 4 * len(models)
+    runs = {r["policy"] for r in rows} - {"adrc-mpc", "feedforward"}
+    assert len(rows) == 4 * (len(runs) + 2) and len(runs) >= len(models)
     for row in rows:
         assert np.isfinite(row["return"]) and row["max_constraint_value"] <= 1.0 + 1e-12
         assert row["steps"] == 50

@@ -41,7 +41,7 @@ def test_ray_backend_gives_the_same_benchmark_table_as_the_local_pool(tmp_path):
     ray_rows = run_benchmark(policies, suite, tmp_path / "ray", figures=False, backend="ray", workers=2)
     serial = run_benchmark(policies, suite, tmp_path / "serial", figures=False, backend="serial")
     assert _table(local) == _table(ray_rows) == _table(serial)
-    assert len(local) == 2 * 2
+    assert len(local) == 2 * 4  # terminal, the agent, and the always-run adrc-mpc and feedforward
     assert (tmp_path / "ray" / "summary.md").read_text().count("terminal") >= 1
 
 
@@ -55,5 +55,5 @@ def test_sweep_trains_in_parallel_and_benchmarks_every_run(tmp_path):
                  suite="tiny", duration=0.2, overrides=small)
     assert (tmp_path / "ppo-command-s0" / "model.zip").is_file()
     assert (tmp_path / "ppo-residual-s0" / "model.zip").is_file()
-    assert {r["policy"] for r in rows} == {"adrc-mpc", "terminal", "ppo-command-s0", "ppo-residual-s0"}
+    assert {r["policy"] for r in rows} == {"adrc-mpc", "feedforward", "terminal", "ppo-command-s0", "ppo-residual-s0"}
     assert (tmp_path / "benchmark" / "summary.md").is_file()

@@ -103,3 +103,49 @@ def test_law_28_is_generic_over_ops() -> None:
     # (28) makes the kinematic error controller (5) equal (-k1 x_e, -k2 y_e).
     u_e = kinematic_error_control(0.3, *by_float, 1.0, 0.5, ROBOT.d, SCALAR_OPS)
     assert u_e == pytest.approx((-1.5 * 0.2, -1.5 * -0.1), abs=1e-14)
+
+
+@pytest.mark.parametrize("bad, needle", [
+    (np.zeros(LAYOUT.size, dtype=complex), "observation"), (["0.1"] * LAYOUT.size, "observation"),
+    ("abc", "observation"), ({"x": 1}, "observation"), (np.array([True] * LAYOUT.size), "observation"),
+    (np.full(LAYOUT.size, np.nan), "non-finite"),
+])
+def test_predict_rejects_what_is_not_an_observation(bad, needle) -> None:
+    with pytest.raises(ValueError, match=needle):
+        TerminalControllerPolicy(ROBOT, LAYOUT).predict(bad)
+
+
+@pytest.mark.parametrize("bad", [["yes"], [2], ["True"], [True, False]])
+def test_predict_rejects_a_bad_episode_start(bad) -> None:
+    with pytest.raises(ValueError, match="episode_start"):
+        TerminalControllerPolicy(ROBOT, LAYOUT).predict(observation(0.1, 0, 0, 1, 0), episode_start=bad)
+
+
+@pytest.mark.parametrize("k", [True, "1.5", 1 + 0j, float("inf"), 0.0, None])
+def test_gains_are_checked_like_every_argument(k) -> None:
+    with pytest.raises(ValueError, match="k1"):
+        TerminalControllerPolicy(ROBOT, LAYOUT, k1=k)
+
+
+def test_policy_pickles_and_acts_the_same() -> None:
+    import pickle
+
+    policy = TerminalControllerPolicy(ROBOT, LAYOUT, k1=1.2)
+    copy = pickle.loads(pickle.dumps(policy))
+    obs = np.stack([observation(0.3, -0.2, 0.4, 1.0, 0.2), observation(0.0, 0.1, -0.2, 0.5, -0.1)])
+    np.testing.assert_array_equal(copy.predict(obs)[0], policy.predict(obs)[0])
+    assert copy.k1 == 1.2
+
+
+def test_feedforward_is_the_reference_velocity_and_batches() -> None:
+    from baselines.policies import make_baseline
+    from wmr_gym.model import velocity_to_diamond
+
+    env = gym.make("WMRTrack-v0", scenario="random", preview_steps=LAYOUT.preview_steps, preview_dt=0.1)
+    policy = make_baseline("feedforward", env)
+    obs = np.stack([observation(0.5, 0.5, 1.0, 0.8, 0.2), observation(-1.0, 0.0, 0.0, 0.3, -0.4)])
+    batch, _ = policy.predict(obs)
+    for i in range(2):
+        expected = np.array(velocity_to_diamond(float(obs[i, 6]), float(obs[i, 7]), ROBOT), dtype=np.float32)
+        np.testing.assert_allclose(policy.predict(obs[i])[0], expected, atol=1e-6)
+        np.testing.assert_array_equal(policy.predict(obs[i])[0], batch[i])

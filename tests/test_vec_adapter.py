@@ -62,3 +62,51 @@ def test_info_keys_pass_through_on_request():
     venv.step_async(np.zeros((2, 2), np.float32))
     _, _, _, infos = venv.step_wait()
     assert infos[0]["tracking_error"].shape == (3,) and infos[1]["command"].shape == (2,)
+
+
+def test_seed_none_draws_seeds_as_dummy_vec_env_does():
+    native, dummy = make_native_vec_env(3, **KWARGS), _dummy(3)
+    np.random.seed(5)
+    s1 = native.seed(None)
+    np.random.seed(5)
+    s2 = dummy.seed(None)
+    assert s1 == s2 and all(isinstance(s, int) for s in s1) and s1[1] == s1[0] + 1
+    assert np.allclose(native.reset(), dummy.reset(), atol=1e-5)
+    # After a reset the seeds are spent: the next reset continues the streams (as DummyVecEnv's does).
+    assert native._seeds == dummy._seeds == [None] * 3
+
+
+def test_set_options_and_reset_infos_follow_the_contract():
+    native, dummy = make_native_vec_env(2, **KWARGS), _dummy(2)
+    for venv in (native, dummy):
+        venv.set_options({"anything": 1})
+        assert venv._options == [{"anything": 1}, {"anything": 1}]
+        venv.set_options(None)
+        assert venv._options == [{}, {}]
+        venv.seed(3)
+        venv.reset()
+        assert len(venv.reset_infos) == 2 and "t" in venv.reset_infos[0]
+    np.testing.assert_allclose(native.reset_infos[1]["pose"], dummy.reset_infos[1]["pose"], atol=1e-6)
+    # The options reach the vector env's reset (which knows only reset_mask; the single env ignores options).
+    native.set_options({"anything": 1})
+    with pytest.raises(ValueError, match="anything"):
+        native.reset()
+    native.set_options([{"a": 1}, {"a": 2}])
+    with pytest.raises(ValueError, match="one options dict"):
+        native.reset()
+    native.set_options(None)
+    native.reset()
+    assert native._options == [{}, {}]
+    # An autoreset inside step refreshes that env's reset info, as DummyVecEnv's step does.
+    native.seed(4)
+    dummy.seed(4)
+    native.reset()
+    dummy.reset()
+    for _ in range(30):
+        native.step_async(np.zeros((2, 2), np.float32))
+        dummy.step_async(np.zeros((2, 2), np.float32))
+        _, _, d1, _ = native.step_wait()
+        _, _, d2, _ = dummy.step_wait()
+    assert d1.all() and d2.all()
+    np.testing.assert_allclose(native.reset_infos[0]["pose"], dummy.reset_infos[0]["pose"], atol=1e-5)
+    assert native.reset_infos[0]["t"] == dummy.reset_infos[0]["t"] == 0.0

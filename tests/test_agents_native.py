@@ -1,0 +1,158 @@
+"""agents on the native vector env: wmr-train's fast path in both modes and with each base, the batched base
+against the per-env one, the gated residual, typed configs, the end-of-run summary and the core-install message."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+from stable_baselines3.common.vec_env import DummyVecEnv  # noqa: E402
+
+import wmr_gym  # noqa: E402,F401
+from agents.config import RunConfig, load_config, resolve_tables  # noqa: E402
+from agents.residual import ResidualWrapper, VecResidualWrapper, combine_actions, residual_gate  # noqa: E402
+from agents.train import main as train_main, train  # noqa: E402
+from agents.vec_adapter import make_native_vec_env  # noqa: E402
+from wmr_gym.observation import ObservationLayout  # noqa: E402
+
+SHORT = dict(scenario="random", disturbance="random", duration=0.3, control_dt=0.05)
+
+
+def tiny(mode: str, base: str = "terminal", n_envs: int = 2, vec_env: str = "native") -> dict:
+    config = load_config("ppo", mode)
+    config["hyperparams"].update(n_steps=16, batch_size=32, n_epochs=1)
+    config["policy_kwargs"] = {"net_arch": [16, 16]}
+    config["run"].update(base=base, n_envs=n_envs, timesteps=64, eval_freq=32, eval_episodes=2,
+                         checkpoint_freq=10**6, critic_warmup_steps=0, vec_env=vec_env)
+    config["env"].update(duration=1.0)
+    config.update(seed=0, device="cpu")
+    return config
+
+
+@pytest.mark.parametrize("mode, base", [("command", "terminal"), ("residual", "terminal"), ("residual", "adrc-mpc")])
+def test_wmr_train_on_the_native_vector_env(tmp_path: Path, mode: str, base: str,
+                                            capsys: pytest.CaptureFixture) -> None:
+    out = train(tiny(mode, base), tmp_path / "run", final_eval=False, progress=False)
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["run"]["vec_env"] == "native" and saved["training"]["timesteps"] >= 64
+    levels = json.loads((out / "eval" / "baselines.json").read_text())["mean_return"]
+    assert set(levels) == {"adrc-mpc", "feedforward"} and all(np.isfinite(v) for v in levels.values())
+    assert np.load(out / "eval" / "evaluations.npz")["results"].shape[1] == 2
+    printed = capsys.readouterr().out
+    assert "env steps in" in printed and "steps/s" in printed and str(out / "model.zip") in printed
+
+
+def test_the_dummy_vec_env_path_still_trains(tmp_path: Path) -> None:
+    out = train(tiny("residual", n_envs=1, vec_env="dummy"), tmp_path / "run", final_eval=False, progress=False,
+                summary=False)
+    assert (out / "model.zip").is_file()
+
+
+@pytest.mark.parametrize("base", ["terminal", "adrc-mpc"])
+def test_batched_base_equals_the_per_env_base_action_for_action(base: str) -> None:
+    n, scale, gate = 3, 0.5, 0.3
+    native = VecResidualWrapper(make_native_vec_env(n, **SHORT), base=base, residual_scale=scale, residual_gate=gate)
+    single = DummyVecEnv([lambda: ResidualWrapper(gym.make("WMRTrack-v0", **SHORT), base=base, residual_scale=scale,
+                                                  residual_gate=gate) for _ in range(n)])
+    native.seed(7)
+    single.seed(7)
+    o1, o2 = native.reset(), single.reset()
+    np.testing.assert_allclose(o1, o2, atol=1e-5)
+    rng = np.random.default_rng(1)
+    ended = 0
+    for _ in range(14):  # 6 steps an episode: two autoresets
+        a = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
+        native.step_async(a)
+        single.step_async(a)
+        o1, r1, d1, i1 = native.step_wait()
+        o2, r2, d2, i2 = single.step_wait()
+        # The base's action is the observation's last two entries: the batch's equals each env's own base.
+        np.testing.assert_allclose(o1, o2, atol=1e-4)
+        np.testing.assert_allclose(r1, r2, rtol=1e-4, atol=1e-7)
+        assert np.array_equal(d1, d2)
+        for k in np.flatnonzero(d1):
+            ended += 1
+            # The final observation's env part is the same; its base action comes from a second (cold) instance.
+            np.testing.assert_allclose(i1[k]["terminal_observation"][:-2], i2[k]["terminal_observation"][:-2],
+                                       atol=1e-4)
+            assert np.all(np.abs(i1[k]["terminal_observation"][-2:]) <= 1.0)
+    assert ended == 2 * n
+
+
+def test_the_gate_makes_the_residual_vanish_at_zero_error() -> None:
+    layout = ObservationLayout(preview_steps=2, preview_dt=0.1)
+    obs = np.zeros((3, layout.size))
+    obs[1, :2] = (0.003, -0.004)  # 5 mm
+    obs[2, :2] = (0.3, 0.4)  # 50 cm
+    g = residual_gate(obs, layout, 0.1)
+    np.testing.assert_allclose(g, [0.0, 0.0025, 1.0])
+    base = np.full((3, 2), 0.2)
+    action, _ = combine_actions(base, np.ones((3, 2)), 0.25, g)
+    np.testing.assert_array_equal(action[0], base[0].astype(np.float32))
+    np.testing.assert_allclose(action[1], 0.2 + 0.25 * 0.0025, rtol=1e-6)
+    np.testing.assert_allclose(action[2], 0.45, rtol=1e-6)
+    np.testing.assert_array_equal(residual_gate(obs, layout, 0.0), np.ones(3))  # gate off
+
+
+def test_the_penalty_charges_the_residual_in_training_only() -> None:
+    kwargs = dict(base="terminal", residual_scale=0.5)
+    plain = VecResidualWrapper(make_native_vec_env(2, **SHORT), **kwargs)
+    charged = VecResidualWrapper(make_native_vec_env(2, **SHORT), residual_penalty=2.0, **kwargs)
+    for venv in (plain, charged):
+        venv.seed(3)
+        venv.reset()
+    a = np.array([[1.0, -0.5], [0.0, 0.2]], np.float32)
+    rewards = []
+    for venv in (plain, charged):
+        venv.step_async(a)
+        rewards.append(venv.step_wait()[1])
+    expected = 2.0 * 0.05 * np.sum((0.5 * a.astype(np.float64)) ** 2, axis=1)
+    np.testing.assert_allclose(rewards[0] - rewards[1], expected, rtol=1e-5)
+
+
+@pytest.mark.parametrize("table, key", [
+    ({"run": {"n_env": 4}}, "n_env"), ({"env": {"scenaro": "random"}}, "scenaro"),
+    ({"hyperparams": {"learning_rat": 1e-3}}, "learning_rat"), ({"policy_kwargs": {"net_arc": [8]}}, "net_arc"),
+    ({"runn": {}}, "runn"),
+])
+def test_an_unknown_key_anywhere_in_a_config_is_named(table: dict, key: str) -> None:
+    with pytest.raises(ValueError, match=key) as info:
+        resolve_tables("ppo", "command", table)
+    assert "valid" in str(info.value)
+
+
+@pytest.mark.parametrize("field, value", [("n_envs", True), ("n_envs", 2.0), ("timesteps", "100"),
+                                          ("residual_scale", 3.0), ("residual_gate", -1.0), ("zero_init", 1),
+                                          ("base", "pid"), ("vec_env", "subproc")])
+def test_run_values_are_checked(field: str, value: object) -> None:
+    with pytest.raises(ValueError, match=field):
+        RunConfig(**{field: value})
+
+
+def test_an_unknown_key_in_a_config_file_fails_the_cli(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    file = tmp_path / "bad.toml"
+    file.write_text('algo = "ppo"\nmode = "command"\n[run]\nn_env = 4\n')
+    with pytest.raises(SystemExit):
+        train_main(["--algo", "ppo", "--mode", "command", "--config", str(file), "--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err
+    assert "n_env" in err and "n_envs" in err
+
+
+def test_a_core_install_names_the_agents_extra(monkeypatch: pytest.MonkeyPatch,
+                                                capsys: pytest.CaptureFixture) -> None:
+    import importlib.util
+
+    from agents import cli
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "torch" else real(name, *a))
+    with pytest.raises(SystemExit) as info:
+        cli.train(["--help"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert "torch" in err and 'pip install "wmrtrack[agents]"' in err
