@@ -1,57 +1,72 @@
-"""PPO training throughput (env steps/s, rollout collection and updates included): one env, 16 single envs in
-SB3's DummyVecEnv, and 16 robots in the native vector env through agents.vec_adapter.
+"""Training throughput end to end through ``wmr-train``'s own code path (``agents.train.train``: the shipped
+config's envs, VecMonitor, VecNormalize, callbacks and updates), in env steps per second.
 
-Usage: ``python benchmarks/training_throughput.py [--steps N] [--repeats R]``. Torch runs on one thread.
+Rows: PPO in command mode, PPO residual over the terminal controller, PPO residual over ADRC+MPC (the shipped
+configs, on the native vector env), and the off-policy algorithms (SAC, TD3, TQC in command mode, their shipped
+configs); with ``--dummy``, also PPO command mode on SB3's DummyVecEnv of single envs, the old path. The evaluation
+callback is pushed past the run (it is not training), checkpoints off. Medians over ``--repeats``.
+
+Usage: ``python benchmarks/training_throughput.py [--scale 1.0] [--repeats 3] [--only ppo-command ...]``.
+Targets on this 2-core machine: PPO command >= 12,000, PPO residual over (28) >= 8,000, PPO residual over
+ADRC+MPC >= 2,500 env steps/s.
 """
 
 from __future__ import annotations
 
 import argparse
-import time
+import json
+import tempfile
+from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
-import torch
-from stable_baselines3 import PPO
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
-import wmr_gym  # noqa: F401
-from agents.vec_adapter import make_native_vec_env
+from agents.config import load_config
+from agents.train import train
 
-KWARGS = dict(scenario="random", disturbance="random")
+#: name -> (algo, mode, config file or None, env steps at scale 1, target steps/s or None).
+ROWS = {
+    "ppo-command": ("ppo", "command", None, 131_072, 12_000),
+    "ppo-residual-terminal": ("ppo", "residual", "agents/configs/ppo-residual-terminal.toml", 131_072, 8_000),
+    "ppo-residual-mpc": ("ppo", "residual", None, 32_768, 2_500),
+    "sac-command": ("sac", "command", None, 8_000, None),
+    "td3-command": ("td3", "command", None, 8_000, None),
+    "tqc-command": ("tqc", "command", None, 8_000, None),
+}
 
 
-def ppo_steps_per_second(make: callable, steps: int, repeats: int) -> float:
-    rates = []
-    for seed in range(repeats):
-        venv: VecEnv = make()
-        model = PPO("MlpPolicy", venv, n_steps=max(64, 2048 // venv.num_envs), batch_size=256, n_epochs=4,
-                    seed=seed, device="cpu")
-        start = time.perf_counter()
-        model.learn(steps)
-        rates.append(model.num_timesteps / (time.perf_counter() - start))
-        venv.close()
-    return float(np.median(rates))
+def steps_per_second(algo: str, mode: str, config_file: str | None, steps: int, seed: int,
+                     vec_env: str = "native") -> float:
+    config = load_config(algo, mode, config_file)
+    run = config["run"]
+    run.update(timesteps=steps, eval_freq=10**9, checkpoint_freq=10**9, critic_warmup_steps=0, vec_env=vec_env)
+    if vec_env == "dummy":
+        run["n_envs"] = min(run["n_envs"], 16)
+    config.update(seed=seed, device="cpu")
+    with tempfile.TemporaryDirectory() as out:
+        train(config, Path(out), final_eval=False, progress=False, summary=False)
+        return float(json.loads((Path(out) / "config.json").read_text())["training"]["steps_per_s"])
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=16384)
+    parser.add_argument("--scale", type=float, default=1.0, help="multiply every row's env steps")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--num-envs", type=int, default=16)
+    parser.add_argument("--only", nargs="+", choices=list(ROWS), help="rows to run (default: all)")
+    parser.add_argument("--dummy", action="store_true", help="also PPO command mode on DummyVecEnv (16 envs)")
     args = parser.parse_args()
-    torch.set_num_threads(1)
-    n = args.num_envs
-    rows = {
-        "PPO, 1 env (DummyVecEnv)": lambda: DummyVecEnv([lambda: gym.make("WMRTrack-v0", **KWARGS)]),
-        f"PPO, {n} single envs (DummyVecEnv)": lambda: DummyVecEnv(
-            [lambda: gym.make("WMRTrack-v0", **KWARGS) for _ in range(n)]),
-        f"PPO, {n} robots, native vector env": lambda: make_native_vec_env(n, **KWARGS),
-    }
-    figures = {name: ppo_steps_per_second(make, args.steps, args.repeats) for name, make in rows.items()}
-    first = next(iter(figures.values()))
-    for name, rate in figures.items():
-        print(f"{name:45s} {rate:8,.0f} steps/s  ({rate / first:4.2f}x one env)")
+    rows = {k: ROWS[k] for k in (args.only or ROWS)}
+    results = {}
+    for name, (algo, mode, file, steps, target) in rows.items():
+        n = max(1024, int(steps * args.scale))
+        rates = [steps_per_second(algo, mode, file, n, seed) for seed in range(args.repeats)]
+        results[name] = float(np.median(rates))
+        goal = f"target >= {target:,}: {'met' if results[name] >= target else 'NOT met'}" if target else ""
+        print(f"{name:24s} {results[name]:8,.0f} env steps/s (median of {args.repeats}, {n} steps each; "
+              f"{', '.join(f'{r:,.0f}' for r in rates)})  {goal}", flush=True)
+    if args.dummy:
+        rates = [steps_per_second("ppo", "command", None, max(1024, int(65_536 * args.scale)), seed, "dummy")
+                 for seed in range(args.repeats)]
+        print(f"{'ppo-command (DummyVecEnv)':24s} {np.median(rates):8,.0f} env steps/s", flush=True)
 
 
 if __name__ == "__main__":
