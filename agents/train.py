@@ -215,7 +215,21 @@ def build_model(config: dict[str, Any], out: Path, resume: bool) -> tuple[BaseAl
 
 class SeededEvalCallback(EvalCallback):
     """EvalCallback that re-seeds its env before every evaluation, so each one runs the same held-out episodes
-    whatever the number of resets the previous one made."""
+    whatever the number of resets the previous one made, and evaluates once before training too.
+
+    The evaluation at step 0 makes the untrained agent a candidate for the best model: a zero-initialised residual
+    agent *is* its base, so the shipped best model is never worse than the base on the evaluation episodes (the
+    training's held-out seeds, not the benchmark's). A resumed run skips it (its curve already has one).
+    """
+
+    def __init__(self, *args: Any, initial: bool = True, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.initial = initial
+
+    def _on_training_start(self) -> None:
+        super()._on_training_start()
+        if self.initial and not self.evaluations_timesteps:
+            self._on_step()  # n_calls is 0 here, a multiple of eval_freq: this evaluates now
 
     def _on_step(self) -> bool:
         if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
@@ -277,6 +291,7 @@ def callbacks(config: dict[str, Any], out: Path, total: int, resume: bool = Fals
         best_model_save_path=str(out), log_path=str(out / "eval"), deterministic=True, verbose=0,
         callback_on_new_best=SaveVecNormalizeCallback(out / "best_vecnormalize.pkl"))
     if resume:
+        evaluation.initial = False
         _continue_evaluations(evaluation, out / "eval" / "evaluations.npz")
     checkpoint = CheckpointCallback(
         save_freq=max(1, run["checkpoint_freq"] // n_envs), save_path=str(out / "checkpoints"),

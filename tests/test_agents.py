@@ -80,7 +80,7 @@ def test_resume_continues_from_the_latest_checkpoint(tmp_path: Path) -> None:
     saved = json.loads((tmp_path / "run" / "config.json").read_text())
     assert saved["training"]["timesteps"] >= 256 and saved["training"]["resumed"]
     curve = np.load(tmp_path / "run" / "eval" / "evaluations.npz")
-    assert list(curve["timesteps"]) == [128, 256]  # the curve before the resume is kept
+    assert list(curve["timesteps"]) == [0, 128, 256]  # the curve before the resume is kept (0: the untrained agent)
 
 
 def test_resume_refuses_flags_the_run_fixes(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

@@ -156,3 +156,20 @@ def test_a_core_install_names_the_agents_extra(monkeypatch: pytest.MonkeyPatch,
     assert info.value.code == 2
     err = capsys.readouterr().err
     assert "torch" in err and 'pip install "wmrtrack[agents]"' in err
+
+
+def test_the_untrained_residual_agent_is_evaluated_first_and_equals_its_base(tmp_path: Path) -> None:
+    config = tiny("residual", "terminal")
+    out = train(config, tmp_path / "run", final_eval=False, progress=False, summary=False)
+    curve = np.load(out / "eval" / "evaluations.npz")
+    assert curve["timesteps"][0] == 0
+    levels = json.loads((out / "eval" / "baselines.json").read_text())
+    # The same episodes: the zero residual over (28) scores (28)'s return; the baselines' file has ADRC+MPC's.
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    from agents.envs import make_native_env
+    from baselines.policies import make_baseline
+
+    venv = make_native_env({**config, "mode": "command"}, 2, levels["seeds"][0], training=False)
+    base_return, _ = evaluate_policy(make_baseline("terminal", venv.venv.vector_env), venv, n_eval_episodes=2)
+    assert float(np.mean(curve["results"][0])) == pytest.approx(base_return, rel=1e-5)
