@@ -23,12 +23,13 @@ The torque levels are set from a measurement: ADRC+MPC's wheel torque peaks at 1
 first control step (its 3.6 m start error; about 21 N m in regulation's), and its 99th percentile after 2 s is
 1.6 N m. So 16 N m clips the start only, 2 N m clips it for long and grazes the tracking phase.
 
-Four levels per condition, two random references and a 40 s lane change keep a run of ADRC+MPC, the terminal
-controller and the PI-servo variant to about 20 CPU minutes (the shared 2-core machine's budget); every number
-is an argument.
+Four levels per condition, three random references and a 40 s lane change keep a run of ADRC+MPC, the terminal
+controller and the PI-servo variant to about 10 minutes on 2 cores (the shared machine's budget); every number is
+an argument.
 
-The MPC over the PI servo (``inner_loop="pi"``, :data:`PI_SERVO`) runs beside ADRC+MPC under ``mass``, so the
-paper's claim that the ESO rejects model error is measured, not assumed. ADRC+MPC always runs: every ratio is
+The MPC over the PI servo (``inner_loop="pi"``, :data:`PI_SERVO`) runs beside ADRC+MPC under ``mass`` (and
+``torque_limit`` and ``realistic``), so the paper's claim that the ESO rejects model error is measured, not
+assumed. ADRC+MPC always runs: every ratio is
 against it at the same level.
 
 Outputs in ``out_dir``: ``robustness.csv`` (one row per condition, level, policy and scenario, plus an ``all``
@@ -63,7 +64,7 @@ from wmr_gym.references import PAPER_SCENARIOS
 #: The policy every ratio is against.
 BASELINE = "adrc-mpc"
 #: Seeds of the held-out random references: the first of ``wmr-benchmark``'s held-out seeds (never trained on).
-RANDOM_SEEDS = (20_000, 20_001)
+RANDOM_SEEDS = (20_000, 20_001, 20_002)
 #: The lane change (100 s at 1 m/s) is cut to 40 s to fit the budget: x from 0 to 40 m, the approach and the rise
 #: of the first lane change, its steepest part included.
 LANE_CHANGE_DURATION = 40.0
@@ -116,8 +117,9 @@ class ScenarioItem:
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
 
 
-#: ADRC+MPC's outer loop over the PI servo, under model mismatch.
-PI_SERVO = PolicyVariant("mpc over PI servo", BASELINE, {"inner_loop": "pi"}, ("mass",))
+#: ADRC+MPC's outer loop over the PI servo, under model mismatch, torque limits and the realistic setting (the
+#: PI's high linear gain asks for several times ADRC's torque, so a limit is part of a fair comparison).
+PI_SERVO = PolicyVariant("mpc over PI servo", BASELINE, {"inner_loop": "pi"}, ("mass", "torque_limit", "realistic"))
 
 #: The combined setting: 15 % heavier than nominal and a further +-5 % per episode on every parameter,
 #: 1 cm / 0.01 rad pose noise and 0.02 m/s, 0.02 rad/s velocity noise, 5 mm/s encoder noise, one step of delay,

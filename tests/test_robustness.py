@@ -79,8 +79,10 @@ def test_the_shared_nominal_level_runs_once():
     jobs, where = plan_jobs(variants, conditions, suite)
     levels = sum(len(c.levels) for c in conditions)
     distinct = levels - len(conditions) + 1  # every condition's "none" is one setting
-    assert len(jobs) == (2 * distinct + len(conditions[0].levels)) * len(suite)
-    # The PI servo runs under mass only; its "none" is its own job (a different env).
+    by_name = {c.name: c for c in conditions}
+    pi = sum(len(by_name[n].levels) for n in PI_SERVO.conditions) - len(PI_SERVO.conditions) + 1
+    assert len(jobs) == (2 * distinct + pi) * len(suite)
+    # The PI servo runs under some conditions only; its "none" is its own job (a different env).
     assert ("mass", 2, PI_SERVO.label, "circle") in where and ("delay", 2, PI_SERVO.label, "circle") not in where
     assert ("delay", 3, BASELINE, "circle") in where
     assert where[("mass", 0, BASELINE, "circle")] == where[("delay", 0, BASELINE, "circle")]
@@ -109,7 +111,7 @@ def test_tables_and_figures_from_stand_in_rollouts(tmp_path):
         assert (tmp_path / name).stat().st_size > 0
     with open(tmp_path / "robustness-episodes.csv") as f:
         episodes = list(csv.DictReader(f))
-    assert len(episodes) == (3 * 2 + 2 * 2 + 2 * 2) * 6  # (mass: 3 policies, delay, realistic: 2) x levels x eps
+    assert len(episodes) == (3 * 2 + 2 * 2 + 3 * 2) * 6  # (mass, realistic: 3 policies, delay: 2) x levels x eps
     text = (tmp_path / "robustness.md").read_text()
     assert "## Command latency (`delay`)" in text and "| 2 steps | terminal | " in text and "| 2/6 |" in text
 
