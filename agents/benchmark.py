@@ -327,7 +327,8 @@ def plot_learning_curves(specs: Sequence[PolicySpec], path: Path) -> Path | None
 def run_benchmark(policies: Sequence[str | Path | PolicySpec], suite: Sequence[SuiteItem] | None = None,
                   out_dir: str | Path = "results/agents", figures: bool = True,
                   verbose: bool = False, backend: str = "local", workers: int | None = None,
-                  address: str | None = None, video: bool = False, reps: int = 2000) -> list[dict[str, Any]]:
+                  address: str | None = None, video: bool = False, reps: int = 2000,
+                  cache: str | Path | None = None) -> list[dict[str, Any]]:
     """Benchmark ``policies`` on ``suite`` and write the tables (and figures) to ``out_dir``.
 
     Every (policy, scenario) pair is one job of :func:`agents.parallel.run_tasks`; the rows come back in the
@@ -346,6 +347,8 @@ def run_benchmark(policies: Sequence[str | Path | PolicySpec], suite: Sequence[S
     :param video: also render ``videos/<scenario>.mp4`` of the baselines and the best agent family's first run on
         each paper scenario of the suite (:mod:`agents.video`).
     :param reps: bootstrap repetitions of the statistics.
+    :param cache: a directory of finished (policy, scenario) jobs to reuse and add to (keyed by the policy's
+        source, its model file's size and time, and the suite item); None: run everything.
     :return: one metrics row per policy, scenario and seed, with ``score`` (normalized: 0 feed-forward, 1
         ADRC+MPC) and ``cost_ratio`` (cost over ADRC+MPC's on the same episode).
     """
@@ -361,7 +364,7 @@ def run_benchmark(policies: Sequence[str | Path | PolicySpec], suite: Sequence[S
             for item in suite for spec in specs]
     if verbose:
         print(f"{len(jobs)} jobs ({len(specs)} policies x {len(suite)} scenarios) on backend={backend!r}", flush=True)
-    results = iter(run_tasks(evaluate_job, jobs, backend=backend, workers=workers, address=address))
+    results = iter(cached_tasks(jobs, cache, backend=backend, workers=workers, address=address))
     rows: list[dict[str, Any]] = []
     for item in suite:
         first: list[Trajectory] = []
@@ -401,6 +404,38 @@ def run_benchmark(policies: Sequence[str | Path | PolicySpec], suite: Sequence[S
 
         render_videos(specs, suite, stats, out / "videos", backend=backend, workers=workers)
     return rows
+
+
+def _job_key(job: tuple) -> str:
+    import hashlib
+
+    source, item, family, run = job
+    path = Path(source)
+    stamp = ""
+    if path.exists():
+        model = next((path / n for n in ("best_model.zip", "model.zip") if (path / n).is_file()), path)
+        stat = model.stat()
+        stamp = f"{model.resolve()}:{stat.st_size}:{stat.st_mtime_ns}"
+    text = repr((source, family, run, stamp, item.label, item.scenario, item.disturbance, item.seeds,
+                 sorted(item.env_kwargs.items())))
+    return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+
+def cached_tasks(jobs: Sequence[tuple], cache: str | Path | None, **kwargs: Any) -> list[Any]:
+    """:func:`agents.parallel.run_tasks` of :func:`evaluate_job` over ``jobs``, reusing the results stored in
+    ``cache`` (a directory; None: no cache) and storing the new ones."""
+    import pickle
+
+    if cache is None:
+        return run_tasks(evaluate_job, list(jobs), **kwargs)
+    folder = Path(cache)
+    folder.mkdir(parents=True, exist_ok=True)
+    files = [folder / f"{_job_key(job)}.pkl" for job in jobs]
+    todo = [i for i, f in enumerate(files) if not f.is_file()]
+    fresh = run_tasks(evaluate_job, [jobs[i] for i in todo], **kwargs) if todo else []
+    for i, result in zip(todo, fresh):
+        files[i].write_bytes(pickle.dumps(result))
+    return [pickle.loads(f.read_bytes()) for f in files]
 
 
 def scenario_groups(suite: Sequence[SuiteItem]) -> dict[str, list[str]]:
@@ -470,6 +505,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="cut every episode to this many seconds")
     p.add_argument("--out", default="results/agents", help="output directory (default: results/agents)")
     p.add_argument("--no-figures", action="store_true", help="tables only")
+    p.add_argument("--cache", metavar="DIR", help="reuse (and store) finished policy x scenario jobs in DIR")
     p.add_argument("--video", action="store_true",
                    help="also render videos/<scenario>.mp4: the baselines and the best agent side by side on each "
                         "paper scenario")
@@ -501,7 +537,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.workers is not None and args.workers < 1:
         p.error(f"argument --workers: must be >= 1, got {args.workers}")
     run_benchmark(specs, suite, args.out, figures=not args.no_figures, verbose=True, backend=args.backend,
-                  workers=args.workers, address=args.address, video=args.video)
+                  workers=args.workers, address=args.address, video=args.video, cache=args.cache)
     print((Path(args.out) / "summary.md").read_text())
     print((Path(args.out) / "statistics.md").read_text())
     print("normalized score per scenario (0 = feed-forward u_c = u_r, 1 = adrc-mpc on the same episode):")
