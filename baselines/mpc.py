@@ -296,6 +296,8 @@ def _check_episode_start(episode_start: Any, n_envs: int) -> np.ndarray | None:
     """
     if episode_start is None:
         return None
+    if isinstance(episode_start, np.ndarray) and episode_start.dtype == np.bool_ and episode_start.size == n_envs:
+        return episode_start.reshape(-1)  # what SB3 and the rollout pass, every step: the fast path
     try:
         arr = np.asarray(episode_start)
     except (TypeError, ValueError) as exc:
@@ -598,16 +600,20 @@ class ADRCMPCPolicy:
         :raises ValueError: naming ``observation`` (not real numbers, wrong shape, non-finite) or ``episode_start``
             (not bools, wrong length).
         """
-        _check_real_observation(observation)
-        obs, single = check_observation(observation, self.layout)
+        obs, single = self._observations(observation)
         n_envs = obs.shape[0]
         starts = _check_episode_start(episode_start, n_envs)
         if n_envs != len(self._warm):
             self.reset(n_envs)
-        if starts is not None:
+        if starts is not None and starts.any():
             for i in np.flatnonzero(starts):
                 self._warm[i] = _WarmStart(self._nw, self._ng)
             self._stack_cold[starts] = True
+        if single and self._rti is not None:
+            # One env, the common case: the least numpy per step. The clip is a guard against bound relaxation.
+            s1, s2 = self._solve_one(obs[0], 0).tolist()
+            action = np.array((min(1.0, max(-1.0, s1)), min(1.0, max(-1.0, s2))), dtype=np.float32)
+            return action, state
         if self.config.resolved_batch == "map" and (n_envs > 1 or self.solver != "rti"):
             actions = self._solve_mapped(obs).astype(np.float32)
         else:
@@ -617,6 +623,23 @@ class ADRCMPCPolicy:
         # float32 of a value in [-1, 1] stays in [-1, 1]; the clip is a guard against bound relaxation.
         np.clip(actions, -1.0, 1.0, out=actions)
         return (actions[0] if single else actions), state
+
+    def _observations(self, observation: Any) -> tuple[np.ndarray, bool]:
+        """The observations as a float64 ``(n, dim)`` array and whether one was given, checked: a finite real array
+        of this layout's size takes a fast path, anything else :func:`baselines.terminal_controller.check_observation`
+        and its messages.
+
+        :raises ValueError: naming ``observation``.
+        """
+        if isinstance(observation, np.ndarray) and observation.dtype.kind == "f" \
+                and observation.shape[-1:] == (self.layout.size,) and observation.ndim <= 2:
+            obs = observation.astype(np.float64, copy=False)
+            if obs.ndim == 1:
+                obs = obs[None, :]
+            if np.isfinite(obs).all():
+                return obs, observation.ndim == 1
+        _check_real_observation(observation)
+        return check_observation(observation, self.layout)
 
     def _parameters(self, obs: np.ndarray) -> np.ndarray:
         """The NLP's parameters ``(x_e, y_e, theta_e, u_r at the N + 1 nodes)``, one row per observation."""
