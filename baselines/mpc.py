@@ -341,7 +341,8 @@ class ADRCMPCPolicy:
     :meth:`predict` only fills parameters and calls one CasADi Function per env (or one for the batch).
 
     The policy pickles by its settings and warm starts, not its solver: unpickling rebuilds the solver (the
-    compiled code comes from the cache) and continues from the same warm starts.
+    compiled code comes from the cache) and continues from the same warm starts. One policy serves one thread at a
+    time (its step Functions write into arrays it owns); give each thread or process its own copy.
 
     :param robot: the robot (``d`` of (4)-(5); ``a``, ``b`` of the diamond (25); ``rho`` of (32)).
     :param layout: the env's observation layout; its preview must cover the horizon ``T``.

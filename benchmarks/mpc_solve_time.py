@@ -97,13 +97,16 @@ def run_batch(n_envs: int, batch: str, steps: int = 100) -> dict:
     obs, _ = vec.reset(seed=0)
     for _ in range(2):  # the cold solves (and building the mapped Functions) are not timed
         obs = vec.step(policy.predict(obs)[0])[0]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(steps):
         actions, _ = policy.predict(obs)
         obs = vec.step(actions)[0]
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     vec.close()
-    return {"n_envs": n_envs, "batch": batch, "steps_per_s": n_envs * steps / wall, "fallbacks": policy.fallbacks}
+    # CPU time (all threads of this process) is what a loaded machine inflates least: env-steps per CPU-second times
+    # the cores is what the same work gives where the cores are free.
+    return {"n_envs": n_envs, "batch": batch, "steps_per_s": n_envs * steps / wall,
+            "steps_per_cpu_s": n_envs * steps / cpu, "fallbacks": policy.fallbacks}
 
 
 def median_run(name: str, repeat: int, scenario: str = "circle") -> dict:
@@ -158,14 +161,16 @@ def main() -> None:
     if args.settings:
         speed_table(args.settings, args.repeat)
     if args.batch:
-        print(f"\n{'envs':>5} {'loop env-steps/s':>17} {'map env-steps/s':>16} {'map/loop':>9}   (default setting, "
-              f"native vector env, random references and disturbances, {args.batch_steps} steps; map: 2 threads)")
+        print(f"\n{'envs':>5} {'loop env-steps/s':>17} {'map env-steps/s':>16} {'map/loop':>9} {'map per CPU-s':>14}"
+              f"   (default setting, native vector env, random references and disturbances, {args.batch_steps} steps; "
+              "map: 2 threads; per CPU-s: env-steps per second of this process's CPU time)")
     for n_envs in args.batch:
         loop = [run_batch(n_envs, "loop", args.batch_steps) for _ in range(args.repeat)]
         mapped = [run_batch(n_envs, "map", args.batch_steps) for _ in range(args.repeat)]
         lo = float(np.median([x["steps_per_s"] for x in loop]))
         ma = float(np.median([x["steps_per_s"] for x in mapped]))
-        print(f"{n_envs:>5} {lo:>17.0f} {ma:>16.0f} {ma / lo:>8.2f}x   fallbacks {loop[0]['fallbacks']}/"
+        per_cpu = float(np.median([x["steps_per_cpu_s"] for x in mapped]))
+        print(f"{n_envs:>5} {lo:>17.0f} {ma:>16.0f} {ma / lo:>8.2f}x {per_cpu:>14.0f}   fallbacks {loop[0]['fallbacks']}/"
               f"{mapped[0]['fallbacks']}", flush=True)
     if args.optimality:
         optimality_table(args.optimality_settings, args.repeat)
