@@ -5,7 +5,8 @@ Run: ``.venv/bin/python benchmarks/mpc_solve_time.py [--settings default sqp-rti
 [--batch 1 8 64] [--optimality]``.
 
 - Per setting: ``predict`` wall time median/p99 (the whole call from Python: input checks, the solve, its
-  statistics), the solver's own median, the fallback count, the real-time factor ``episode duration / wall time``
+  statistics), the solver's own median, the median CPU time of the calling thread in ``predict`` (what a loaded
+  machine inflates least; the threads of a mapped batch are not in it), the fallback count, the real-time factor ``episode duration / wall time``
   with the policy and the env in the loop, and the ratio of the median predict time to the former default
   (``sqp-rti``: ``sqpmethod`` capped at one iteration) measured in the same run.
 - Batch (``--batch``): env-steps/s of a native vector env of N robots with the policy in the loop, the policy's
@@ -64,13 +65,14 @@ def run(name: str, scenario: str = "circle") -> dict:
     policy = ADRCMPCPolicy.from_env(env, config)
     build = time.perf_counter() - t0
     obs, _ = env.reset(seed=0)
-    solves, predicts, constraint, cost = [], [], 0.0, 0.0
+    solves, predicts, cpus, constraint, cost = [], [], [], 0.0, 0.0
     done = False
     t0 = time.perf_counter()
     while not done:
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.thread_time()
         action, _ = policy.predict(obs)
         predicts.append(time.perf_counter() - start)
+        cpus.append(time.thread_time() - cpu_start)
         solves.append(policy.last_stats[0].wall_time)
         obs, reward, terminated, truncated, info = env.step(action)
         cost -= reward
@@ -83,6 +85,8 @@ def run(name: str, scenario: str = "circle") -> dict:
         "setting": name, "stages": config.horizon_steps, "solver": config.resolved_solver, "build_s": build,
         "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
         "solve_median_ms": float(np.median(solve_ms)), "first_ms": predicts[0] * 1e3,
+        # CPU time of this thread in predict: what other processes on a loaded machine inflate least.
+        "cpu_median_ms": float(np.median(cpus[1:]) * 1e3), "cpu_p99_ms": float(np.percentile(cpus[1:], 99) * 1e3),
         "fallbacks": policy.fallbacks, "solves": policy.solves, "max_constraint": constraint, "cost": cost,
         "rtf": len(predicts) * env.unwrapped.control_dt / episode_wall, "compiled": policy.compiled,
     }
@@ -118,8 +122,9 @@ def median_run(name: str, repeat: int, scenario: str = "circle") -> dict:
 
 
 def speed_table(names: list[str], repeat: int) -> None:
-    print(f"{'setting':<14} {'N':>4} {'solver':<8} {'predict':>8} {'p99':>7} {'max':>7} {'solve':>7} {'first':>7} "
-          f"{'ratio':>6} {'fallback':>9} {'max c(u)':>9} {'RTF':>6}  (ms; whole 30 s circle, paper disturbance; "
+    print(f"{'setting':<14} {'N':>4} {'solver':<8} {'predict':>8} {'p99':>7} {'max':>7} {'solve':>7} {'cpu':>7} "
+          f"{'cpu p99':>7} {'first':>7} {'ratio':>6} {'fallback':>9} {'max c(u)':>9} {'RTF':>6}  (ms; whole 30 s circle, paper "
+          "disturbance; cpu: this thread's CPU time in predict, median; "
           f"ratio: median predict / the former default's ({'/'.join(sorted(set(BASELINE[n] for n in names)))}) "
           "in this run)")
     needed = list(dict.fromkeys([BASELINE[n] for n in names] + names))
@@ -127,7 +132,8 @@ def speed_table(names: list[str], repeat: int) -> None:
     for name in names:
         r, base = results[name], results[BASELINE[name]]
         print(f"{name:<14} {r['stages']:>4} {r['solver']:<8} {r['median_ms']:>8.3f} {r['p99_ms']:>7.3f} "
-              f"{r['max_ms']:>7.2f} {r['solve_median_ms']:>7.3f} {r['first_ms']:>7.2f} "
+              f"{r['max_ms']:>7.2f} {r['solve_median_ms']:>7.3f} {r['cpu_median_ms']:>7.3f} "
+              f"{r['cpu_p99_ms']:>7.3f} {r['first_ms']:>7.2f} "
               f"{r['median_ms'] / base['median_ms']:>6.2f} {r['fallbacks']:>4}/{r['solves']:<4} "
               f"{r['max_constraint']:>9.6f} {r['rtf']:>6.1f}", flush=True)
 
