@@ -411,13 +411,20 @@ def _job_key(job: tuple) -> str:
 
     source, item, family, run = job
     path = Path(source)
-    stamp = ""
-    if path.exists():
-        model = next((path / n for n in ("best_model.zip", "model.zip") if (path / n).is_file()), path)
-        stat = model.stat()
-        stamp = f"{model.resolve()}:{stat.st_size}:{stat.st_mtime_ns}"
-    text = repr((source, family, run, stamp, item.label, item.scenario, item.disturbance, item.seeds,
-                 sorted(item.env_kwargs.items())))
+    if not path.exists():  # a baseline, known by its name
+        return hashlib.sha256(repr((source, family, run, "", item.label, item.scenario, item.disturbance, item.seeds,
+                                    sorted(item.env_kwargs.items()))).encode()).hexdigest()[:24]
+    # An agent is known by its name and the bytes of the model it loads (a run's best model and its shipped copy
+    # are the same job) and of its normalization statistics.
+    from agents.saved import _model_files
+
+    directory = path if path.is_dir() else path.parent
+    model, stats = _model_files(directory, "best") if path.is_dir() else (path, path)
+    digest = hashlib.sha256(model.read_bytes())
+    if stats.is_file() and stats != model:
+        digest.update(stats.read_bytes())
+    name = ((family, run) if family is not None else directory.name, digest.hexdigest())
+    text = repr((name, item.label, item.scenario, item.disturbance, item.seeds, sorted(item.env_kwargs.items())))
     return hashlib.sha256(text.encode()).hexdigest()[:24]
 
 
