@@ -69,7 +69,9 @@ class BoundCall:
 class RealTimeIteration:
     """The compiled preparation, the QP and the step Functions of one problem.
 
-    :param problem: the transcribed problem.
+    :param problem: the transcribed problem (its layout and bounds).
+    :param horizon: the same problem as compact MX expressions (what is compiled).
+    :param stage: the stage Function (30) of :func:`baselines.mpc_problem.stage_function`.
     :param fraction: the warm start's shift, ``h / dt`` stages.
     :param qpsol: ``"hpipm"`` or ``"qrqp"`` (any CasADi conic plugin taking the problem's sparsity).
     :param qp_iter_max: iteration cap of the QP solver.
@@ -81,7 +83,7 @@ class RealTimeIteration:
                  qpsol: str, qp_iter_max: int, codegen: str, name: str = "wmr_rti") -> None:
         self.problem = problem
         lay = problem.layout
-        w, ur, x0 = horizon.w, horizon.ur, horizon.x0
+        ur, x0 = horizon.ur, horizon.x0
         # The preparation phase needs u_r only: the measurement enters through the bounds of dX_0.
         prepare = self._prepare_function(lay, horizon, stage, f"{name}_prepare")
         hessian_sp, jac_sp = prepare.sparsity_out(0), prepare.sparsity_out(2)
@@ -105,8 +107,6 @@ class RealTimeIteration:
             # IPOPT), at no measurable cost in iterations.
             qp_opts: dict[str, Any] = {**lay.hpipm_structure(), "error_on_fail": False,
                                        "hpipm": {"mode": "speed", "iter_max": qp_iter_max, "res_g_max": 1e-8}}
-        elif qpsol == "daqp":
-            qp_opts = {"error_on_fail": False, "daqp": {"eps_prox": 1e-6}}
         else:
             qp_opts = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False,
                        "max_iter": qp_iter_max}
