@@ -38,6 +38,7 @@ import numpy as np
 
 from wmr_gym import disturbances, model, servo
 from wmr_gym.model import RobotParams
+from wmr_gym.plant import PlantParams, PlantState
 
 try:  # optional dependency: the ``fast`` extra
     import numba
@@ -213,7 +214,7 @@ class KernelPlant:
     :param robot: the nominal robot (the servo's model; its ``r``, ``L`` convert forces to wheel torques).
     """
 
-    def __init__(self, servo_object: Any, disturbance: Any, robot: RobotParams) -> None:
+    def __init__(self, servo_object: servo.Servo, disturbance: disturbances.Disturbance, robot: RobotParams) -> None:
         if not supports(servo_object, disturbance):
             raise ValueError(f"the kernel steps the servos {list(SERVO_KINDS)} and the "
                              f"disturbances {[c.__name__ for c in DISTURBANCE_KINDS]} only")
@@ -256,8 +257,8 @@ class KernelPlant:
                 raise TypeError("servo state must be writeable float64 arrays of shape (num_envs,)")
         return arrays
 
-    def advance(self, state: Any, params: np.ndarray, v_c: np.ndarray, w_c: np.ndarray, t0: np.ndarray,
-                dt: float, substeps: int, plant: Any = None, torque_limit: tuple[float, float] | None = None,
+    def advance(self, state: PlantState, params: np.ndarray, v_c: np.ndarray, w_c: np.ndarray, t0: np.ndarray,
+                dt: float, substeps: int, plant: PlantParams | None = None, torque_limit: tuple[float, float] | None = None,
                 servo_noise: np.ndarray | None = None) -> None:
         """:func:`wmr_gym.plant.advance` with ``ops=numpy``, in place (``params`` is the ``(count, n)`` array).
 

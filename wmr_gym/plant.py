@@ -34,6 +34,7 @@ from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
+from wmr_gym.disturbances import Disturbance
 from wmr_gym.model import (
     RobotParams,
     disturbance_acceleration,
@@ -42,6 +43,7 @@ from wmr_gym.model import (
     velocity_rate,
     wheel_torques,
 )
+from wmr_gym.servo import Servo
 
 
 class PlantParams(NamedTuple):
@@ -115,7 +117,7 @@ def _noise_columns(servo_noise: Any, substeps: int) -> tuple[Any, Any]:
 
 
 def advance(
-    state: PlantState, servo: Any, disturbance: Any, params: Any, v_c: Any, w_c: Any, t0: Any, dt: float,
+    state: PlantState, servo: Servo, disturbance: Disturbance, params: Any, v_c: Any, w_c: Any, t0: Any, dt: float,
     substeps: int, robot: RobotParams, ops: Any, plant: PlantParams | None = None,
     torque_limit: tuple[Any, Any] | None = None, servo_noise: Any = None,
 ) -> None:
