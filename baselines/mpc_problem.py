@@ -8,7 +8,6 @@ cost's residuals for a Gauss-Newton Hessian, and the cold-start guess (law (28) 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -16,18 +15,8 @@ import casadi as ca
 import numpy as np
 
 from baselines.terminal_controller import terminal_control
-from wmr_gym.model import (
-    CostWeights,
-    RobotParams,
-    diamond_to_velocity,
-    error_dynamics,
-    kinematic_error_control,
-    stage_cost,
-    velocity_to_diamond,
-)
-
-#: RK4's quadrature weights (times ``dt``) of its four evaluation points.
-_RK4_WEIGHTS = (1.0 / 6.0, 2.0 / 6.0, 2.0 / 6.0, 1.0 / 6.0)
+from wmr_gym import symbolic
+from wmr_gym.model import CostWeights, RobotParams, velocity_to_diamond
 
 
 class PlanLayout:
@@ -99,39 +88,14 @@ class Problem:
 
 
 def stage_function(robot: RobotParams, weights: CostWeights, dt: float) -> ca.Function:
-    """One stage of the prediction (30): ``(x, s, u_r0, u_r1) -> (x_next, q, r)``.
+    """One stage of the prediction (30): ``(x, s, u_r0, u_r1) -> (x_next, q, r)``, the project's one symbolic
+    stage, :func:`wmr_gym.symbolic.error_step` on the normalized command.
 
     RK4 of :func:`wmr_gym.model.error_dynamics` (4)-(5) with ``u_r`` linear within the stage; ``q`` the stage cost
     ``int L`` of (26) by the same RK4 as a quadrature; ``r`` its residuals at the four RK4 points, weighted so that
-    ``q = ||r||^2`` (the arguments of :func:`wmr_gym.model.stage_cost`, scaled by the square roots of its constant
-    diagonal Hessian and of the quadrature weights).
+    ``q = ||r||^2`` (for the Gauss-Newton Hessian ``2 J_r^T J_r`` of the real-time iteration).
     """
-    xs, s = ca.SX.sym("x", 3), ca.SX.sym("s", 2)
-    ur0, ur1 = ca.SX.sym("ur0", 2), ca.SX.sym("ur1", 2)
-    v_c, w_c = diamond_to_velocity(s[0], s[1], robot)
-    z = ca.SX.sym("z", 4)
-    hess = ca.evalf(ca.hessian(stage_cost(z[0], z[1], z[2], z[3], weights.P, weights.R), z)[0])
-    diag = np.diag(np.asarray(hess))
-    # L is 1/2 z^T W z with W = diag(2P, 2R) constant: the Gauss-Newton Hessian is exact in z.
-    assert np.allclose(np.asarray(hess), np.diag(diag)) and np.all(diag >= 0), "stage_cost must be a diagonal quadratic"
-
-    def rate(x: Any, ur: Any) -> tuple[Any, Any, Any]:
-        dx = error_dynamics(x[0], x[1], x[2], v_c, w_c, ur[0], ur[1], d, ca)
-        u_e1, u_e2 = kinematic_error_control(x[2], v_c, w_c, ur[0], ur[1], d, ca)
-        return ca.vertcat(*dx), stage_cost(x[0], x[1], u_e1, u_e2, weights.P, weights.R), \
-            ca.vertcat(x[0], x[1], u_e1, u_e2)
-
-    d = robot.d
-    urm = 0.5 * (ur0 + ur1)
-    k1, q1, z1 = rate(xs, ur0)
-    k2, q2, z2 = rate(xs + 0.5 * dt * k1, urm)
-    k3, q3, z3 = rate(xs + 0.5 * dt * k2, urm)
-    k4, q4, z4 = rate(xs + dt * k3, ur1)
-    x_next = xs + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-    q = dt / 6.0 * (q1 + 2 * q2 + 2 * q3 + q4)
-    scale = ca.DM(np.sqrt(0.5 * diag))
-    r = ca.vertcat(*[math.sqrt(dt * c) * scale * zi for c, zi in zip(_RK4_WEIGHTS, (z1, z2, z3, z4))])
-    return ca.Function("stage", [xs, s, ur0, ur1], [x_next, q, r], ["x", "s", "ur0", "ur1"], ["x_next", "q", "r"])
+    return symbolic.error_step(dt, robot, weights, command="normalized", residuals=True)
 
 
 def build_problem(robot: RobotParams, weights: CostWeights, n: int, dt: float, rho: float, epsilon: float,
