@@ -258,7 +258,8 @@ class KernelPlant:
         return arrays
 
     def advance(self, state: PlantState, params: np.ndarray, v_c: np.ndarray, w_c: np.ndarray, t0: np.ndarray,
-                dt: float, substeps: int, plant: PlantParams | None = None, torque_limit: tuple[float, float] | None = None,
+                dt: float, substeps: int, plant: PlantParams | None = None,
+                torque_limit: tuple[float, float] | None = None,
                 servo_noise: np.ndarray | None = None) -> None:
         """:func:`wmr_gym.plant.advance` with ``ops=numpy``, in place (``params`` is the ``(count, n)`` array).
 

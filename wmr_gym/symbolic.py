@@ -57,8 +57,8 @@ from wmr_gym.model import CostWeights, RobotParams
 from wmr_gym.validation import check_choice, check_instance, check_positive
 
 __all__ = [
-    "COMMANDS", "RK4_WEIGHTS", "SymbolicModel", "dynamics", "dynamics_step", "error_dynamics", "error_step", "stage_cost",
-    "symbolic_model", "tracking_error",
+    "COMMANDS", "RK4_WEIGHTS", "SymbolicModel", "dynamics", "dynamics_step", "error_dynamics", "error_step",
+    "stage_cost", "symbolic_model", "tracking_error",
 ]
 
 #: What the command input ``u`` of the error Functions is: ``(v_c, w_c)`` or the normalized action ``s``.
