@@ -170,7 +170,7 @@ def make_conditions(
             Level("none" if lim is None else f"{lim:g} N m", math.inf if lim is None else lim,
                   {} if lim is None else {"torque_limit": float(lim)}) for lim in torque_limit)))
     if realistic:
-        conditions.append(Condition("realistic", "Combined realistic setting", "setting", (
+        conditions.append(Condition("realistic", "Combined realistic setting", "every option at once", (
             Level("none", 0.0), Level("realistic", 1.0, dict(REALISTIC)))))
     return conditions
 
@@ -508,6 +508,39 @@ def write_outputs(out_dir: str | Path, episodes: Sequence[Mapping[str, Any]], ro
     return written
 
 
+def read_rows(path: str | Path) -> list[dict[str, Any]]:
+    """The rows of a ``robustness.csv``, with their numbers as numbers (to redraw the figures and the table)."""
+    ints = ("level_index", "episodes", "failures", "fallbacks", "saturated_steps")
+    rows = []
+    with Path(path).open(newline="") as f:
+        for row in csv.DictReader(f):
+            out: dict[str, Any] = dict(row)
+            for key, value in row.items():
+                if key in ints:
+                    out[key] = int(value)
+                elif key not in ("condition", "level", "policy", "scenario"):
+                    out[key] = float(value)
+            rows.append(out)
+    return rows
+
+
+def redraw(out_dir: str | Path, conditions: Sequence[Condition] | None = None) -> list[Path]:
+    """Rewrite ``robustness.md`` and the figures from ``out_dir``'s ``robustness.csv``, without running anything.
+
+    :param conditions: the conditions the run used (default :func:`make_conditions`); those absent from the file
+        are skipped.
+    """
+    out = Path(out_dir)
+    rows = read_rows(out / "robustness.csv")
+    present = {r["condition"] for r in rows}
+    conditions = [c for c in (make_conditions() if conditions is None else conditions) if c.name in present]
+    policies = list(dict.fromkeys(r["policy"] for r in rows))
+    scenarios = list(dict.fromkeys(r["scenario"] for r in rows if r["scenario"] != "all"))
+    (out / "robustness.md").write_text(markdown(rows, conditions))
+    return [out / "robustness.md"] + [plot_condition(rows, c, policies, scenarios, out / f"{c.name}.png")
+                                      for c in conditions]
+
+
 # --- command line ---------------------------------------------------------------------------------------------
 
 
@@ -527,11 +560,17 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--backend", choices=BACKENDS, default="local")
     p.add_argument("--workers", type=int, default=None)
     p.add_argument("--address", default=None, help="Ray cluster address ('auto')")
+    p.add_argument("--redraw", action="store_true",
+                   help="only rewrite robustness.md and the figures from --out's robustness.csv")
     return p.parse_args(argv)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     args = parse_args(argv)
+    if args.redraw:
+        for path in redraw(args.out):
+            print(f"wrote {path}")
+        return
     conditions = make_conditions()
     if args.conditions:
         known = [c.name for c in conditions]

@@ -137,3 +137,17 @@ def test_one_real_job_measures_an_episode(variant):
 def test_levels_are_plain_data():
     level = Level("x", 1.0, {"action_delay": 1})
     assert level.env_kwargs == {"action_delay": 1}
+
+
+def test_redraw_rebuilds_the_table_and_figures_from_the_csv(tmp_path):
+    conditions = make_conditions(mass=(0.0, 0.5), pose_noise=(), delay=(), torque_limit=(), realistic=False)
+    run_robustness(["terminal"], tmp_path, conditions, make_suite(random_seeds=(1,)), backend="serial",
+                   runner=fake_job)
+    table = (tmp_path / "robustness.md").read_text()
+    (tmp_path / "robustness.md").unlink()
+    (tmp_path / "mass.png").unlink()
+    robustness.main(["--redraw", "--out", str(tmp_path)])
+    assert (tmp_path / "robustness.md").read_text() == table
+    assert (tmp_path / "mass.png").stat().st_size > 0
+    rows = robustness.read_rows(tmp_path / "robustness.csv")
+    assert isinstance(rows[0]["level_index"], int) and isinstance(rows[0]["cost_mean"], float)
