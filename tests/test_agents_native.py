@@ -173,3 +173,19 @@ def test_the_untrained_residual_agent_is_evaluated_first_and_equals_its_base(tmp
     venv = make_native_env({**config, "mode": "command"}, 2, levels["seeds"][0], training=False)
     base_return, _ = evaluate_policy(make_baseline("terminal", venv.venv.vector_env), venv, n_eval_episodes=2)
     assert float(np.mean(curve["results"][0])) == pytest.approx(base_return, rel=1e-5)
+
+
+def test_the_side_by_side_video_has_a_frame_per_tick(tmp_path: Path) -> None:
+    pytest.importorskip("imageio_ffmpeg")
+    import imageio_ffmpeg
+
+    from agents.video import write_video
+    from baselines.policies import make_baseline
+    from baselines.rollout import rollout
+
+    env = gym.make("WMRTrack-v0", scenario="circle", disturbance="paper", duration=1.0)
+    trajectories = [rollout(make_baseline(n, env), env, seed=0, policy_name=n) for n in ("terminal", "feedforward")]
+    path = write_video(trajectories, ["terminal", "feedforward"], tmp_path / "v.mp4", speed=1.0, fps=10)
+    reader = imageio_ffmpeg.read_frames(str(path))
+    meta = next(reader)
+    assert sum(1 for _ in reader) == 11 and meta["size"][0] > meta["size"][1]  # t = 0, 0.1, ..., 1.0; two panels
