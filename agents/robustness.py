@@ -60,6 +60,7 @@ import numpy as np
 from agents.parallel import BACKENDS, run_tasks
 from wmr_gym.model import RobotParams
 from wmr_gym.references import PAPER_SCENARIOS
+from wmr_gym.rules import REALISTIC_CONDITIONS
 
 #: The policy every ratio is against.
 BASELINE = "adrc-mpc"
@@ -121,17 +122,10 @@ class ScenarioItem:
 #: PI's high linear gain asks for several times ADRC's torque, so a limit is part of a fair comparison).
 PI_SERVO = PolicyVariant("mpc over PI servo", BASELINE, {"inner_loop": "pi"}, ("mass", "torque_limit", "realistic"))
 
-#: The combined setting: 15 % heavier than nominal and a further +-5 % per episode on every parameter,
-#: 1 cm / 0.01 rad pose noise and 0.02 m/s, 0.02 rad/s velocity noise, 5 mm/s encoder noise, one step of delay,
-#: 8 N m motors.
-REALISTIC: dict[str, Any] = {
-    "plant_robot": RobotParams(m=NOMINAL.m * 1.15, I0=NOMINAL.I0 * 1.15),
-    "robot_randomization": 0.05,
-    "observation_noise": (0.01, 0.01, 0.01, 0.02, 0.02),
-    "servo_noise": (0.005, 0.005),
-    "action_delay": 1,
-    "torque_limit": 8.0,
-}
+#: The combined setting (:data:`wmr_gym.rules.REALISTIC_CONDITIONS`): 15 % heavier than nominal and a further
+#: +-5 % per episode on every parameter, 1 cm / 0.01 rad pose noise and 0.02 m/s, 0.02 rad/s velocity noise,
+#: 5 mm/s encoder noise, one step of delay, 8 N m motors.
+REALISTIC: dict[str, Any] = REALISTIC_CONDITIONS
 
 
 def _percent(p: float) -> str:

@@ -17,22 +17,17 @@ from baselines.mpc import ADRCMPCPolicy
 from baselines.reproduce import env_kwargs
 from baselines.rollout import rollout
 from wmr_gym.references import PAPER_SCENARIOS
+from wmr_gym.rules import REALISTIC_CONDITIONS
 
 THRESHOLDS = tomllib.loads((Path(__file__).parent / "baseline_thresholds.toml").read_text())
 
 
-
-
-@pytest.mark.parametrize("scenario", PAPER_SCENARIOS)
-def test_baseline_keeps_the_tracking_bounds(scenario):
-    bounds = THRESHOLDS[scenario]
-    env = gym.make("WMRTrack-v0", **env_kwargs(scenario))
-    policy = ADRCMPCPolicy.from_env(env)
-    traj = rollout(policy, env, seed=0)
-    assert not traj.terminated, f"{scenario}: episode terminated at t={traj.t[-1]:.2f} s"
-    assert traj.steps == env.unwrapped.max_steps
+def _failures(traj, bounds, steps):
+    """What of ``bounds`` the rollout ``traj`` breaks, each with the measured value beside the bound."""
+    if traj.terminated:
+        return [f"episode terminated at t={traj.t[-1]:.2f} s"]
+    failures = [] if traj.steps == steps else [f"{traj.steps} steps, not {steps}"]
     position, heading = max_error_after(traj, bounds["settle"])
-    failures = []
     if position > bounds["position_after"]:
         failures.append(f"max ||xi_e|| after {bounds['settle']} s = {position:.3g} m > {bounds['position_after']}")
     if "heading_after" in bounds and heading > bounds["heading_after"]:
@@ -52,5 +47,22 @@ def test_baseline_keeps_the_tracking_bounds(scenario):
         failures.append(f"constraint value {worst!r} > {bounds['max_constraint']}")
     cost = -traj.episode_return
     if "max_cost" in bounds and cost > bounds["max_cost"]:
-        failures.append(f"closed-loop cost {cost:.6g} > {bounds['max_cost']} (the converged NMPC's + 0.5 %)")
+        failures.append(f"closed-loop cost {cost:.6g} > {bounds['max_cost']}")
+    return failures
+
+
+@pytest.mark.parametrize("scenario", PAPER_SCENARIOS)
+def test_baseline_keeps_the_tracking_bounds(scenario):
+    env = gym.make("WMRTrack-v0", **env_kwargs(scenario))
+    traj = rollout(ADRCMPCPolicy.from_env(env), env, seed=0)
+    failures = _failures(traj, THRESHOLDS[scenario], env.unwrapped.max_steps)
     assert not failures, f"{scenario}: " + "; ".join(failures)
+
+
+@pytest.mark.parametrize("scenario", PAPER_SCENARIOS)
+def test_baseline_keeps_its_bounds_under_realistic_conditions(scenario):
+    """Model mismatch, noise, a step of delay and 8 N m motors at once (wmr_gym.rules.REALISTIC_CONDITIONS)."""
+    env = gym.make("WMRTrack-v0", **env_kwargs(scenario), **REALISTIC_CONDITIONS)
+    traj = rollout(ADRCMPCPolicy.from_env(env), env, seed=0)
+    failures = _failures(traj, THRESHOLDS["realistic"][scenario], env.unwrapped.max_steps)
+    assert not failures, f"{scenario} (realistic): " + "; ".join(failures)

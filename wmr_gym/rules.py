@@ -89,6 +89,18 @@ MAX_TORQUE = 1e6
 MAX_SPREAD = 0.9
 #: The parameters ``robot_randomization`` draws, in the order they are drawn.
 RANDOMIZED_PARAMETERS = ("m", "I0", "r", "d", "L")
+#: A combined, moderate setting of every robustness condition (``WMRTrack-v0``'s keyword arguments): the true
+#: robot 15 % heavier (mass and inertia) than the nominal model and a further +-5 % per episode on every
+#: parameter, 1 cm / 0.01 rad pose noise and 0.02 m/s, 0.02 rad/s velocity noise, 5 mm/s encoder noise, one
+#: control step of delay and 8 N m motors. The robustness benchmark's "realistic" level and a CI rollout use it.
+REALISTIC_CONDITIONS: dict[str, Any] = {
+    "plant_robot": RobotParams(m=4.0 * 1.15, I0=2.5 * 1.15),
+    "robot_randomization": 0.05,
+    "observation_noise": (0.01, 0.01, 0.01, 0.02, 0.02),
+    "servo_noise": (0.005, 0.005),
+    "action_delay": 1,
+    "torque_limit": 8.0,
+}
 #: The measured values (pose, velocities) are clipped this many standard deviations from the true ones.
 NOISE_SIGMAS = 6.0
 #: Control steps of noise drawn at once per robot (the vector env draws every lane in the same blocks).
