@@ -49,7 +49,7 @@ from wmr_gym.references import PAPER_SCENARIOS
 
 #: Seeds of the benchmark's held-out random references (training uses seeds < 100, its evaluation 10000-10005).
 HELD_OUT_SEEDS = tuple(range(20_000, 20_010))
-SUITES = ("default", "paper", "random", "tiny")
+SUITES = ("default", "paper", "random", "tiny", "robustness")
 MODELS_DIR = Path(__file__).parent / "models"
 
 
@@ -510,7 +510,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--suite", choices=SUITES, default="default", help="the scenario set (default: default)")
     p.add_argument("--seeds", type=int, nargs="+", help="seeds of the random references (default: held-out set)")
     p.add_argument("--duration", type=float, help="cut every episode to this many seconds")
-    p.add_argument("--out", default="results/agents", help="output directory (default: results/agents)")
+    p.add_argument("--out", default="results/agents",
+                   help="output directory (default: results/agents; results/robustness for --suite robustness)")
     p.add_argument("--no-figures", action="store_true", help="tables only")
     p.add_argument("--cache", metavar="DIR", help="reuse (and store) finished policy x scenario jobs in DIR")
     p.add_argument("--video", action="store_true",
@@ -538,11 +539,26 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.seeds and args.suite == "paper":
         p.error("argument --seeds: the paper suite is deterministic (one episode per scenario); --seeds sets the "
                 "random references of --suite default, random or tiny")
-    suite = named_suite(args.suite, args.duration, args.seeds)
     if args.address is not None and args.backend != "ray":
         p.error("argument --address: only with --backend ray")
     if args.workers is not None and args.workers < 1:
         p.error(f"argument --workers: must be >= 1, got {args.workers}")
+    if args.suite == "robustness":
+        # Its own conditions, levels and scenarios (agents.robustness): every policy under model mismatch, noise,
+        # delay and torque limits, ADRC+MPC always among them.
+        for flag in ("seeds", "duration", "cache"):
+            if getattr(args, flag) is not None:
+                p.error(f"argument --{flag}: not with --suite robustness, which sets its own scenarios")
+        if args.video:
+            p.error("argument --video: not with --suite robustness")
+        from agents.robustness import run_robustness
+
+        out = args.out if args.out != "results/agents" else "results/robustness"
+        run_robustness(policies, out, backend=args.backend, workers=args.workers, address=args.address,
+                       figures=not args.no_figures)
+        print((Path(out) / "robustness.md").read_text())
+        return
+    suite = named_suite(args.suite, args.duration, args.seeds)
     run_benchmark(specs, suite, args.out, figures=not args.no_figures, verbose=True, backend=args.backend,
                   workers=args.workers, address=args.address, video=args.video, cache=args.cache)
     print((Path(args.out) / "summary.md").read_text())

@@ -151,3 +151,25 @@ def test_redraw_rebuilds_the_table_and_figures_from_the_csv(tmp_path):
     assert (tmp_path / "mass.png").stat().st_size > 0
     rows = robustness.read_rows(tmp_path / "robustness.csv")
     assert isinstance(rows[0]["level_index"], int) and isinstance(rows[0]["cost_mean"], float)
+
+
+def test_wmr_benchmark_suite_robustness_runs_the_robustness_benchmark(monkeypatch, tmp_path, capsys):
+    import agents.robustness
+    from agents import benchmark
+
+    calls = []
+
+    def fake_run(policies, out_dir, **kwargs):
+        calls.append((list(policies), out_dir, kwargs))
+        (tmp_path / "robustness.md").write_text("robustness table\n")
+        return []
+
+    monkeypatch.setattr(agents.robustness, "run_robustness", fake_run)
+    benchmark.main(["--suite", "robustness", "--policy", "terminal", "--out", str(tmp_path), "--workers", "2",
+                    "--no-figures"])
+    (policies, out_dir, kwargs), = calls
+    assert policies == ["terminal"] and out_dir == str(tmp_path)
+    assert kwargs == {"backend": "local", "workers": 2, "address": None, "figures": False}
+    assert "robustness table" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        benchmark.main(["--suite", "robustness", "--duration", "3"])
