@@ -79,7 +79,7 @@ def circle_velocity(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.ones_like(t), 0.75 * np.clip(18.0 - t, 0.0, 1.0)
 
 
-#: Speed along ``x`` of the double lane change; the paper gives none (DESIGN.md).
+#: Speed along ``x`` of the double lane change; the paper gives none (a choice the README documents).
 LANE_CHANGE_SPEED = 1.0
 
 
@@ -117,7 +117,7 @@ def parking_path(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def parking_velocity(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Section 5.3's ``v_r``, ``w_r`` with two misprints mended (DESIGN.md): 0 (not ``pi``) after the end, and
+    """Section 5.3's ``v_r``, ``w_r`` with two misprints mended (see the README): 0 (not ``pi``) after the end, and
     ``b0 cos(2 c0 (t + pi/(4 c0)))`` in ``w_r``'s denominator, as differentiating ``theta_r`` gives."""
     a0, b0, c0 = PARKING_A0, PARKING_B0, PARKING_C0
     phi = c0 * t + math.pi / 4
