@@ -20,6 +20,7 @@ import numpy as np
 
 import wmr_gym  # noqa: F401  (registers WMRTrack-v0)
 from baselines.metrics import ERROR_NAMES, PAPER_LANE_CHANGE_SSE, PREDECESSOR_LANE_CHANGE_SSE, episode_metrics
+from baselines.mpc import SOLVERS
 from baselines.rollout import Trajectory, rollout
 from baselines.policies import BASELINES, make_baseline
 from wmr_gym.references import PAPER_SCENARIOS, SCENARIOS
@@ -60,7 +61,7 @@ def run(
     :param out_dir: results folder (created).
     :param seed: the reset's seed (the paper scenarios are deterministic; it matters for ``random``).
     :param grid: ``"default"`` (30 x 0.1 s) or ``"paper"`` (300 x 0.01 s) prediction grid for ``adrc-mpc``.
-    :param solver: ``None`` for the MPC's default, or ``"sqp"`` / ``"ipopt"``.
+    :param solver: ``None`` for the MPC's default (``"rti"``), or one of :data:`baselines.mpc.SOLVERS`.
     :param progress: show a progress bar.
     :param figures: write the figures.
     """
@@ -162,7 +163,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--policies", nargs="+", default=["adrc-mpc", "terminal"], choices=list(BASELINES))
     parser.add_argument("--grid", default="default", choices=["default", "paper"],
                         help="MPC prediction grid: 30 x 0.1 s (default) or the paper's 300 x 0.01 s")
-    parser.add_argument("--solver", default=None, choices=["sqp", "ipopt"], help="MPC solver (default: the MPC's)")
+    parser.add_argument("--solver", default=None, choices=list(SOLVERS),
+                        help="MPC solver (default: the MPC's, the real-time iteration 'rti')")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--no-figures", action="store_true", help="tables only")
