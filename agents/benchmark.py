@@ -420,12 +420,25 @@ def _job_key(job: tuple) -> str:
 
     directory = path if path.is_dir() else path.parent
     model, stats = _model_files(directory, "best") if path.is_dir() else (path, path)
-    digest = hashlib.sha256(model.read_bytes())
+    digest = hashlib.sha256(_policy_weights_bytes(model))
     if stats.is_file() and stats != model:
         digest.update(stats.read_bytes())
     name = ((family, run) if family is not None else directory.name, digest.hexdigest())
     text = repr((name, item.label, item.scenario, item.disturbance, item.seeds, sorted(item.env_kwargs.items())))
     return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+
+def _policy_weights_bytes(model: Path) -> bytes:
+    """The policy's weights in a saved SB3 model, as bytes (``policy.pth``'s tensors in key order): the same for a
+    run's model and its shipped copy, whose optimizer state is dropped."""
+    import io
+    import zipfile
+
+    import torch
+
+    with zipfile.ZipFile(model) as z:
+        state = torch.load(io.BytesIO(z.read("policy.pth")), map_location="cpu", weights_only=True)
+    return b"".join(k.encode() + v.detach().cpu().numpy().tobytes() for k, v in sorted(state.items()))
 
 
 def cached_tasks(jobs: Sequence[tuple], cache: str | Path | None, **kwargs: Any) -> list[Any]:

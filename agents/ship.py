@@ -5,7 +5,7 @@
 (``seed0``, ``seed1``, ...) as one family, ``agents/models/ppo-residual-mpc/seed<k>/``, which ``wmr-benchmark``
 treats as one policy with the seeds as runs.
 
-Each shipped run gets ``model.zip``, ``vecnormalize.pkl``, ``config.json`` (seed, resolved config, env steps and
+Each shipped run gets ``model.zip`` (without the optimizer's state, a third of the size), ``vecnormalize.pkl``, ``config.json`` (seed, resolved config, env steps and
 wall time), ``eval/evaluations.npz`` (the learning curve), ``eval/baselines.json`` (the baselines' level on the same
 evaluation episodes), ``tensorboard.json`` (every TensorBoard scalar: first, last, min, max and 20 points) and
 ``recorded.json`` (the returns of two short check episodes at ship time, which the tests reproduce after
@@ -28,6 +28,22 @@ CHECK_EPISODES: tuple[tuple[str, dict[str, Any], int], ...] = (
     ("circle-2s", {"scenario": "circle", "disturbance": "paper", "duration": 2.0}, 0),
     ("random-2s", {"scenario": "random", "disturbance": "random", "duration": 2.0}, 20_000),
 )
+
+
+def save_without_optimizer_state(source: Path, dest: Path, algo: str) -> Path:
+    """Re-save a model with its optimizers' state cleared (Adam's moments are 2/3 of a PPO zip): the weights, and
+    so every action, are the same; a fine-tuning run starts its optimizer afresh."""
+    from agents.algos import algo_class
+
+    model = algo_class(algo).load(source, device="cpu")
+    for name in model._get_torch_save_params()[0]:
+        obj = model
+        for part in name.split("."):
+            obj = getattr(obj, part)
+        if hasattr(obj, "state") and hasattr(obj, "param_groups"):
+            obj.state.clear()
+    model.save(dest)
+    return dest
 
 
 def tensorboard_summary(tb_dir: Path, points: int = 20) -> dict[str, Any]:
@@ -80,10 +96,10 @@ def ship_run(run_dir: str | Path, name: str, which: str = "best", models_dir: st
         raise ValueError(f"{str(run)!r} has no config.json; ship a directory written by wmr-train")
     dest = Path(models_dir) / name
     (dest / "eval").mkdir(parents=True, exist_ok=True)
-    shutil.copy2(model, dest / "model.zip")
+    config = json.loads((run / "config.json").read_text())
+    save_without_optimizer_state(model, dest / "model.zip", config["algo"])
     if stats.is_file():
         shutil.copy2(stats, dest / "vecnormalize.pkl")
-    config = json.loads((run / "config.json").read_text())
     config["shipped_from"] = {"run": str(run), "model": model.name}
     (dest / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
     for file in ("evaluations.npz", "baselines.json"):
