@@ -175,10 +175,12 @@ def test_shipped_models_evaluate_on_the_paper_scenarios(tmp_path: Path) -> None:
     models = shipped_models()
     configs = [m / "config.json" if (m / "config.json").is_file() else next(m.glob("*/config.json")) for m in models]
     assert {json.loads(c.read_text())["mode"] for c in configs} >= {"command", "residual"}
-    rows = run_benchmark([str(m) for m in models], named_suite("paper", duration=0.5), tmp_path, figures=False,
+    # One seed of each family keeps this fast; tests/test_agents_shipped.py reloads every seed.
+    first = [c.parent for c in configs]
+    rows = run_benchmark([str(m) for m in first], named_suite("paper", duration=0.5), tmp_path, figures=False,
                          backend="serial")
     runs = {r["policy"] for r in rows} - {"adrc-mpc", "feedforward"}
-    assert len(rows) == 4 * (len(runs) + 2) and len(runs) >= len(models)
+    assert len(rows) == 4 * (len(runs) + 2) and len(runs) == len(models)
     for row in rows:
         assert np.isfinite(row["return"]) and row["max_constraint_value"] <= 1.0 + 1e-12
         assert row["steps"] == 50

@@ -35,7 +35,9 @@ def test_ray_backend_gives_the_same_benchmark_table_as_the_local_pool(tmp_path):
     pytest.importorskip("ray")
     from agents.benchmark import named_suite, run_benchmark, shipped_models
 
-    policies = ["terminal", str(shipped_models()[0])]
+    family = shipped_models()[0]
+    one = family if (family / "config.json").is_file() else sorted(family.glob("seed*"))[0]
+    policies = ["terminal", str(one)]
     suite = named_suite("tiny", duration=0.2, seeds=[20000])
     local = run_benchmark(policies, suite, tmp_path / "local", figures=False, backend="local", workers=2)
     ray_rows = run_benchmark(policies, suite, tmp_path / "ray", figures=False, backend="ray", workers=2)
