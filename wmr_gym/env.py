@@ -47,6 +47,10 @@ from wmr_gym.servo import SERVOS
 from wmr_gym.rules import ACTION_MODES, VELOCITY_BOUND, EpisodeStart  # noqa: E402,F401
 
 
+#: ``(key, first column, width)`` of each field of :data:`~wmr_gym.rules.INFO_FIELDS` in :func:`info_columns`' list.
+_INFO_LAYOUT = tuple((key, sum(w for _, w in INFO_FIELDS[:i]), width) for i, (key, width) in enumerate(INFO_FIELDS))
+
+
 class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
     """
     ## Description
@@ -304,12 +308,12 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
     def _observation(self) -> np.ndarray:
         obs = np.empty(self.observation_layout.size, dtype=np.float32)
         s = self.state
-        x_r, y_r, th_r = self._ref_pose[self._step]
         v_r, w_r = self._ref_velocity[self._step]
         if self._observation_noise is None:
             obs[:8] = observation_head(self._error, s.v, s.w, v_r, w_r, SCALAR_RULES)
         else:
             # What the policy sees: the error of the measured pose and the measured velocities.
+            x_r, y_r, th_r = self._ref_pose[self._step]
             nx, ny, nth, nv, nw = self._observation_noise[self._step % NOISE_BLOCK].tolist()
             error = SCALAR_RULES.tracking_error(s.x + nx, s.y + ny, s.theta + nth, x_r, y_r, th_r)
             obs[:8] = observation_head(error, s.v + nv, s.w + nw, v_r, w_r, SCALAR_RULES)
@@ -321,11 +325,8 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
                               self._error, self._command, self.robot)
         # One new array per step and views into it (one numpy call instead of eight; the fields do not overlap).
         block = np.array(values)
-        info: dict[str, Any] = {}
-        column = 0
-        for key, width in INFO_FIELDS:
-            info[key] = values[column] if width == 1 else block[column:column + width]
-            column += width
+        info: dict[str, Any] = {key: values[start] if width == 1 else block[start:start + width]
+                                for key, start, width in _INFO_LAYOUT}
         info[self.settings.flag_key] = bool(self._action_changed)
         info["torque_saturated"] = bool(self.state.saturated)
         if self.settings.plant_differs:
