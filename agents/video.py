@@ -1,7 +1,7 @@
 """Side-by-side videos of policies on the paper scenarios (``wmr-benchmark --video``).
 
-The env's renderer draws one frame at a time from scratch (24-29 ms a frame); a video here is drawn from the
-recorded trajectories instead, with matplotlib blitting on the Agg canvas: the reference path, the axes and the
+The env's renderer draws one env's frame as the env steps; a video of several policies side by side is drawn
+from the recorded trajectories instead, with matplotlib blitting on the Agg canvas: the reference path, the axes and the
 labels are drawn once; each frame restores that background and draws only the moving artists (the robot, its
 trail, the reference point, the clock), then hands the pixels to ffmpeg (``imageio-ffmpeg``'s bundled binary).
 One panel per policy, all on the same episode and clock.

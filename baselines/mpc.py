@@ -48,7 +48,12 @@ from baselines.mpc_problem import (
     stage_function,
 )
 from baselines.mpc_rti import RealTimeIteration
-from baselines.terminal_controller import check_normalized_actions, check_observation, terminal_action
+from baselines.terminal_controller import (
+    check_episode_start,
+    check_normalized_actions,
+    check_observation,
+    terminal_action,
+)
 from wmr_gym.model import CostWeights, RobotParams, diamond_to_velocity
 from wmr_gym.observation import ObservationLayout
 from wmr_gym.validation import check_choice, check_instance, check_positive, check_whole
@@ -287,31 +292,6 @@ class _WarmStart:
     def __init__(self, nw: int, ng: int) -> None:
         self.w, self.lam_x, self.lam_g = ca.DM.zeros(nw), ca.DM.zeros(nw), ca.DM.zeros(ng)
         self.cold = True
-
-
-def _check_episode_start(episode_start: Any, n_envs: int) -> np.ndarray | None:
-    """``predict``'s ``episode_start`` as a bool array of one entry per observation (None stays None).
-
-    :raises ValueError: naming ``episode_start``: strings, objects, numbers other than 0/1, or the wrong length.
-    """
-    if episode_start is None:
-        return None
-    if isinstance(episode_start, np.ndarray) and episode_start.dtype == np.bool_ and episode_start.size == n_envs:
-        return episode_start.reshape(-1)  # what SB3 and the rollout pass, every step: the fast path
-    try:
-        arr = np.asarray(episode_start)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"episode_start must be bools (or 0/1), one per observation, got {episode_start!r:.80}") \
-            from exc
-    if arr.dtype.kind == "b":
-        starts = arr.reshape(-1)
-    elif arr.dtype.kind in "iuf" and np.all((arr == 0) | (arr == 1)):
-        starts = arr.reshape(-1).astype(bool)
-    else:
-        raise ValueError(f"episode_start must be bools (or 0/1), one per observation, got {episode_start!r:.80}")
-    if starts.size != n_envs:
-        raise ValueError(f"episode_start must have one entry per observation ({n_envs}), got {starts.size}")
-    return starts
 
 
 def _check_real_observation(observation: Any) -> None:
@@ -603,7 +583,7 @@ class ADRCMPCPolicy:
         """
         obs, single = self._observations(observation)
         n_envs = obs.shape[0]
-        starts = _check_episode_start(episode_start, n_envs)
+        starts = check_episode_start(episode_start, n_envs)
         if n_envs != len(self._warm):
             self.reset(n_envs)
         if starts is not None and starts.any():

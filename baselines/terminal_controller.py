@@ -115,13 +115,19 @@ def check_observation(observation: Any, layout: ObservationLayout) -> tuple[np.n
     return obs, single
 
 def check_episode_start(episode_start: Any, n_envs: int) -> np.ndarray | None:
-    """Validate ``predict``'s ``episode_start``: None, or one bool (or 0/1) per observation.
+    """``predict``'s ``episode_start`` as a bool array of one entry per observation (None stays None).
 
-    :raises ValueError: naming ``episode_start``: strings, non-0/1 numbers, or the wrong length.
+    :raises ValueError: naming ``episode_start``: strings, objects, numbers other than 0/1, or the wrong length.
     """
     if episode_start is None:
         return None
-    arr = np.asarray(episode_start)
+    if isinstance(episode_start, np.ndarray) and episode_start.dtype == np.bool_ and episode_start.size == n_envs:
+        return episode_start.reshape(-1)  # what SB3 and the rollout pass, every step: the fast path
+    try:
+        arr = np.asarray(episode_start)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"episode_start must be bools (or 0/1), one per observation, got {episode_start!r:.80}") \
+            from exc
     if arr.dtype.kind == "b":
         starts = arr.reshape(-1)
     elif arr.dtype.kind in "iuf" and np.all((arr == 0) | (arr == 1)):
