@@ -216,6 +216,7 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
         self._observation_noise: np.ndarray | None = None
         self._servo_noise: np.ndarray | None = None
         self._delay = CommandDelay(settings.action_delay) if settings.action_delay else None
+        self._flag_key = settings.flag_key
 
     # --- reset ---------------------------------------------------------------------------------------------
 
@@ -327,9 +328,9 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
         block = np.array(values)
         info: dict[str, Any] = {key: values[start] if width == 1 else block[start:start + width]
                                 for key, start, width in _INFO_LAYOUT}
-        info[self.settings.flag_key] = bool(self._action_changed)
+        info[self._flag_key] = bool(self._action_changed)
         info["torque_saturated"] = bool(self.state.saturated)
-        if self.settings.plant_differs:
+        if self._plant is not None:
             info["plant_robot"] = np.array(self._plant_info)
         if self.servo.has_estimate:
             info["disturbance_estimate"] = np.array(self.servo.disturbance_estimate())
