@@ -12,7 +12,6 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from wmr_gym.model import constraint_value
 from wmr_gym.plant import PlantState, advance, plant_params
 from wmr_gym.references import ReferenceTrajectory
 from wmr_gym.rendering import RenderFrame
@@ -43,8 +42,6 @@ from wmr_gym.rules import (
 )
 from wmr_gym.servo import SERVOS
 
-# Re-exported: older code imports these from here.
-from wmr_gym.rules import ACTION_MODES, VELOCITY_BOUND, EpisodeStart  # noqa: E402,F401
 
 
 #: ``(key, first column, width)`` of each field of :data:`~wmr_gym.rules.INFO_FIELDS` in :func:`info_columns`' list.
