@@ -119,7 +119,7 @@ def test_randomized_plants_stay_in_range_differ_between_episodes_and_repeat_unde
     ({"robot_randomization": {"m": float("nan")}}, r"robot_randomization\['m'\] must be"),
     ({"robot_randomization": {"m": 0.9, "I0": 0.9}}, r"robot_randomization=.* can draw I0 <= m d\^2"),
     ({"robot_randomization": True}, r"robot_randomization must be"),
-    ({"plant_robot": {"m": 4}}, r"plant_robot must be None or a wmr_gym.RobotParams"),
+    ({"plant_robot": "heavy"}, r"plant_robot must be None, a wmr_gym.RobotParams or a mapping of its fields"),
     ({"observation_noise": -0.01}, r"observation_noise must be five finite numbers"),
     ({"observation_noise": [0.1, 0.1]}, r"observation_noise must be five finite numbers"),
     ({"observation_noise": float("nan")}, r"observation_noise must be five"),
@@ -158,3 +158,15 @@ def test_noisy_observations_stay_in_the_observation_space():
         assert env.observation_space.contains(obs)
         if terminated or truncated:
             break
+
+
+def test_plant_robot_takes_a_mapping_of_robot_params_fields():
+    """What a TOML, YAML or JSON config can hold: the named fields set, the others nominal; bad keys and values
+    raise naming plant_robot."""
+    from wmr_gym import RobotParams, WMRTrackEnv
+
+    env = WMRTrackEnv(plant_robot={"m": 4.6, "I0": 2.875})
+    assert env.settings.plant_robot == RobotParams(m=4.6, I0=2.875)
+    for bad in ({"mass": 3.0}, {"m": -1.0}, {"m": "heavy"}):
+        with pytest.raises(ValueError, match="plant_robot"):
+            WMRTrackEnv(plant_robot=bad)

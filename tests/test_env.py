@@ -304,3 +304,91 @@ def test_docstring_example_runs():
     import wmr_gym.env
 
     assert doctest.testmod(wmr_gym.env).failed == 0
+
+
+# --- the compiled inner loop (wmr_gym.kernel) against plant.advance on floats ---------------------------------
+
+_EVERY_OPTION = dict(robot_randomization={"m": 0.3, "I0": 0.3, "r": 0.1, "d": 0.1, "L": 0.1},
+                     observation_noise=[0.02, 0.02, 0.01, 0.05, 0.05], servo_noise=0.02, action_delay=2,
+                     torque_limit=(4.0, 5.0))
+
+
+def _run_backends(monkeypatch, steps, **kwargs):
+    """The same episodes, actions and seeds on the compiled and on the float physics; the two runs' outputs."""
+    pytest.importorskip("numba")
+    envs = {}
+    for flag in ("1", "0"):
+        monkeypatch.setenv("WMR_GYM_NUMBA", flag)
+        envs[flag] = WMRTrackEnv(**kwargs)
+    assert (envs["1"].physics_backend, envs["0"].physics_backend) == ("numba", "python")
+    runs = {}
+    for flag, env in envs.items():
+        rng = np.random.default_rng(3)
+        out = [env.reset(seed=3)]
+        for _ in range(steps):
+            step = env.step(rng.uniform(-1.2, 1.2, 2).astype(np.float32))
+            out.append(step)
+            if step[2] or step[3]:
+                out.append(env.reset())
+        runs[flag] = out
+    return runs["1"], runs["0"]
+
+
+def _assert_close(a, b, where):
+    if isinstance(a, dict):
+        assert set(a) == set(b), where
+        for key in a:
+            _assert_close(a[key], b[key], f"{where}[{key!r}]")
+    elif isinstance(a, (tuple, list)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_close(x, y, f"{where}[{i}]")
+    else:
+        x, y = np.asarray(a), np.asarray(b)
+        assert x.dtype == y.dtype and x.shape == y.shape, where
+        np.testing.assert_allclose(x.astype(float), y.astype(float), rtol=1e-9, atol=1e-11, err_msg=where)
+
+
+@pytest.mark.parametrize("inner_loop", ["adrc", "pi"])
+@pytest.mark.parametrize("disturbance", ["paper", "none", "random"])
+def test_compiled_and_float_physics_agree(monkeypatch, inner_loop, disturbance):
+    fast, slow = _run_backends(monkeypatch, 60, scenario="random", inner_loop=inner_loop, disturbance=disturbance,
+                               duration=0.25, initial_pose_noise=0.2)
+    _assert_close(fast, slow, f"{inner_loop}, {disturbance}")
+
+
+@pytest.mark.parametrize("inner_loop", ["adrc", "pi"])
+def test_compiled_and_float_physics_agree_with_every_option(monkeypatch, inner_loop):
+    fast, slow = _run_backends(monkeypatch, 300, scenario="random", inner_loop=inner_loop, disturbance="random",
+                               duration=1.5, initial_pose_noise=0.2, plant_robot=RobotParams(m=5.0, I0=2.2),
+                               **_EVERY_OPTION)
+    _assert_close(fast, slow, inner_loop)
+    assert any(step[4]["torque_saturated"] for step in fast if len(step) == 5)
+
+
+def test_compiled_physics_pickles_and_continues_alike():
+    import pickle
+
+    env = WMRTrackEnv(scenario="circle", **_EVERY_OPTION)
+    env.reset(seed=1)
+    for _ in range(20):
+        env.step(np.array([0.3, -0.2], np.float32))
+    copy = pickle.loads(pickle.dumps(env))
+    assert copy.physics_backend == env.physics_backend
+    for _ in range(20):
+        a = np.array([0.1, 0.4], np.float32)
+        x, y = env.step(a), copy.step(a)
+        np.testing.assert_array_equal(x[0], y[0])
+        assert x[1] == y[1]
+
+
+def test_ideal_servo_and_user_disturbances_keep_the_float_physics():
+    class Push:
+        def sample_parameters(self, np_random):
+            return np.zeros(0)
+
+        def force(self, t, theta, v_c, w_c, params, ops):
+            return 0.0 * t, 0.0 * t, 0.0 * t
+
+    assert WMRTrackEnv(disturbance=Push()).physics_backend == "python"
+    assert WMRTrackEnv(inner_loop="ideal").physics_backend == "python"

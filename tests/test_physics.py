@@ -164,15 +164,27 @@ from wmr_gym.model import SCALAR_OPS, generalized_forces  # noqa: E402
 from wmr_gym.plant import PlantParams, PlantState, advance, plant_params, stack_plant_params  # noqa: E402
 
 #: Today's trajectories (recorded before the options existed): 12 s of a varying command under the paper's
-#: disturbance from the circle's start, final (x, y, theta, v, w, tau1, tau2, varpi1, varpi2).
+#: disturbance from the circle's start, final (x, y, theta, v, w, tau1, tau2, varpi1, varpi2). ADRC's was
+#: recorded again when fal's sigma = 0.5 gain became ``1 / sqrt`` instead of ``** -0.5`` (wmr_gym.servo); the
+#: recording before that, :data:`RECORDED_POW`, is the same to 1e-15.
 RECORDED = {
-    "adrc": (-5.426003633741431, -3.5955787702079047, 4.042783860516592, 0.7216679737903764, -0.38474953327539807,
-             -4.1054040949680815, 3.7504147339568465, 1.3514562016345875, -1.780514324418931),
+    "adrc": (-5.42600363374143, -3.5955787702079047, 4.042783860516592, 0.7216679737903763, -0.38474953327539807,
+             -4.105404094968079, 3.7504147339568465, 1.3514562016345875, -1.780514324418931),
     "pi": (-5.494380255079828, -3.763805239526494, 4.062352138581427, 0.730964692364796, -0.38721096618597456,
            -3.881918878733563, 3.486766269023715, 1.348110921176326, -1.7922552215862178),
     "ideal": (-5.488347742645492, -3.767241534456641, 4.0629279344069005, 0.7275077557380961, -0.3849703410708316,
               0.0, 0.0, 1.3473563121182863, -1.7946742027949607),
 }
+
+RECORDED_POW = (-5.426003633741431, -3.5955787702079047, 4.042783860516592, 0.7216679737903764,
+                -0.38474953327539807, -4.1054040949680815, 3.7504147339568465, 1.3514562016345875,
+                -1.780514324418931)
+
+
+def test_the_square_root_gain_moves_adrc_by_rounding_only():
+    state, _ = _float_run("adrc")
+    got = (state.x, state.y, state.theta, state.v, state.w, state.tau1, state.tau2, state.varpi1, state.varpi2)
+    assert got == pytest.approx(RECORDED_POW, rel=1e-14, abs=1e-15)
 
 
 def _command(t):

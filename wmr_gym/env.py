@@ -142,7 +142,7 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
 
     | argument | default | meaning |
     |---|---|---|
-    | ``plant_robot`` | None | the true plant's ``RobotParams`` (None: the nominal ``robot``) |
+    | ``plant_robot`` | None | the true plant's ``RobotParams``, or a mapping of its fields (``{"m": 4.6}``; the others nominal) (None: the nominal ``robot``) |
     | ``robot_randomization`` | 0 | relative spread ``s`` of a per-episode uniform draw ``p (1 + U(-s, s))`` of the true ``m``, ``I0``, ``r``, ``d``, ``L`` around ``plant_robot`` (or ``robot``): one number for all, or a mapping per parameter; ``s < 0.9`` and ``I0 > m d^2`` for every draw |
     | ``observation_noise`` | 0 | standard deviations of zero-mean Gaussian noise (truncated at 6 sigma) on the measured ``x`` [m], ``y`` [m], ``theta`` [rad], ``v`` [m/s], ``w`` [rad/s] the policy sees: one number or five. The observation's errors come from the noisy pose; reward, termination and ``info`` use the true state |
     | ``servo_noise`` | 0 | standard deviations of Gaussian encoder noise on the ``v`` [m/s], ``w`` [rad/s] the servo measures at each inner step (the ESO filters it): one number or two |
@@ -152,6 +152,10 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
     All their draws come from the env's ``np_random``: the plant's parameters at reset, and a generator for the
     episode's noise seeded from it (drawn in blocks of 128 steps), so a seed repeats an episode bit for bit and
     the vector env's lanes draw what single envs draw.
+
+    The inner loop runs compiled (:mod:`wmr_gym.kernel`, ``env.physics_backend == "numba"``) where numba is
+    installed (the ``fast`` extra) and the servo and disturbance are built-in ones, else on Python floats
+    (``"python"``; also with the environment variable ``WMR_GYM_NUMBA=0``); the two agree to rounding (tested).
 
     ## Info
 
@@ -190,6 +194,13 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
 
         self.servo = SERVOS[settings.inner_loop](self.robot)
         self.state = PlantState()
+        from wmr_gym.kernel import compiled_plant
+
+        # The inner loop compiled (wmr_gym.kernel, with numba) where it applies, else plant.advance on floats.
+        self._compiled = compiled_plant(self.servo, settings.disturbance, self.robot, one_robot=True)
+        #: Which implementation steps the physics: "numba" (:mod:`wmr_gym.kernel`) or "python" (floats).
+        self.physics_backend = "python" if self._compiled is None else "numba"
+        self._kernel_params: Any = None
         #: The current episode's reference (None before the first reset).
         self.reference: ReferenceTrajectory | None = None
         self._reference_key: Any = None
@@ -221,6 +232,8 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
         super().reset(seed=seed)
         start = draw_episode(self.settings, self.np_random)
         self._disturbance_params = tuple(float(p) for p in start.disturbance_params)
+        if self._compiled is not None:
+            self._kernel_params = self._compiled.disturbance_array(self._disturbance_params)
         key = reference_key(start.episode)
         if key is None or key != self._reference_key:
             reference = self.reference = episode_reference(self.settings, start.episode)
@@ -264,9 +277,13 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
         cost_start = self._cost(self._step, v_c, w_c)
         servo_noise = None if self._servo_noise is None else self._servo_noise[self._step % NOISE_BLOCK]
         try:
-            advance(s, self.servo, self.disturbance, self._disturbance_params, v_c, w_c, self._t,
-                    self.inner_dt, self.substeps, self.robot, SCALAR_RULES, plant=self._plant,
-                    torque_limit=settings.torque_limit, servo_noise=servo_noise)
+            if self._compiled is not None:
+                self._compiled.advance(s, self._kernel_params, v_c, w_c, self._t, self.inner_dt, self.substeps,
+                                       plant=self._plant, torque_limit=settings.torque_limit, servo_noise=servo_noise)
+            else:
+                advance(s, self.servo, self.disturbance, self._disturbance_params, v_c, w_c, self._t,
+                        self.inner_dt, self.substeps, self.robot, SCALAR_RULES, plant=self._plant,
+                        torque_limit=settings.torque_limit, servo_noise=servo_noise)
         except (ValueError, OverflowError):
             # math's sin and cos raise on an infinite angle: the state has diverged, so the episode ends below
             # as a non-finite one, as the vector env's numpy would have it.

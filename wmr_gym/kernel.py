@@ -1,4 +1,4 @@
-"""A numba-compiled :func:`wmr_gym.plant.advance` for the vector env's built-in servos and disturbances.
+"""A numba-compiled :func:`wmr_gym.plant.advance` for the built-in servos and disturbances, in both envs.
 
 Why it exists: with numpy arrays, one control step of 256 robots in :func:`~wmr_gym.plant.advance` costs about
 740 us (about 100 numpy operations per inner step, each a Python call and a pass over 256 floats, times 10 inner
@@ -19,8 +19,12 @@ disturbance map, the exact pose step of (1)), :mod:`wmr_gym.servo` (ESO (12)-(13
 state, the disturbance at the inner step's start, forward Euler on (7) and on the servo, the pose step at the
 mean of the old and new velocity. Results match the numpy path to rounding (about 1e-15 relative).
 
+The single env runs the same kernel for its one robot (:class:`OneRobotPlant`): its interpreted inner loop cost
+about 45 us of its 75 us a control step (the Python calls of about 60 small functions, not their arithmetic),
+the compiled call about 10 us, so the env steps 2.5-3x faster (``benchmarks/env_throughput.py``).
+
 numba is optional (``pip install wmrtrack[fast]``): without it :data:`AVAILABLE` is False and the vector env
-steps with :func:`~wmr_gym.plant.advance` on numpy arrays. The kernel is compiled on first use and cached on
+steps with :func:`~wmr_gym.plant.advance` on numpy arrays, the single env on floats. The kernel is compiled on first use and cached on
 disk (``cache=True``); the cache entry is keyed on a hash of the four source files it compiles, so editing an
 equation recompiles it (numba alone only watches this file).
 """
@@ -29,6 +33,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
 import types
 from collections import namedtuple
 from pathlib import Path
@@ -53,6 +58,7 @@ NB_OPS = types.ModuleType("wmr_nb_ops")
 NB_OPS.cos = math.cos
 NB_OPS.sin = math.sin
 NB_OPS.fmax = max
+NB_OPS.sqrt = math.sqrt
 NB_OPS.clip = model.clip_scalar
 
 #: The robot parameters the equations read, as a tuple numba can pass (a frozen dataclass it cannot); the same
@@ -185,12 +191,71 @@ def kernel() -> Any:
     return _KERNEL
 
 
+_ONE: Any = None
+
+
+def one_robot_kernel() -> Any:
+    """The kernel for one robot whose state travels in one buffer: a compiled call with 17 arguments instead of
+    the kernel's 40 (numba's dispatch costs about 0.2 us an argument, the whole physics of a control step about
+    1 us). It slices the buffer into the kernel's length-1 arrays; no arithmetic of its own.
+
+    ``buf`` (18 floats): ``x, y, theta, v, w, tau1, tau2, varpi1, varpi2, tau_l, tau_r`` (the
+    :class:`~wmr_gym.plant.PlantState`), the servo's four state slots, then ``v_c, w_c, t0``; ``plant`` holds the
+    true plant's ``m, reduced_inertia, d, r, L`` (read only if ``has_plant``).
+    """
+    global _ONE
+    if _ONE is None:
+        advance_kernel = kernel()
+
+        @numba.njit(cache=True)
+        def advance_one(buf, saturated, params, dt, substeps, robot, servo_kind, gains, disturbance_kind,
+                        disturbance_constants, has_plant, plant, limited, limit_l, limit_r, noisy,
+                        noise):  # pragma: no cover - compiled
+            advance_kernel(buf[0:1], buf[1:2], buf[2:3], buf[3:4], buf[4:5], buf[5:6], buf[6:7], buf[7:8],
+                           buf[8:9], buf[9:10], buf[10:11], saturated, buf[11:12], buf[12:13], buf[13:14],
+                           buf[14:15], buf[15:16], buf[16:17], buf[17:18], params, dt, substeps, robot, servo_kind,
+                           gains, disturbance_kind, disturbance_constants, has_plant, plant[0:1], plant[1:2],
+                           plant[2:3], plant[3:4], plant[4:5], limited, limit_l, limit_r, noisy, noise)
+
+        _ONE = advance_one
+    return _ONE
+
+
 def supports(servo_object: Any, disturbance: Any) -> bool:
     """Whether the kernel can step this servo and disturbance (built-in classes only, numba installed)."""
     name = getattr(type(servo_object), "name", None)
     # Only the built-in class of that name: a subclass may change the equations the kernel compiles.
     builtin = name in SERVO_KINDS and type(servo_object) is servo.SERVOS[name]
     return AVAILABLE and builtin and type(disturbance) in DISTURBANCE_KINDS
+
+
+def kernel_constants(servo_object: servo.Servo, disturbance: disturbances.Disturbance) -> tuple[np.ndarray, np.ndarray]:
+    """The kernel's ``gains`` (2 x 9: per channel ADRC's ``beta1, beta2, b0, sigma, delta`` of the ESO and
+    ``k_tau, b0, sigma, delta`` of the NLSEF; PI's ``kp, ki``) and ``disturbance_constants`` (the paper
+    disturbance's step time and size) of a built-in servo and disturbance."""
+    gains = np.zeros((2, 9))
+    if SERVO_KINDS[servo_object.name] == 0:
+        g, b0 = servo_object.gains, servo_object.b0
+        for row in range(2):
+            gains[row] = (g.beta1[row], g.beta2[row], b0[row], g.sigma, g.delta, g.k_tau[row], b0[row], g.sigma,
+                          g.delta)
+    else:
+        g = servo_object.gains
+        gains[:, 0], gains[:, 1] = g.kp, g.ki
+    constants = np.zeros(2)
+    if DISTURBANCE_KINDS[type(disturbance)] == 1:
+        constants[:] = disturbance.step_time, disturbance.step_size
+    return gains, constants
+
+
+def compiled_plant(servo_object: Any, disturbance: Any, robot: RobotParams, one_robot: bool = False) -> Any:
+    """The compiled plant for this servo and disturbance: :class:`OneRobotPlant` (``one_robot``, the single env's
+    floats) or :class:`KernelPlant` (arrays), or None where the kernel does not apply: numba absent, the
+    environment variable ``WMR_GYM_NUMBA=0``, or a servo or disturbance other than the built-in ones
+    (:func:`supports`). None means: step with :func:`wmr_gym.plant.advance`."""
+    if os.environ.get("WMR_GYM_NUMBA", "1") == "0" or not supports(servo_object, disturbance):
+        return None
+    return (OneRobotPlant if one_robot else KernelPlant)(servo_object, disturbance, robot)
 
 
 _STATE_FIELDS = ("x", "y", "theta", "v", "w", "tau1", "tau2", "varpi1", "varpi2", "tau_l", "tau_r")
@@ -205,14 +270,10 @@ def _float_array(name: str, value: Any, n: int) -> np.ndarray:
     return a
 
 
-class KernelPlant:
-    """:func:`wmr_gym.plant.advance` for arrays of robots, with a built-in servo and disturbance, in one compiled
-    call. The plant state and the servo's state arrays are updated in place.
-
-    :param servo_object: an ``"adrc"`` or ``"pi"`` servo of :mod:`wmr_gym.servo` built with ``ops=numpy``, for the
-        nominal robot.
-    :param robot: the nominal robot (the servo's model; its ``r``, ``L`` convert forces to wheel torques).
-    """
+class _CompiledPlant:
+    """What both compiled plants hold: the servo, disturbance and nominal robot they step, and the kernel's
+    constants of them. A copy is rebuilt from those three (the compiled kernel does not pickle; numba's cache
+    loads it again)."""
 
     def __init__(self, servo_object: servo.Servo, disturbance: disturbances.Disturbance, robot: RobotParams) -> None:
         if not supports(servo_object, disturbance):
@@ -223,30 +284,29 @@ class KernelPlant:
                                  float(robot.L))
         self.servo_kind = SERVO_KINDS[servo_object.name]
         self.disturbance_kind = DISTURBANCE_KINDS[type(disturbance)]
-        gains = np.zeros((2, 9))
-        if self.servo_kind == 0:
-            g, b0 = servo_object.gains, servo_object.b0
-            for row in range(2):
-                gains[row] = (g.beta1[row], g.beta2[row], b0[row], g.sigma, g.delta, g.k_tau[row], b0[row], g.sigma,
-                              g.delta)
-        else:
-            g = servo_object.gains
-            gains[:, 0], gains[:, 1] = g.kp, g.ki
-        self.gains = gains
-        constants = np.zeros(2)
-        if self.disturbance_kind == 1:
-            constants[:] = disturbance.step_time, disturbance.step_size
-        self.constants = constants
+        self.gains, self.constants = kernel_constants(servo_object, disturbance)
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return type(self), (self.servo, self.disturbance, self.nominal)
+
+
+class KernelPlant(_CompiledPlant):
+    """:func:`wmr_gym.plant.advance` for arrays of robots, with a built-in servo and disturbance, in one compiled
+    call. The plant state and the servo's state arrays are updated in place.
+
+    :param servo_object: an ``"adrc"`` or ``"pi"`` servo of :mod:`wmr_gym.servo` built with ``ops=numpy``, for the
+        nominal robot.
+    :param robot: the nominal robot (the servo's model; its ``r``, ``L`` convert forces to wheel torques).
+    """
+
+    def __init__(self, servo_object: servo.Servo, disturbance: disturbances.Disturbance, robot: RobotParams) -> None:
+        super().__init__(servo_object, disturbance, robot)
         self._kernel = kernel()
         # Compile (or load from the cache) now, on empty arrays, rather than in the first step.
         empty = types.SimpleNamespace(**{k: np.zeros(0) for k in _STATE_FIELDS},
                                       saturated=np.zeros(0, dtype=bool))
         self._call(empty, [np.zeros(0) for _ in range(4)], np.zeros((24 if self.disturbance_kind == 2 else 0, 0)),
                    np.zeros(0), np.zeros(0), np.zeros(0), 1e-3, 1, None, None, None)
-
-    def __reduce__(self) -> tuple[Any, ...]:
-        # The compiled kernel does not pickle; a copy recompiles (or loads numba's cache) from the same inputs.
-        return type(self), (self.servo, self.disturbance, self.nominal)
 
     def _servo_arrays(self, n: int) -> list[np.ndarray]:
         arrays = list(self.servo.get_state())  # the live arrays (ADRC: z1_v, z2_v, z1_w, z2_w; PI: the integrals)
@@ -319,6 +379,67 @@ class KernelPlant:
                      np.ascontiguousarray(t0, dtype=np.float64), np.ascontiguousarray(params, dtype=np.float64),
                      float(dt), int(substeps), self.robot, self.servo_kind, self.gains, self.disturbance_kind,
                      self.constants, has_plant, *plant_arrays, limited, limit_l, limit_r, noisy, noise)
+
+
+class OneRobotPlant(_CompiledPlant):
+    """:func:`wmr_gym.plant.advance` for one robot on Python floats (the single env's), through the compiled
+    kernel: the same loop on the same equations, 5-6x faster than the interpreted loop for the ADRC servo at 10
+    inner steps (its Python calls, not its arithmetic, are what costs). Results match
+    :func:`~wmr_gym.plant.advance` on floats to rounding (tested). The servo stays the env's own float servo: its
+    state goes in and out through the :class:`~wmr_gym.servo.Servo` Protocol's ``get_state``/``set_state``.
+
+    :param servo_object: the env's ``"adrc"`` or ``"pi"`` servo (floats), built for the nominal ``robot``.
+    """
+
+    def __init__(self, servo_object: servo.Servo, disturbance: disturbances.Disturbance, robot: RobotParams) -> None:
+        super().__init__(servo_object, disturbance, robot)
+        self._slots = len(type(servo_object).state_names)
+        self._buf = np.zeros(18)
+        self._saturated = np.zeros(1, dtype=bool)
+        self._plant = np.zeros(5)
+        self._kernel = one_robot_kernel()
+        self._no_params = np.zeros((0, 1))
+
+    def disturbance_array(self, params: Any) -> np.ndarray:
+        """The disturbance's episode parameters (a sequence of floats) as the kernel reads them: one column."""
+        return np.array(params, dtype=np.float64).reshape(-1, 1) if len(params) else self._no_params
+
+    def advance(self, state: PlantState, params: np.ndarray, v_c: float, w_c: float, t0: float, dt: float,
+                substeps: int, plant: PlantParams | None = None, torque_limit: tuple[float, float] | None = None,
+                servo_noise: np.ndarray | None = None) -> None:
+        """:func:`wmr_gym.plant.advance` on floats, in place, for the servo this plant was built with.
+
+        :param params: :meth:`disturbance_array` of the episode's disturbance parameters.
+        :param plant: the true plant's :class:`~wmr_gym.plant.PlantParams` (floats), or None for the nominal robot.
+        :param servo_noise: ``(substeps, 2)`` or ``(1, substeps, 2)`` noise on the servo's measured ``(v, w)``, or
+            None.
+        """
+        buf, slots = self._buf, self._slots
+        z = self.servo.get_state()
+        if slots == 4:
+            buf[:] = (state.x, state.y, state.theta, state.v, state.w, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *z, v_c, w_c,
+                      t0)
+        else:
+            buf[:] = (state.x, state.y, state.theta, state.v, state.w, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *z, 0.0, 0.0,
+                      v_c, w_c, t0)
+        has_plant = plant is not None
+        if has_plant:
+            self._plant[:] = plant
+        if torque_limit is None:
+            limited, limit_l, limit_r = False, 0.0, 0.0
+        else:
+            limited, limit_l, limit_r = True, float(torque_limit[0]), float(torque_limit[1])
+        if servo_noise is None:
+            noisy, noise = False, _EMPTY3
+        else:
+            noisy, noise = True, np.ascontiguousarray(servo_noise, dtype=np.float64).reshape(1, substeps, 2)
+        self._kernel(buf, self._saturated, params, float(dt), int(substeps), self.robot, self.servo_kind, self.gains,
+                     self.disturbance_kind, self.constants, has_plant, self._plant, limited, limit_l, limit_r, noisy,
+                     noise)
+        (state.x, state.y, state.theta, state.v, state.w, state.tau1, state.tau2, state.varpi1, state.varpi2,
+         state.tau_l, state.tau_r, *rest) = buf.tolist()
+        self.servo.set_state(tuple(rest[:slots]))
+        state.saturated = bool(self._saturated[0])
 
 
 # --- per-lane Gaussian draws for the robustness options' noise ----------------------------------------------

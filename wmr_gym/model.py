@@ -6,7 +6,8 @@ Every function here is pure and works component by component, so the same code s
 - the vector environment, with numpy arrays of shape ``(num_envs,)`` and ``numpy`` as ``ops``;
 - the MPC's prediction model, with CasADi symbols and ``casadi`` as ``ops``.
 
-``ops`` is any namespace with ``cos``, ``sin`` and ``fmax`` (``math``-like floats, ``numpy`` or ``casadi``);
+``ops`` is any namespace with ``cos``, ``sin`` and ``fmax`` (``math``-like floats, ``numpy`` or ``casadi``; the
+servos of :mod:`wmr_gym.servo` also need ``sqrt``);
 :func:`clip_torque` also needs ``clip`` (numpy's, or :func:`clip_scalar` for floats).
 
 Sign convention (the README's "Choices where the paper is silent"): equation (6) has :math:`F(\\dot q) + \\tau_d` on its left-hand side, so
@@ -42,7 +43,7 @@ def clip_scalar(x: float, low: float, high: float) -> float:
 
 
 #: Float operations for one robot: ``math`` is several times faster than numpy on scalars.
-SCALAR_OPS = SimpleNamespace(cos=math.cos, sin=math.sin, fmax=max, clip=clip_scalar)
+SCALAR_OPS = SimpleNamespace(cos=math.cos, sin=math.sin, fmax=max, clip=clip_scalar, sqrt=math.sqrt)
 
 
 @dataclass(frozen=True)

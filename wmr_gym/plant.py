@@ -1,8 +1,9 @@
 """One control step of the plant: the velocity servo and the robot, integrated at the inner step.
 
-The single env calls it with Python floats and :data:`~wmr_gym.model.SCALAR_OPS`; the vector env with numpy
-arrays of shape ``(num_envs,)`` and ``numpy`` when numba is absent. :mod:`wmr_gym.kernel` repeats this loop, and
-only this loop, numba-compiled over the same equation functions; a test holds the two to rounding.
+Both envs step with :mod:`wmr_gym.kernel`, which repeats this loop, and only this loop, numba-compiled over the
+same equation functions, where it applies (numba installed, built-in servo and disturbance); tests hold the two
+to rounding. Elsewhere they call this function: the single env with Python floats and
+:data:`~wmr_gym.model.SCALAR_OPS`, the vector env with numpy arrays of shape ``(num_envs,)`` and ``numpy``.
 
 Nominal and true plant. The servo is built and tuned for the nominal robot (the ``robot`` argument): its output
 is a generalized force ``tau~`` of the nominal model (7). By default the plant *is* the nominal robot and

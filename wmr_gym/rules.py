@@ -133,7 +133,7 @@ class EnvConfig:
     action_mode: str = "normalized"
     render_mode: str | None = None
     # Robustness conditions; each off by default, and off exactly (the paper's plant, bit for bit).
-    plant_robot: RobotParams | None = None
+    plant_robot: RobotParams | Mapping[str, float] | None = None
     robot_randomization: float | Mapping[str, float] = 0.0
     observation_noise: float | Sequence[float] = 0.0
     servo_noise: float | Sequence[float] = 0.0
@@ -290,7 +290,9 @@ def make_settings(render_modes: Sequence[str], config: EnvConfig | None = None, 
     preview_stride = whole_ratio("control_dt", control_dt, "preview_dt", preview_dt)
     duration = check_positive("duration", c.duration, unit="s") if c.duration is not None else scenario.duration
     ratio = duration / control_dt
-    check_ceiling("duration", ratio + preview_steps * preview_stride, MAX_REFERENCE_ROWS,
+    # The table holds the episode's rows plus the preview's reach beyond its end: blame whichever part overflows.
+    preview_reach = preview_steps * preview_stride
+    check_ceiling("duration" if ratio > preview_reach else "preview_dt", ratio + preview_reach, MAX_REFERENCE_ROWS,
                   f"reference table rows at control_dt={control_dt:g} (with the preview)",
                   f"about {5e-6 * ratio:.3g} s and {ratio * (80 + 8 * preview_steps) / 1e9:.3g} GB to tabulate at "
                   "each reset; a longer control_dt tabulates fewer rows")
@@ -310,8 +312,19 @@ def make_settings(render_modes: Sequence[str], config: EnvConfig | None = None, 
                                       low=-VELOCITY_BOUND * robot.b, high=VELOCITY_BOUND * robot.b).tolist())
     max_error = check_positive("max_tracking_error", c.max_tracking_error, high=MAX_DISTANCE, unit="m")
     plant_robot = None
-    if c.plant_robot is not None:
-        plant_robot = check_instance("plant_robot", c.plant_robot, RobotParams, "None or a wmr_gym.RobotParams")
+    if isinstance(c.plant_robot, Mapping):
+        # A mapping of RobotParams' fields (what a TOML, YAML or JSON config can hold); the rest stay nominal.
+        valid = [f.name for f in dataclasses.fields(RobotParams)]
+        unknown = sorted(set(map(str, c.plant_robot)) - set(valid))
+        if unknown:
+            raise ValueError(f"plant_robot has unknown key(s) {unknown}; valid keys (RobotParams' fields): {valid}")
+        try:
+            plant_robot = RobotParams(**c.plant_robot)
+        except ValueError as error:
+            raise ValueError(f"plant_robot={dict(c.plant_robot)!r}: {error}") from None
+    elif c.plant_robot is not None:
+        plant_robot = check_instance("plant_robot", c.plant_robot, RobotParams,
+                                     "None, a wmr_gym.RobotParams or a mapping of its fields")
     spreads = _check_randomization(c.robot_randomization, plant_robot or robot)
     observation_noise = check_vector("observation_noise", c.observation_noise, 5,
                                      "(standard deviations of x [m], y [m], theta [rad], v [m/s], w [rad/s]) >= 0",
@@ -529,13 +542,13 @@ def _array_tracking_error(x: Any, y: Any, theta: Any, x_r: Any, y_r: Any, th_r: 
 
 #: The rules' operations on Python floats (one robot): ``math`` is several times faster than numpy on scalars.
 SCALAR_RULES = types.SimpleNamespace(
-    cos=math.cos, sin=math.sin, fmax=max, fmin=min, isfinite=math.isfinite, hypot=math.hypot,
+    cos=math.cos, sin=math.sin, fmax=max, fmin=min, isfinite=math.isfinite, hypot=math.hypot, sqrt=math.sqrt,
     clip=clip_scalar, any=bool, logical_not=operator.not_, where=lambda condition, yes, no: yes if condition else no,
     tracking_error=_scalar_tracking_error,
 )
 #: The rules' operations on numpy arrays of shape ``(num_envs,)``.
 ARRAY_RULES = types.SimpleNamespace(
-    cos=np.cos, sin=np.sin, fmax=np.fmax, fmin=np.fmin, isfinite=np.isfinite, hypot=np.hypot,
+    cos=np.cos, sin=np.sin, fmax=np.fmax, fmin=np.fmin, isfinite=np.isfinite, hypot=np.hypot, sqrt=np.sqrt,
     clip=np.clip, any=np.any, logical_not=np.logical_not, where=np.where, tracking_error=_array_tracking_error,
 )
 

@@ -41,18 +41,26 @@ def eso_step(z1: Any, z2: Any, x1: Any, tau: Any, dt: float, beta1: float, beta2
     ``z1 += dt (z2 - beta1 e1 + b0 tau)``, ``z2 -= dt beta2 fal(e1, sigma, delta)``.
 
     ``fal`` is inlined (this runs 2000 times per simulated second); ``test_model`` checks it against :func:`fal`.
+    At the default ``sigma = 0.5`` its gain ``max(|e|, delta)^(-1/2)`` is ``1 / sqrt(max(|e|, delta))``: five
+    times cheaper than a ``pow`` in the compiled kernel, where the four per inner step were most of its time, and
+    the same to one rounding (``ops`` needs ``sqrt``).
 
     :return: the new ``(z1, z2)``.
     """
     e1 = z1 - x1
-    return z1 + dt * (z2 - beta1 * e1 + b0 * tau), z2 - dt * beta2 * e1 * ops.fmax(abs(e1), delta) ** (sigma - 1.0)
+    m = ops.fmax(abs(e1), delta)
+    gain = 1.0 / ops.sqrt(m) if sigma == 0.5 else m ** (sigma - 1.0)
+    return z1 + dt * (z2 - beta1 * e1 + b0 * tau), z2 - dt * beta2 * e1 * gain
 
 
 def nlsef_force(command: Any, z1: Any, z2: Any, k_tau: float, b0: float, sigma: float, delta: float,
                 ops: Any = np) -> Any:
-    """NLSEF (20): ``tau = k_tau fal(u_c - z1, sigma, delta) - z2 / b0`` (``fal`` inlined, as in the ESO)."""
+    """NLSEF (20): ``tau = k_tau fal(u_c - z1, sigma, delta) - z2 / b0`` (``fal`` inlined as in the ESO, its
+    ``sigma = 0.5`` gain a square root as there)."""
     e = command - z1
-    return k_tau * e * ops.fmax(abs(e), delta) ** (sigma - 1.0) - z2 / b0
+    m = ops.fmax(abs(e), delta)
+    gain = 1.0 / ops.sqrt(m) if sigma == 0.5 else m ** (sigma - 1.0)
+    return k_tau * e * gain - z2 / b0
 
 
 def pi_force(command: Any, measured: Any, integral: Any, kp: float, ki: float) -> Any:

@@ -12,7 +12,6 @@ environment forces the numpy path, and ``env.physics_backend`` says which one ru
 from __future__ import annotations
 
 import inspect
-import os
 from typing import Any, Sequence
 
 import numpy as np
@@ -28,16 +27,10 @@ from wmr_gym.servo import SERVOS
 from wmr_gym.validation import check_whole
 
 def _kernel_plant(servo: Any, disturbance: Any, robot: Any) -> Any:
-    """A :class:`wmr_gym.kernel.KernelPlant` where it applies (see ``WMRTrackVectorEnv._kernel_plant``), else None."""
-    if os.environ.get("WMR_GYM_NUMBA", "1") == "0":
-        return None
-    try:
-        from wmr_gym import kernel
-    except ImportError:  # pragma: no cover
-        return None
-    if not kernel.supports(servo, disturbance):
-        return None
-    return kernel.KernelPlant(servo, disturbance, robot)
+    """A :class:`wmr_gym.kernel.KernelPlant` where it applies (:func:`wmr_gym.kernel.compiled_plant`), else None."""
+    from wmr_gym.kernel import compiled_plant
+
+    return compiled_plant(servo, disturbance, robot)
 
 
 def _only(info: dict[str, Any], lanes: np.ndarray) -> dict[str, Any]:
