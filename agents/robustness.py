@@ -48,6 +48,7 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import re
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -64,6 +65,8 @@ from wmr_gym.rules import REALISTIC_CONDITIONS
 
 #: The policy every ratio is against.
 BASELINE = "adrc-mpc"
+#: The normalized score's zero (:mod:`agents.statistics`).
+TRIVIAL = "feedforward"
 #: Seeds of the held-out random references: the first of ``wmr-benchmark``'s held-out seeds (never trained on).
 RANDOM_SEEDS = (20_000, 20_001, 20_002)
 #: The lane change (100 s at 1 m/s) is cut to 40 s to fit the budget: x from 0 to 40 m, the approach and the rise
@@ -193,7 +196,9 @@ def make_suite(random_seeds: Sequence[int] = RANDOM_SEEDS, lane_change_duration:
 
 
 def as_variant(policy: str | Path | PolicyVariant) -> PolicyVariant:
-    """A :class:`PolicyVariant` from a baseline's name or an agent's directory (its name is the label)."""
+    """A :class:`PolicyVariant` from a baseline's name or one agent's directory: a seed directory of a family
+    (``<family>/seed<k>``) is labelled ``<family>/seed<k>``, as ``wmr-benchmark`` names it; any other directory by
+    its name."""
     if isinstance(policy, PolicyVariant):
         return policy
     text = str(policy)
@@ -204,7 +209,33 @@ def as_variant(policy: str | Path | PolicyVariant) -> PolicyVariant:
     path = Path(text)
     if not path.exists():
         raise ValueError(f"policy {text!r} is neither a baseline {list(BASELINES)} nor an existing agent directory")
-    return PolicyVariant(path.name if path.is_dir() else path.parent.name, text)
+    directory = path if path.is_dir() else path.parent
+    if re.fullmatch(r"seed\d+", directory.name) and directory.parent.name:
+        return PolicyVariant(f"{directory.parent.name}/{directory.name}", text)
+    return PolicyVariant(directory.name, text)
+
+
+def expand_variants(policies: Sequence[str | Path | PolicyVariant]) -> list[PolicyVariant]:
+    """Variants of every policy: a family's directory (seed directories holding ``config.json``, as shipped in
+    ``agents/models/<family>/``) becomes one variant per seed."""
+    variants: list[PolicyVariant] = []
+    for p in policies:
+        path = Path(str(p))
+        if not isinstance(p, PolicyVariant) and path.is_dir() and not (path / "config.json").is_file():
+            seeds = sorted(d for d in path.iterdir() if (d / "config.json").is_file())
+            if not seeds:
+                raise ValueError(f"policy {str(p)!r} is a directory without config.json and without seed "
+                                 "directories holding one")
+            variants += [as_variant(d) for d in seeds]
+        else:
+            variants.append(as_variant(p))
+    return variants
+
+
+def family_of(label: str) -> tuple[str, str]:
+    """``(family, run)`` of a variant's label: ``"ppo-x/seed3"`` is run ``seed3`` of ``ppo-x``; others run ``0``."""
+    family, _, run = label.partition("/")
+    return (family, run) if run else (label, "0")
 
 
 # --- one job: a policy under one setting on one scenario -------------------------------------------------------
@@ -316,6 +347,8 @@ def run_robustness(
     address: str | None = None,
     runner: Callable[..., list[dict[str, Any]]] = run_job,
     figures: bool = True,
+    scores: bool = True,
+    reps: int = 2000,
 ) -> list[dict[str, Any]]:
     """Run every policy under every condition and level, and write the tables and figures to ``out_dir``.
 
@@ -329,14 +362,19 @@ def run_robustness(
     :param address: a Ray cluster's address (``"auto"``); None starts a local instance.
     :param runner: the job function (a stand-in in tests); it must be picklable for the process backends.
     :param figures: write the figures.
+    :param scores: also run the feed-forward policy and write the normalized scores' statistics
+        (:func:`robustness_statistics`; ``robustness-statistics.csv`` and ``.md``).
+    :param reps: bootstrap replications of the statistics.
     :return: the aggregated rows (those of ``robustness.csv``).
     :raises ValueError: an unknown backend or policy.
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend={backend!r} is not known; valid choices: {list(BACKENDS)}")
-    variants = [as_variant(p) for p in policies]
+    variants = expand_variants(policies)
     if BASELINE not in [v.label for v in variants]:
         variants.insert(0, PolicyVariant(BASELINE, BASELINE))
+    if scores and TRIVIAL not in [v.label for v in variants]:
+        variants.insert(1, PolicyVariant(TRIVIAL, TRIVIAL))
     if pi_servo and PI_SERVO.label not in [v.label for v in variants]:
         variants.append(PI_SERVO)
     labels = [v.label for v in variants]
@@ -356,7 +394,81 @@ def run_robustness(
                              "level_value": level.value, **row})
     rows = aggregate(episodes, conditions, labels, [item.label for item in suite])
     write_outputs(out_dir, episodes, rows, conditions, labels, [item.label for item in suite], figures=figures)
+    if scores:
+        write_statistics(out_dir, robustness_statistics(episodes, conditions, reps=reps))
     return rows
+
+
+def _score_rows(episodes: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """One row per distinct episode (every condition's "none" level is the same setting, run once), in the form of
+    :func:`agents.statistics.add_scores`: the task is ``"<condition> <level>: <scenario>"`` and its seed."""
+    rows, seen = [], set()
+    for e in episodes:
+        none = int(e["level_index"]) == 0
+        setting = "none" if none else f"{e['condition']} {e['level']}"
+        key = (setting, e["policy"], e["scenario"], e["seed"])
+        if key in seen:
+            continue
+        seen.add(key)
+        family, run = family_of(str(e["policy"]))
+        rows.append({"policy": e["policy"], "family": family, "run": run, "setting": setting,
+                     "condition": "none" if none else e["condition"], "scenario": f"{setting}: {e['scenario']}",
+                     "seed": e["seed"], "return": -float(e["cost"])})
+    return rows
+
+
+def robustness_statistics(episodes: Sequence[Mapping[str, Any]], conditions: Sequence[Condition],
+                          reps: int = 2000, seed: int = 0) -> list[dict[str, Any]]:
+    """The normalized score's statistics (:func:`agents.statistics.group_statistics`: IQM and its 95 %
+    stratified-bootstrap interval over runs x episodes, probability of improvement over ADRC+MPC) per group:
+    ``"robustness suite"`` (every level but the nominal one, of every condition: the episodes are the tasks),
+    each condition's levels but the nominal one, and ``"nominal"``.
+
+    The score is 0 for the feed-forward ``u_c = u_r`` and 1 for ADRC+MPC on the same episode under the same
+    setting (:func:`agents.statistics.normalized_score`). A family enters a group only if it ran every episode of
+    it (the MPC over the PI servo runs under some conditions only).
+
+    :param episodes: the rows of ``robustness-episodes.csv``, ``adrc-mpc``'s and ``feedforward``'s among them.
+    """
+    from agents.statistics import add_scores, group_statistics
+
+    rows = _score_rows(episodes)
+    add_scores(rows)
+    groups: dict[str, list[str]] = {"robustness suite": sorted({r["scenario"] for r in rows
+                                                                if r["condition"] != "none"})}
+    for condition in conditions:
+        labels = sorted({r["scenario"] for r in rows if r["condition"] == condition.name})
+        if labels:
+            groups[condition.name] = labels
+    groups["nominal"] = sorted({r["scenario"] for r in rows if r["condition"] == "none"})
+    table: list[dict[str, Any]] = []
+    for group, labels in groups.items():
+        if not labels:
+            continue
+        here = [r for r in rows if r["scenario"] in labels]
+        tasks = {(r["scenario"], r["seed"]) for r in here if r["policy"] == BASELINE}
+        covered = {}
+        for r in here:
+            covered.setdefault(r["policy"], set()).add((r["scenario"], r["seed"]))
+        complete = {f for f in {r["family"] for r in here}
+                    if all(covered[p] >= tasks for p in {r["policy"] for r in here if r["family"] == f})}
+        part, _ = group_statistics([r for r in here if r["family"] in complete], {group: labels}, reps, seed)
+        table += part
+    return table
+
+
+def write_statistics(out_dir: str | Path, table: Sequence[Mapping[str, Any]]) -> list[Path]:
+    """``robustness-statistics.csv`` and ``robustness-statistics.md`` in ``out_dir``."""
+    from agents.statistics import statistics_markdown
+
+    out = Path(out_dir)
+    _write_csv(out / "robustness-statistics.csv", table)
+    text = ("# Normalized score under the robustness conditions\n\n0 = the feed-forward u_c = u_r, 1 = ADRC+MPC on "
+            "the same episode under the same setting; the IQM and its 95 % stratified-bootstrap interval are over "
+            "runs (seeds) x episodes (every level but the nominal one, of every condition, and each scenario), "
+            "with rliable.\n\n" + statistics_markdown(table))
+    (out / "robustness-statistics.md").write_text(text)
+    return [out / "robustness-statistics.csv", out / "robustness-statistics.md"]
 
 
 def aggregate(episodes: Sequence[Mapping[str, Any]], conditions: Sequence[Condition], policies: Sequence[str],
@@ -541,7 +653,7 @@ def redraw(out_dir: str | Path, conditions: Sequence[Condition] | None = None) -
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m agents.robustness", description=__doc__.splitlines()[0])
     p.add_argument("--policy", action="append", default=None,
-                   help="a baseline's name or a saved agent's directory; repeat (default: adrc-mpc, terminal)")
+                   help="a baseline's name, a saved agent's directory or a family's (its seeds); repeat (default: adrc-mpc, terminal)")
     p.add_argument("--out", default="results/robustness", help="output directory")
     p.add_argument("--conditions", nargs="+", default=None,
                    help="only these conditions (mass, pose_noise, delay, torque_limit, realistic)")
@@ -551,6 +663,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                    help="the lane change's duration [s] (100 for the full one)")
     p.add_argument("--duration", type=float, default=None, help="cut every episode to this many seconds (smoke)")
     p.add_argument("--no-pi-servo", action="store_true", help="leave out the MPC over the PI servo")
+    p.add_argument("--no-scores", action="store_true",
+                   help="leave out the feed-forward policy and the normalized score's statistics")
     p.add_argument("--backend", choices=BACKENDS, default="local")
     p.add_argument("--workers", type=int, default=None)
     p.add_argument("--address", default=None, help="Ray cluster address ('auto')")
@@ -576,8 +690,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     start = time.perf_counter()
     rows = run_robustness(args.policy or [BASELINE, "terminal"], args.out, conditions, suite,
                           pi_servo=not args.no_pi_servo, backend=args.backend, workers=args.workers,
-                          address=args.address)
+                          address=args.address, scores=not args.no_scores)
     print(markdown(rows, conditions))
+    statistics = Path(args.out) / "robustness-statistics.md"
+    if not args.no_scores and statistics.is_file():
+        print(statistics.read_text())
     print(f"wrote {args.out}/robustness.md, robustness.csv, robustness-episodes.csv and "
           f"{len(conditions)} figures in {time.perf_counter() - start:.0f} s")
 

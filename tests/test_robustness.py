@@ -91,7 +91,7 @@ def test_the_shared_nominal_level_runs_once():
 def test_tables_and_figures_from_stand_in_rollouts(tmp_path):
     conditions = make_conditions(mass=(0.0, 0.25), pose_noise=(), delay=(0, 2), torque_limit=(), realistic=True)
     suite = make_suite(random_seeds=(7, 8), duration=1.0)
-    rows = run_robustness(["terminal"], tmp_path, conditions, suite, backend="serial", runner=fake_job)
+    rows = run_robustness(["terminal"], tmp_path, conditions, suite, backend="serial", runner=fake_job, scores=False)
     by = {(r["condition"], r["level"], r["policy"], r["scenario"]): r for r in rows}
     # ADRC+MPC is added and is its own reference; the terminal policy costs twice, on every scenario and overall.
     assert by[("delay", "2 steps", BASELINE, "all")]["cost_ratio"] == 1.0
@@ -173,3 +173,44 @@ def test_wmr_benchmark_suite_robustness_runs_the_robustness_benchmark(monkeypatc
     assert "robustness table" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         benchmark.main(["--suite", "robustness", "--duration", "3"])
+
+
+def scored_job(variant, item, env_kwargs):
+    """fake_job's costs, the feed-forward paying 10x ADRC+MPC's and the runs of family ``fam`` half of it."""
+    rows = fake_job(variant, item, env_kwargs)
+    scale = 10.0 if variant.label == "feedforward" else 0.5 if variant.label.startswith("fam/") else 1.0
+    return [{**row, "cost": row["cost"] * scale} for row in rows]
+
+
+def test_normalized_score_statistics_over_seeds_and_settings(tmp_path):
+    conditions = make_conditions(mass=(0.0, 0.25), pose_noise=(), delay=(0, 2), torque_limit=(), realistic=False)
+    suite = make_suite(random_seeds=(7, 8), duration=1.0)
+    family = [PolicyVariant("fam/seed0", "terminal"), PolicyVariant("fam/seed1", "terminal")]
+    run_robustness(["terminal", *family], tmp_path, conditions, suite, backend="serial", runner=scored_job,
+                   pi_servo=False, figures=False, reps=200)
+    with open(tmp_path / "robustness-statistics.csv") as f:
+        table = {(r["group"], r["policy"]): r for r in csv.DictReader(f)}
+    assert {g for g, _ in table} == {"robustness suite", "mass", "delay", "nominal"}
+    # 0 = the feed-forward, 1 = ADRC+MPC; the family's two seeds are its runs, the suite's settings its tasks.
+    suite_rows = {p: table[("robustness suite", p)] for p in ("feedforward", BASELINE, "terminal", "fam")}
+    assert float(suite_rows["feedforward"]["iqm"]) == pytest.approx(0.0)
+    assert float(suite_rows[BASELINE]["iqm"]) == pytest.approx(1.0)
+    assert float(suite_rows["terminal"]["iqm"]) == pytest.approx((10 - 2) / 9)
+    fam = suite_rows["fam"]
+    assert (int(fam["runs"]), int(fam["episodes"])) == (2, 2 * 6)  # mass +25 % and delay 2: 6 episodes each
+    assert float(fam["iqm"]) == pytest.approx(1 + 0.5 / 9) and float(fam["ci_low"]) > 1
+    assert float(fam["p_improvement"]) == pytest.approx(1.0)
+    assert "| robustness suite | fam | 2 x 12 |" in (tmp_path / "robustness-statistics.md").read_text()
+
+
+def test_a_family_directory_expands_to_its_seeds(tmp_path):
+    for k in (0, 1):
+        (tmp_path / "ppo-x" / f"seed{k}").mkdir(parents=True)
+        (tmp_path / "ppo-x" / f"seed{k}" / "config.json").write_text("{}")
+    variants = robustness.expand_variants([BASELINE, tmp_path / "ppo-x", tmp_path / "ppo-x" / "seed1"])
+    assert [v.label for v in variants] == [BASELINE, "ppo-x/seed0", "ppo-x/seed1", "ppo-x/seed1"]
+    assert robustness.family_of("ppo-x/seed1") == ("ppo-x", "seed1") and robustness.family_of("terminal") == (
+        "terminal", "0")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="without config.json"):
+        robustness.expand_variants([tmp_path / "empty"])
