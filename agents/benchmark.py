@@ -221,7 +221,7 @@ def expand_policies(policies: Sequence[str | Path | PolicySpec]) -> list[PolicyS
 
 #: The table's columns: (metric, header, format).
 TABLE_COLUMNS = (
-    ("score", "normalized score", ".5f"), ("return", "return", ".5g"),
+    ("score", "normalized score", ".6f"), ("return", "return", ".5g"),
     ("mean_cost_ratio", "mean cost / adrc-mpc's", ".3f"),
     ("sse_x_e", "SSE x_e", ".4g"), ("sse_y_e", "SSE y_e", ".4g"), ("sse_theta_e", "SSE θ_e", ".4g"),
     ("rmse_x_e", "RMSE x_e", ".4f"), ("rmse_y_e", "RMSE y_e", ".4f"), ("rmse_theta_e", "RMSE θ_e", ".4f"),
@@ -482,9 +482,9 @@ def scores_markdown(cells: Sequence[dict[str, Any]], scenarios: Sequence[str]) -
             if c is None:
                 out.append("-")
             elif c["n"] > 1:
-                out.append(f"{c['iqm']:.5f} (min {c['min']:.5f})")
+                out.append(f"{c['iqm']:.6f} (min {c['min']:.6f})")
             else:
-                out.append(f"{c['iqm']:.5f}")
+                out.append(f"{c['iqm']:.6f}")
         lines.append(f"| {f} | " + " | ".join(out) + " |")
     return "\n".join(lines) + "\n"
 

@@ -213,8 +213,8 @@ def statistics_markdown(table: Sequence[dict[str, Any]]) -> str:
              "[95 % CI] | episodes above 1 | IQM cost ratio |", "|---|---|---|---|---|---|---|---|---|"]
     for s in table:
         lines.append(
-            f"| {s['group']} | {s['policy']} | {s['runs']} x {s['episodes']} | {s['iqm']:.5f} "
-            f"[{s['ci_low']:.5f}, {s['ci_high']:.5f}] | {s['median']:.5f} | {s['min']:.5f} | {s['p_improvement']:.2f} "
+            f"| {s['group']} | {s['policy']} | {s['runs']} x {s['episodes']} | {s['iqm']:.6f} "
+            f"[{s['ci_low']:.6f}, {s['ci_high']:.6f}] | {s['median']:.6f} | {s['min']:.6f} | {s['p_improvement']:.2f} "
             f"[{s['p_improvement_low']:.2f}, {s['p_improvement_high']:.2f}] | {100 * s['share_better']:.0f} % | "
             f"{s['cost_ratio_iqm']:.4f} |")
     return "\n".join(lines) + "\n"
