@@ -348,7 +348,7 @@ def run_robustness(
     runner: Callable[..., list[dict[str, Any]]] = run_job,
     figures: bool = True,
     scores: bool = True,
-    reps: int = 2000,
+    reps: int = 500,
 ) -> list[dict[str, Any]]:
     """Run every policy under every condition and level, and write the tables and figures to ``out_dir``.
 
@@ -364,7 +364,8 @@ def run_robustness(
     :param figures: write the figures.
     :param scores: also run the feed-forward policy and write the normalized scores' statistics
         (:func:`robustness_statistics`; ``robustness-statistics.csv`` and ``.md``).
-    :param reps: bootstrap replications of the statistics.
+    :param reps: bootstrap replications of the statistics (rliable's bootstrap takes about a second per 100
+        replications, family and group here: 500 keeps them to a few minutes).
     :return: the aggregated rows (those of ``robustness.csv``).
     :raises ValueError: an unknown backend or policy.
     """
@@ -418,7 +419,7 @@ def _score_rows(episodes: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
 
 
 def robustness_statistics(episodes: Sequence[Mapping[str, Any]], conditions: Sequence[Condition],
-                          reps: int = 2000, seed: int = 0) -> list[dict[str, Any]]:
+                          reps: int = 500, seed: int = 0) -> list[dict[str, Any]]:
     """The normalized score's statistics (:func:`agents.statistics.group_statistics`: IQM and its 95 %
     stratified-bootstrap interval over runs x episodes, probability of improvement over ADRC+MPC) per group:
     ``"robustness suite"`` (every level but the nominal one, of every condition: the episodes are the tasks),
@@ -434,6 +435,10 @@ def robustness_statistics(episodes: Sequence[Mapping[str, Any]], conditions: Seq
 
     rows = _score_rows(episodes)
     add_scores(rows)
+    # An episode where the feed-forward is not worse than ADRC+MPC has no scale (its score is NaN): the lane
+    # change, which starts on the reference, under enough pose noise. Such episodes are left out of every group.
+    unscaled = sorted({(r["scenario"], r["seed"]) for r in rows if r["policy"] == BASELINE and math.isnan(r["score"])})
+    rows = [r for r in rows if (r["scenario"], r["seed"]) not in set(unscaled)]
     groups: dict[str, list[str]] = {"robustness suite": sorted({r["scenario"] for r in rows
                                                                 if r["condition"] != "none"})}
     for condition in conditions:
@@ -454,6 +459,8 @@ def robustness_statistics(episodes: Sequence[Mapping[str, Any]], conditions: Seq
                     if all(covered[p] >= tasks for p in {r["policy"] for r in here if r["family"] == f})}
         part, _ = group_statistics([r for r in here if r["family"] in complete], {group: labels}, reps, seed)
         table += part
+    for row in table:
+        row["unscaled_episodes"] = "; ".join(f"{task} (seed {seed})" for task, seed in unscaled)
     return table
 
 
@@ -467,6 +474,10 @@ def write_statistics(out_dir: str | Path, table: Sequence[Mapping[str, Any]]) ->
             "the same episode under the same setting; the IQM and its 95 % stratified-bootstrap interval are over "
             "runs (seeds) x episodes (every level but the nominal one, of every condition, and each scenario), "
             "with rliable.\n\n" + statistics_markdown(table))
+    unscaled = table[0].get("unscaled_episodes") if table else ""
+    if unscaled:
+        text += (f"\nLeft out (the feed-forward is not worse than ADRC+MPC there, so the score has no scale): "
+                 f"{unscaled}.\n")
     (out / "robustness-statistics.md").write_text(text)
     return [out / "robustness-statistics.csv", out / "robustness-statistics.md"]
 
@@ -630,6 +641,15 @@ def read_rows(path: str | Path) -> list[dict[str, Any]]:
     return rows
 
 
+def read_episodes(path: str | Path) -> list[dict[str, Any]]:
+    """The rows of a ``robustness-episodes.csv``, with the fields the statistics read as numbers."""
+    with Path(path).open(newline="") as f:
+        rows = [dict(row) for row in csv.DictReader(f)]
+    for row in rows:
+        row["level_index"], row["seed"], row["cost"] = int(row["level_index"]), int(row["seed"]), float(row["cost"])
+    return rows
+
+
 def redraw(out_dir: str | Path, conditions: Sequence[Condition] | None = None) -> list[Path]:
     """Rewrite ``robustness.md`` and the figures from ``out_dir``'s ``robustness.csv``, without running anything.
 
@@ -665,6 +685,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--no-pi-servo", action="store_true", help="leave out the MPC over the PI servo")
     p.add_argument("--no-scores", action="store_true",
                    help="leave out the feed-forward policy and the normalized score's statistics")
+    p.add_argument("--reps", type=int, default=500, help="bootstrap replications of the statistics")
+    p.add_argument("--statistics-only", action="store_true",
+                   help="only recompute the statistics from --out's robustness-episodes.csv")
     p.add_argument("--backend", choices=BACKENDS, default="local")
     p.add_argument("--workers", type=int, default=None)
     p.add_argument("--address", default=None, help="Ray cluster address ('auto')")
@@ -679,6 +702,14 @@ def main(argv: Sequence[str] | None = None) -> None:
         for path in redraw(args.out):
             print(f"wrote {path}")
         return
+    if args.statistics_only:
+        episodes = read_episodes(Path(args.out) / "robustness-episodes.csv")
+        present = {e["condition"] for e in episodes}
+        table = robustness_statistics(episodes, [c for c in make_conditions() if c.name in present], reps=args.reps)
+        for path in write_statistics(args.out, table):
+            print(f"wrote {path}")
+        print((Path(args.out) / "robustness-statistics.md").read_text())
+        return
     conditions = make_conditions()
     if args.conditions:
         known = [c.name for c in conditions]
@@ -690,7 +721,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     start = time.perf_counter()
     rows = run_robustness(args.policy or [BASELINE, "terminal"], args.out, conditions, suite,
                           pi_servo=not args.no_pi_servo, backend=args.backend, workers=args.workers,
-                          address=args.address, scores=not args.no_scores)
+                          address=args.address, scores=not args.no_scores, reps=args.reps)
     print(markdown(rows, conditions))
     statistics = Path(args.out) / "robustness-statistics.md"
     if not args.no_scores and statistics.is_file():

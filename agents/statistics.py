@@ -160,6 +160,14 @@ def probability_of_improvement(matrices: Mapping[str, np.ndarray], reference: np
     return {k: (float(points[k]), float(intervals[k][0, 0]), float(intervals[k][1, 0])) for k in matrices}
 
 
+def _single_run_improvement(matrix: np.ndarray, reference: np.ndarray) -> float:
+    """``P(X > Y)`` of a one-run matrix over the reference's first run (rliable's statistic, no bootstrap)."""
+    from rliable import metrics
+
+    return float(_quiet(metrics.probability_of_improvement, np.asarray(matrix, float),
+                        np.asarray(reference, float)[:1]))
+
+
 def performance_profiles(matrices: Mapping[str, np.ndarray], taus: np.ndarray = DEFAULT_TAUS,
                          reps: int = DEFAULT_REPS, seed: int = 0) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Score-distribution performance profiles (fraction of runs x tasks with score > tau) and their intervals
@@ -188,8 +196,16 @@ def group_statistics(rows: list[dict[str, Any]], groups: Mapping[str, Sequence[s
         families = list(dict.fromkeys(r["family"] for r in grouped))
         matrices = {f: score_matrix(grouped, f, tasks) for f in families}
         all_matrices[group] = matrices
-        intervals = iqm_interval(matrices, reps, seed)
-        improvement = probability_of_improvement(matrices, matrices[baseline], reps, seed)
+        # A family of one run (a deterministic baseline) resamples to itself: its interval is its point, so the
+        # bootstrap (rliable's, a second or more per family and group) runs for the families of several runs only.
+        sampled = {f: m for f, m in matrices.items() if m.shape[0] > 1}
+        intervals = iqm_interval(sampled, reps, seed) if sampled else {}
+        improvement = probability_of_improvement(sampled, matrices[baseline], reps, seed) if sampled else {}
+        for family, matrix in matrices.items():
+            if family not in sampled:
+                point = iqm(matrix)
+                p = _single_run_improvement(matrix, matrices[baseline])
+                intervals[family], improvement[family] = (point, point, point), (p, p, p)
         for family, matrix in matrices.items():
             ratio_of = {(r["run"], r["scenario"], r["seed"]): r["cost_ratio"] for r in grouped if r["family"] == family}
             runs = sorted({k[0] for k in ratio_of}, key=str)

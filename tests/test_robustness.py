@@ -214,3 +214,25 @@ def test_a_family_directory_expands_to_its_seeds(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match="without config.json"):
         robustness.expand_variants([tmp_path / "empty"])
+
+
+def test_episodes_without_a_scale_are_left_out_and_named(tmp_path):
+    """Where the feed-forward is not worse than ADRC+MPC (the lane change under pose noise) the score has no
+    scale: those episodes leave every group, and the statistics say which."""
+    def job(variant, item, env_kwargs):
+        rows = scored_job(variant, item, env_kwargs)
+        if variant.label == "feedforward" and item.scenario == "double_lane_change" and env_kwargs:
+            rows = [{**row, "cost": 0.0} for row in rows]
+        return rows
+
+    conditions = make_conditions(mass=(0.0, 0.25), pose_noise=(), delay=(), torque_limit=(), realistic=False)
+    run_robustness([PolicyVariant("fam/seed0", "terminal"), PolicyVariant("fam/seed1", "terminal")], tmp_path,
+                   conditions, make_suite(random_seeds=(7,), duration=1.0), backend="serial", runner=job,
+                   pi_servo=False, figures=False, reps=100)
+    with open(tmp_path / "robustness-statistics.csv") as f:
+        table = {(r["group"], r["policy"]): r for r in csv.DictReader(f)}
+    fam = table[("robustness suite", "fam")]
+    assert int(fam["episodes"]) == 4 and float(fam["iqm"]) == pytest.approx(1 + 0.5 / 9)
+    assert int(table[("nominal", "fam")]["episodes"]) == 5  # the nominal lane change keeps its scale
+    assert "Left out" in (tmp_path / "robustness-statistics.md").read_text()
+    assert "mass +25 %: double_lane_change (seed 0)" in fam["unscaled_episodes"]
