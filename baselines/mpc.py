@@ -638,14 +638,15 @@ class ADRCMPCPolicy:
 
     # --- the real-time iteration --------------------------------------------------------------------------
 
-    def _rti_verdict(self, info: np.ndarray, wall: float) -> tuple[str | None, bool]:
+    def _rti_verdict(self, values: list[float], wall: float) -> tuple[str | None, bool]:
         """Why an RTI step is rejected (None: accepted), and whether its plan may warm-start the next step.
 
         A QP step is accepted when it is finite, the QP's residuals are below ``qp_tol`` (HPIPM really solved
         the QP) and the new plan's primal infeasibility is below ``max_infeasibility``.
+
+        :param values: the step's :data:`~baselines.mpc_rti.INFO_FIELDS` as Python floats.
         """
         cfg = self.config
-        values = info.tolist()  # Python floats: cheaper to test than numpy scalars, this runs every step
         if not all(map(math.isfinite, values)):
             return "QP step rejected: non-finite step", False
         if values[5] > cfg.qp_tol or values[6] > cfg.qp_tol:
@@ -661,17 +662,18 @@ class ADRCMPCPolicy:
     def _rti_stats(self, i: int, plan: Any, info: np.ndarray, steps: int, wall: float, cold: bool,
                    p: np.ndarray) -> tuple[SolveStats, bool]:
         """Record env ``i``'s step; return its stats and whether it was accepted (counters updated)."""
-        reason, usable = self._rti_verdict(info, wall)
+        values = info.tolist()  # Python floats: cheaper to test and store than numpy scalars, this runs every step
+        reason, usable = self._rti_verdict(values, wall)
         if reason is None:
             status = "QP step accepted" if steps == 1 else (
-                f"converged after {steps} QP steps" if info[7] <= self.config.tol else f"{steps} QP steps accepted")
+                f"converged after {steps} QP steps" if values[7] <= self.config.tol else f"{steps} QP steps accepted")
         else:
             status = f"fallback: {reason}"
         st = SolveStats(wall_time=wall, iterations=steps, status=status, success=reason is None,
-                        fallback=reason is not None, cost=float(info[2]) if reason is None else math.nan,
-                        slack=float(info[4]), infeasibility=float(info[3]), cold_start=cold, plan=plan, x0=p[:3],
-                        robot=self.robot, times=self._times, layout=self._layout, qp_primal=float(info[5]),
-                        qp_dual=float(info[6]), step=float(info[7]))
+                        fallback=reason is not None, cost=values[2] if reason is None else math.nan,
+                        slack=values[4], infeasibility=values[3], cold_start=cold, plan=plan, x0=p[:3],
+                        robot=self.robot, times=self._times, layout=self._layout, qp_primal=values[5],
+                        qp_dual=values[6], step=values[7])
         self.last_stats[i] = st
         self.solves += 1
         if reason is None:

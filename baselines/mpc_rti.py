@@ -50,7 +50,9 @@ class BoundCall:
         self.args = [np.zeros(shape(fn.sparsity_in(i))) for i in range(fn.n_in())]
         self.res = [np.zeros(shape(fn.sparsity_out(i))) for i in range(fn.n_out())]
         self._fn = fn  # the buffer refers to the Function: keep it alive
+        self._flat = columns is None  # 1-D arrays: inputs are copied in without a reshape
         self._buffer, self._trigger = fn.buffer()
+        self._ret = self._buffer.ret
         for i, a in enumerate(self.args):
             self._buffer.set_arg(i, memoryview(a))
         for i, r in enumerate(self.res):
@@ -58,10 +60,14 @@ class BoundCall:
 
     def __call__(self, *inputs: Any) -> list[np.ndarray]:
         """Evaluate at ``inputs``; return copies of the outputs (NaN where the evaluation failed)."""
-        for a, x in zip(self.args, inputs):
-            a[...] = np.reshape(x, a.shape)
+        if self._flat:
+            for a, x in zip(self.args, inputs):
+                a[...] = x
+        else:
+            for a, x in zip(self.args, inputs):
+                a[...] = np.reshape(x, a.shape)
         self._trigger()
-        if self._buffer.ret() != 0:
+        if self._ret() != 0:
             return [np.full_like(r, np.nan) for r in self.res]
         return [r.copy() for r in self.res]
 
