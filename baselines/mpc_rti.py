@@ -37,15 +37,15 @@ class BoundCall:
     arrays and evaluates, with no ``DM`` conversion (a ``DM`` from a numpy vector costs ~15 us, a ``Function.call``
     ~10 us more; this ~1 us).
 
-    :param fn: the Function; its inputs and outputs dense.
-    :param columns: for a mapped Function, the number of columns (one env per column): the arrays are then
-        ``(columns, rows)`` in C order, which is CasADi's column-major ``(rows, columns)``.
+    :param fn: the Function.
+    :param columns: for a mapped Function (inputs and outputs dense), the number of columns (one env per column): the
+        arrays are then ``(columns, rows)`` in C order, which is CasADi's column-major ``(rows, columns)``; ``None``:
+        each array holds its input's or output's nonzeros (a dense vector's entries).
     """
 
     def __init__(self, fn: ca.Function, columns: int | None = None) -> None:
         def shape(sp: ca.Sparsity) -> tuple[int, ...]:
-            rows = sp.size1()
-            return (rows,) if columns is None else (sp.size2(), rows)
+            return (sp.nnz(),) if columns is None else (sp.size2(), sp.size1())
 
         self.args = [np.zeros(shape(fn.sparsity_in(i))) for i in range(fn.n_in())]
         self.res = [np.zeros(shape(fn.sparsity_out(i))) for i in range(fn.n_out())]
@@ -119,6 +119,8 @@ class RealTimeIteration:
         self.qp = ca.conic(f"{name}_qp", qpsol, {"h": hessian_sp, "a": jac_sp}, qp_opts)
         self.nw, self.npar = lay.nw, 3 + ur.numel()
         self._mw, _ = shift_matrices(lay, fraction)
+        #: Per step kind, ``(w_in, p) -> (w_lin, h, g, a, lba, uba, lbx, ubx)``: the linearization point and the QP.
+        self.linearization: dict[str, ca.Function] = {}
         self.warm = self._step("warm", f"{name}_warm")
         self.iterate = self._step("iterate", f"{name}_iterate")
         self.cold_step = self._step("cold", f"{name}_cold")
@@ -252,6 +254,10 @@ class RealTimeIteration:
         u0 = lay.u[0]
         info = ca.vertcat(w_new[int(u0[0])], w_new[int(u0[1])], cost, infeasibility, sigma, primal, dual,
                           ca.mmax(ca.fabs(dw)))
+        # The QP a step solves, for profiling (benchmarks/mpc_solve_time.py --breakdown): never called per step.
+        self.linearization[kind] = ca.Function(f"{name}_linearization", [w_in, p],
+                                               [w_lin, hessian, grad, jac_g, lba, uba, lbx, ubx], ["w_in", "p"],
+                                               ["w_lin", "h", "g", "a", "lba", "uba", "lbx", "ubx"])
         return ca.Function(name, [w_in, p], [w_new, info], ["w_in", "p"], ["w", "info"])
 
     def mapped(self, kind: str, n: int, threads: int) -> BoundCall:

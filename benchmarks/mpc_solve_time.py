@@ -11,6 +11,9 @@ Run: ``.venv/bin/python benchmarks/mpc_solve_time.py [--settings default sqp-rti
   (``sqp-rti``: ``sqpmethod`` capped at one iteration) measured in the same run.
 - Batch (``--batch``): env-steps/s of a native vector env of N robots with the policy in the loop, the policy's
   batched ``predict`` looping over the envs (``loop``) or one call mapped over 2 threads (``map``).
+- Breakdown (``--breakdown``): where one ``predict`` of the default (and of ``paper``) goes, in microseconds (medians
+  over a whole circle replayed without the env): the Python around the solve, the compiled preparation, the QP
+  (CasADi ``conic``: its interface and HPIPM), the compiled evaluation, and the rest of the step's MX graph.
 - Optimality (``--optimality``): per paper scenario (circle, parking, regulation), the closed-loop cost
   (minus the episode return) of each setting against IPOPT solved to 1e-8 every step, and its median predict time.
 
@@ -26,6 +29,7 @@ import os
 import sys
 import time
 
+import casadi as ca
 import gymnasium as gym
 import numpy as np
 
@@ -33,6 +37,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import wmr_gym  # noqa: E402,F401
 from baselines.mpc import ADRCMPCPolicy, MPCConfig  # noqa: E402
+from baselines.mpc_rti import BoundCall  # noqa: E402
 
 PAPER_GRID = {"preview_steps": 300, "preview_dt": 0.01}
 
@@ -113,6 +118,77 @@ def run_batch(n_envs: int, batch: str, steps: int = 100) -> dict:
             "steps_per_cpu_s": n_envs * steps / cpu, "fallbacks": policy.fallbacks}
 
 
+def breakdown(name: str, repeat: int) -> dict:
+    """Median microseconds of each part of one warm ``predict`` of setting ``name`` (an ``"rti"`` one) over a whole
+    circle: the episode is recorded once, then each part is timed on the recorded inputs, ``repeat`` passes."""
+    config, env_kwargs = SETTINGS[name]
+    env = gym.make("WMRTrack-v0", scenario="circle", disturbance="paper", **env_kwargs)
+    policy = ADRCMPCPolicy.from_env(env, config)
+    rti = policy._rti
+    obs, _ = env.reset(seed=0)
+    observations, records, warm_steps, done = [], [], set(), False
+    while not done:
+        warm = policy._warm[0] if policy._warm else None
+        w_prev = warm.w.copy() if warm is not None and not warm.cold else None
+        observations.append(obs)
+        p = policy._parameters_one(obs.astype(np.float64))
+        action, _ = policy.predict(obs)
+        if w_prev is not None:
+            warm_steps.add(len(observations) - 1)
+            records.append((w_prev, p, np.asarray(policy.last_stats[0]._plan)))
+        obs, _, terminated, truncated, _ = env.step(action)
+        done = terminated or truncated
+    env.close()
+    lay = policy._layout
+    row_ub, sigma_ub = policy._problem.ubg[lay.row], policy._problem.ubx[lay.sigma[-1:]]
+    step, prepare, evaluate, qp = (BoundCall(f) for f in (rti.warm, rti.prepare, rti.evaluate, rti.qp))
+    linearization = rti.linearization["warm"]
+    lin = []  # per record: the linearization point and the QP's inputs (nonzeros), zero initial guesses
+    for w_prev, p, _ in records:
+        w_lin, *data = linearization(w_prev, p)
+        lin.append((np.asarray(w_lin).ravel(), [np.asarray(ca.DM(d).nonzeros()) for d in data] +
+                    [np.zeros(a.shape) for a in qp.args[len(data):]]))
+
+    calls = {
+        "step Function (one CasADi call)": lambda i: step(records[i][0], records[i][1]),
+        "preparation (compiled)": lambda i: prepare(lin[i][0], records[i][1][3:]),
+        "QP (conic: interface and HPIPM)": lambda i: qp(*lin[i][1]),
+        "evaluation (compiled)": lambda i: evaluate(records[i][2], records[i][1][:3], records[i][1][3:], row_ub,
+                                                    sigma_ub),
+    }
+    times: dict[str, list[float]] = {"predict": [], **{part: [] for part in calls}}
+    replay = ADRCMPCPolicy.from_env(gym.make("WMRTrack-v0", scenario="circle", **env_kwargs), config)
+    for _ in range(repeat):
+        # The recorded episode again (so the same warm starts), each warm predict followed by its parts on the same
+        # inputs: interleaved, so a neighbour's load on the shared machine shifts all parts alike.
+        replay.reset(1)
+        i = 0
+        for k, o in enumerate(observations):
+            t0 = time.perf_counter()
+            replay.predict(o)
+            if k not in warm_steps:
+                continue
+            times["predict"].append(time.perf_counter() - t0)
+            for part, call in calls.items():
+                t0 = time.perf_counter()
+                call(i)
+                times[part].append(time.perf_counter() - t0)
+            i += 1
+    parts = {part: float(np.median(t) * 1e6) for part, t in times.items()}
+    parts["Python around the step"] = parts["predict"] - parts["step Function (one CasADi call)"]
+    parts["rest of the step (MX graph, QP residuals)"] = parts["step Function (one CasADi call)"] - sum(
+        parts[k] for k in ("preparation (compiled)", "QP (conic: interface and HPIPM)", "evaluation (compiled)"))
+    return parts
+
+
+def breakdown_table(names: list[str], repeat: int) -> None:
+    results = {name: breakdown(name, repeat) for name in names}
+    print(f"\n{'part of one warm predict (us, medians; whole circle replayed without the env)':<58}" +
+          "".join(f"{name:>14}" for name in names))
+    for part in results[names[0]]:
+        print(f"{part:<58}" + "".join(f"{results[name][part]:>14.1f}" for name in names), flush=True)
+
+
 def median_run(name: str, repeat: int, scenario: str = "circle") -> dict:
     """The run with the median ``median_ms`` of ``repeat`` runs, with the median RTF."""
     results = [run(name, scenario) for _ in range(repeat)]
@@ -159,6 +235,8 @@ def main() -> None:
     parser.add_argument("--batch", nargs="*", type=int, default=[1, 8, 64],
                         help="batch sizes of the loop-versus-map throughput table (none: skip it)")
     parser.add_argument("--batch-steps", type=int, default=100, help="timed steps per batch run")
+    parser.add_argument("--breakdown", nargs="*", choices=[n for n, (c, _) in SETTINGS.items() if c.solver == "rti"],
+                        help="also the per-part time of one predict of these settings (none given: default paper)")
     parser.add_argument("--optimality", action="store_true",
                         help="also the cost-gap table against IPOPT to 1e-8 (several minutes)")
     parser.add_argument("--optimality-settings", nargs="*",
@@ -178,6 +256,8 @@ def main() -> None:
         per_cpu = float(np.median([x["steps_per_cpu_s"] for x in mapped]))
         print(f"{n_envs:>5} {lo:>17.0f} {ma:>16.0f} {ma / lo:>8.2f}x {per_cpu:>14.0f}   fallbacks {loop[0]['fallbacks']}/"
               f"{mapped[0]['fallbacks']}", flush=True)
+    if args.breakdown is not None:
+        breakdown_table(args.breakdown or ["default", "paper"], args.repeat)
     if args.optimality:
         optimality_table(args.optimality_settings, args.repeat)
 
