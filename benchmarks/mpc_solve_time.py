@@ -141,13 +141,20 @@ def breakdown(name: str, repeat: int) -> dict:
     env.close()
     lay = policy._layout
     row_ub, sigma_ub = policy._problem.ubg[lay.row], policy._problem.ubx[lay.sigma[-1:]]
-    step, prepare, evaluate, qp = (BoundCall(f) for f in (rti.warm, rti.prepare, rti.evaluate, rti.qp))
+    # The QP inside an MX Function, called as the step calls it (a FunctionBuffer on the conic itself returned
+    # wrong solutions, 0.16 off, in CasADi 3.8.2).
+    names = ("h", "g", "a", "lba", "uba", "lbx", "ubx")
+    qp_in = [ca.MX.sym(n, rti.qp.sparsity_in(n)) for n in names]
+    qp_out = rti.qp(**dict(zip(names, qp_in)))
+    qp_fn = ca.Function("qp_only", qp_in, [qp_out["x"], qp_out["lam_a"], qp_out["lam_x"]])
+    step, prepare, evaluate, qp = (BoundCall(f) for f in (rti.warm, rti.prepare, rti.evaluate, qp_fn))
     linearization = rti.linearization["warm"]
-    lin = []  # per record: the linearization point and the QP's inputs (nonzeros), zero initial guesses
-    for w_prev, p, _ in records:
+    lin = []  # per record: the linearization point and the QP's inputs (nonzeros)
+    for w_prev, p, plan in records:
         w_lin, *data = linearization(w_prev, p)
-        lin.append((np.asarray(w_lin).ravel(), [np.asarray(ca.DM(d).nonzeros()) for d in data] +
-                    [np.zeros(a.shape) for a in qp.args[len(data):]]))
+        lin.append((np.asarray(w_lin).ravel(), [np.asarray(ca.DM(d).nonzeros()) for d in data]))
+        if len(lin) == 1:  # the QP timed alone is the step's QP
+            np.testing.assert_allclose(qp(*lin[0][1])[0], plan - lin[0][0], atol=1e-9)
 
     calls = {
         "step Function (one CasADi call)": lambda i: step(records[i][0], records[i][1]),
