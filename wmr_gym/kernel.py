@@ -74,7 +74,7 @@ DISTURBANCE_KINDS = {disturbances.NoDisturbance: 0, disturbances.PaperDisturbanc
 _EQUATIONS = (
     model.kinematics, model.sinc, model.pose_step, model.velocity_rate, model.disturbance_acceleration,
     model.wheel_torques, model.generalized_forces, model.clip_scalar, model.clip_torque,
-    servo.eso_step, servo.nlsef_force, servo.pi_force, servo.pi_integral_step,
+    servo.fal_gain, servo.eso_step, servo.nlsef_force, servo.pi_force, servo.pi_integral_step,
     disturbances.paper_force, disturbances.random_force_component,
 )
 

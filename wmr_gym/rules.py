@@ -542,13 +542,13 @@ def _array_tracking_error(x: Any, y: Any, theta: Any, x_r: Any, y_r: Any, th_r: 
 
 #: The rules' operations on Python floats (one robot): ``math`` is several times faster than numpy on scalars.
 SCALAR_RULES = types.SimpleNamespace(
-    cos=math.cos, sin=math.sin, fmax=max, fmin=min, isfinite=math.isfinite, hypot=math.hypot, sqrt=math.sqrt,
+    cos=math.cos, sin=math.sin, fmax=max, fmin=min, isfinite=math.isfinite, hypot=math.hypot,
     clip=clip_scalar, any=bool, logical_not=operator.not_, where=lambda condition, yes, no: yes if condition else no,
     tracking_error=_scalar_tracking_error,
 )
 #: The rules' operations on numpy arrays of shape ``(num_envs,)``.
 ARRAY_RULES = types.SimpleNamespace(
-    cos=np.cos, sin=np.sin, fmax=np.fmax, fmin=np.fmin, isfinite=np.isfinite, hypot=np.hypot, sqrt=np.sqrt,
+    cos=np.cos, sin=np.sin, fmax=np.fmax, fmin=np.fmin, isfinite=np.isfinite, hypot=np.hypot,
     clip=np.clip, any=np.any, logical_not=np.logical_not, where=np.where, tracking_error=_array_tracking_error,
 )
 

@@ -21,14 +21,25 @@ import numpy as np
 from wmr_gym.model import SCALAR_OPS, RobotParams, check_positive_number
 
 
+def fal_gain(e: Any, sigma: float, delta: float, ops: Any = np) -> Any:
+    """``max(|e|, delta)^(sigma - 1)``, the gain ``fal(e, sigma, delta) / e`` (see :func:`fal`).
+
+    At the default ``sigma = 0.5`` it is ``1 / sqrt(max(|e|, delta))``: five times cheaper than a ``pow`` in the
+    compiled kernel, where the four per inner step were most of its time, and the same to one rounding (``ops``
+    needs ``sqrt`` and ``fmax``). The branch is on the parameter, not on ``e``.
+    """
+    m = ops.fmax(abs(e), delta)
+    return 1.0 / ops.sqrt(m) if sigma == 0.5 else m ** (sigma - 1.0)
+
+
 def fal(e: Any, sigma: float, delta: float, ops: Any = np) -> Any:
     """Han's ``fal(e, sigma, delta)`` of the paper's notation section: ``e / delta^(1-sigma)`` for
     ``|e| <= delta`` and ``|e|^sigma sign(e)`` beyond.
 
-    Both branches are ``e * max(|e|, delta)^(sigma - 1)``, which is how it is computed: one expression for
-    floats, arrays and CasADi symbols, and no branch.
+    Both branches are ``e * max(|e|, delta)^(sigma - 1)``, which is how it is computed (:func:`fal_gain`): one
+    expression for floats, arrays and CasADi symbols, and no branch on ``e``.
     """
-    return e * ops.fmax(abs(e), delta) ** (sigma - 1.0)
+    return e * fal_gain(e, sigma, delta, ops)
 
 
 # --- one channel's servo equations as pure functions: the classes below and the numba kernel of
@@ -40,27 +51,19 @@ def eso_step(z1: Any, z2: Any, x1: Any, tau: Any, dt: float, beta1: float, beta2
     """One forward-Euler step of ``dt`` of the ESO (12)-(13): ``e1 = z1 - x1``,
     ``z1 += dt (z2 - beta1 e1 + b0 tau)``, ``z2 -= dt beta2 fal(e1, sigma, delta)``.
 
-    ``fal`` is inlined (this runs 2000 times per simulated second); ``test_model`` checks it against :func:`fal`.
-    At the default ``sigma = 0.5`` its gain ``max(|e|, delta)^(-1/2)`` is ``1 / sqrt(max(|e|, delta))``: five
-    times cheaper than a ``pow`` in the compiled kernel, where the four per inner step were most of its time, and
-    the same to one rounding (``ops`` needs ``sqrt``).
+    ``test_model`` checks it against :func:`fal`.
 
     :return: the new ``(z1, z2)``.
     """
     e1 = z1 - x1
-    m = ops.fmax(abs(e1), delta)
-    gain = 1.0 / ops.sqrt(m) if sigma == 0.5 else m ** (sigma - 1.0)
-    return z1 + dt * (z2 - beta1 * e1 + b0 * tau), z2 - dt * beta2 * e1 * gain
+    return z1 + dt * (z2 - beta1 * e1 + b0 * tau), z2 - dt * beta2 * e1 * fal_gain(e1, sigma, delta, ops)
 
 
 def nlsef_force(command: Any, z1: Any, z2: Any, k_tau: float, b0: float, sigma: float, delta: float,
                 ops: Any = np) -> Any:
-    """NLSEF (20): ``tau = k_tau fal(u_c - z1, sigma, delta) - z2 / b0`` (``fal`` inlined as in the ESO, its
-    ``sigma = 0.5`` gain a square root as there)."""
+    """NLSEF (20): ``tau = k_tau fal(u_c - z1, sigma, delta) - z2 / b0``."""
     e = command - z1
-    m = ops.fmax(abs(e), delta)
-    gain = 1.0 / ops.sqrt(m) if sigma == 0.5 else m ** (sigma - 1.0)
-    return k_tau * e * gain - z2 / b0
+    return k_tau * e * fal_gain(e, sigma, delta, ops) - z2 / b0
 
 
 def pi_force(command: Any, measured: Any, integral: Any, kp: float, ki: float) -> Any:

@@ -26,13 +26,6 @@ from wmr_gym import rules
 from wmr_gym.servo import SERVOS
 from wmr_gym.validation import check_whole
 
-def _kernel_plant(servo: Any, disturbance: Any, robot: Any) -> Any:
-    """A :class:`wmr_gym.kernel.KernelPlant` where it applies (:func:`wmr_gym.kernel.compiled_plant`), else None."""
-    from wmr_gym.kernel import compiled_plant
-
-    return compiled_plant(servo, disturbance, robot)
-
-
 def _only(info: dict[str, Any], lanes: np.ndarray) -> dict[str, Any]:
     """The info of the masked lanes alone, laid out as SyncVectorEnv lays out the infos of some envs: zeros and
     a False mask elsewhere."""
@@ -145,9 +138,11 @@ class WMRTrackVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, n)
 
         self.servo = SERVOS[settings.inner_loop](self.robot, ops=np)
+        from wmr_gym.kernel import compiled_plant  # numba only where it is used
+
         #: The compiled plant of :mod:`wmr_gym.kernel` (built-in servo and disturbance, numba installed, and
         #: ``WMR_GYM_NUMBA`` not "0"), or None: then :func:`~wmr_gym.plant.advance` steps numpy arrays.
-        self._kernel_plant = _kernel_plant(self.servo, settings.disturbance, self.robot)
+        self._kernel_plant = compiled_plant(self.servo, settings.disturbance, self.robot)
         #: Which implementation steps the physics: "numba" (:mod:`wmr_gym.kernel`) or "numpy".
         self.physics_backend = "numpy" if self._kernel_plant is None else "numba"
         self._has_estimate = self.servo.has_estimate
@@ -526,7 +521,9 @@ class WMRTrackVectorEnv(VectorEnv):
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         if self.physics_backend == "numba":
-            self._kernel_plant = _kernel_plant(self.servo, self.settings.disturbance, self.robot)
+            from wmr_gym.kernel import compiled_plant  # numba only where it is used
+
+            self._kernel_plant = compiled_plant(self.servo, self.settings.disturbance, self.robot)
 
 
 WMRTrackVectorEnv.__init__.__signature__ = rules.config_signature([  # type: ignore[attr-defined]
