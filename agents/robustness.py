@@ -371,6 +371,10 @@ def run_robustness(
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend={backend!r} is not known; valid choices: {list(BACKENDS)}")
+    if scores:
+        from wmr_gym.validation import check_whole
+
+        check_whole("reps", reps, low=1)  # before the runs, not after them
     variants = expand_variants(policies)
     if BASELINE not in [v.label for v in variants]:
         variants.insert(0, PolicyVariant(BASELINE, BASELINE))
@@ -432,7 +436,9 @@ def robustness_statistics(episodes: Sequence[Mapping[str, Any]], conditions: Seq
     :param episodes: the rows of ``robustness-episodes.csv``, ``adrc-mpc``'s and ``feedforward``'s among them.
     """
     from agents.statistics import add_scores, group_statistics
+    from wmr_gym.validation import check_whole
 
+    reps = check_whole("reps", reps, low=1)
     rows = _score_rows(episodes)
     add_scores(rows)
     # An episode where the feed-forward is not worse than ADRC+MPC has no scale (its score is NaN): the lane

@@ -236,3 +236,10 @@ def test_episodes_without_a_scale_are_left_out_and_named(tmp_path):
     assert int(table[("nominal", "fam")]["episodes"]) == 5  # the nominal lane change keeps its scale
     assert "Left out" in (tmp_path / "robustness-statistics.md").read_text()
     assert "mass +25 %: double_lane_change (seed 0)" in fam["unscaled_episodes"]
+
+
+def test_bad_replications_are_refused():
+    with pytest.raises(ValueError, match="reps"):
+        robustness.robustness_statistics([], make_conditions(), reps=0)
+    with pytest.raises(ValueError, match="reps"):
+        run_robustness(["terminal"], "unused", backend="serial", runner=fake_job, reps=-1)
