@@ -413,25 +413,33 @@ def test_lanes_of_the_array_path_equal_single_float_robots_with_every_option(nam
         assert np.allclose(servo.get_state(), z[:, k], rtol=1e-11, atol=1e-11)
 
 
-@pytest.mark.parametrize("compiled", [True, False])
-def test_lane_normals_draw_what_each_lanes_generator_draws(compiled, monkeypatch):
-    if compiled and not kernel.AVAILABLE:
+def test_lane_noise_draws_each_lanes_blocks_as_draw_noise_block():
+    """The compiled noise blocks are rules.draw_noise_block's, bit for bit, lane by lane, and each generator ends
+    where numpy's own draws leave it; lanes not asked for draw nothing."""
+    if not kernel.AVAILABLE:
         pytest.skip("numba not installed")
+    from wmr_gym import rules
+
+    settings = rules.make_settings([], observation_noise=(0.01, 0.02, 0.03, 0.04, 0.05), servo_noise=(0.005, 0.006))
     gens = [np.random.default_rng(10 + i) for i in range(5)]
-    draws = kernel.LaneNormals(gens)
-    if not compiled:
-        monkeypatch.setattr(draws, "_typed", None)
-    out = np.zeros((5, 7))
-    draws.fill(out[:, :], np.array([True, False, True, True, True]))
+    noise = kernel.LaneNoise(gens, settings.observation_noise, settings.servo_noise, rules.NOISE_SIGMAS)
+    observation = np.zeros((5, rules.NOISE_BLOCK, 5))
+    servo_noise = np.zeros((5, rules.NOISE_BLOCK, settings.substeps, 2))
+    noise.draw(np.array([0, 2, 3, 4]), observation, servo_noise)
     twins = [np.random.default_rng(10 + i) for i in range(5)]
-    expected = np.array([g.standard_normal(7) if i != 1 else np.zeros(7) for i, g in enumerate(twins)])
-    assert np.array_equal(out, expected)
-    # The caller's generators advanced exactly as numpy's own draws would have (lane 1 drew nothing).
-    assert all(np.array_equal(g.normal(0.0, 0.3, 4), t.normal(0.0, 0.3, 4)) for g, t in zip(gens, twins))
-    clone = pickle.loads(pickle.dumps(draws))
-    assert np.array_equal(clone.fill(np.zeros((5, 3))), draws.fill(np.zeros((5, 3))))
-    with pytest.raises(ValueError, match="out must be"):
-        draws.fill(np.zeros((4, 3)))
+    for i, twin in enumerate(twins):
+        if i == 1:
+            assert not observation[i].any() and not servo_noise[i].any()
+            continue
+        expected_observation, expected_servo = rules.draw_noise_block(settings, twin)
+        assert np.array_equal(observation[i], expected_observation)
+        assert np.array_equal(servo_noise[i], expected_servo)
+    assert np.abs(servo_noise).max() <= rules.NOISE_SIGMAS * 0.006
+    assert all(np.array_equal(g.random(4), t.random(4)) for g, t in zip(gens, twins))
+    # A new episode's generator replaces a lane's.
+    noise.set_generator(1, np.random.default_rng(99))
+    noise.draw(np.array([1]), observation, None)
+    assert np.array_equal(observation[1], rules.draw_noise_block(settings, np.random.default_rng(99))[0])
 
 
 def test_plant_state_zeros_has_an_array_for_every_field():

@@ -348,6 +348,30 @@ def test_numba_kernel_and_numpy_path_agree_past_the_paper_disturbance_step(monke
     _compare_backends(monkeypatch, dict(scenario="circle", duration=10.05), steps=1010)
 
 
+NOISY = dict(scenario="random", disturbance="random", duration=1.5, observation_noise=0.01, servo_noise=0.005,
+             robot_randomization=0.1, action_delay=1, torque_limit=8.0)
+
+
+def test_compiled_and_numpy_noise_agree_over_blocks_and_autoresets(monkeypatch):
+    """The compiled noise (kernel.LaneNoise) and the per-lane numpy draws, past a noise block (128 steps) and the
+    lanes' autoresets (150-step episodes): new episodes' generators are followed."""
+    _compare_backends(monkeypatch, NOISY, steps=320)
+
+
+def test_noisy_vector_env_pickles_and_continues_alike():
+    import pickle
+
+    env = _make_vec(3, **NOISY)
+    env.reset(seed=3)
+    rng = np.random.default_rng(3)
+    actions = rng.uniform(-1.0, 1.0, (300, 3, 2)).astype(np.float32)
+    for a in actions[:100]:
+        env.step(a)
+    copy = pickle.loads(pickle.dumps(env))
+    for k, a in enumerate(actions[100:]):
+        _assert_same(env.step(a), copy.step(a), f"step {100 + k}")
+
+
 def _compare_backends(monkeypatch, kwargs, steps):
     pytest.importorskip("numba")
     fast = _make_vec(5, **kwargs)

@@ -9,7 +9,7 @@ numpy, 624,000 (585,000-640,000) with this kernel.
 
 The plant's options (:mod:`wmr_gym.plant`: per-lane true plant parameters, wheel torque limits, servo noise) are
 the kernel's too, with the same arithmetic in the same order; off, the kernel does exactly what it did without
-them. :class:`LaneNormals` draws the options' Gaussian noise from each lane's own generator, compiled.
+them. :class:`LaneNoise` draws the options' Gaussian noise from each lane's own generator, compiled.
 
 No equation is written here. The kernel calls the pure functions of :mod:`wmr_gym.model` (the dynamics (7), the
 disturbance map, the exact pose step of (1)), :mod:`wmr_gym.servo` (ESO (12)-(13), NLSEF (20), the PI loop) and
@@ -444,61 +444,78 @@ class OneRobotPlant(_CompiledPlant):
 
 # --- per-lane Gaussian draws for the robustness options' noise ----------------------------------------------
 
-_FILL: Any = None
+_NOISE: Any = None
 
 
-def _fill_kernel() -> Any:
-    global _FILL
-    if _FILL is None:
+def _noise_kernel() -> Any:
+    global _NOISE
+    if _NOISE is None:
         @numba.njit(cache=True)
-        def fill(generators, out, active):  # pragma: no cover - compiled
-            for i in range(out.shape[0]):
-                if active[i]:
-                    g = generators[i]
-                    for j in range(out.shape[1]):
-                        out[i, j] = g.standard_normal()
+        def noise_blocks(generators, lanes, observation, observation_std, servo_noise, servo_std,
+                         bound):  # pragma: no cover - compiled
+            for i in lanes:
+                g = generators[i]
+                # rules.draw_noise_block's order and arithmetic: the observation's block, then the servo's, in C
+                # order; np.clip is min(max(.)), then the scale.
+                if observation.shape[0]:
+                    block = observation[i]
+                    for k in range(block.shape[0]):
+                        for j in range(block.shape[1]):
+                            block[k, j] = min(max(g.standard_normal(), -bound), bound) * observation_std[j]
+                if servo_noise.shape[0]:
+                    lane = servo_noise[i]
+                    for k in range(lane.shape[0]):
+                        for m in range(lane.shape[1]):
+                            for j in range(lane.shape[2]):
+                                lane[k, m, j] = min(max(g.standard_normal(), -bound), bound) * servo_std[j]
 
-        _FILL = fill
-    return _FILL
+        _NOISE = noise_blocks
+    return _NOISE
 
 
-class LaneNormals:
-    """Standard normal draws, each lane from its own generator, in one compiled call.
+class LaneNoise:
+    """The vector env's next block of noise (:func:`wmr_gym.rules.draw_noise_block`) for many lanes at once, each
+    lane from its own generator, in one compiled call.
 
-    ``fill(out, active)`` sets ``out[i] = generators[i].standard_normal(out.shape[1])`` for every active lane, the
-    same numbers (bit for bit) and the same advance of each generator's state as numpy's own call, so lane ``i`` of
-    a vector env draws what a single env seeded alike draws. numpy's ``normal(0, std, size)`` is ``std *
-    standard_normal(size)`` to the bit (``0 + x = x``), and a draw of ``a`` numbers then ``b`` equals one of
-    ``a + b``. With numba, 256 lanes of 25 draws take about 45 us, against about 250 us for a Python loop of numpy
-    calls (the loop is the fallback without numba).
+    Lane ``i`` gets the numbers, bit for bit, and the advance of its generator's state, that
+    ``draw_noise_block(settings, generators[i])`` gives: numba's ``Generator.standard_normal`` is numpy's
+    ziggurat on the same bit generator, and the clip and the scale are the same two roundings. Why: the noise is
+    25 Gaussian draws per robot and control step (20 of them encoder noise at each inner step), and numpy draws
+    one in about 25 ns, the compiled loop in about 6 ns; with numpy calls per lane the draws were most of what
+    the options cost the vector env.
 
-    The generators are the caller's objects (their states advance); build a new ``LaneNormals`` when they are
-    replaced (a reseed). Building costs about 3 ms for 256 lanes (numba's typed list).
+    The generators change with every episode: :meth:`set_generator` replaces one lane's (numba's typed list
+    holds the generators; the caller keeps the Python objects alive). Without numba the caller draws with
+    ``draw_noise_block`` per lane.
     """
 
-    def __init__(self, generators: Any) -> None:
-        self.generators = list(generators)
-        self._typed = None
-        if AVAILABLE:
-            from numba.typed import List
+    def __init__(self, generators: Any, observation_std: Any, servo_std: Any, bound: float) -> None:
+        from numba.typed import List
 
-            self._typed = List(self.generators)
-            self._fill = _fill_kernel()
+        self._typed = List(generators)
+        self._observation_std = np.ascontiguousarray(observation_std if observation_std is not None else [0.0] * 5,
+                                                     dtype=float)
+        self._servo_std = np.ascontiguousarray(servo_std if servo_std is not None else [0.0] * 2, dtype=float)
+        self._bound = float(bound)
+        self._draw = _noise_kernel()
+        self._no_observation = np.zeros((0, 1, 5))
+        self._no_servo = np.zeros((0, 1, 1, 2))
 
-    def __reduce__(self) -> tuple[Any, ...]:
-        return type(self), (self.generators,)
+    def set_generator(self, lane: int, generator: np.random.Generator) -> None:
+        """Draw lane ``lane``'s noise from ``generator`` from now on (a new episode's)."""
+        self._typed[lane] = generator
 
-    def fill(self, out: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
-        """Fill ``out`` (a C-contiguous float64 array of shape ``(num_lanes, k)``) in place and return it; lanes
-        where ``active`` (a bool array, default all) is False are left untouched and draw nothing."""
-        n = len(self.generators)
-        if not (isinstance(out, np.ndarray) and out.dtype == np.float64 and out.ndim == 2 and out.shape[0] == n
-                and out.flags.c_contiguous and out.flags.writeable):
-            raise ValueError(f"out must be a writeable C-contiguous float64 array of shape ({n}, k)")
-        mask = np.ones(n, dtype=bool) if active is None else np.ascontiguousarray(active, dtype=bool)
-        if self._typed is not None:
-            self._fill(self._typed, out, mask)
-        else:
-            for i in np.flatnonzero(mask):
-                self.generators[i].standard_normal(out=out[i])
-        return out
+    def draw(self, lanes: np.ndarray, observation: np.ndarray | None, servo_noise: np.ndarray | None) -> None:
+        """Overwrite ``observation[i]`` (``(lanes, NOISE_BLOCK, 5)``) and ``servo_noise[i]`` (``(lanes,
+        NOISE_BLOCK, substeps, 2)``) for every ``i`` in ``lanes`` with lane ``i``'s next block; None where off."""
+        self._draw(self._typed, np.asarray(lanes, dtype=np.intp),
+                   self._no_observation if observation is None else observation, self._observation_std,
+                   self._no_servo if servo_noise is None else servo_noise, self._servo_std, self._bound)
+
+
+def lane_noise(generators: Any, observation_std: Any, servo_std: Any, bound: float) -> LaneNoise | None:
+    """A :class:`LaneNoise` over ``generators``, or None where compiled code is off (numba absent or
+    ``WMR_GYM_NUMBA=0``): then draw with :func:`wmr_gym.rules.draw_noise_block` per lane."""
+    if not AVAILABLE or os.environ.get("WMR_GYM_NUMBA", "1") == "0":
+        return None
+    return LaneNoise(generators, observation_std, servo_std, bound)

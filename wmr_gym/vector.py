@@ -284,6 +284,7 @@ class WMRTrackVectorEnv(VectorEnv):
         self._plant = PlantParams(*(np.zeros(n) for _ in PlantParams._fields)) if settings.plant_differs else None
         self._plant_info = np.zeros((n, len(rules.RANDOMIZED_PARAMETERS)))
         self._noise_rngs: list[np.random.Generator | None] = [None] * n
+        self._lane_noise = self._compiled_noise() if settings.noisy else None
         self._observation_noise = (np.zeros((n, rules.NOISE_BLOCK, 5)) if settings.observation_noise is not None
                                    else None)
         self._servo_noise = (np.zeros((n, rules.NOISE_BLOCK, settings.substeps, 2)) if settings.servo_noise is not None
@@ -293,8 +294,19 @@ class WMRTrackVectorEnv(VectorEnv):
         self._slot[:] = -1
         self._slot_users[:] = 0
 
+    def _compiled_noise(self) -> Any:
+        """:class:`wmr_gym.kernel.LaneNoise` over the lanes' noise generators (placeholders until a lane's first
+        reset), or None without compiled code."""
+        from wmr_gym.kernel import lane_noise  # numba only where it is used
+
+        generators = [g if g is not None else np.random.default_rng(0) for g in self._noise_rngs]
+        return lane_noise(generators, self.settings.observation_noise, self.settings.servo_noise, rules.NOISE_SIGMAS)
+
     def _draw_noise(self, lanes: Any) -> None:
         """The next block of each lane's noise, from the lane's own noise generator (the single env's blocks)."""
+        if self._lane_noise is not None:
+            self._lane_noise.draw(lanes, self._observation_noise, self._servo_noise)
+            return
         for i in lanes:
             observation, servo = rules.draw_noise_block(self.settings, self._noise_rngs[i])
             if observation is not None:
@@ -336,6 +348,8 @@ class WMRTrackVectorEnv(VectorEnv):
         if self.settings.noisy:
             for i, start in zip(lanes, starts):
                 self._noise_rngs[i] = start.noise_rng
+                if self._lane_noise is not None:
+                    self._lane_noise.set_generator(int(i), start.noise_rng)
             self._draw_noise(lanes)
         if self._delay is not None:
             self._delay.clear(lanes)
@@ -516,6 +530,7 @@ class WMRTrackVectorEnv(VectorEnv):
         state = self.__dict__.copy()
         state["_renderers"] = []
         state["_kernel_plant"] = None
+        state["_lane_noise"] = None
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
@@ -524,6 +539,8 @@ class WMRTrackVectorEnv(VectorEnv):
             from wmr_gym.kernel import compiled_plant  # numba only where it is used
 
             self._kernel_plant = compiled_plant(self.servo, self.settings.disturbance, self.robot)
+        if self.settings.noisy and getattr(self, "_noise_rngs", None) is not None:
+            self._lane_noise = self._compiled_noise()
 
 
 WMRTrackVectorEnv.__init__.__signature__ = rules.config_signature([  # type: ignore[attr-defined]
