@@ -112,6 +112,10 @@ class MPCConfig:
     :param qp_max_iter: iteration cap of the QP solver inside ``"rti"``.
     :param qp_tol: largest QP residual (primal, and dual relative to the gradient) of an accepted ``"rti"`` step;
         a step above it is rejected (the fallback, then a cold start).
+    :param hpipm_tol: HPIPM's stationarity and complementarity tolerances inside ``"rti"`` (how exactly each QP is
+        solved; its equality and inequality residuals stay at 1e-8, below ``qp_tol``). Default 1e-8: the QP step is
+        the QP's solution to ~3e-7. 1e-5 (the ``"fast"`` settings of ``benchmarks/mpc_solve_time.py``) saves one of
+        HPIPM's ~3 iterations, leaving the plan ~1e-3 off the QP's solution.
     :param codegen: ``"rti"``'s linearization: ``"auto"`` (default: C code generated and compiled once, cached in
         ``~/.cache/wmrtrack``; the CasADi VM, with one warning, where no C compiler exists), ``"c"`` (compiled or an
         error) or ``"vm"`` (never compile; same plans, slower).
@@ -139,6 +143,7 @@ class MPCConfig:
     qpsol: str = "auto"
     qp_max_iter: int = 50
     qp_tol: float = 1e-6
+    hpipm_tol: float = 1e-8
     codegen: str = "auto"
     batch: str = "auto"
     batch_threads: int = 2
@@ -161,7 +166,7 @@ class MPCConfig:
             value = getattr(self, name)
             if value is not None:
                 put(name, check_whole(f"MPCConfig.{name}", value, low=1, high=100_000))
-        for name in ("tol", "max_infeasibility", "slack_weight", "k1", "k2", "qp_tol"):
+        for name in ("tol", "max_infeasibility", "slack_weight", "k1", "k2", "qp_tol", "hpipm_tol"):
             put(name, check_positive(f"MPCConfig.{name}", getattr(self, name)))
         for name in ("time_budget", "epsilon"):
             value = getattr(self, name)
@@ -390,7 +395,8 @@ class ADRCMPCPolicy:
         if self.solver == "rti":
             horizon = build_horizon(robot, weights, n, dt, config.slack_weight, config.k1, config.k2)
             self._rti = RealTimeIteration(self._problem, horizon, stage_function(robot, weights, dt),
-                                          self.control_dt / dt, self.qpsol, config.qp_max_iter, config.codegen)
+                                          self.control_dt / dt, self.qpsol, config.qp_max_iter, config.codegen,
+                                          hpipm_tol=config.hpipm_tol)
         else:
             self._build_nlp()
         self._warm: list[_WarmStart] = []

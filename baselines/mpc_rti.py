@@ -83,10 +83,13 @@ class RealTimeIteration:
     :param qp_iter_max: iteration cap of the QP solver.
     :param codegen: ``"auto"``, ``"c"`` or ``"vm"`` (see :func:`baselines.mpc_codegen.compile_functions`).
     :param name: prefix of the Functions and of the compiled library.
+    :param hpipm_tol: HPIPM's stationarity and complementarity tolerances (``res_g_max``, ``res_m_max``).
+    :param hpipm_extra: further HPIPM options, over the ones set here (for measuring other settings).
     """
 
     def __init__(self, problem: Problem, horizon: HorizonExpressions, stage: ca.Function, fraction: float,
-                 qpsol: str, qp_iter_max: int, codegen: str, name: str = "wmr_rti") -> None:
+                 qpsol: str, qp_iter_max: int, codegen: str, name: str = "wmr_rti", hpipm_tol: float = 1e-8,
+                 hpipm_extra: dict[str, Any] | None = None) -> None:
         self.problem = problem
         lay = problem.layout
         ur, x0 = horizon.ur, horizon.x0
@@ -106,13 +109,23 @@ class RealTimeIteration:
             self.prepare, self.evaluate, self.cold = (f.expand() for f in (self.prepare, self.evaluate, self.cold))
 
         if qpsol == "hpipm":
-            # "speed" mode (the step's residuals are checked below, so the robust mode's safeguards buy nothing on
-            # this well-conditioned QP; "speed_abs" is faster but returns no multipliers of the gaps, which the
-            # check needs), with its stationarity tolerance tightened from 1e-6 to 1e-8: the cost's gradient is
-            # ~1e3 (the slack's penalty) and 1e-6 moved the converged plan by ~5e-6 (measured against qrqp and
-            # IPOPT), at no measurable cost in iterations.
+            # "speed" mode: the step's residuals are checked below, so the robust mode's safeguards buy nothing on
+            # this well-conditioned QP (robust and balance: 1.13x the time). "speed_abs" skips the residuals per
+            # iteration but leaves the gaps' multipliers at 0 (the dual check then fails on every step) and, with
+            # them computed (comp_dual_sol_eq), stops on mu alone: plans 2e-3 off, dual residuals 1e-4.
+            # Tolerances: HPIPM stops after ~3 iterations (p99 7-9; 30 and 300 stages), on the stationarity one
+            # at 300 stages and the complementarity one at 30. hpipm_tol=1e-8 (the default) solves the QP to
+            # ~3e-7 in the plan (the gradient is ~1e3, the slack's penalty, and speed mode's 1e-6 moved the
+            # converged plan by ~5e-6); 1e-5 saves one iteration (QP 0.80x at 30 stages, 0.78-0.85x at 300, same
+            # QPs replayed), with the plan ~1e-3 off the QP's solution and closed-loop costs within 0.09 % of
+            # 1e-8's: the default stays exact (a step is the QP's solution, as sqpmethod's is) and 1e-5 is the
+            # named "fast" setting of benchmarks/mpc_solve_time.py. Measured without gain (within 2 %, same QPs replayed): cond_pred_corr 0, mu0 1e2 (1 and 0.1
+            # no better), inf 1e4 for the clipped infinite bounds (1e12 stalls at iter_max), warm_start 1 even
+            # from the exact solution (HPIPM pushes its slacks 0.1 inside, and conic passes no multipliers);
+            # pred_corr 0 is 0.88x at the median but doubles the p99 iterations (7 -> 11).
             qp_opts: dict[str, Any] = {**lay.hpipm_structure(), "error_on_fail": False,
-                                       "hpipm": {"mode": "speed", "iter_max": qp_iter_max, "res_g_max": 1e-8}}
+                                       "hpipm": {"mode": "speed", "iter_max": qp_iter_max, "res_g_max": hpipm_tol,
+                                                 "res_m_max": hpipm_tol, **(hpipm_extra or {})}}
         else:
             qp_opts = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False,
                        "max_iter": qp_iter_max}

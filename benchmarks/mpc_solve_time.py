@@ -46,6 +46,8 @@ SETTINGS: dict[str, tuple[MPCConfig, dict]] = {
     "default": (MPCConfig(), {}),  # the real-time iteration: one Gauss-Newton QP step, HPIPM
     "rti-2": (MPCConfig(max_iter=2), {}),
     "rti-3": (MPCConfig(max_iter=3), {}),
+    # HPIPM stopped at 1e-5 (stationarity, complementarity) instead of 1e-8: one QP iteration fewer.
+    "fast": (MPCConfig(hpipm_tol=1e-5), {}),
     "converged": (MPCConfig.converged(), {}),  # the RTI's machinery to convergence
     "vm": (MPCConfig(codegen="vm"), {}),  # the RTI without compiled code
     "qrqp": (MPCConfig(qpsol="qrqp"), {}),
@@ -54,6 +56,7 @@ SETTINGS: dict[str, tuple[MPCConfig, dict]] = {
     "ipopt-1e-8": (MPCConfig(solver="ipopt", tol=1e-8), {}),  # the converged reference of --optimality
     # The paper's grid, 300 x 0.01 s, from an env whose preview has the same grid (no interpolation).
     "paper": (MPCConfig.paper(), PAPER_GRID),
+    "paper-fast": (MPCConfig.paper(hpipm_tol=1e-5), PAPER_GRID),
     "paper-sqp-rti": (MPCConfig.paper(solver="sqp-rti"), PAPER_GRID),
     "paper-ipopt": (MPCConfig.paper(solver="ipopt"), PAPER_GRID),
 }
