@@ -717,13 +717,14 @@ class ADRCMPCPolicy:
         steps = np.ones(n_envs, dtype=int)
         caps = np.where(cold, cfg.cold_max_iter or 50, cfg.max_iter or 1)
         active = (steps < caps) & (info[:, 7] > cfg.tol) & np.all(np.isfinite(info), axis=1)
-        if active.any():
-            iterate = rti.mapped("iterate", n_envs, cfg.batch_threads)
-            while active.any():
-                more, more_info = iterate(plans, p)
-                plans[active], info[active] = more[active], more_info[active]
-                steps[active] += 1
-                active &= (steps < caps) & (info[:, 7] > cfg.tol) & np.all(np.isfinite(info), axis=1)
+        while active.any():
+            # Only the envs still iterating: a cold start after one env's reset iterates 10-20 times, and mapping
+            # every env's QP for it made a sixth of the calls of residual training over the MPC.
+            idx = np.flatnonzero(active)
+            more, more_info = rti.mapped("iterate", len(idx), cfg.batch_threads)(plans[idx], p[idx])
+            plans[idx], info[idx] = more, more_info
+            steps[idx] += 1
+            active &= (steps < caps) & (info[:, 7] > cfg.tol) & np.all(np.isfinite(info), axis=1)
         wall = time.perf_counter() - t0
         actions = np.empty((n_envs, 2))
         usable = np.zeros(n_envs, dtype=bool)
