@@ -282,7 +282,7 @@ def baseline_levels(config: dict[str, Any], names: Sequence[str] = ("adrc-mpc", 
 
 
 def callbacks(config: dict[str, Any], out: Path, total: int, resume: bool = False) -> CallbackList:
-    """Progress bar, evaluation on held-out seeds (best model kept) and checkpoints."""
+    """Progress bar, evaluation on the evaluation seeds (best model kept) and checkpoints."""
     run = config["run"]
     n_envs = run["n_envs"]
     eval_env = normalize(make_eval_env(config), config, training=False)
@@ -373,8 +373,9 @@ def training_summary(config: dict[str, Any], out: Path, final_eval: bool) -> str
         if file.is_file():
             data = json.loads(file.read_text())["mean_return"]
             levels = " (" + ", ".join(f"{k} {v:.4g}" for k, v in data.items()) + " on the same episodes)"
-        lines.append(f"  evaluation on {config['run']['eval_episodes']} held-out seeds: last mean return "
-                     f"{t['last_eval_mean_return']:.4g}, best {t['best_eval_mean_return']:.4g}{levels}")
+        lines.append(f"  evaluation on {config['run']['eval_episodes']} evaluation seeds (from {EVAL_SEEDS[0]}, not the "
+                     f"benchmark's held-out ones): last mean return {t['last_eval_mean_return']:.4g}, best "
+                     f"{t['best_eval_mean_return']:.4g}{levels}")
     lines.append(f"  model: {out / 'model.zip'} (best: {out / 'best_model.zip'}), config: {out / 'config.json'}")
     if final_eval:
         lines.append(f"  final benchmark: {out / 'final_eval' / 'summary.md'}")
