@@ -354,7 +354,8 @@ NOISY = dict(scenario="random", disturbance="random", duration=1.5, observation_
 
 def test_compiled_and_numpy_noise_agree_over_blocks_and_autoresets(monkeypatch):
     """The compiled noise (kernel.LaneNoise) and the per-lane numpy draws, past a noise block (128 steps) and the
-    lanes' autoresets (150-step episodes): new episodes' generators are followed."""
+    lanes' autoresets (150-step episodes): new episodes' generators are followed, and the compiled noisy
+    observation (kernel.noisy_observation_head) is numpy's to rounding."""
     _compare_backends(monkeypatch, NOISY, steps=320)
 
 
@@ -378,6 +379,8 @@ def _compare_backends(monkeypatch, kwargs, steps):
     monkeypatch.setenv("WMR_GYM_NUMBA", "0")
     slow = _make_vec(5, **kwargs)
     assert (fast.physics_backend, slow.physics_backend) == ("numba", "numpy")
+    noisy = fast.unwrapped.settings.noisy
+    assert (fast.noise_backend, slow.noise_backend) == ("numba" if noisy else "numpy", "numpy")
     _assert_same(fast.reset(seed=5), slow.reset(seed=5), "reset")
     rng = np.random.default_rng(5)
     ends = 0

@@ -253,7 +253,7 @@ def compiled_plant(servo_object: Any, disturbance: Any, robot: RobotParams, one_
     floats) or :class:`KernelPlant` (arrays), or None where the kernel does not apply: numba absent, the
     environment variable ``WMR_GYM_NUMBA=0``, or a servo or disturbance other than the built-in ones
     (:func:`supports`). None means: step with :func:`wmr_gym.plant.advance`."""
-    if os.environ.get("WMR_GYM_NUMBA", "1") == "0" or not supports(servo_object, disturbance):
+    if not enabled() or not supports(servo_object, disturbance):
         return None
     return (OneRobotPlant if one_robot else KernelPlant)(servo_object, disturbance, robot)
 
@@ -498,6 +498,8 @@ class LaneNoise:
         self._servo_std = np.ascontiguousarray(servo_std if servo_std is not None else [0.0] * 2, dtype=float)
         self._bound = float(bound)
         self._draw = _noise_kernel()
+        #: The compiled noisy observation head (:func:`noisy_observation_head`), for the env that draws with this.
+        self.noisy_head = noisy_observation_head()
         self._no_observation = np.zeros((0, 1, 5))
         self._no_servo = np.zeros((0, 1, 1, 2))
 
@@ -513,9 +515,47 @@ class LaneNoise:
                    self._no_servo if servo_noise is None else servo_noise, self._servo_std, self._bound)
 
 
-def lane_noise(generators: Any, observation_std: Any, servo_std: Any, bound: float) -> LaneNoise | None:
-    """A :class:`LaneNoise` over ``generators``, or None where compiled code is off (numba absent or
-    ``WMR_GYM_NUMBA=0``): then draw with :func:`wmr_gym.rules.draw_noise_block` per lane."""
-    if not AVAILABLE or os.environ.get("WMR_GYM_NUMBA", "1") == "0":
-        return None
-    return LaneNoise(generators, observation_std, servo_std, bound)
+_NOISY_HEAD: Any = None
+
+
+def noisy_observation_head() -> Any:
+    """The compiled ``noisy_head(out, x, y, theta, v, w, reference, noise, phase)``: for every lane ``i``, the
+    observation's first 8 entries (:func:`wmr_gym.rules.observation_head`) from the measured pose and velocities,
+    ``state + noise[i, phase[i]]``, written into ``out[i, :8]``: the tracking error (2)-(3) of the noisy pose
+    (:func:`wmr_gym.model.tracking_error`, compiled from its source) and the head. Why: in numpy this second
+    tracking error and the noise's gather were the largest of the options' costs in the vector env (about 30 us
+    a step of 256 robots, against 3 us compiled). The angle error is not wrapped: the head holds its sine and
+    cosine only. Matches the numpy path to rounding.
+    """
+    global _NOISY_HEAD
+    if _NOISY_HEAD is None:
+        if not AVAILABLE:
+            raise RuntimeError("wmr_gym.kernel needs numba: pip install 'wmrtrack[fast]'")
+        from wmr_gym import rules
+
+        source_hash = _source_hash() + hashlib.sha256(Path(rules.__file__).read_bytes()).hexdigest()
+        for function in (model.tracking_error, rules.observation_head):
+            register_jitable(function)
+        tracking_error, observation_head = model.tracking_error, rules.observation_head
+
+        @numba.njit(cache=True)
+        def noisy_head(out, x, y, theta, v, w, reference, noise, phase):  # pragma: no cover - compiled
+            # source_hash is part of numba's cache key (a closure variable): a changed equation recompiles.
+            if len(source_hash) == 0:
+                return
+            for i in range(out.shape[0]):
+                k = phase[i]
+                error = tracking_error(x[i] + noise[i, k, 0], y[i] + noise[i, k, 1], theta[i] + noise[i, k, 2],
+                                       reference[i, 0], reference[i, 1], reference[i, 2], NB_OPS)
+                head = observation_head(error, v[i] + noise[i, k, 3], w[i] + noise[i, k, 4], reference[i, 3],
+                                        reference[i, 4], NB_OPS)
+                for j in range(8):
+                    out[i, j] = head[j]
+
+        _NOISY_HEAD = noisy_head
+    return _NOISY_HEAD
+
+
+def enabled() -> bool:
+    """Whether compiled code may run: numba installed and the environment variable ``WMR_GYM_NUMBA`` not "0"."""
+    return AVAILABLE and os.environ.get("WMR_GYM_NUMBA", "1") != "0"

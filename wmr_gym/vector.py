@@ -145,6 +145,11 @@ class WMRTrackVectorEnv(VectorEnv):
         self._kernel_plant = compiled_plant(self.servo, settings.disturbance, self.robot)
         #: Which implementation steps the physics: "numba" (:mod:`wmr_gym.kernel`) or "numpy".
         self.physics_backend = "numpy" if self._kernel_plant is None else "numba"
+        from wmr_gym.kernel import enabled
+
+        #: Which draws the noise and the noisy observation (where there is noise): "numba"
+        #: (:class:`wmr_gym.kernel.LaneNoise`) or "numpy"; fixed here, as the physics' backend is.
+        self.noise_backend = "numba" if settings.noisy and enabled() else "numpy"
         self._has_estimate = self.servo.has_estimate
         self._lanes = np.arange(n)
         self._rngs: list[np.random.Generator | None] = [None] * n
@@ -296,11 +301,13 @@ class WMRTrackVectorEnv(VectorEnv):
 
     def _compiled_noise(self) -> Any:
         """:class:`wmr_gym.kernel.LaneNoise` over the lanes' noise generators (placeholders until a lane's first
-        reset), or None without compiled code."""
-        from wmr_gym.kernel import lane_noise  # numba only where it is used
+        reset), or None where :attr:`noise_backend` is "numpy"."""
+        if self.noise_backend != "numba":
+            return None
+        from wmr_gym.kernel import LaneNoise  # numba only where it is used
 
         generators = [g if g is not None else np.random.default_rng(0) for g in self._noise_rngs]
-        return lane_noise(generators, self.settings.observation_noise, self.settings.servo_noise, rules.NOISE_SIGMAS)
+        return LaneNoise(generators, self.settings.observation_noise, self.settings.servo_noise, rules.NOISE_SIGMAS)
 
     def _draw_noise(self, lanes: Any) -> None:
         """The next block of each lane's noise, from the lane's own noise generator (the single env's blocks)."""
@@ -450,6 +457,10 @@ class WMRTrackVectorEnv(VectorEnv):
         obs = np.empty((n, self.observation_layout.size), dtype=np.float32)
         if self._observation_noise is None:
             head = rules.observation_head(self._error, s.v, s.w, ref[:, 3], ref[:, 4], rules.ARRAY_RULES)
+        elif self._lane_noise is not None:  # compiled: the measured pose's error and the head in one call
+            noisy_head = self._lane_noise.noisy_head
+            noisy_head(obs, s.x, s.y, s.theta, s.v, s.w, ref, self._observation_noise, self._step % rules.NOISE_BLOCK)
+            head = None
         else:
             # What the policy sees: the error of the measured pose and the measured velocities.
             noise = self._observation_noise[self._lanes, self._step % rules.NOISE_BLOCK]
@@ -457,7 +468,8 @@ class WMRTrackVectorEnv(VectorEnv):
                                                      ref[:, 0], ref[:, 1], ref[:, 2])
             head = rules.observation_head(error, s.v + noise[:, 3], s.w + noise[:, 4], ref[:, 3], ref[:, 4],
                                           rules.ARRAY_RULES)
-        np.stack(head, axis=1, out=obs[:, :8], casting="same_kind")
+        if head is not None:
+            np.stack(head, axis=1, out=obs[:, :8], casting="same_kind")
         rows = self._slot * (self.max_steps + 1)
         rows += self._step
         np.take(self._preview, rows, axis=0, out=obs[:, 8:])
@@ -539,6 +551,10 @@ class WMRTrackVectorEnv(VectorEnv):
             from wmr_gym.kernel import compiled_plant  # numba only where it is used
 
             self._kernel_plant = compiled_plant(self.servo, self.settings.disturbance, self.robot)
+        if self.noise_backend == "numba":
+            from wmr_gym.kernel import AVAILABLE  # unpickled where numba is not installed: numpy's draws
+
+            self.noise_backend = "numba" if AVAILABLE else "numpy"
         if self.settings.noisy and getattr(self, "_noise_rngs", None) is not None:
             self._lane_noise = self._compiled_noise()
 
