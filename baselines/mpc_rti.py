@@ -84,12 +84,11 @@ class RealTimeIteration:
     :param codegen: ``"auto"``, ``"c"`` or ``"vm"`` (see :func:`baselines.mpc_codegen.compile_functions`).
     :param name: prefix of the Functions and of the compiled library.
     :param hpipm_tol: HPIPM's stationarity and complementarity tolerances (``res_g_max``, ``res_m_max``).
-    :param hpipm_extra: further HPIPM options, over the ones set here (for measuring other settings).
     """
 
     def __init__(self, problem: Problem, horizon: HorizonExpressions, stage: ca.Function, fraction: float,
-                 qpsol: str, qp_iter_max: int, codegen: str, name: str = "wmr_rti", hpipm_tol: float = 1e-8,
-                 hpipm_extra: dict[str, Any] | None = None) -> None:
+                 qpsol: str, qp_iter_max: int, codegen: str, name: str = "wmr_rti",
+                 hpipm_tol: float = 1e-8) -> None:
         self.problem = problem
         lay = problem.layout
         ur, x0 = horizon.ur, horizon.x0
@@ -125,7 +124,7 @@ class RealTimeIteration:
             # pred_corr 0 is 0.88x at the median but doubles the p99 iterations (7 -> 11).
             qp_opts: dict[str, Any] = {**lay.hpipm_structure(), "error_on_fail": False,
                                        "hpipm": {"mode": "speed", "iter_max": qp_iter_max, "res_g_max": hpipm_tol,
-                                                 "res_m_max": hpipm_tol, **(hpipm_extra or {})}}
+                                                 "res_m_max": hpipm_tol}}
         else:
             qp_opts = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False,
                        "max_iter": qp_iter_max}
