@@ -498,8 +498,6 @@ class LaneNoise:
         self._servo_std = np.ascontiguousarray(servo_std if servo_std is not None else [0.0] * 2, dtype=float)
         self._bound = float(bound)
         self._draw = _noise_kernel()
-        #: The compiled noisy observation head (:func:`noisy_observation_head`), for the env that draws with this.
-        self.noisy_head = noisy_observation_head()
         self._no_observation = np.zeros((0, 1, 5))
         self._no_servo = np.zeros((0, 1, 1, 2))
 

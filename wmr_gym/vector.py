@@ -150,6 +150,7 @@ class WMRTrackVectorEnv(VectorEnv):
         #: Which draws the noise and the noisy observation (where there is noise): "numba"
         #: (:class:`wmr_gym.kernel.LaneNoise`) or "numpy"; fixed here, as the physics' backend is.
         self.noise_backend = "numba" if settings.noisy and enabled() else "numpy"
+        self._noisy_head = self._compiled_noisy_head()
         self._has_estimate = self.servo.has_estimate
         self._lanes = np.arange(n)
         self._rngs: list[np.random.Generator | None] = [None] * n
@@ -289,7 +290,7 @@ class WMRTrackVectorEnv(VectorEnv):
         self._plant = PlantParams(*(np.zeros(n) for _ in PlantParams._fields)) if settings.plant_differs else None
         self._plant_info = np.zeros((n, len(rules.RANDOMIZED_PARAMETERS)))
         self._noise_rngs: list[np.random.Generator | None] = [None] * n
-        self._lane_noise = self._compiled_noise() if settings.noisy else None
+        self._lane_noise = self._compiled_noise()
         self._observation_noise = (np.zeros((n, rules.NOISE_BLOCK, 5)) if settings.observation_noise is not None
                                    else None)
         self._servo_noise = (np.zeros((n, rules.NOISE_BLOCK, settings.substeps, 2)) if settings.servo_noise is not None
@@ -308,6 +309,15 @@ class WMRTrackVectorEnv(VectorEnv):
 
         generators = [g if g is not None else np.random.default_rng(0) for g in self._noise_rngs]
         return LaneNoise(generators, self.settings.observation_noise, self.settings.servo_noise, rules.NOISE_SIGMAS)
+
+    def _compiled_noisy_head(self) -> Any:
+        """:func:`wmr_gym.kernel.noisy_observation_head` where there is observation noise and :attr:`noise_backend`
+        is "numba", else None."""
+        if self.noise_backend != "numba" or self.settings.observation_noise is None:
+            return None
+        from wmr_gym.kernel import noisy_observation_head  # numba only where it is used
+
+        return noisy_observation_head()
 
     def _draw_noise(self, lanes: Any) -> None:
         """The next block of each lane's noise, from the lane's own noise generator (the single env's blocks)."""
@@ -457,9 +467,9 @@ class WMRTrackVectorEnv(VectorEnv):
         obs = np.empty((n, self.observation_layout.size), dtype=np.float32)
         if self._observation_noise is None:
             head = rules.observation_head(self._error, s.v, s.w, ref[:, 3], ref[:, 4], rules.ARRAY_RULES)
-        elif self._lane_noise is not None:  # compiled: the measured pose's error and the head in one call
-            noisy_head = self._lane_noise.noisy_head
-            noisy_head(obs, s.x, s.y, s.theta, s.v, s.w, ref, self._observation_noise, self._step % rules.NOISE_BLOCK)
+        elif self._noisy_head is not None:  # compiled: the measured pose's error and the head in one call
+            self._noisy_head(obs, s.x, s.y, s.theta, s.v, s.w, ref, self._observation_noise,
+                             self._step % rules.NOISE_BLOCK)
             head = None
         else:
             # What the policy sees: the error of the measured pose and the measured velocities.
@@ -542,7 +552,7 @@ class WMRTrackVectorEnv(VectorEnv):
         state = self.__dict__.copy()
         state["_renderers"] = []
         state["_kernel_plant"] = None
-        state["_lane_noise"] = None
+        state["_lane_noise"] = state["_noisy_head"] = None
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
@@ -555,8 +565,8 @@ class WMRTrackVectorEnv(VectorEnv):
             from wmr_gym.kernel import AVAILABLE  # unpickled where numba is not installed: numpy's draws
 
             self.noise_backend = "numba" if AVAILABLE else "numpy"
-        if self.settings.noisy and getattr(self, "_noise_rngs", None) is not None:
-            self._lane_noise = self._compiled_noise()
+        self._lane_noise = self._compiled_noise()
+        self._noisy_head = self._compiled_noisy_head()
 
 
 WMRTrackVectorEnv.__init__.__signature__ = rules.config_signature([  # type: ignore[attr-defined]
