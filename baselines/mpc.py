@@ -719,10 +719,14 @@ class ADRCMPCPolicy:
         active = (steps < caps) & (info[:, 7] > cfg.tol) & np.all(np.isfinite(info), axis=1)
         while active.any():
             # Only the envs still iterating: a cold start after one env's reset iterates 10-20 times, and mapping
-            # every env's QP for it made a sixth of the calls of residual training over the MPC.
+            # every env's QP for it made a sixth of the calls of residual training over the MPC. The mapped call's
+            # width is the next power of two (padded with repeats of an active env, whose columns are dropped), so
+            # at most log2(N) + 1 mapped Functions are ever built, none after the first few steps.
             idx = np.flatnonzero(active)
-            more, more_info = rti.mapped("iterate", len(idx), cfg.batch_threads)(plans[idx], p[idx])
-            plans[idx], info[idx] = more, more_info
+            width = min(n_envs, 1 << (len(idx) - 1).bit_length())
+            cols = np.resize(idx, width)
+            more, more_info = rti.mapped("iterate", width, cfg.batch_threads)(plans[cols], p[cols])
+            plans[idx], info[idx] = more[:len(idx)], more_info[:len(idx)]
             steps[idx] += 1
             active &= (steps < caps) & (info[:, 7] > cfg.tol) & np.all(np.isfinite(info), axis=1)
         wall = time.perf_counter() - t0
