@@ -359,6 +359,12 @@ def _array_run(name, disturbance, use_kernel, options):
         kwargs = dict(options)
         if options.get("servo_noise") is not None:
             kwargs["servo_noise"] = noise[k]
+        if options.get("servo_noise") == "block" and fast is not None:
+            # The vector env's way: each lane reads its own row (here a different one per lane) of a block in place.
+            rows = (k + np.arange(N_LANES)) % noise.shape[0]
+            block = np.zeros((N_LANES, noise.shape[0], 10, 2))
+            block[np.arange(N_LANES), rows] = noise[k]
+            kwargs["servo_noise"], kwargs["noise_phase"] = block, rows
         if fast is not None:
             fast.advance(state, params, v_c, w_c, t, 1e-3, 10, **kwargs)
         else:
@@ -376,6 +382,8 @@ OPTION_SETS = {
     "limit": {"torque_limit": (3.0, 2.5)},
     "noise": {"servo_noise": True},
     "all": {"plant": stack_plant_params(LANE_ROBOTS), "torque_limit": (3.0, 2.5), "servo_noise": True},
+    "all, noise block": {"plant": stack_plant_params(LANE_ROBOTS), "torque_limit": (3.0, 2.5),
+                         "servo_noise": "block"},
 }
 
 
@@ -389,9 +397,34 @@ def test_kernel_and_numpy_path_agree_with_every_option(name, disturbance, option
     assert np.allclose(fast[0], slow[0], rtol=1e-12, atol=1e-12)
     assert np.allclose(fast[1], slow[1], rtol=1e-12, atol=1e-12)
     assert np.array_equal(fast[2], slow[2])
-    if options in ("limit", "all"):
+    if options in ("limit", "all", "all, noise block"):
         assert fast[2].any()
         assert np.all(np.abs(fast[0][9]) <= 3.0) and np.all(np.abs(fast[0][10]) <= 2.5)
+
+
+@pytest.mark.skipif(not kernel.AVAILABLE, reason="numba not installed")
+def test_the_kernel_checks_its_inputs_again_when_they_change():
+    """The state's and true plants' arrays are checked once per set of arrays; a new, wrong one is still named."""
+    disturbance = disturbances.PaperDisturbance()
+    servo = servo_module.SERVOS["adrc"](ROBOT, ops=np)
+    state = PlantState(*(np.zeros(N_LANES) for _ in range(9)))
+    servo.reset(state.v.copy(), state.w.copy())
+    fast = kernel.KernelPlant(servo, disturbance, ROBOT)
+    plant = stack_plant_params(LANE_ROBOTS)
+    step = dict(params=np.zeros((0, N_LANES)), v_c=np.ones(N_LANES), w_c=np.zeros(N_LANES), t0=np.zeros(N_LANES),
+                dt=1e-3, substeps=2)
+    fast.advance(state, plant=plant, **step)
+    state.x = np.zeros(N_LANES, dtype=np.float32)
+    with pytest.raises(TypeError, match="PlantState.x"):
+        fast.advance(state, plant=plant, **step)
+    state.x = np.zeros(N_LANES)
+    with pytest.raises(ValueError, match="plant.m"):
+        fast.advance(state, plant=plant._replace(m=np.ones(N_LANES + 1)), **step)
+    block = np.zeros((N_LANES, 4, 2, 2))
+    with pytest.raises(ValueError, match="noise_phase"):
+        fast.advance(state, servo_noise=block, noise_phase=np.full(N_LANES, 4), **step)
+    with pytest.raises(ValueError, match="servo_noise"):
+        fast.advance(state, servo_noise=block[:, :, :1], noise_phase=np.zeros(N_LANES, int), **step)
 
 
 @pytest.mark.parametrize("name", ["adrc", "pi"])

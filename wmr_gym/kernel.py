@@ -101,7 +101,7 @@ def _make_kernel(source_hash: str) -> Any:
     def advance_kernel(x, y, th, v, w, tau1_out, tau2_out, varpi1_out, varpi2_out, tau_l_out, tau_r_out,
                        saturated_out, z1, z2, z3, z4, v_c, w_c, t0, params, dt, substeps, robot, servo_kind, gains,
                        disturbance_kind, disturbance_constants, has_plant, plant_m, plant_inertia, plant_d, plant_r,
-                       plant_L, limited, limit_l, limit_r, noisy, noise):  # pragma: no cover - compiled
+                       plant_L, limited, limit_l, limit_r, noisy, noise, phase):  # pragma: no cover - compiled
         # source_hash is part of numba's cache key (a closure variable): a changed equation recompiles.
         if len(source_hash) == 0:
             return
@@ -117,11 +117,12 @@ def _make_kernel(source_hash: str) -> Any:
             d = true.d
             tau1 = tau2 = p1 = p2 = tau_l = tau_r = 0.0
             saturated = False
+            row = phase[k] if noisy else 0
             for i in range(substeps):
                 t = t0[k] + i * dt
                 vm, wm = vk, wk
                 if noisy:
-                    vm, wm = vk + noise[k, i, 0], wk + noise[k, i, 1]
+                    vm, wm = vk + noise[k, row, i, 0], wk + noise[k, row, i, 1]
                 if servo_kind == 0:
                     tau1 = nlsef_force(vck, z1k, z2k, gains[0, 5], gains[0, 6], gains[0, 7], gains[0, 8], NB_OPS)
                     tau2 = nlsef_force(wck, z3k, z4k, gains[1, 5], gains[1, 6], gains[1, 7], gains[1, 8], NB_OPS)
@@ -210,12 +211,12 @@ def one_robot_kernel() -> Any:
         @numba.njit(cache=True)
         def advance_one(buf, saturated, params, dt, substeps, robot, servo_kind, gains, disturbance_kind,
                         disturbance_constants, has_plant, plant, limited, limit_l, limit_r, noisy,
-                        noise):  # pragma: no cover - compiled
+                        noise, phase):  # pragma: no cover - compiled
             advance_kernel(buf[0:1], buf[1:2], buf[2:3], buf[3:4], buf[4:5], buf[5:6], buf[6:7], buf[7:8],
                            buf[8:9], buf[9:10], buf[10:11], saturated, buf[11:12], buf[12:13], buf[13:14],
                            buf[14:15], buf[15:16], buf[16:17], buf[17:18], params, dt, substeps, robot, servo_kind,
                            gains, disturbance_kind, disturbance_constants, has_plant, plant[0:1], plant[1:2],
-                           plant[2:3], plant[3:4], plant[4:5], limited, limit_l, limit_r, noisy, noise)
+                           plant[2:3], plant[3:4], plant[4:5], limited, limit_l, limit_r, noisy, noise, phase)
 
         _ONE = advance_one
     return _ONE
@@ -260,7 +261,8 @@ def compiled_plant(servo_object: Any, disturbance: Any, robot: RobotParams, one_
 
 _STATE_FIELDS = ("x", "y", "theta", "v", "w", "tau1", "tau2", "varpi1", "varpi2", "tau_l", "tau_r")
 _EMPTY1 = np.zeros(0)
-_EMPTY3 = np.zeros((0, 0, 2))
+_EMPTY4 = np.zeros((0, 0, 0, 2))
+_PHASE0 = np.zeros(1, dtype=np.int64)
 
 
 def _float_array(name: str, value: Any, n: int) -> np.ndarray:
@@ -302,6 +304,8 @@ class KernelPlant(_CompiledPlant):
     def __init__(self, servo_object: servo.Servo, disturbance: disturbances.Disturbance, robot: RobotParams) -> None:
         super().__init__(servo_object, disturbance, robot)
         self._kernel = kernel()
+        self._checked_state: tuple[np.ndarray, ...] = ()
+        self._checked_plant: tuple[np.ndarray, ...] = ()
         # Compile (or load from the cache) now, on empty arrays, rather than in the first step.
         empty = types.SimpleNamespace(**{k: np.zeros(0) for k in _STATE_FIELDS},
                                       saturated=np.zeros(0, dtype=bool))
@@ -320,13 +324,16 @@ class KernelPlant(_CompiledPlant):
     def advance(self, state: PlantState, params: np.ndarray, v_c: np.ndarray, w_c: np.ndarray, t0: np.ndarray,
                 dt: float, substeps: int, plant: PlantParams | None = None,
                 torque_limit: tuple[float, float] | None = None,
-                servo_noise: np.ndarray | None = None) -> None:
+                servo_noise: np.ndarray | None = None, noise_phase: np.ndarray | None = None) -> None:
         """:func:`wmr_gym.plant.advance` with ``ops=numpy``, in place (``params`` is the ``(count, n)`` array).
 
         :param plant: the true plants, a :class:`wmr_gym.plant.PlantParams` of ``(n,)`` arrays (one robot per
             lane), or None for the nominal robot.
         :param torque_limit: ``(left, right)`` wheel torque limits [N m], the same for every lane, or None.
-        :param servo_noise: ``(n, substeps, 2)`` noise on the servo's measured ``(v, w)``, or None.
+        :param servo_noise: ``(n, substeps, 2)`` noise on the servo's measured ``(v, w)``, or None; with
+            ``noise_phase``, a block ``(n, rows, substeps, 2)`` of which lane ``k`` reads row ``noise_phase[k]``
+            (the vector env's pre-drawn blocks, read in place rather than gathered).
+        :param noise_phase: ``(n,)`` integers in ``[0, rows)``, or None.
 
         ``state`` is a :class:`wmr_gym.plant.PlantState` of float64 ``(n,)`` arrays; ``tau_l``, ``tau_r`` and the
         bool ``saturated`` are made arrays here if they are not yet.
@@ -342,43 +349,81 @@ class KernelPlant(_CompiledPlant):
         if not (isinstance(sat, np.ndarray) and sat.shape == (n,) and sat.dtype == np.bool_):
             state.saturated = np.zeros(n, dtype=bool)
         self._call(state, self._servo_arrays(n), params, v_c, w_c, t0, dt, substeps, plant, torque_limit,
-                   servo_noise)
+                   servo_noise, noise_phase)
 
-    def _call(self, state: Any, servo_arrays: list[np.ndarray], params: np.ndarray, v_c: np.ndarray,
-              w_c: np.ndarray, t0: np.ndarray, dt: float, substeps: int, plant: Any, torque_limit: Any,
-              servo_noise: Any) -> None:
-        for name in _STATE_FIELDS:
-            a = getattr(state, name)
+    def _state_arrays(self, state: Any) -> tuple[np.ndarray, ...]:
+        """The state's 11 float arrays and ``saturated``, checked once per set of arrays: a step passes the same
+        arrays as the last (the vector env keeps its state in place), so the check is an identity test then."""
+        arrays = tuple(getattr(state, name) for name in _STATE_FIELDS) + (state.saturated,)
+        last = self._checked_state
+        if len(last) == len(arrays) and all(a is b for a, b in zip(arrays, last)):
+            return arrays
+        for name, a in zip(_STATE_FIELDS, arrays):
             if not (isinstance(a, np.ndarray) and a.dtype == np.float64 and a.flags.c_contiguous
                     and a.flags.writeable):
                 raise TypeError(f"PlantState.{name} must be a writeable float64 array")
-        sat = state.saturated
+        sat = arrays[-1]
         if not (isinstance(sat, np.ndarray) and sat.dtype == np.bool_ and sat.flags.c_contiguous
                 and sat.flags.writeable):
             raise TypeError("PlantState.saturated must be a writeable bool array")
-        n = state.x.shape[0]
+        self._checked_state = arrays
+        return arrays
+
+    def _plant_arrays(self, plant: Any, n: int) -> tuple[np.ndarray, ...]:
+        """The true plants' ``(n,)`` arrays in the kernel's order, checked once per set of arrays (as the state's)."""
+        arrays = tuple(getattr(plant, f) for f in KernelRobot._fields)
+        last = self._checked_plant
+        if len(last) == len(arrays) and all(a is b for a, b in zip(arrays, last)) and arrays[0].shape == (n,):
+            return arrays
+        checked = tuple(_float_array(f"plant.{f}", a, n) for f, a in zip(KernelRobot._fields, arrays))
+        # Only arrays used as they are can be trusted by identity next time (a converted copy is new each call).
+        if all(a is b for a, b in zip(arrays, checked)):
+            self._checked_plant = arrays
+        return checked
+
+    def _call(self, state: Any, servo_arrays: list[np.ndarray], params: np.ndarray, v_c: np.ndarray,
+              w_c: np.ndarray, t0: np.ndarray, dt: float, substeps: int, plant: Any, torque_limit: Any,
+              servo_noise: Any, noise_phase: Any = None) -> None:
+        arrays = self._state_arrays(state)
+        n = arrays[0].shape[0]
         if plant is None:
             has_plant, plant_arrays = False, (_EMPTY1,) * 5
         else:
-            has_plant = True
-            plant_arrays = tuple(_float_array(f"plant.{f}", getattr(plant, f), n) for f in KernelRobot._fields)
+            has_plant, plant_arrays = True, self._plant_arrays(plant, n)
         if torque_limit is None:
             limited, limit_l, limit_r = False, 0.0, 0.0
         else:
             limited, (limit_l, limit_r) = True, (float(torque_limit[0]), float(torque_limit[1]))
         if servo_noise is None:
-            noisy, noise = False, _EMPTY3
+            noisy, noise, phase = False, _EMPTY4, _PHASE0
         else:
-            noisy, noise = True, np.ascontiguousarray(servo_noise, dtype=np.float64)
-            if noise.shape != (n, substeps, 2):
-                raise ValueError(f"servo_noise must have shape (num_envs, substeps, 2) = ({n}, {substeps}, 2), "
-                                 f"got {noise.shape}")
-        self._kernel(state.x, state.y, state.theta, state.v, state.w, state.tau1, state.tau2, state.varpi1,
-                     state.varpi2, state.tau_l, state.tau_r, state.saturated, *servo_arrays,
+            noisy, noise, phase = True, *_noise_rows(servo_noise, noise_phase, n, substeps)
+        self._kernel(*arrays, *servo_arrays,
                      np.ascontiguousarray(v_c, dtype=np.float64), np.ascontiguousarray(w_c, dtype=np.float64),
                      np.ascontiguousarray(t0, dtype=np.float64), np.ascontiguousarray(params, dtype=np.float64),
                      float(dt), int(substeps), self.robot, self.servo_kind, self.gains, self.disturbance_kind,
-                     self.constants, has_plant, *plant_arrays, limited, limit_l, limit_r, noisy, noise)
+                     self.constants, has_plant, *plant_arrays, limited, limit_l, limit_r, noisy, noise, phase)
+
+
+def _noise_rows(servo_noise: Any, noise_phase: Any, n: int, substeps: int) -> tuple[np.ndarray, np.ndarray]:
+    """The kernel's servo noise ``(n, rows, substeps, 2)`` and per-lane row ``(n,)`` from ``(n, substeps, 2)``
+    noise (one row) or from a block and its phase.
+
+    :raises ValueError: a shape that does not fit, or a phase outside the block.
+    """
+    noise = np.ascontiguousarray(servo_noise, dtype=np.float64)
+    if noise_phase is None:
+        if noise.shape != (n, substeps, 2):
+            raise ValueError(f"servo_noise must have shape (num_envs, substeps, 2) = ({n}, {substeps}, 2), "
+                             f"got {noise.shape}")
+        return noise.reshape(n, 1, substeps, 2), np.zeros(n, dtype=np.int64)
+    if noise.ndim != 4 or noise.shape[0] != n or noise.shape[2:] != (substeps, 2):
+        raise ValueError(f"servo_noise with noise_phase must have shape (num_envs, rows, substeps, 2) = ({n}, rows, "
+                         f"{substeps}, 2), got {noise.shape}")
+    phase = np.ascontiguousarray(noise_phase, dtype=np.int64)
+    if phase.shape != (n,) or (n and (phase.min() < 0 or phase.max() >= noise.shape[1])):
+        raise ValueError(f"noise_phase must be {n} integers in [0, {noise.shape[1]}), got {noise_phase!r}")
+    return noise, phase
 
 
 class OneRobotPlant(_CompiledPlant):
@@ -430,12 +475,12 @@ class OneRobotPlant(_CompiledPlant):
         else:
             limited, limit_l, limit_r = True, float(torque_limit[0]), float(torque_limit[1])
         if servo_noise is None:
-            noisy, noise = False, _EMPTY3
+            noisy, noise = False, _EMPTY4
         else:
-            noisy, noise = True, np.ascontiguousarray(servo_noise, dtype=np.float64).reshape(1, substeps, 2)
+            noisy, noise = True, np.ascontiguousarray(servo_noise, dtype=np.float64).reshape(1, 1, substeps, 2)
         self._kernel(buf, self._saturated, params, float(dt), int(substeps), self.robot, self.servo_kind, self.gains,
                      self.disturbance_kind, self.constants, has_plant, self._plant, limited, limit_l, limit_r, noisy,
-                     noise)
+                     noise, _PHASE0)
         (state.x, state.y, state.theta, state.v, state.w, state.tau1, state.tau2, state.varpi1, state.varpi2,
          state.tau_l, state.tau_r, *rest) = buf.tolist()
         self.servo.set_state(tuple(rest[:slots]))

@@ -142,6 +142,9 @@ class EnvConfig:
 
 
 CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(EnvConfig))
+#: The robustness conditions' keyword arguments (:data:`REALISTIC_CONDITIONS` sets each of them).
+ROBUSTNESS_FIELDS = ("plant_robot", "robot_randomization", "observation_noise", "servo_noise", "action_delay",
+                     "torque_limit")
 
 
 def config_signature(leading: Sequence[inspect.Parameter] = ()) -> inspect.Signature:
@@ -462,7 +465,9 @@ class CommandDelay:
     def __init__(self, delay: int, lanes: int | None = None) -> None:
         self.delay = delay
         self.queue = np.zeros((delay, 2) if lanes is None else (lanes, delay, 2))
-        self._rows = None if lanes is None else np.arange(lanes)
+        # Per lane, the flat index of its slot 0 in each of the queue's two columns (read and written by take/put:
+        # a third of the time of the (lanes, slot) fancy indexing at 256 lanes).
+        self._first = None if lanes is None else np.arange(lanes) * delay * 2
 
     def clear(self, lanes: Any = None) -> None:
         """Empty the ring (of ``lanes`` only, in the vector env): a new episode starts with nothing in flight."""
@@ -473,15 +478,17 @@ class CommandDelay:
 
     def push(self, v_c: Any, w_c: Any, step: Any) -> tuple[Any, Any]:
         """Queue the command given at ``step`` (an int, or per-lane steps) and return the one to apply now."""
-        slot = step % self.delay
-        if self._rows is None:
+        if self._first is None:
+            slot = step % self.delay
             applied = float(self.queue[slot, 0]), float(self.queue[slot, 1])
             self.queue[slot] = v_c, w_c
             return applied
-        out = self.queue[self._rows, slot]
-        self.queue[self._rows, slot, 0] = v_c
-        self.queue[self._rows, slot, 1] = w_c
-        return out[:, 0], out[:, 1]
+        flat = self.queue.reshape(-1)
+        index = self._first if self.delay == 1 else self._first + 2 * (step % self.delay)
+        applied_v, applied_w = flat.take(index), flat.take(index + 1)
+        flat.put(index, v_c)
+        flat.put(index + 1, w_c)
+        return applied_v, applied_w
 
 
 def reference_key(episode: Episode) -> Any:

@@ -398,16 +398,18 @@ class WMRTrackVectorEnv(VectorEnv):
         if self._delay is not None:
             v_c, w_c = self._delay.push(v_c, w_c, self._step)
         cost_start = self._cost(v_c, w_c)
-        servo_noise = None
-        if self._servo_noise is not None:
-            servo_noise = self._servo_noise[self._lanes, self._step % rules.NOISE_BLOCK]
-        options = dict(plant=self._plant, torque_limit=settings.torque_limit, servo_noise=servo_noise)
+        options = dict(plant=self._plant, torque_limit=settings.torque_limit)
         if self._kernel_plant is not None:
+            # The kernel reads each lane's row of its noise block in place.
+            phase = None if self._servo_noise is None else self._step % rules.NOISE_BLOCK
             self._kernel_plant.advance(s, self._params_array, v_c, w_c, self._t, settings.inner_dt, settings.substeps,
-                                       **options)
+                                       servo_noise=self._servo_noise, noise_phase=phase, **options)
         else:
+            servo_noise = None
+            if self._servo_noise is not None:
+                servo_noise = self._servo_noise[self._lanes, self._step % rules.NOISE_BLOCK]
             advance(s, self.servo, settings.disturbance, self._params, v_c, w_c, self._t,
-                    settings.inner_dt, settings.substeps, self.robot, np, **options)
+                    settings.inner_dt, settings.substeps, self.robot, np, servo_noise=servo_noise, **options)
         self._step += 1
         np.multiply(self._step, settings.control_dt, out=self._t)
         if settings.noisy:
