@@ -22,6 +22,7 @@ from typing import Any
 
 import tomllib
 
+from wmr_gym.rules import ROBUSTNESS_FIELDS
 from wmr_gym.validation import check_choice, check_nonnegative, check_positive, check_whole
 
 CONFIG_DIR = Path(__file__).parent / "configs"
@@ -58,6 +59,11 @@ class RunConfig:
     :param checkpoint_freq: env steps between checkpoints.
     :param critic_warmup_steps: env steps during which the actor stays at its initial weights.
     :param vec_env: ``native`` (the native vector env, default) or ``dummy`` (SB3's DummyVecEnv).
+    :param eval_conditions: the evaluation's robustness conditions, each a table of the env's robustness kwargs
+        (:data:`wmr_gym.rules.ROBUSTNESS_FIELDS`), those it leaves out off and the rest of the env as ``[env]`` says
+        (e.g. ``[{}, {torque_limit = 8.0}]``: the nominal robot, and the same with 8 N m motors). Every evaluation
+        runs ``eval_episodes`` episodes under each, on the same seeds, and the best model is the best on their
+        mean. Empty (default): the training's env as it is.
     """
 
     base: str = "adrc-mpc"
@@ -75,6 +81,7 @@ class RunConfig:
     checkpoint_freq: int = 50_000
     critic_warmup_steps: int = 0
     vec_env: str = "native"
+    eval_conditions: list[dict[str, Any]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         from baselines.policies import BASELINES
@@ -92,6 +99,15 @@ class RunConfig:
         self.n_envs = check_whole("[run] n_envs", self.n_envs, low=1, high=4096)
         self.critic_warmup_steps = check_whole("[run] critic_warmup_steps", self.critic_warmup_steps, low=0)
         self.vec_env = check_choice("[run] vec_env", self.vec_env, VEC_ENVS)
+        if not isinstance(self.eval_conditions, list) or not all(isinstance(c, dict) for c in self.eval_conditions):
+            raise ValueError("[run] eval_conditions must be a list of tables of robustness conditions (e.g. [{}, "
+                             f"{{torque_limit = 8.0}}]), got {self.eval_conditions!r}")
+        for i, condition in enumerate(self.eval_conditions):
+            unknown = sorted(set(condition) - set(ROBUSTNESS_FIELDS))
+            if unknown:
+                raise ValueError(f"[run] eval_conditions[{i}] has unknown key(s) {unknown}; valid keys (the env's "
+                                 f"robustness conditions): {list(ROBUSTNESS_FIELDS)}")
+        self.eval_conditions = [dict(c) for c in self.eval_conditions]
 
     @classmethod
     def from_table(cls, table: dict[str, Any], where: str = "[run]") -> "RunConfig":

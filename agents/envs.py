@@ -8,18 +8,20 @@ By default (``[run] vec_env = "native"``) a run's envs are the native vector env
 
 from __future__ import annotations
 
+import inspect
 import itertools
 from typing import Any, Iterable
 
 import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecMonitor, VecNormalize
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper, VecMonitor, VecNormalize
 
 import wmr_gym  # noqa: F401  (registers WMRTrack-v0)
 from agents.config import MODES
 from agents.residual import ResidualWrapper, VecResidualWrapper
 from agents.vec_adapter import make_native_vec_env
+from wmr_gym.rules import ROBUSTNESS_FIELDS
 
 #: Seeds of the held-out random references the training's EvalCallback uses; the benchmark's are
 #: :data:`agents.benchmark.HELD_OUT_SEEDS`. Training episodes come from the streams of seeds ``seed .. seed + n_envs``.
@@ -82,6 +84,7 @@ def make_native_env(config: dict[str, Any], n_envs: int, seed: int, training: bo
     :class:`VecResidualWrapper` in residual mode and in ``VecMonitor``; seeded ``seed + i``.
 
     :param training: False for evaluation envs (no residual penalty in the reward).
+    :param monitor: wrap in ``VecMonitor``.
     """
     run = config["run"]
     venv: VecEnv = make_native_vec_env(n_envs, **config["env"])
@@ -92,6 +95,98 @@ def make_native_env(config: dict[str, Any], n_envs: int, seed: int, training: bo
         venv = VecMonitor(venv)
     venv.seed(seed)
     return venv
+
+
+class ConcatVecEnv(VecEnvWrapper):
+    """Several VecEnvs of the same spaces side by side as one: env ``i`` of the whole is env ``i - offset`` of the
+    part it falls in. The training's evaluation runs one part per evaluation condition (``[run]
+    eval_conditions``), so the best model is chosen on all of them at once.
+
+    It is a ``VecEnvWrapper`` of its first part, so that SB3's ``sync_envs_normalization``, which walks the training
+    and evaluation envs' wrappers side by side, passes through it as through the training env's residual wrapper;
+    every ``VecEnv`` method is its own, over all parts.
+
+    :param parts: the VecEnvs, with observations and actions of the same shapes and dtypes; the whole has the first
+        part's spaces (the bounds of the observation may differ with the condition: the velocity bounds follow the
+        robot).
+    :raises ValueError: no parts, or parts whose shapes or dtypes differ.
+    """
+
+    def __init__(self, parts: list[VecEnv]) -> None:
+        if not parts:
+            raise ValueError("ConcatVecEnv needs at least one VecEnv")
+        first = parts[0]
+        for part in parts[1:]:
+            for name in ("observation_space", "action_space"):
+                a, b = getattr(part, name), getattr(first, name)
+                if a.shape != b.shape or a.dtype != b.dtype:
+                    raise ValueError(f"ConcatVecEnv's parts must have {name}s of the same shape and dtype, got "
+                                     f"{a.shape} {a.dtype} beside {b.shape} {b.dtype}")
+        self.parts = parts
+        self._bounds = np.cumsum([0] + [p.num_envs for p in parts])
+        self.venv = first
+        VecEnv.__init__(self, int(self._bounds[-1]), first.observation_space, first.action_space)
+        self.class_attributes = dict(inspect.getmembers(self.__class__))
+
+    def _split(self, indices: Any) -> list[tuple[VecEnv, list[int], list[int]]]:
+        """(part, its env indices, the positions in ``indices`` they came from) for each part touched."""
+        out = []
+        wanted = list(self._get_indices(indices))
+        for k, part in enumerate(self.parts):
+            lo, hi = int(self._bounds[k]), int(self._bounds[k + 1])
+            positions = [j for j, i in enumerate(wanted) if lo <= i < hi]
+            if positions:
+                out.append((part, [wanted[j] - lo for j in positions], positions))
+        return out
+
+    def _gather(self, indices: Any, call: Any) -> list[Any]:
+        wanted = list(self._get_indices(indices))
+        result: list[Any] = [None] * len(wanted)
+        for part, local, positions in self._split(indices):
+            for j, value in zip(positions, call(part, local)):
+                result[j] = value
+        return result
+
+    def reset(self) -> np.ndarray:
+        return np.concatenate([p.reset() for p in self.parts])
+
+    def step_async(self, actions: np.ndarray) -> None:
+        for k, part in enumerate(self.parts):
+            part.step_async(actions[self._bounds[k]:self._bounds[k + 1]])
+
+    def step_wait(self) -> Any:
+        results = [p.step_wait() for p in self.parts]
+        obs, rewards, dones, infos = zip(*results)
+        return (np.concatenate(obs), np.concatenate(rewards), np.concatenate(dones),
+                [info for part in infos for info in part])
+
+    def seed(self, seed: int | None = None) -> list[int | None]:
+        # Every part from the same seed (drawn once, as SB3 draws it, if None): each condition runs the same
+        # references, a paired comparison.
+        if seed is None:
+            seed = int(np.random.randint(0, np.iinfo(np.uint32).max, dtype=np.uint32))
+        return [s for p in self.parts for s in (p.seed(seed) or [seed] * p.num_envs)]
+
+    def close(self) -> None:
+        for part in self.parts:
+            part.close()
+
+    def get_images(self) -> Any:
+        return [image for part in self.parts for image in part.get_images()]
+
+    def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+        return self._gather(indices, lambda part, local: part.get_attr(attr_name, local))
+
+    def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+        for part, local, _ in self._split(indices):
+            part.set_attr(attr_name, value, local)
+
+    def env_method(self, method_name: str, *method_args: Any, indices: Any = None, **method_kwargs: Any) -> list[Any]:
+        return self._gather(indices, lambda part, local: part.env_method(method_name, *method_args, indices=local,
+                                                                         **method_kwargs))
+
+    def env_is_wrapped(self, wrapper_class: Any, indices: Any = None) -> list[bool]:
+        return self._gather(indices, lambda part, local: part.env_is_wrapped(wrapper_class, local))
 
 
 def make_vec_env(config: dict[str, Any], n_envs: int, seed: int, eval_seeds: Iterable[int] | None = None,
@@ -118,6 +213,35 @@ def make_vec_env(config: dict[str, Any], n_envs: int, seed: int, eval_seeds: Ite
 
     venv = DummyVecEnv([factory(i) for i in range(n_envs)])
     venv.seed(seed)
+    return venv
+
+
+def evaluation_configs(config: dict[str, Any]) -> list[dict[str, Any]]:
+    """The run configuration of each evaluation condition of ``[run] eval_conditions``: ``[env]`` without its
+    robustness conditions, then the condition's; the configuration as it is where there are none."""
+    conditions = config["run"].get("eval_conditions") or []
+    if not conditions:
+        return [config]
+    env = {k: v for k, v in config["env"].items() if k not in ROBUSTNESS_FIELDS}
+    return [{**config, "env": {**env, **condition}} for condition in conditions]
+
+
+def make_eval_env(config: dict[str, Any], seeds: Iterable[int]) -> VecEnv:
+    """The training's evaluation env, no residual penalty, for each evaluation condition (:func:`evaluation_configs`)
+    on the same ``seeds``, the conditions side by side in a :class:`ConcatVecEnv`, in ``VecMonitor``.
+
+    On the native path (``[run] vec_env = "native"``) one robot per seed and condition, so an evaluation of
+    ``len(seeds)`` episodes a condition runs one episode on each robot; on the ``dummy`` path one env per condition
+    cycling through the seeds.
+    """
+    seeds = list(seeds)
+    if config["run"].get("vec_env", "native") == "native":
+        parts = [make_native_env(c, len(seeds), seeds[0], training=False, monitor=False)
+                 for c in evaluation_configs(config)]
+    else:
+        parts = [make_vec_env(c, 1, seeds[0], eval_seeds=seeds) for c in evaluation_configs(config)]
+    venv = VecMonitor(parts[0] if len(parts) == 1 else ConcatVecEnv(parts))
+    venv.seed(seeds[0])
     return venv
 
 

@@ -40,7 +40,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from agents.algos import algo_class, make_model, zero_init_actor
 from agents.config import ALGOS, MODES, VEC_ENVS, RunConfig, load_config
-from agents.envs import EVAL_SEEDS, make_native_env, make_vec_env, normalize
+from agents.envs import EVAL_SEEDS, evaluation_configs, make_eval_env, make_native_env, make_vec_env, normalize
 from baselines.policies import BASELINES
 from wmr_gym.disturbances import DISTURBANCES
 
@@ -254,18 +254,9 @@ def eval_seeds(config: dict[str, Any]) -> tuple[int, ...]:
     return tuple(range(EVAL_SEEDS[0], EVAL_SEEDS[0] + int(config["run"]["eval_episodes"])))
 
 
-def make_eval_env(config: dict[str, Any]) -> Any:
-    """The evaluation env: on the native path one robot per evaluation seed (each evaluation runs one episode on
-    each), else a DummyVecEnv of one env cycling through the seeds; never a residual penalty."""
-    seeds = eval_seeds(config)
-    if config["run"].get("vec_env", "dummy") == "native":
-        return make_native_env(config, len(seeds), seeds[0], training=False)
-    return make_vec_env(config, 1, seeds[0], eval_seeds=seeds)
-
-
 def baseline_levels(config: dict[str, Any], names: Sequence[str] = ("adrc-mpc", "feedforward")) -> dict[str, float]:
-    """The baselines' mean return on the training evaluation's episodes (same seeds, env and control period), the
-    levels a learning curve is drawn against."""
+    """The baselines' mean return on the training evaluation's episodes (same seeds, conditions, env and control
+    period), the levels a learning curve is drawn against."""
     from stable_baselines3.common.evaluation import evaluate_policy
 
     from baselines.policies import make_baseline
@@ -273,11 +264,14 @@ def baseline_levels(config: dict[str, Any], names: Sequence[str] = ("adrc-mpc", 
     seeds = eval_seeds(config)
     levels = {}
     for name in names:
-        venv = make_native_env({**config, "mode": "command"}, len(seeds), seeds[0], training=False)
-        policy = make_baseline(name, venv.venv.vector_env)
-        mean, _ = evaluate_policy(policy, venv, n_eval_episodes=len(seeds), deterministic=True)
-        levels[name] = float(mean)
-        venv.close()
+        means = []
+        for condition in evaluation_configs(config):
+            venv = make_native_env({**condition, "mode": "command"}, len(seeds), seeds[0], training=False)
+            policy = make_baseline(name, venv.venv.vector_env)
+            mean, _ = evaluate_policy(policy, venv, n_eval_episodes=len(seeds), deterministic=True)
+            means.append(float(mean))
+            venv.close()
+        levels[name] = float(np.mean(means))
     return levels
 
 
@@ -285,9 +279,10 @@ def callbacks(config: dict[str, Any], out: Path, total: int, resume: bool = Fals
     """Progress bar, evaluation on the evaluation seeds (best model kept) and checkpoints."""
     run = config["run"]
     n_envs = run["n_envs"]
-    eval_env = normalize(make_eval_env(config), config, training=False)
+    eval_env = normalize(make_eval_env(config, eval_seeds(config)), config, training=False)
     evaluation = SeededEvalCallback(
-        eval_env, n_eval_episodes=run["eval_episodes"], eval_freq=max(1, run["eval_freq"] // n_envs),
+        eval_env, n_eval_episodes=run["eval_episodes"] * len(evaluation_configs(config)),
+        eval_freq=max(1, run["eval_freq"] // n_envs),
         best_model_save_path=str(out), log_path=str(out / "eval"), deterministic=True, verbose=0,
         callback_on_new_best=SaveVecNormalizeCallback(out / "best_vecnormalize.pkl"))
     if resume:
@@ -373,8 +368,10 @@ def training_summary(config: dict[str, Any], out: Path, final_eval: bool) -> str
         if file.is_file():
             data = json.loads(file.read_text())["mean_return"]
             levels = " (" + ", ".join(f"{k} {v:.4g}" for k, v in data.items()) + " on the same episodes)"
-        lines.append(f"  evaluation on {config['run']['eval_episodes']} evaluation seeds (from {EVAL_SEEDS[0]}, not the "
-                     f"benchmark's held-out ones): last mean return {t['last_eval_mean_return']:.4g}, best "
+        conditions = len(config["run"].get("eval_conditions") or [])
+        under = f" under each of {conditions} conditions" if conditions else ""
+        lines.append(f"  evaluation on {config['run']['eval_episodes']} evaluation seeds{under} (from {EVAL_SEEDS[0]}, "
+                     f"not the benchmark's held-out ones): last mean return {t['last_eval_mean_return']:.4g}, best "
                      f"{t['best_eval_mean_return']:.4g}{levels}")
     lines.append(f"  model: {out / 'model.zip'} (best: {out / 'best_model.zip'}), config: {out / 'config.json'}")
     if final_eval:

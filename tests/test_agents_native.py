@@ -175,6 +175,55 @@ def test_the_untrained_residual_agent_is_evaluated_first_and_equals_its_base(tmp
     assert float(np.mean(curve["results"][0])) == pytest.approx(base_return, rel=1e-5)
 
 
+def test_eval_conditions_evaluate_each_condition_on_the_same_seeds(tmp_path: Path) -> None:
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    from agents.envs import make_native_env
+    from baselines.policies import make_baseline
+
+    config = tiny("residual", "terminal")
+    config["env"].update(observation_noise=0.02)
+    config["run"]["eval_conditions"] = [{}, {"torque_limit": 2.0}]
+    out = train(config, tmp_path / "run", final_eval=False, progress=False, summary=False)
+    curve = np.load(out / "eval" / "evaluations.npz")
+    assert curve["results"].shape[1] == 4  # 2 episodes under each of 2 conditions
+    seeds = json.loads((out / "eval" / "baselines.json").read_text())["seeds"]
+    # The untrained agent is its base: each half is (28)'s return under its condition, the training's noise off.
+    for k, condition in enumerate([{}, {"torque_limit": 2.0}]):
+        env = {**{key: v for key, v in config["env"].items() if key != "observation_noise"}, **condition}
+        venv = make_native_env({**config, "mode": "command", "env": env}, 2, seeds[0], training=False)
+        expected, _ = evaluate_policy(make_baseline("terminal", venv.venv.vector_env), venv, n_eval_episodes=2)
+        assert float(np.mean(curve["results"][0][2 * k:2 * k + 2])) == pytest.approx(expected, rel=1e-5)
+    assert np.mean(curve["results"][0][:2]) != pytest.approx(np.mean(curve["results"][0][2:]), rel=1e-6)
+
+
+@pytest.mark.parametrize("conditions, match", [({"torque_limit": 2.0}, "list of tables"),
+                                               ([{"scenario": "circle"}], "scenario"), ([3], "list of tables")])
+def test_eval_conditions_are_checked(conditions: object, match: str) -> None:
+    with pytest.raises(ValueError, match=match) as info:
+        RunConfig(eval_conditions=conditions)
+    assert "eval_conditions" in str(info.value)
+
+
+def test_concat_vec_env_splits_and_joins_its_parts() -> None:
+    from agents.envs import ConcatVecEnv
+    from agents.vec_adapter import make_native_vec_env as native
+
+    a, b = native(2, **SHORT), native(3, **SHORT, torque_limit=2.0)
+    both = ConcatVecEnv([a, b])
+    assert both.num_envs == 5
+    both.seed(7)
+    obs = both.reset()
+    assert obs.shape == (5, a.observation_space.shape[0])
+    np.testing.assert_array_equal(obs[:2], obs[2:4])  # same seeds, same references: the start is the same
+    obs, rewards, dones, infos = both.step(np.zeros((5, 2), dtype=np.float32))
+    assert obs.shape[0] == rewards.shape[0] == dones.shape[0] == len(infos) == 5
+    assert both.get_attr("render_mode", [1, 3]) == [None, None]
+    with pytest.raises(ValueError, match="shape"):
+        ConcatVecEnv([a, native(2, **{**SHORT, "preview_steps": 5})])
+    both.close()
+
+
 def test_the_side_by_side_video_has_a_frame_per_tick(tmp_path: Path) -> None:
     pytest.importorskip("imageio_ffmpeg")
     import imageio_ffmpeg
