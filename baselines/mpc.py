@@ -63,6 +63,7 @@ QP_SOLVERS = ("auto", "hpipm", "qrqp")
 BATCH_MODES = ("auto", "loop", "map")
 TERMINAL_CONSTRAINTS = ("soft", "hard", "none")
 CODEGEN_MODES = ("auto", "c", "vm")
+QP_INTERFACES = ("auto", "direct", "conic")
 
 #: sqpmethod return statuses after which the iterate is a usable plan (the iteration cap is the RTI-like budget).
 _SQP_ACCEPTED = ("Solve_Succeeded", "Maximum_Iterations_Exceeded", "Search_Direction_Becomes_Too_Small")
@@ -119,6 +120,12 @@ class MPCConfig:
     :param codegen: ``"rti"``'s linearization: ``"auto"`` (default: C code generated and compiled once, cached in
         ``~/.cache/wmrtrack``; the CasADi VM, with one warning, where no C compiler exists), ``"c"`` (compiled or an
         error) or ``"vm"`` (never compile; same plans, slower).
+    :param qp_interface: how ``"rti"`` calls HPIPM: ``"auto"`` (default: ``"direct"`` where the linearization is
+        compiled code, else ``"conic"``; ``"conic"`` with one warning where the direct QP cannot be built),
+        ``"direct"`` (:mod:`baselines.hpipm_qp`: compiled against CasADi's HPIPM, its workspace kept between calls;
+        an error where it cannot be built) or ``"conic"`` (CasADi's plugin, which sets HPIPM's workspace up on every
+        call: at 30 stages a third of the QP's time). The same QP solutions either way (to the last bit where
+        compared). ``"direct"`` needs ``qpsol`` ``"hpipm"`` and compiled code; the other solvers ignore it.
     :param batch: how :meth:`ADRCMPCPolicy.predict` solves a batch: ``"loop"`` (one solver call per env),
         ``"map"`` (one call of the step Function mapped over the batch on ``batch_threads`` threads) or ``"auto"``
         (default: ``"map"`` for ``"rti"``, whose mapped step reports the same statistics as the loop, else
@@ -145,6 +152,7 @@ class MPCConfig:
     qp_tol: float = 1e-6
     hpipm_tol: float = 1e-8
     codegen: str = "auto"
+    qp_interface: str = "auto"
     batch: str = "auto"
     batch_threads: int = 2
 
@@ -159,6 +167,13 @@ class MPCConfig:
         check_choice("MPCConfig.batch", self.batch, BATCH_MODES)
         check_choice("MPCConfig.qpsol", self.qpsol, QP_SOLVERS)
         check_choice("MPCConfig.codegen", self.codegen, CODEGEN_MODES)
+        check_choice("MPCConfig.qp_interface", self.qp_interface, QP_INTERFACES)
+        if self.qp_interface == "direct" and self.resolved_qpsol != "hpipm":
+            raise ValueError(f"MPCConfig.qp_interface='direct' calls HPIPM; it needs qpsol 'hpipm' or 'auto', got "
+                             f"qpsol={self.qpsol!r} (use qp_interface 'auto' or 'conic')")
+        if self.qp_interface == "direct" and self.codegen == "vm":
+            raise ValueError("MPCConfig.qp_interface='direct' is compiled code; codegen='vm' never compiles (use "
+                             "codegen 'auto' or 'c', or qp_interface 'auto' or 'conic')")
         check_choice("MPCConfig.terminal_constraint", self.terminal_constraint, TERMINAL_CONSTRAINTS)
         put("batch_threads", check_whole("MPCConfig.batch_threads", self.batch_threads, low=1, high=256))
         put("qp_max_iter", check_whole("MPCConfig.qp_max_iter", self.qp_max_iter, low=1, high=100_000))
@@ -396,7 +411,7 @@ class ADRCMPCPolicy:
             horizon = build_horizon(robot, weights, n, dt, config.slack_weight, config.k1, config.k2)
             self._rti = RealTimeIteration(self._problem, horizon, stage_function(robot, weights, dt),
                                           self.control_dt / dt, self.qpsol, config.qp_max_iter, config.codegen,
-                                          hpipm_tol=config.hpipm_tol)
+                                          hpipm_tol=config.hpipm_tol, qp_interface=config.qp_interface)
         else:
             self._build_nlp()
         self._warm: list[_WarmStart] = []
@@ -410,6 +425,12 @@ class ADRCMPCPolicy:
     def compiled(self) -> bool:
         """Whether the real-time iteration runs compiled C (False: the CasADi VM, or another solver)."""
         return self._rti is not None and self._rti.compiled
+
+    @property
+    def direct_qp(self) -> bool:
+        """Whether the real-time iteration calls HPIPM directly (:mod:`baselines.hpipm_qp`; False: CasADi's
+        ``conic``, or another solver)."""
+        return self._rti is not None and self._rti.direct
 
     # --- pickling: the settings and the warm starts, never the solver ------------------------------------------
 

@@ -73,32 +73,44 @@ def compile_functions(functions: Sequence[ca.Function], prefix: str, mode: str =
             raise RuntimeError("MPCConfig.codegen='c' needs a C compiler (cc or gcc on the PATH, or CC); none found")
         _warn_vm("no C compiler found")
         return list(functions), False
-    name = f"{prefix}_gen"
-    gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+    gen = ca.CodeGenerator(f"{prefix}_gen.c", {"with_header": False})
     for f in functions:
         gen.add(f)
-    source = gen.dump()
-    key = hashlib.sha256("\n".join((ca.__version__, cc, *CFLAGS, source)).encode()).hexdigest()[:20]
-    directory = cache_dir()
-    library = directory / f"{prefix}_{key}.so"
-    if not library.exists():
-        try:
-            _compile(source, library, cc)
-        except (OSError, subprocess.CalledProcessError) as error:
-            if mode == "c":
-                raise RuntimeError(f"compiling the MPC's generated code failed: {error}") from error
-            _warn_vm(f"compiling the MPC's generated code failed ({error})")
-            return list(functions), False
+    try:
+        library = compile_library(gen.dump(), prefix, cc)
+    except (OSError, subprocess.CalledProcessError) as error:
+        if mode == "c":
+            raise RuntimeError(f"compiling the MPC's generated code failed: {error}") from error
+        _warn_vm(f"compiling the MPC's generated code failed ({error})")
+        return list(functions), False
     return [ca.external(f.name(), str(library)) for f in functions], True
 
 
-def _compile(source: str, library: Path, cc: str) -> None:
+def compile_library(source: str, prefix: str, cc: str, flags: Sequence[str] = (), libs: Sequence[str] = ()) -> Path:
+    """The shared library of C ``source``: from the cache, else compiled into it now.
+
+    :param prefix: a readable prefix of the library's file name.
+    :param cc: the compiler (see :func:`find_compiler`).
+    :param flags: compiler flags besides :data:`CFLAGS` (include directories).
+    :param libs: linker arguments after the source (libraries, their directories, rpaths).
+    :return: the library's path, ``<prefix>_<hash>.so`` in :func:`cache_dir`; the hash covers CasADi's version,
+        the compiler, every flag and the source.
+    :raises OSError, subprocess.CalledProcessError: the compiler could not run or failed.
+    """
+    key = hashlib.sha256("\n".join((ca.__version__, cc, *CFLAGS, *flags, *libs, source)).encode()).hexdigest()[:20]
+    library = cache_dir() / f"{prefix}_{key}.so"
+    if not library.exists():
+        _compile(source, library, cc, flags, libs)
+    return library
+
+
+def _compile(source: str, library: Path, cc: str, flags: Sequence[str], libs: Sequence[str]) -> None:
     """Compile ``source`` into ``library``, atomically (temporary name, then rename)."""
     library.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=library.parent) as tmp:
         c_file = Path(tmp) / "gen.c"
         c_file.write_text(source)
         out = Path(tmp) / library.name
-        subprocess.run([cc, *CFLAGS, str(c_file), "-o", str(out), "-lm"], check=True, capture_output=True,
-                       timeout=600)
+        subprocess.run([cc, *CFLAGS, *flags, str(c_file), "-o", str(out), *libs, "-lm"], check=True,
+                       capture_output=True, timeout=600)
         os.replace(out, library)

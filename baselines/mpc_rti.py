@@ -7,8 +7,9 @@ Each control step is one Gauss-Newton SQP step on the problem of :mod:`baselines
   slack terms), the cost's gradient, the Jacobian of the multiple-shooting gaps and of the (32)-(33) rows. One SX
   Function, code-generated to C and compiled (:mod:`baselines.mpc_codegen`); it needs the reference preview
   ``u_r`` but not the measured state.
-- **feedback**: embed the measured error as the bounds of ``dX_0``, solve the QP (CasADi ``conic``, HPIPM on the
-  stage structure by default), step ``w + dw``, and evaluate the new plan's cost and infeasibility.
+- **feedback**: embed the measured error as the bounds of ``dX_0``, solve the QP (HPIPM on the stage structure by
+  default, called directly with a workspace kept between calls (:mod:`baselines.hpipm_qp`), or through CasADi
+  ``conic``), step ``w + dw``, and evaluate the new plan's cost and infeasibility.
 
 Both phases and the acceptance figures run in one CasADi Function call (an MX graph around the compiled parts),
 so a control step costs one call from Python. The Gauss-Newton Hessian is positive semi-definite by
@@ -25,6 +26,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from baselines.hpipm_qp import direct_qp, warn_conic
 from baselines.mpc_codegen import compile_functions
 from baselines.mpc_problem import HorizonExpressions, PlanLayout, Problem, shift_matrices
 
@@ -84,11 +86,16 @@ class RealTimeIteration:
     :param codegen: ``"auto"``, ``"c"`` or ``"vm"`` (see :func:`baselines.mpc_codegen.compile_functions`).
     :param name: prefix of the Functions and of the compiled library.
     :param hpipm_tol: HPIPM's stationarity and complementarity tolerances (``res_g_max``, ``res_m_max``).
+    :param qp_interface: how HPIPM is called: ``"direct"`` (:mod:`baselines.hpipm_qp`: a compiled external Function
+        keeping HPIPM's workspace between calls; an error where it cannot be built), ``"conic"`` (CasADi's ``conic``
+        plugin, which sets HPIPM up on every call) or ``"auto"`` (direct where the linearization is compiled code,
+        else conic; conic, with one warning, where the direct QP cannot be built). Same QP solutions; ignored for
+        ``qpsol="qrqp"``.
     """
 
     def __init__(self, problem: Problem, horizon: HorizonExpressions, stage: ca.Function, fraction: float,
                  qpsol: str, qp_iter_max: int, codegen: str, name: str = "wmr_rti",
-                 hpipm_tol: float = 1e-8) -> None:
+                 hpipm_tol: float = 1e-8, qp_interface: str = "auto") -> None:
         self.problem = problem
         lay = problem.layout
         ur, x0 = horizon.ur, horizon.x0
@@ -128,7 +135,19 @@ class RealTimeIteration:
         else:
             qp_opts = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False,
                        "max_iter": qp_iter_max}
-        self.qp = ca.conic(f"{name}_qp", qpsol, {"h": hessian_sp, "a": jac_sp}, qp_opts)
+        #: Whether the QP is :mod:`baselines.hpipm_qp`'s direct HPIPM call (else CasADi's ``conic``).
+        self.direct = False
+        if qpsol == "hpipm" and (qp_interface == "direct" or (qp_interface == "auto" and self.compiled)):
+            try:
+                self.qp = direct_qp(f"{name}_qp_direct", lay.hpipm_structure(), hessian_sp, jac_sp,
+                                    qp_opts["hpipm"])
+                self.direct = True
+            except RuntimeError as error:
+                if qp_interface == "direct":
+                    raise
+                warn_conic(str(error))
+        if not self.direct:
+            self.qp = ca.conic(f"{name}_qp", qpsol, {"h": hessian_sp, "a": jac_sp}, qp_opts)
         self.nw, self.npar = lay.nw, 3 + ur.numel()
         self._mw, _ = shift_matrices(lay, fraction)
         #: Per step kind, ``(w_in, p) -> (w_lin, h, g, a, lba, uba, lbx, ubx)``: the linearization point and the QP.

@@ -1,5 +1,6 @@
 """The real-time iteration (baselines.mpc_rti): its QP step against sqpmethod's, its converged mode against IPOPT,
-compiled against VM code, its fallback, and the policy's pickling and process pools.
+the direct HPIPM QP against CasADi's conic one, compiled against VM code, its fallback, and the policy's pickling
+and process pools.
 
 Speed is measured by ``benchmarks/mpc_solve_time.py``, never here.
 """
@@ -125,6 +126,133 @@ def test_one_rti_step_per_control_step_by_default(rti: ADRCMPCPolicy) -> None:
     assert st.infeasibility < 1e-3 and np.isfinite(st.cost)
 
 
+# --- the direct HPIPM QP ---------------------------------------------------------------------------------------
+
+needs_compiler = pytest.mark.skipif(find_compiler() is None, reason="no C compiler: only the conic QP exists here")
+
+
+@pytest.fixture(scope="module")
+def conic() -> ADRCMPCPolicy:
+    return ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config=MPCConfig(qp_interface="conic"))
+
+
+@needs_compiler
+@pytest.mark.parametrize("kind", ["cold", "warm", "iterate"])
+def test_direct_qp_gives_the_conic_step(rti: ADRCMPCPolicy, conic: ADRCMPCPolicy, kind: str) -> None:
+    """HPIPM called with its workspace kept (baselines.hpipm_qp) solves the conic plugin's QP: the same step (to the
+    last bit where it was compared) and the same step statistics, multipliers' signs included (the dual residual
+    uses them)."""
+    assert rti.direct_qp and not conic.direct_qp
+    p = parameters(0.5, -0.3, 0.2, 1.0, 0.5)
+    w_in = np.asarray(rti._rti.cold(p[:3], p[3:])).ravel()
+    if kind != "cold":
+        w_in = np.asarray(rti._rti.iterate(w_in, p)[0]).ravel()
+    step = {"cold": "cold_step", "warm": "warm", "iterate": "iterate"}[kind]
+    (w_d, info_d), (w_c, info_c) = (getattr(policy._rti, step)(w_in, p) for policy in (rti, conic))
+    np.testing.assert_allclose(np.asarray(w_d).ravel(), np.asarray(w_c).ravel(), rtol=0, atol=1e-7)
+    info_d, info_c = np.asarray(info_d).ravel(), np.asarray(info_c).ravel()
+    np.testing.assert_allclose(info_d, info_c, rtol=1e-7, atol=1e-12)
+    assert info_d[5] < 1e-9 and info_d[6] < 1e-9  # a solved QP: the multipliers are conic's, signs included
+
+
+@needs_compiler
+def test_direct_qp_outputs_are_conics(rti: ADRCMPCPolicy, conic: ADRCMPCPolicy) -> None:
+    """The QP Functions alone: primal solution and both multipliers equal, and an ill-posed QP (lbx > ubx) fails the
+    call in both, as conic's input check does."""
+    p = parameters(1.0, 2.0, 0.5, 1.0, 0.75)
+    w_in = np.asarray(rti._rti.cold(p[:3], p[3:])).ravel()
+    names = ("w_lin", "h", "g", "a", "lba", "uba", "lbx", "ubx")
+    qp_in = dict(zip(names, rti._rti.linearization["cold"](w_in, p)))
+    del qp_in["w_lin"]
+    direct, reference = rti._rti.qp(**qp_in), conic._rti.qp(**qp_in)
+    for key in ("x", "lam_a", "lam_x"):
+        np.testing.assert_allclose(np.asarray(direct[key]), np.asarray(reference[key]), rtol=1e-9, atol=1e-9)
+    assert float(direct["stats"][0]) == 0 and float(direct["stats"][1]) == conic._rti.qp.stats()["iter_count"]
+    bad = dict(qp_in, lbx=ca.DM(qp_in["ubx"]) + 1.0)
+    for qp in (rti._rti.qp, conic._rti.qp):
+        with pytest.raises(RuntimeError):
+            qp(**bad)
+
+
+@needs_compiler
+def test_direct_and_conic_qp_give_the_same_closed_loop(rti: ADRCMPCPolicy, conic: ADRCMPCPolicy) -> None:
+    rti.reset(1), conic.reset(1)  # module-wide policies: start both episodes cold
+    a_direct, plans_direct = closed_loop(rti, steps=50)
+    a_conic, plans_conic = closed_loop(conic, steps=50)
+    np.testing.assert_allclose(a_direct, a_conic, rtol=0, atol=1e-6)
+    for p_d, p_c in zip(plans_direct, plans_conic):
+        np.testing.assert_allclose(p_d, p_c, atol=1e-7)
+
+
+@needs_compiler
+@pytest.mark.parametrize("threads", [1, 2])
+def test_direct_qp_mapped_batch_equals_per_env(threads: int) -> None:
+    """The direct QP in the mapped step (serial, and on threads: one HPIPM workspace per thread) gives the per-env
+    path's commands and plans."""
+    envs = [gym.make("WMRTrack-v0", scenario=s, duration=0.2) for s in ("circle", "parallel_parking", "regulation")]
+    mapped = ADRCMPCPolicy.from_env(envs[0], batch="map", batch_threads=threads)
+    single = ADRCMPCPolicy.from_env(envs[0])
+    assert mapped.direct_qp and single.direct_qp
+    obs = np.stack([env.reset(seed=0)[0] for env in envs])
+    singles = [pickle.loads(pickle.dumps(single)) for _ in envs]
+    for _ in range(10):
+        actions, _ = mapped.predict(obs)
+        for i, policy in enumerate(singles):
+            np.testing.assert_allclose(actions[i], policy.predict(obs[i])[0], rtol=0, atol=1e-7)
+            np.testing.assert_allclose(mapped.last_stats[i].states, policy.last_stats[0].states, atol=1e-9)
+        obs = np.stack([env.step(a)[0] for env, a in zip(envs, actions)])
+    assert mapped.fallbacks == 0
+
+
+def test_direct_qp_that_cannot_be_built_falls_back_to_conic_and_says_so_once(monkeypatch, rti: ADRCMPCPolicy
+                                                                              ) -> None:
+    import warnings
+
+    import baselines.hpipm_qp as hpipm_qp
+
+    monkeypatch.setattr(hpipm_qp, "find_compiler", lambda: None)
+    monkeypatch.setattr(hpipm_qp, "_warned_conic", False)
+    with pytest.warns(RuntimeWarning, match="needs a C compiler.*conic"):
+        policy = ADRCMPCPolicy(ROBOT, LAYOUT, 0.01)
+    assert not policy.direct_qp and policy.compiled == rti.compiled
+    rti.reset(1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ADRCMPCPolicy(ROBOT, LAYOUT, 0.01)  # a second policy: no second warning
+    with pytest.raises(RuntimeError, match="needs a C compiler"):
+        ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config=MPCConfig(qp_interface="direct"))
+    for obs in (observation(0.5, -0.3, 0.2, 1.0, 0.5), observation(0.49, -0.3, 0.2, 1.0, 0.5)):
+        a, _ = policy.predict(obs)
+        b, _ = rti.predict(obs, episode_start=[policy.last_stats[0].cold_start])
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-7)
+        np.testing.assert_allclose(policy.last_stats[0].states, rti.last_stats[0].states, atol=1e-7)
+
+
+@needs_compiler
+def test_direct_qp_policy_pickles_and_rebuilds_it() -> None:
+    policy = ADRCMPCPolicy(ROBOT, LAYOUT, 0.01)
+    obs = observation(0.2, 0.1, 0.0, 1.0, 0.3)
+    policy.predict(obs)
+    clone = pickle.loads(pickle.dumps(policy))
+    assert clone.direct_qp and clone.config.qp_interface == "auto"
+    np.testing.assert_array_equal(clone.predict(obs)[0], policy.predict(obs)[0])
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"qp_interface": "fast"}, r"qp_interface='fast'.*valid choices: \['auto', 'direct', 'conic'\]"),
+    ({"qp_interface": "direct", "qpsol": "qrqp"}, "qp_interface='direct'.*qpsol"),
+    ({"qp_interface": "direct", "codegen": "vm"}, "qp_interface='direct'.*codegen='vm'"),
+])
+def test_bad_qp_interface(kwargs: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        MPCConfig(**kwargs)
+
+
+def test_the_vm_and_qrqp_use_the_conic_qp() -> None:
+    assert not ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config=MPCConfig(codegen="vm")).direct_qp
+    assert not ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config=MPCConfig(qpsol="qrqp")).direct_qp
+
+
 # --- compiled code and the VM ----------------------------------------------------------------------------------
 
 
@@ -165,22 +293,24 @@ def test_compiled_code_is_cached_by_a_hash_of_the_problem(monkeypatch, tmp_path)
     monkeypatch.setenv("WMRTRACK_CACHE_DIR", str(tmp_path))
     ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config=MPCConfig(codegen="c"))
     libraries = sorted(tmp_path.glob("*.so"))
-    assert len(libraries) == 1
-    # Bounds (epsilon, hard or soft (33)) are inputs of the compiled code: the same library serves them.
+    # The linearization's library and the direct QP's.
+    assert len(libraries) == 2 and len(list(tmp_path.glob("*_qp_direct_*.so"))) == 1
+    # Bounds (epsilon, hard or soft (33)) are inputs of the compiled code: the same libraries serve them.
     ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config=MPCConfig(codegen="c", epsilon=1.0, terminal_constraint="hard"))
     assert sorted(tmp_path.glob("*.so")) == libraries
     # Another grid is another problem.
     ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config=MPCConfig(codegen="c", horizon_steps=20, horizon_dt=0.15))
-    assert len(list(tmp_path.glob("*.so"))) == 2
+    assert len(list(tmp_path.glob("*.so"))) == 4
 
 
 # --- the fallback ----------------------------------------------------------------------------------------------
 
 
-def test_a_failed_qp_falls_back_to_law_28_and_restarts_cold() -> None:
+@pytest.mark.parametrize("qp_interface", ["auto", "conic"])
+def test_a_failed_qp_falls_back_to_law_28_and_restarts_cold(qp_interface: str) -> None:
     """HPIPM capped at one iteration cannot solve the QP: its residuals reject the step, the command is (28)
-    projected onto the diamond, the failure is counted, and the next step starts cold."""
-    policy = ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config=MPCConfig(qp_max_iter=1))
+    projected onto the diamond, the failure is counted, and the next step starts cold (either QP interface)."""
+    policy = ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config=MPCConfig(qp_max_iter=1, qp_interface=qp_interface))
     obs = observation(1.0, 2.0, 0.5, 1.0, 0.75)
     for _ in range(2):
         action, _ = policy.predict(obs)
