@@ -13,7 +13,9 @@ Run: ``.venv/bin/python benchmarks/mpc_solve_time.py [--settings default sqp-rti
   batched ``predict`` looping over the envs (``loop``) or one call mapped over 2 threads (``map``).
 - Breakdown (``--breakdown``): where one ``predict`` of the default (and of ``paper``) goes, in microseconds (medians
   over a whole circle replayed without the env): the Python around the solve, the compiled preparation, the QP
-  (CasADi ``conic``: its interface and HPIPM), the compiled evaluation, and the rest of the step's MX graph.
+  (its interface and HPIPM), the compiled evaluation, and the rest of the step's MX graph.
+- QP interface (``--qp-interface``): the default's QP (HPIPM called directly, its workspace kept between calls) against
+  the same QP through CasADi's ``conic`` plugin (settings ``conic``, ``paper-conic``), interleaved episodes, ratios.
 - Optimality (``--optimality``): per paper scenario (circle, parking, regulation), the closed-loop cost
   (minus the episode return) of each setting against IPOPT solved to 1e-8 every step, and its median predict time.
 
@@ -48,6 +50,9 @@ SETTINGS: dict[str, tuple[MPCConfig, dict]] = {
     "rti-3": (MPCConfig(max_iter=3), {}),
     # HPIPM stopped at 1e-5 (stationarity, complementarity) instead of 1e-8: one QP iteration fewer.
     "fast": (MPCConfig(hpipm_tol=1e-5), {}),
+    # The same QP through CasADi's conic HPIPM plugin (which sets HPIPM's workspace up on every call) instead of
+    # the direct call with a persistent workspace (baselines/hpipm_qp.py): the same plans, bit for bit.
+    "conic": (MPCConfig(qp_interface="conic"), {}),
     "converged": (MPCConfig.converged(), {}),  # the RTI's machinery to convergence
     "vm": (MPCConfig(codegen="vm"), {}),  # the RTI without compiled code
     "qrqp": (MPCConfig(qpsol="qrqp"), {}),
@@ -57,12 +62,16 @@ SETTINGS: dict[str, tuple[MPCConfig, dict]] = {
     # The paper's grid, 300 x 0.01 s, from an env whose preview has the same grid (no interpolation).
     "paper": (MPCConfig.paper(), PAPER_GRID),
     "paper-fast": (MPCConfig.paper(hpipm_tol=1e-5), PAPER_GRID),
+    "paper-conic": (MPCConfig.paper(qp_interface="conic"), PAPER_GRID),
     "paper-sqp-rti": (MPCConfig.paper(solver="sqp-rti"), PAPER_GRID),
     "paper-ipopt": (MPCConfig.paper(solver="ipopt"), PAPER_GRID),
 }
 
 #: The setting each one's speed is compared with in the same run (the former default on the same grid).
 BASELINE = {name: ("paper-sqp-rti" if name.startswith("paper") else "sqp-rti") for name in SETTINGS}
+
+#: Per grid, the default (the direct HPIPM QP) and its twin through CasADi's conic plugin (--qp-interface).
+QP_TWINS = {"default": "conic", "paper": "paper-conic"}
 
 
 def run(name: str, scenario: str = "circle") -> dict:
@@ -162,7 +171,7 @@ def breakdown(name: str, repeat: int) -> dict:
     calls = {
         "step Function (one CasADi call)": lambda i: step(records[i][0], records[i][1]),
         "preparation (compiled)": lambda i: prepare(lin[i][0], records[i][1][3:]),
-        "QP (conic: interface and HPIPM)": lambda i: qp(*lin[i][1]),
+        "QP (interface and HPIPM)": lambda i: qp(*lin[i][1]),
         "evaluation (compiled)": lambda i: evaluate(records[i][2], records[i][1][:3], records[i][1][3:], row_ub,
                                                     sigma_ub),
     }
@@ -187,7 +196,7 @@ def breakdown(name: str, repeat: int) -> dict:
     parts = {part: float(np.median(t) * 1e6) for part, t in times.items()}
     parts["Python around the step"] = parts["predict"] - parts["step Function (one CasADi call)"]
     parts["rest of the step (MX graph, QP residuals)"] = parts["step Function (one CasADi call)"] - sum(
-        parts[k] for k in ("preparation (compiled)", "QP (conic: interface and HPIPM)", "evaluation (compiled)"))
+        parts[k] for k in ("preparation (compiled)", "QP (interface and HPIPM)", "evaluation (compiled)"))
     return parts
 
 
@@ -224,6 +233,30 @@ def speed_table(names: list[str], repeat: int) -> None:
               f"{r['max_constraint']:>9.6f} {r['rtf']:>6.1f}", flush=True)
 
 
+def qp_interface_table(names: list[str], repeat: int) -> None:
+    """The direct QP against the conic one on the same grid: ``repeat`` episodes each, interleaved (so a neighbour's
+    load on the shared machine shifts both alike), medians of the per-episode figures and their ratios."""
+    print(f"\n{'grid':<8} {'N':>4} {'predict':>8} {'conic':>7} {'ratio':>6} {'p99':>7} {'conic':>7} {'ratio':>6} "
+          f"{'cpu':>7} {'conic':>7} {'ratio':>6} {'cost':>12} {'conic cost':>12}   (ms, medians over {repeat} "
+          "interleaved episodes of the 30 s circle; ratio: direct / conic)")
+    for name in names:
+        twin = QP_TWINS[name]
+        runs: dict[str, list[dict]] = {name: [], twin: []}
+        for _ in range(repeat):
+            for setting in (name, twin):
+                runs[setting].append(run(setting))
+
+        def median(setting: str, key: str) -> float:
+            return float(np.median([r[key] for r in runs[setting]]))
+
+        cells = []
+        for key in ("median_ms", "p99_ms", "cpu_median_ms"):
+            direct, conic = median(name, key), median(twin, key)
+            cells.append(f"{direct:>8.3f} {conic:>7.3f} {direct / conic:>6.2f}")
+        print(f"{name:<8} {runs[name][0]['stages']:>4} " + " ".join(cells) +
+              f" {runs[name][0]['cost']:>12.8g} {runs[twin][0]['cost']:>12.8g}", flush=True)
+
+
 def optimality_table(names: list[str], repeat: int) -> None:
     scenarios = ("circle", "parallel_parking", "regulation")
     print(f"\n{'setting':<12} " + " ".join(f"{s + ' cost gap':>24}" for s in scenarios) +
@@ -247,6 +280,9 @@ def main() -> None:
     parser.add_argument("--batch-steps", type=int, default=100, help="timed steps per batch run")
     parser.add_argument("--breakdown", nargs="*", choices=[n for n, (c, _) in SETTINGS.items() if c.solver == "rti"],
                         help="also the per-part time of one predict of these settings (none given: default paper)")
+    parser.add_argument("--qp-interface", nargs="*", choices=list(QP_TWINS),
+                        help="also the direct HPIPM QP against CasADi's conic one on these grids, interleaved (none "
+                             "given: default paper)")
     parser.add_argument("--optimality", action="store_true",
                         help="also the cost-gap table against IPOPT to 1e-8 (several minutes)")
     parser.add_argument("--optimality-settings", nargs="*",
@@ -268,6 +304,8 @@ def main() -> None:
               f"{mapped[0]['fallbacks']}", flush=True)
     if args.breakdown is not None:
         breakdown_table(args.breakdown or ["default", "paper"], args.repeat)
+    if args.qp_interface is not None:
+        qp_interface_table(args.qp_interface or list(QP_TWINS), args.repeat)
     if args.optimality:
         optimality_table(args.optimality_settings, args.repeat)
 
