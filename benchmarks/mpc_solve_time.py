@@ -15,7 +15,8 @@ Run: ``.venv/bin/python benchmarks/mpc_solve_time.py [--settings default sqp-rti
   over a whole circle replayed without the env): the Python around the solve, the compiled preparation, the QP
   (its interface and HPIPM), the compiled evaluation, and the rest of the step's MX graph.
 - QP interface (``--qp-interface``): the default's QP (HPIPM called directly, its workspace kept between calls) against
-  the same QP through CasADi's ``conic`` plugin (settings ``conic``, ``paper-conic``), interleaved episodes, ratios.
+  the same QP through CasADi's ``conic`` plugin (settings ``conic``, ``paper-conic``), both policies timed on each
+  observation in turn, ratios.
 - Optimality (``--optimality``): per paper scenario (circle, parking, regulation), the closed-loop cost
   (minus the episode return) of each setting against IPOPT solved to 1e-8 every step, and its median predict time.
 
@@ -233,28 +234,56 @@ def speed_table(names: list[str], repeat: int) -> None:
               f"{r['max_constraint']:>9.6f} {r['rtf']:>6.1f}", flush=True)
 
 
+def paired_run(name: str, twin: str) -> dict:
+    """One circle episode with two settings of the same grid in the loop, each ``predict`` timed on the same
+    observation one after the other (in alternating order), so both see the machine in the same state (a shared
+    machine's load and its processor's speed change on scales of seconds); the env follows ``name``'s commands.
+
+    :return: per setting its median and p99 predict time [ms] and closed-loop cost, and the largest difference of
+        the two settings' commands.
+    """
+    (config, env_kwargs), (twin_config, _) = SETTINGS[name], SETTINGS[twin]
+    env = gym.make("WMRTrack-v0", scenario="circle", disturbance="paper", **env_kwargs)
+    policies = {name: ADRCMPCPolicy.from_env(env, config), twin: ADRCMPCPolicy.from_env(env, twin_config)}
+    times: dict[str, list[float]] = {name: [], twin: []}
+    costs = {name: 0.0, twin: 0.0}
+    obs, _ = env.reset(seed=0)
+    gap, done, k = 0.0, False, 0
+    while not done:
+        actions = {}
+        for setting in ((name, twin) if k % 2 == 0 else (twin, name)):
+            start = time.perf_counter()
+            actions[setting], _ = policies[setting].predict(obs)
+            times[setting].append(time.perf_counter() - start)
+        gap = max(gap, float(np.abs(actions[name] - actions[twin]).max()))
+        obs, reward, terminated, truncated, _ = env.step(actions[name])
+        costs[name] -= reward
+        done, k = terminated or truncated, k + 1
+    env.close()
+    result: dict = {"stages": config.horizon_steps, "command_gap": gap}
+    for setting, t in times.items():
+        ms = np.asarray(t[1:]) * 1e3  # without the cold first solve
+        result[setting] = {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99))}
+    result["cost"] = costs[name]
+    return result
+
+
 def qp_interface_table(names: list[str], repeat: int) -> None:
-    """The direct QP against the conic one on the same grid: ``repeat`` episodes each, interleaved (so a neighbour's
-    load on the shared machine shifts both alike), medians of the per-episode figures and their ratios."""
+    """The direct QP against the conic one on the same grid (:func:`paired_run`, ``repeat`` episodes): medians of the
+    per-episode figures and their ratios."""
     print(f"\n{'grid':<8} {'N':>4} {'predict':>8} {'conic':>7} {'ratio':>6} {'p99':>7} {'conic':>7} {'ratio':>6} "
-          f"{'cpu':>7} {'conic':>7} {'ratio':>6} {'cost':>12} {'conic cost':>12}   (ms, medians over {repeat} "
-          "interleaved episodes of the 30 s circle; ratio: direct / conic)")
+          f"{'cost':>12} {'max |du|':>9}   (ms, medians over {repeat} episodes of the 30 s circle, both settings' "
+          "predict on each observation in turn; ratio: direct / conic; du: the two settings' commands' difference)")
     for name in names:
         twin = QP_TWINS[name]
-        runs: dict[str, list[dict]] = {name: [], twin: []}
-        for _ in range(repeat):
-            for setting in (name, twin):
-                runs[setting].append(run(setting))
-
-        def median(setting: str, key: str) -> float:
-            return float(np.median([r[key] for r in runs[setting]]))
-
+        runs = [paired_run(name, twin) for _ in range(repeat)]
         cells = []
-        for key in ("median_ms", "p99_ms", "cpu_median_ms"):
-            direct, conic = median(name, key), median(twin, key)
+        for key in ("median_ms", "p99_ms"):
+            direct = float(np.median([r[name][key] for r in runs]))
+            conic = float(np.median([r[twin][key] for r in runs]))
             cells.append(f"{direct:>8.3f} {conic:>7.3f} {direct / conic:>6.2f}")
-        print(f"{name:<8} {runs[name][0]['stages']:>4} " + " ".join(cells) +
-              f" {runs[name][0]['cost']:>12.8g} {runs[twin][0]['cost']:>12.8g}", flush=True)
+        print(f"{name:<8} {runs[0]['stages']:>4} " + " ".join(cells) +
+              f" {runs[0]['cost']:>12.8g} {max(r['command_gap'] for r in runs):>9.1e}", flush=True)
 
 
 def optimality_table(names: list[str], repeat: int) -> None:
@@ -281,8 +310,8 @@ def main() -> None:
     parser.add_argument("--breakdown", nargs="*", choices=[n for n, (c, _) in SETTINGS.items() if c.solver == "rti"],
                         help="also the per-part time of one predict of these settings (none given: default paper)")
     parser.add_argument("--qp-interface", nargs="*", choices=list(QP_TWINS),
-                        help="also the direct HPIPM QP against CasADi's conic one on these grids, interleaved (none "
-                             "given: default paper)")
+                        help="also the direct HPIPM QP against CasADi's conic one on these grids, timed on each "
+                             "observation in turn (none given: default paper)")
     parser.add_argument("--optimality", action="store_true",
                         help="also the cost-gap table against IPOPT to 1e-8 (several minutes)")
     parser.add_argument("--optimality-settings", nargs="*",
