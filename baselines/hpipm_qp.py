@@ -2,10 +2,12 @@
 generated per problem and compiled against the CasADi wheel's own HPIPM and BLASFEO.
 
 CasADi's ``conic`` HPIPM interface creates HPIPM's dimensions, QP, solution, options and workspace on every call
-(five ``malloc`` s, the ``*_create`` of each, and the sparse-to-stage copies through generic projections): at 30
-stages that set-up is a third of a QP's time. The Function built here does the same solve with the set-up done
-once per memory (CasADi's checkout/release gives each thread its own, so a ``map(..., "thread")`` is safe) and the
-copies reduced to index maps of the problem's fixed sparsities, baked into the generated source.
+(five ``malloc`` s and the ``*_create`` of each) and copies the sparse inputs into the stage blocks through generic
+projections: per warm step 0.36 M instructions of the QP's 1.99 M at 30 stages (HPIPM's iterations 1.63 M), 3.5 M
+of 24 M at 300 (callgrind). The Function built here does the same solve with the set-up done once per memory
+(CasADi's checkout/release gives each thread its own, so a ``map(..., "thread")`` is safe) and the copies reduced
+to index maps of the problem's fixed sparsities, baked into the generated source: 0.125 M and 1.24 M instructions
+around HPIPM's, most of them HPIPM's own packing (``d_ocp_qp_set_all``).
 
 It is the conic interface's arithmetic step by step, so the QP's solution is the same (to the last bit on the
 problems tested): HPIPM's cost is half CasADi's (``Q = H / 2``, ``q = g / 2``, multipliers doubled back), the

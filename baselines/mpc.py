@@ -124,8 +124,9 @@ class MPCConfig:
         compiled code, else ``"conic"``; ``"conic"`` with one warning where the direct QP cannot be built),
         ``"direct"`` (:mod:`baselines.hpipm_qp`: compiled against CasADi's HPIPM, its workspace kept between calls;
         an error where it cannot be built) or ``"conic"`` (CasADi's plugin, which sets HPIPM's workspace up on every
-        call: at 30 stages a third of the QP's time). The same QP solutions either way (to the last bit where
-        compared). ``"direct"`` needs ``qpsol`` ``"hpipm"`` and compiled code; the other solvers ignore it.
+        call: a predict then takes 1.12x the direct one's instructions at 30 stages, 1.11x at 300). The same QP
+        solutions either way (to the last bit where compared). ``"direct"`` needs ``qpsol`` ``"hpipm"`` and
+        compiled code; the other solvers ignore it.
     :param batch: how :meth:`ADRCMPCPolicy.predict` solves a batch: ``"loop"`` (one solver call per env),
         ``"map"`` (one call of the step Function mapped over the batch on ``batch_threads`` threads) or ``"auto"``
         (default: ``"map"`` for ``"rti"``, whose mapped step reports the same statistics as the loop, else
