@@ -22,7 +22,7 @@ from typing import Any
 
 import tomllib
 
-from wmr_gym.rules import ROBUSTNESS_FIELDS
+from wmr_gym.rules import ROBUSTNESS_FIELDS, make_settings
 from wmr_gym.validation import check_choice, check_nonnegative, check_positive, check_whole
 
 CONFIG_DIR = Path(__file__).parent / "configs"
@@ -107,6 +107,10 @@ class RunConfig:
             if unknown:
                 raise ValueError(f"[run] eval_conditions[{i}] has unknown key(s) {unknown}; valid keys (the env's "
                                  f"robustness conditions): {list(ROBUSTNESS_FIELDS)}")
+            try:  # the values, as the env checks them (with the env's other defaults)
+                make_settings([], **condition)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"[run] eval_conditions[{i}]: {exc}") from None
         self.eval_conditions = [dict(c) for c in self.eval_conditions]
 
     @classmethod

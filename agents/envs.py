@@ -128,10 +128,23 @@ class ConcatVecEnv(VecEnvWrapper):
         VecEnv.__init__(self, int(self._bounds[-1]), first.observation_space, first.action_space)
         self.class_attributes = dict(inspect.getmembers(self.__class__))
 
+    def _wanted(self, indices: Any) -> list[int]:
+        """``indices`` as a list of env indices in ``[0, num_envs)``, negatives counted from the end.
+
+        :raises IndexError: an index outside ``[-num_envs, num_envs)``, naming it.
+        """
+        wanted = []
+        for i in self._get_indices(indices):
+            i = int(i)
+            if not -self.num_envs <= i < self.num_envs:
+                raise IndexError(f"indices: env index {i} is out of range for {self.num_envs} envs")
+            wanted.append(i % self.num_envs)
+        return wanted
+
     def _split(self, indices: Any) -> list[tuple[VecEnv, list[int], list[int]]]:
         """(part, its env indices, the positions in ``indices`` they came from) for each part touched."""
         out = []
-        wanted = list(self._get_indices(indices))
+        wanted = self._wanted(indices)
         for k, part in enumerate(self.parts):
             lo, hi = int(self._bounds[k]), int(self._bounds[k + 1])
             positions = [j for j, i in enumerate(wanted) if lo <= i < hi]
@@ -140,7 +153,7 @@ class ConcatVecEnv(VecEnvWrapper):
         return out
 
     def _gather(self, indices: Any, call: Any) -> list[Any]:
-        wanted = list(self._get_indices(indices))
+        wanted = self._wanted(indices)
         result: list[Any] = [None] * len(wanted)
         for part, local, positions in self._split(indices):
             for j, value in zip(positions, call(part, local)):
@@ -148,7 +161,9 @@ class ConcatVecEnv(VecEnvWrapper):
         return result
 
     def reset(self) -> np.ndarray:
-        return np.concatenate([p.reset() for p in self.parts])
+        obs = np.concatenate([p.reset() for p in self.parts])
+        self.reset_infos = [info for p in self.parts for info in p.reset_infos]
+        return obs
 
     def step_async(self, actions: np.ndarray) -> None:
         for k, part in enumerate(self.parts):
@@ -157,8 +172,19 @@ class ConcatVecEnv(VecEnvWrapper):
     def step_wait(self) -> Any:
         results = [p.step_wait() for p in self.parts]
         obs, rewards, dones, infos = zip(*results)
+        self.reset_infos = [info for p in self.parts for info in p.reset_infos]
         return (np.concatenate(obs), np.concatenate(rewards), np.concatenate(dones),
                 [info for part in infos for info in part])
+
+    def set_options(self, options: list[dict] | dict | None = None) -> None:
+        # A dict is every env's; a list is per env, sliced by part.
+        for k, part in enumerate(self.parts):
+            part.set_options(options[self._bounds[k]:self._bounds[k + 1]] if isinstance(options, list) else options)
+
+    render = VecEnv.render  # tiles get_images() of every part
+
+    def has_attr(self, attr_name: str) -> bool:
+        return all(part.has_attr(attr_name) for part in self.parts)
 
     def seed(self, seed: int | None = None) -> list[int | None]:
         # Every part from the same seed (drawn once, as SB3 draws it, if None): each condition runs the same
@@ -235,12 +261,15 @@ def make_eval_env(config: dict[str, Any], seeds: Iterable[int]) -> VecEnv:
     cycling through the seeds.
     """
     seeds = list(seeds)
-    if config["run"].get("vec_env", "native") == "native":
+    # The same default as the training env's (agents.train.build_model): a run saved before vec_env was a key ran
+    # on the dummy path.
+    if config["run"].get("vec_env", "dummy") == "native":
         parts = [make_native_env(c, len(seeds), seeds[0], training=False, monitor=False)
                  for c in evaluation_configs(config)]
-    else:
+        venv: VecEnv = VecMonitor(parts[0] if len(parts) == 1 else ConcatVecEnv(parts))
+    else:  # each part's envs are Monitor-wrapped already
         parts = [make_vec_env(c, 1, seeds[0], eval_seeds=seeds) for c in evaluation_configs(config)]
-    venv = VecMonitor(parts[0] if len(parts) == 1 else ConcatVecEnv(parts))
+        venv = parts[0] if len(parts) == 1 else ConcatVecEnv(parts)
     venv.seed(seeds[0])
     return venv
 

@@ -198,7 +198,8 @@ def test_eval_conditions_evaluate_each_condition_on_the_same_seeds(tmp_path: Pat
 
 
 @pytest.mark.parametrize("conditions, match", [({"torque_limit": 2.0}, "list of tables"),
-                                               ([{"scenario": "circle"}], "scenario"), ([3], "list of tables")])
+                                               ([{"scenario": "circle"}], "scenario"), ([3], "list of tables"),
+                                               ([{}, {"torque_limit": -1.0}], r"eval_conditions\[1\]: .*torque_limit")])
 def test_eval_conditions_are_checked(conditions: object, match: str) -> None:
     with pytest.raises(ValueError, match=match) as info:
         RunConfig(eval_conditions=conditions)
@@ -219,6 +220,10 @@ def test_concat_vec_env_splits_and_joins_its_parts() -> None:
     obs, rewards, dones, infos = both.step(np.zeros((5, 2), dtype=np.float32))
     assert obs.shape[0] == rewards.shape[0] == dones.shape[0] == len(infos) == 5
     assert both.get_attr("render_mode", [1, 3]) == [None, None]
+    assert both.get_attr("num_envs", -1) == [3]  # the second part's
+    with pytest.raises(IndexError, match="indices"):
+        both.get_attr("num_envs", 5)
+    assert len(both.reset_infos) == 5
     with pytest.raises(ValueError, match="shape"):
         ConcatVecEnv([a, native(2, **{**SHORT, "preview_steps": 5})])
     both.close()
