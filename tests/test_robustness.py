@@ -20,6 +20,7 @@ from agents.robustness import (
     run_robustness,
 )
 from wmr_gym.model import RobotParams
+from wmr_gym.rules import CONFIG_FIELDS, ROBUSTNESS_FIELDS
 
 SCENARIO_COST = {"circle": 2.0, "double_lane_change": 1e-6, "parallel_parking": 0.3, "regulation": 1.5,
                  "random (held out)": 0.5}
@@ -59,6 +60,8 @@ def test_conditions_and_levels_are_the_documented_data():
     assert by_name["realistic"].levels[1].env_kwargs == REALISTIC
     assert set(REALISTIC) == {"plant_robot", "robot_randomization", "observation_noise", "servo_noise",
                               "action_delay", "torque_limit"}
+    # The evaluation conditions of wmr-train ([run] eval_conditions) take exactly these keys.
+    assert set(ROBUSTNESS_FIELDS) == set(REALISTIC) and set(ROBUSTNESS_FIELDS) <= set(CONFIG_FIELDS)
     assert isinstance(REALISTIC["plant_robot"], RobotParams) and len(REALISTIC["observation_noise"]) == 5
     assert make_conditions(mass=(), delay=(), realistic=False)[0].name == "pose_noise"
 
