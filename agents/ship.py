@@ -10,6 +10,11 @@ wall time), ``eval/evaluations.npz`` (the learning curve), ``eval/baselines.json
 evaluation episodes), ``tensorboard.json`` (every TensorBoard scalar: first, last, min, max and 20 points) and
 ``recorded.json`` (the returns of two short check episodes at ship time, which the tests reproduce after
 reloading); a family gets ``README.md``, a table of its seeds. A run is a few hundred kB.
+
+``--seeds 5 --skip-untrained`` ships the first five seeds, in seed order, whose training evaluations beat the
+untrained agent's (the evaluation at step 0): a seed that never did is a failed training run, which a user would
+restart, and for a zero-initialised residual it ships the base itself. The rule reads only the training's own
+evaluation episodes (never the benchmark's), and the family's README names the seeds it skipped.
 """
 
 from __future__ import annotations
@@ -19,6 +24,8 @@ import json
 import shutil
 from pathlib import Path
 from typing import Any, Sequence
+
+import numpy as np
 
 from agents.benchmark import MODELS_DIR
 from agents.saved import WHICH, _model_files
@@ -88,7 +95,7 @@ def ship_run(run_dir: str | Path, name: str, which: str = "best", models_dir: st
     """Copy the ``which`` model of ``run_dir`` (with its statistics, config, learning curve and summaries) to
     ``models_dir/name``.
 
-    :raises ValueError: ``run_dir`` is not a finished run.
+    :raises ValueError: ``run_dir`` is not a run, or has not finished.
     """
     run = Path(run_dir)
     model, stats = _model_files(run, which)
@@ -97,6 +104,9 @@ def ship_run(run_dir: str | Path, name: str, which: str = "best", models_dir: st
     dest = Path(models_dir) / name
     (dest / "eval").mkdir(parents=True, exist_ok=True)
     config = json.loads((run / "config.json").read_text())
+    if "training" not in config:
+        raise ValueError(f"{str(run)!r} has not finished (its config.json has no training record yet); ship it "
+                         "when wmr-train has ended")
     save_without_optimizer_state(model, dest / "model.zip", config["algo"])
     if stats.is_file():
         shutil.copy2(stats, dest / "vecnormalize.pkl")
@@ -111,8 +121,55 @@ def ship_run(run_dir: str | Path, name: str, which: str = "best", models_dir: st
     return dest
 
 
-def family_readme(dest: Path) -> str:
-    """A markdown table of a family's shipped seeds: seed, env steps, wall time, steps/s, evaluation returns."""
+def beat_untrained(run: Path) -> bool:
+    """Whether a run's training evaluations ever beat the first one, at step 0 (the untrained agent).
+
+    :raises ValueError: the run has no learning curve, or it does not start with an evaluation at step 0.
+    """
+    path = Path(run) / "eval" / "evaluations.npz"
+    if not path.is_file():
+        raise ValueError(f"{str(run)!r} has no eval/evaluations.npz; --skip-untrained needs the training's evaluations")
+    with np.load(path) as data:
+        timesteps, returns = data["timesteps"], data["results"].mean(axis=1)
+    if len(timesteps) == 0 or timesteps[0] != 0:
+        raise ValueError(f"{str(path)!r} does not start with an evaluation at step 0, so it cannot tell whether the "
+                         "training beat the untrained agent; ship it without --skip-untrained")
+    return bool(len(returns) > 1 and returns[1:].max() > returns[0])
+
+
+def choose_runs(runs_dir: str | Path, seeds: int | None = None,
+                skip_untrained: bool = False) -> tuple[list[Path], list[Path]]:
+    """The seed runs of ``runs_dir`` to ship, in seed order, and the ones skipped because they never beat the
+    untrained agent (see :func:`beat_untrained`; only with ``skip_untrained``).
+
+    :param seeds: ship the first ``seeds`` runs that qualify (``None``: all of them).
+    :raises ValueError: no seed runs, an unfinished one, a bad ``seeds``, or fewer qualifying runs than ``seeds``.
+    """
+    if seeds is not None and seeds < 1:
+        raise ValueError(f"seeds must be a positive number of runs or None (all), got {seeds!r}")
+    runs = [d for d in Path(runs_dir).iterdir() if (d / "config.json").is_file()] if Path(runs_dir).is_dir() else []
+    if not runs:
+        raise ValueError(f"{str(runs_dir)!r} has no run directories (with config.json) to ship")
+    configs = {d: json.loads((d / "config.json").read_text()) for d in runs}
+    unfinished = [d.name for d in runs if "training" not in configs[d]]
+    if unfinished:
+        raise ValueError(f"{str(runs_dir)!r} has runs that have not finished (no training record in config.json): "
+                         f"{unfinished}; ship the family when wmr-train has ended for each")
+    runs.sort(key=lambda d: (configs[d].get("seed", 0), d.name))
+    chosen, skipped = [], []
+    for run in runs:
+        if seeds is not None and len(chosen) == seeds:
+            break
+        (chosen if not skip_untrained or beat_untrained(run) else skipped).append(run)
+    if seeds is not None and len(chosen) < seeds:
+        raise ValueError(f"{str(runs_dir)!r} has {len(chosen)} runs to ship, fewer than seeds={seeds} "
+                         f"(skipped, never beat the untrained agent: {[d.name for d in skipped]}); train more seeds")
+    return chosen, skipped
+
+
+def family_readme(dest: Path, skipped: Sequence[Path] = ()) -> str:
+    """A markdown table of a family's shipped seeds: seed, env steps, wall time, steps/s, evaluation returns; and
+    the seed runs left out because they never beat the untrained agent."""
     lines = [f"# {dest.name}", "", "| run | seed | env steps | wall time [s] | steps/s | best eval return | "
              "adrc-mpc on the same episodes | config |", "|---|---|---|---|---|---|---|---|"]
     for run in sorted(d for d in dest.iterdir() if (d / "config.json").is_file()):
@@ -125,23 +182,26 @@ def family_readme(dest: Path) -> str:
         lines.append(f"| {run.name} | {c.get('seed')} | {t.get('timesteps')} | {t.get('wall_time_s')} | "
                      f"{t.get('steps_per_s')} | {t.get('best_eval_mean_return', float('nan')):.4f} | "
                      f"{levels.get('adrc-mpc', float('nan')):.4f} | {source} |")
+    if skipped:
+        lines += ["", "Not shipped (`--skip-untrained`: no training evaluation beat the untrained agent's at step 0): "
+                  + ", ".join(f"{d.name} ({d})" for d in skipped) + "."]
     return "\n".join(lines) + "\n"
 
 
-def ship_family(runs_dir: str | Path, name: str, which: str = "best", models_dir: str | Path = MODELS_DIR) -> Path:
-    """Ship every seed run (a subdirectory with ``config.json``) of ``runs_dir`` as ``models_dir/name/<seed dir>``.
+def ship_family(runs_dir: str | Path, name: str, which: str = "best", models_dir: str | Path = MODELS_DIR,
+                seeds: int | None = None, skip_untrained: bool = False) -> Path:
+    """Ship the seed runs (subdirectories with ``config.json``) of ``runs_dir`` that :func:`choose_runs` picks as
+    ``models_dir/name/<seed dir>``, replacing what was there.
 
-    :raises ValueError: no seed runs in ``runs_dir``.
+    :raises ValueError: see :func:`choose_runs`.
     """
-    runs = sorted(d for d in Path(runs_dir).iterdir() if (d / "config.json").is_file())
-    if not runs:
-        raise ValueError(f"{str(runs_dir)!r} has no run directories (with config.json) to ship")
+    runs, skipped = choose_runs(runs_dir, seeds, skip_untrained)
     dest = Path(models_dir) / name
     if dest.is_dir():
         shutil.rmtree(dest)
     for run in runs:
         ship_run(run, f"{name}/{run.name}", which, models_dir)
-    (dest / "README.md").write_text(family_readme(dest))
+    (dest / "README.md").write_text(family_readme(dest, skipped))
     return dest
 
 
@@ -150,13 +210,21 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("run_dir", help="a run directory written by wmr-train, or a directory of seed runs")
     p.add_argument("name", help="the model's (or family's) directory name under agents/models")
     p.add_argument("--which", choices=WHICH, default="best", help="best (EvalCallback's) or final model")
+    p.add_argument("--seeds", type=int, help="for a directory of seed runs: ship the first N (in seed order) "
+                   "that qualify; default all")
+    p.add_argument("--skip-untrained", action="store_true",
+                   help="for a directory of seed runs: leave out a seed whose training evaluations never beat the "
+                        "untrained agent's (step 0)")
     args = p.parse_args(argv)
     try:
         run = Path(args.run_dir)
         if (run / "config.json").is_file():
+            if args.seeds is not None or args.skip_untrained:
+                p.error("--seeds and --skip-untrained choose among the seed runs of a directory; "
+                        f"{str(run)!r} is one run")
             print(ship_run(run, args.name, args.which))
         else:
-            print(ship_family(run, args.name, args.which))
+            print(ship_family(run, args.name, args.which, seeds=args.seeds, skip_untrained=args.skip_untrained))
     except ValueError as exc:
         p.error(str(exc))
 

@@ -6,11 +6,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytest.importorskip("stable_baselines3")
 from agents.benchmark import MODELS_DIR, shipped_models  # noqa: E402
-from agents.ship import CHECK_EPISODES, record_checks  # noqa: E402
+from agents.ship import CHECK_EPISODES, beat_untrained, choose_runs, record_checks  # noqa: E402
+from agents.ship import main as ship_main  # noqa: E402
 
 RUNS = sorted(p.parent for p in MODELS_DIR.glob("*/*/recorded.json"))
 
@@ -31,3 +33,52 @@ def test_a_shipped_agent_reproduces_its_recorded_returns(run: Path) -> None:
     config = json.loads((run / "config.json").read_text())
     assert config["training"]["timesteps"] > 0 and config["training"]["wall_time_s"] > 0
     assert (run / "eval" / "evaluations.npz").is_file() and (run / "tensorboard.json").is_file()
+
+
+def _fake_seed_run(root: Path, seed: int, curve: list[float], first_step: int = 0) -> Path:
+    run = root / f"seed{seed}"
+    (run / "eval").mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"seed": seed, "training": {"timesteps": 100 * len(curve)}}))
+    steps = np.arange(len(curve)) * 100 + first_step
+    np.savez(run / "eval" / "evaluations.npz", timesteps=steps, results=np.array(curve)[:, None] + [[-0.1, 0.1]],
+             ep_lengths=np.ones((len(curve), 2)))
+    return run
+
+
+def test_skip_untrained_ships_the_first_seeds_that_beat_step_0(tmp_path: Path) -> None:
+    # seed 1 only ever fell below its step-0 evaluation, seed 3 only equalled it; seed 10 sorts after seed 2.
+    curves = {0: [-1.0, -0.9], 1: [-1.0, -1.1, -1.2], 2: [-1.0, -1.0, -0.5], 3: [-1.0, -1.0], 10: [-1.0, -0.8],
+              11: [-1.0, -0.7]}
+    for seed, curve in curves.items():
+        _fake_seed_run(tmp_path, seed, curve)
+    chosen, skipped = choose_runs(tmp_path, seeds=3, skip_untrained=True)
+    assert [d.name for d in chosen] == ["seed0", "seed2", "seed10"]
+    assert [d.name for d in skipped] == ["seed1", "seed3"]
+    chosen, skipped = choose_runs(tmp_path)
+    assert [d.name for d in chosen] == ["seed0", "seed1", "seed2", "seed3", "seed10", "seed11"] and not skipped
+    assert beat_untrained(tmp_path / "seed11") and not beat_untrained(tmp_path / "seed3")
+    with pytest.raises(ValueError, match="fewer than seeds=5.*seed1.*train more seeds"):
+        choose_runs(tmp_path, seeds=5, skip_untrained=True)
+    with pytest.raises(ValueError, match="seeds must be a positive"):
+        choose_runs(tmp_path, seeds=0)
+    with pytest.raises(ValueError, match="no run directories"):
+        choose_runs(tmp_path / "seed0" / "eval")
+    (tmp_path / "seed11" / "config.json").write_text(json.dumps({"seed": 11}))  # wmr-train is still running
+    with pytest.raises(ValueError, match=r"have not finished.*\['seed11'\]"):
+        choose_runs(tmp_path, seeds=3, skip_untrained=True)
+
+
+def test_skip_untrained_needs_a_step_0_evaluation(tmp_path: Path) -> None:
+    _fake_seed_run(tmp_path, 0, [-1.0, -0.9], first_step=100)
+    with pytest.raises(ValueError, match="does not start with an evaluation at step 0"):
+        choose_runs(tmp_path, skip_untrained=True)
+    (tmp_path / "seed0" / "eval" / "evaluations.npz").unlink()
+    with pytest.raises(ValueError, match="has no eval/evaluations.npz"):
+        beat_untrained(tmp_path / "seed0")
+
+
+def test_ship_cli_rejects_seed_choice_for_one_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run = _fake_seed_run(tmp_path, 0, [-1.0, -0.9])
+    with pytest.raises(SystemExit):
+        ship_main([str(run), "x", "--skip-untrained"])
+    assert "--seeds and --skip-untrained choose among the seed runs" in capsys.readouterr().err
