@@ -183,8 +183,14 @@ def family_readme(dest: Path, skipped: Sequence[Path] = ()) -> str:
                      f"{t.get('steps_per_s')} | {t.get('best_eval_mean_return', float('nan')):.4f} | "
                      f"{levels.get('adrc-mpc', float('nan')):.4f} | {source} |")
     if skipped:
-        lines += ["", "Not shipped (`--skip-untrained`: no training evaluation beat the untrained agent's at step 0): "
-                  + ", ".join(f"{d.name} ({d})" for d in skipped) + "."]
+        lines += ["", "Trained and not shipped (`--skip-untrained`: no training evaluation beat the untrained agent's, "
+                  "the evaluation at step 0):", "", "| run | seed | step-0 eval return | best later eval return |",
+                  "|---|---|---|---|"]
+        for run in skipped:
+            with np.load(run / "eval" / "evaluations.npz") as data:
+                returns = data["results"].mean(axis=1)
+            seed = json.loads((run / "config.json").read_text()).get("seed")
+            lines.append(f"| {run.name} | {seed} | {returns[0]:.4f} | {returns[1:].max():.4f} |")
     return "\n".join(lines) + "\n"
 
 

@@ -11,7 +11,7 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 from agents.benchmark import MODELS_DIR, shipped_models  # noqa: E402
-from agents.ship import CHECK_EPISODES, beat_untrained, choose_runs, record_checks  # noqa: E402
+from agents.ship import CHECK_EPISODES, beat_untrained, choose_runs, family_readme, record_checks  # noqa: E402
 from agents.ship import main as ship_main  # noqa: E402
 
 RUNS = sorted(p.parent for p in MODELS_DIR.glob("*/*/recorded.json"))
@@ -54,6 +54,8 @@ def test_skip_untrained_ships_the_first_seeds_that_beat_step_0(tmp_path: Path) -
     chosen, skipped = choose_runs(tmp_path, seeds=3, skip_untrained=True)
     assert [d.name for d in chosen] == ["seed0", "seed2", "seed10"]
     assert [d.name for d in skipped] == ["seed1", "seed3"]
+    readme = family_readme(tmp_path, skipped)
+    assert "| seed1 | 1 | -1.0000 | -1.1000 |" in readme and "| seed3 | 3 | -1.0000 | -1.0000 |" in readme
     chosen, skipped = choose_runs(tmp_path)
     assert [d.name for d in chosen] == ["seed0", "seed1", "seed2", "seed3", "seed10", "seed11"] and not skipped
     assert beat_untrained(tmp_path / "seed11") and not beat_untrained(tmp_path / "seed3")
