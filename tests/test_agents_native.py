@@ -15,7 +15,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv  # noqa: E402
 
 import wmr_gym  # noqa: E402,F401
 from agents.config import RunConfig, load_config, resolve_tables  # noqa: E402
-from agents.residual import ResidualWrapper, VecResidualWrapper, combine_actions, residual_gate  # noqa: E402
+from agents.residual import (ResidualWrapper, VecResidualWrapper, combine_actions, make_base,  # noqa: E402
+                             residual_gate)
 from agents.train import main as train_main, train  # noqa: E402
 from agents.vec_adapter import make_native_vec_env  # noqa: E402
 from wmr_gym.observation import ObservationLayout  # noqa: E402
@@ -34,12 +35,25 @@ def tiny(mode: str, base: str = "terminal", n_envs: int = 2, vec_env: str = "nat
     return config
 
 
+def tiny_config_file(path: Path, mode: str) -> Path:
+    """:func:`tiny`'s sizes as a config file for the command line (the rest: the config tables' defaults)."""
+    path.write_text(f'algo = "ppo"\nmode = "{mode}"\n[run]\neval_freq = 32\neval_episodes = 2\n'
+                    'checkpoint_freq = 1_000_000\ncritic_warmup_steps = 0\n[env]\nduration = 1.0\n'
+                    '[hyperparams]\nn_steps = 16\nbatch_size = 32\nn_epochs = 1\n[policy_kwargs]\nnet_arch = [16, 16]\n')
+    return path
+
+
 @pytest.mark.parametrize("mode, base", [("command", "terminal"), ("residual", "terminal"), ("residual", "adrc-mpc")])
 def test_wmr_train_on_the_native_vector_env(tmp_path: Path, mode: str, base: str,
                                             capsys: pytest.CaptureFixture) -> None:
-    out = train(tiny(mode, base), tmp_path / "run", final_eval=False, progress=False)
+    out = tmp_path / "run"
+    argv = ["--algo", "ppo", "--mode", mode, "--config", str(tiny_config_file(tmp_path / "tiny.toml", mode)),
+            "--n-envs", "2", "--timesteps", "64", "--vec-env", "native", "--out", str(out), "--no-final-eval",
+            "--no-progress"]
+    train_main(argv + (["--base", base] if mode == "residual" else []))
     saved = json.loads((out / "config.json").read_text())
     assert saved["run"]["vec_env"] == "native" and saved["training"]["timesteps"] >= 64
+    assert saved["mode"] == mode and saved["run"]["n_envs"] == 2 and (mode == "command" or saved["run"]["base"] == base)
     levels = json.loads((out / "eval" / "baselines.json").read_text())["mean_return"]
     assert set(levels) == {"adrc-mpc", "feedforward"} and all(np.isfinite(v) for v in levels.values())
     assert np.load(out / "eval" / "evaluations.npz")["results"].shape[1] == 2
@@ -59,10 +73,19 @@ def test_batched_base_equals_the_per_env_base_action_for_action(base: str) -> No
     native = VecResidualWrapper(make_native_vec_env(n, **SHORT), base=base, residual_scale=scale, residual_gate=gate)
     single = DummyVecEnv([lambda: ResidualWrapper(gym.make("WMRTrack-v0", **SHORT), base=base, residual_scale=scale,
                                                   residual_gate=gate) for _ in range(n)])
+    # Each env's own base instance, fed the batch's observations, gives the batch's base actions bit for bit.
+    own = [make_base(base, gym.make("WMRTrack-v0", **SHORT)) for _ in range(n)]
+
+    def assert_own_bases_agree(obs: np.ndarray, starts: np.ndarray) -> None:
+        for k in range(n):
+            action, _ = own[k].predict(obs[k, :-2], episode_start=starts[k:k + 1], deterministic=True)
+            assert np.array_equal(np.asarray(action, np.float32).reshape(2), obs[k, -2:]), (k, action, obs[k, -2:])
+
     native.seed(7)
     single.seed(7)
     o1, o2 = native.reset(), single.reset()
     np.testing.assert_allclose(o1, o2, atol=1e-5)
+    assert_own_bases_agree(o1, np.ones(n, dtype=bool))
     rng = np.random.default_rng(1)
     ended = 0
     for _ in range(14):  # 6 steps an episode: two autoresets
@@ -71,8 +94,10 @@ def test_batched_base_equals_the_per_env_base_action_for_action(base: str) -> No
         single.step_async(a)
         o1, r1, d1, i1 = native.step_wait()
         o2, r2, d2, i2 = single.step_wait()
-        # The base's action is the observation's last two entries: the batch's equals each env's own base.
+        # The base's action is the observation's last two entries: the batch's equals each env's own base (up to
+        # the kernel's rounding against the single envs' plant, then exactly on the same observations).
         np.testing.assert_allclose(o1, o2, atol=1e-4)
+        assert_own_bases_agree(o1, d1)
         np.testing.assert_allclose(r1, r2, rtol=1e-4, atol=1e-7)
         assert np.array_equal(d1, d2)
         for k in np.flatnonzero(d1):

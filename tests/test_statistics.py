@@ -45,7 +45,9 @@ def test_add_scores_per_episode() -> None:
 @pytest.mark.filterwarnings("ignore::FutureWarning")
 def test_iqm_and_intervals_are_rliables_on_a_fixed_table() -> None:
     assert iqm(TABLE) == pytest.approx(metrics.aggregate_iqm(TABLE))
-    # The IQM is the mean of the middle half of the 15 scores (rliable trims 25 % each side).
+    # The IQM is the mean of the middle half of the 15 scores (rliable trims 25 % each side, 3 of 15):
+    # 0.99, 0.99, 1.00, 1.00, 1.00, 1.01, 1.01, 1.01, 1.02.
+    assert iqm(TABLE) == pytest.approx(9.03 / 9) == pytest.approx(np.sort(TABLE, axis=None)[3:12].mean())
     ours = iqm_interval({"agent": TABLE}, reps=500, seed=3)["agent"]
     assert iqm_interval({"agent": TABLE}, reps=500, seed=3)["agent"] == ours  # reproducible
     np.random.seed(3)  # rliable's bootstrap draws from numpy's global generator
