@@ -10,7 +10,9 @@ Run: ``.venv/bin/python benchmarks/mpc_solve_time.py [--settings default sqp-rti
   with the policy and the env in the loop, and the ratio of the median predict time to the former default
   (``sqp-rti``: ``sqpmethod`` capped at one iteration) measured in the same run.
 - Batch (``--batch``): env-steps/s of a native vector env of N robots with the policy in the loop, the policy's
-  batched ``predict`` looping over the envs (``loop``) or one call mapped over 2 threads (``map``).
+  batched ``predict`` looping over the envs (``loop``), one call mapped over 2 threads (``map``), or 2 worker
+  processes holding half the robots each (``procs``: the loop in each, stepped in lock step from this process
+  through pipes, as SB3's ``SubprocVecEnv`` would, the observations sent back every step).
 - Breakdown (``--breakdown``): where one ``predict`` of the default (and of ``paper``) goes, in microseconds (medians
   over a whole circle replayed without the env): the Python around the solve, the compiled preparation, the QP
   (its interface and HPIPM), the compiled evaluation, and the rest of the step's MX graph.
@@ -129,6 +131,56 @@ def run_batch(n_envs: int, batch: str, steps: int = 100) -> dict:
     # the cores is what the same work gives where the cores are free.
     return {"n_envs": n_envs, "batch": batch, "steps_per_s": n_envs * steps / wall,
             "steps_per_cpu_s": n_envs * steps / cpu, "fallbacks": policy.fallbacks}
+
+
+def _batch_worker(conn, n_envs: int, seed: int) -> None:
+    """One process of :func:`run_batch_processes`: a native vector env of ``n_envs`` robots and its ADRC+MPC
+    (``batch="loop"``), stepped once per message; it sends the observations back."""
+    vec = gym.make_vec("WMRTrack-v0", num_envs=n_envs, vectorization_mode="vector_entry_point", scenario="random",
+                       disturbance="random")
+    policy = ADRCMPCPolicy.from_env(vec, batch="loop")
+    obs, _ = vec.reset(seed=seed)
+    while conn.recv():
+        obs = vec.step(policy.predict(obs)[0])[0]
+        conn.send(obs)
+    conn.send(policy.fallbacks)
+    vec.close()
+
+
+def run_batch_processes(n_envs: int, steps: int = 100, processes: int = 2) -> dict:
+    """:func:`run_batch`'s figure with the robots split over ``processes`` worker processes, each looping over its
+    share; the step is timed from this process (send, step in every worker, receive the observations)."""
+    import multiprocessing as mp
+
+    if n_envs < processes:
+        return {"n_envs": n_envs, "batch": "procs", "steps_per_s": float("nan"), "fallbacks": 0}
+    ctx = mp.get_context("spawn")  # no fork of a process holding CasADi's threads
+    pipes, workers = [], []
+    for k, share in enumerate(np.array_split(np.arange(n_envs), processes)):
+        parent, child = ctx.Pipe()
+        worker = ctx.Process(target=_batch_worker, args=(child, len(share), int(share[0])), daemon=True)
+        worker.start()
+        pipes.append(parent)
+        workers.append(worker)
+
+    def step() -> None:
+        for conn in pipes:
+            conn.send(True)
+        for conn in pipes:
+            conn.recv()
+
+    for _ in range(2):  # the cold solves are not timed
+        step()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        step()
+    wall = time.perf_counter() - t0
+    fallbacks = 0
+    for conn, worker in zip(pipes, workers):
+        conn.send(False)
+        fallbacks += conn.recv()
+        worker.join()
+    return {"n_envs": n_envs, "batch": "procs", "steps_per_s": n_envs * steps / wall, "fallbacks": fallbacks}
 
 
 def breakdown(name: str, repeat: int) -> dict:
@@ -321,16 +373,21 @@ def main() -> None:
         speed_table(args.settings, args.repeat)
     if args.batch:
         print(f"\n{'envs':>5} {'loop env-steps/s':>17} {'map env-steps/s':>16} {'map/loop':>9} {'map per CPU-s':>14}"
+              f" {'procs env-steps/s':>18} {'procs/map':>10}"
               f"   (default setting, native vector env, random references and disturbances, {args.batch_steps} steps; "
-              "map: 2 threads; per CPU-s: env-steps per second of this process's CPU time)")
+              "map: 2 threads; per CPU-s: env-steps per second of this process's CPU time; procs: 2 processes)")
     for n_envs in args.batch:
-        loop = [run_batch(n_envs, "loop", args.batch_steps) for _ in range(args.repeat)]
-        mapped = [run_batch(n_envs, "map", args.batch_steps) for _ in range(args.repeat)]
+        loop, mapped, procs = [], [], []
+        for _ in range(args.repeat):  # interleaved, so a change of the machine's state hits all three alike
+            loop.append(run_batch(n_envs, "loop", args.batch_steps))
+            mapped.append(run_batch(n_envs, "map", args.batch_steps))
+            procs.append(run_batch_processes(n_envs, args.batch_steps))
         lo = float(np.median([x["steps_per_s"] for x in loop]))
         ma = float(np.median([x["steps_per_s"] for x in mapped]))
+        pr = float(np.median([x["steps_per_s"] for x in procs]))
         per_cpu = float(np.median([x["steps_per_cpu_s"] for x in mapped]))
-        print(f"{n_envs:>5} {lo:>17.0f} {ma:>16.0f} {ma / lo:>8.2f}x {per_cpu:>14.0f}   fallbacks {loop[0]['fallbacks']}/"
-              f"{mapped[0]['fallbacks']}", flush=True)
+        print(f"{n_envs:>5} {lo:>17.0f} {ma:>16.0f} {ma / lo:>8.2f}x {per_cpu:>14.0f} {pr:>18.0f} {pr / ma:>9.2f}x"
+              f"   fallbacks {loop[0]['fallbacks']}/{mapped[0]['fallbacks']}/{procs[0]['fallbacks']}", flush=True)
     if args.breakdown is not None:
         breakdown_table(args.breakdown or ["default", "paper"], args.repeat)
     if args.qp_interface is not None:
