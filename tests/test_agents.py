@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import importlib.util
 import json
 from pathlib import Path
 
@@ -157,8 +158,18 @@ def test_wrapper_info_and_observation() -> None:
 def test_benchmark_runs_on_a_tiny_suite(tmp_path: Path) -> None:
     models = shipped_models()
     assert models, "no shipped agent under agents/models"
-    benchmark_main(["--policy", "terminal", "--policy", str(models[0]), "--suite", "tiny", "--duration", "0.3",
-                    "--seeds", "20000", "--out", str(tmp_path)])
+    video = importlib.util.find_spec("imageio_ffmpeg") is not None
+    benchmark_main(["--policy", "terminal", "--policy", str(models[0]), "--suite", "tiny", "--duration", "0.4",
+                    "--seeds", "20000", "--out", str(tmp_path)] + (["--video"] if video else []))
+    if video:
+        import imageio_ffmpeg
+
+        videos = sorted((tmp_path / "videos").glob("*.mp4"))
+        assert [v.name for v in videos] == ["circle.mp4"]  # the paper scenarios only, not the random references
+        reader = imageio_ffmpeg.read_frames(str(videos[0]))
+        width, height = next(reader)["size"]
+        # ADRC+MPC, the terminal controller and the agent side by side; 0.4 s at 4x real time and 25 fps.
+        assert width > 2 * height and sum(1 for _ in reader) >= 2
     with open(tmp_path / "summary.csv") as f:
         summary = list(csv.DictReader(f))
     names = {r["policy"] for r in summary}
@@ -208,3 +219,4 @@ def test_critic_warmup_keeps_the_actor_at_the_base() -> None:
     callback.on_rollout_start()  # what the next rollout would start with
     assert float(model.policy.action_net.weight.detach().abs().max()) == 0.0
     assert float(model.policy.action_net.bias.detach().abs().max()) == 0.0
+
