@@ -19,8 +19,10 @@ RUNS = sorted(p.parent for p in MODELS_DIR.glob("*/*/recorded.json"))
 
 def test_the_shipped_families_have_five_seeds_or_more() -> None:
     families = {p.name: sorted(d.name for d in p.iterdir() if (d / "config.json").is_file()) for p in shipped_models()}
-    for name in ("ppo-residual-mpc", "ppo-residual-terminal", "ppo-command"):
-        assert len(families.get(name, [])) >= 5, (name, families.get(name))
+    # The three configurations, and every other shipped family too (the README reports each as 5 seeds).
+    assert {"ppo-residual-mpc", "ppo-residual-terminal", "ppo-command"} <= set(families), sorted(families)
+    for name, seeds in families.items():
+        assert len(seeds) >= 5, (name, seeds)
 
 
 @pytest.mark.parametrize("run", RUNS, ids=[f"{p.parent.name}/{p.name}" for p in RUNS])
