@@ -62,8 +62,9 @@ def test_wmr_train_on_the_native_vector_env(tmp_path: Path, mode: str, base: str
 
 
 def test_the_dummy_vec_env_path_still_trains(tmp_path: Path) -> None:
-    out = train(tiny("residual", n_envs=1, vec_env="dummy"), tmp_path / "run", final_eval=False, progress=False,
-                summary=False)
+    config = tiny("residual", n_envs=1, vec_env="dummy")
+    config["hyperparams"]["batch_size"] = 16  # one env's rollout of 16 steps
+    out = train(config, tmp_path / "run", final_eval=False, progress=False, summary=False)
     assert (out / "model.zip").is_file()
 
 
