@@ -121,8 +121,8 @@ def ship_run(run_dir: str | Path, name: str, which: str = "best", models_dir: st
     return dest
 
 
-def beat_untrained(run: Path) -> bool:
-    """Whether a run's training evaluations ever beat the first one, at step 0 (the untrained agent).
+def untrained_and_best_later(run: Path) -> tuple[float, float]:
+    """A run's mean evaluation return at step 0 (the untrained agent) and the best one after it (``-inf`` if none).
 
     :raises ValueError: the run has no learning curve, or it does not start with an evaluation at step 0.
     """
@@ -134,7 +134,16 @@ def beat_untrained(run: Path) -> bool:
     if len(timesteps) == 0 or timesteps[0] != 0:
         raise ValueError(f"{str(path)!r} does not start with an evaluation at step 0, so it cannot tell whether the "
                          "training beat the untrained agent; ship it without --skip-untrained")
-    return bool(len(returns) > 1 and returns[1:].max() > returns[0])
+    return float(returns[0]), float(returns[1:].max()) if len(returns) > 1 else float("-inf")
+
+
+def beat_untrained(run: Path) -> bool:
+    """Whether a run's training evaluations ever beat the first one, at step 0 (the untrained agent).
+
+    :raises ValueError: see :func:`untrained_and_best_later`.
+    """
+    untrained, best_later = untrained_and_best_later(run)
+    return best_later > untrained
 
 
 def choose_runs(runs_dir: str | Path, seeds: int | None = None,
@@ -187,10 +196,9 @@ def family_readme(dest: Path, skipped: Sequence[Path] = ()) -> str:
                   "the evaluation at step 0):", "", "| run | seed | step-0 eval return | best later eval return |",
                   "|---|---|---|---|"]
         for run in skipped:
-            with np.load(run / "eval" / "evaluations.npz") as data:
-                returns = data["results"].mean(axis=1)
+            untrained, best_later = untrained_and_best_later(run)
             seed = json.loads((run / "config.json").read_text()).get("seed")
-            lines.append(f"| {run.name} | {seed} | {returns[0]:.4f} | {returns[1:].max():.4f} |")
+            lines.append(f"| {run.name} | {seed} | {untrained:.4f} | {best_later:.4f} |")
     return "\n".join(lines) + "\n"
 
 
