@@ -112,12 +112,17 @@ def run(name: str, scenario: str = "circle") -> dict:
     }
 
 
+def _batch_env_and_policy(n_envs: int, batch: str) -> tuple:
+    """The batch table's native vector env of ``n_envs`` random references and its ADRC+MPC (default setting)."""
+    vec = gym.make_vec("WMRTrack-v0", num_envs=n_envs, vectorization_mode="vector_entry_point", scenario="random",
+                       disturbance="random")
+    return vec, ADRCMPCPolicy.from_env(vec, batch=batch)
+
+
 def run_batch(n_envs: int, batch: str, steps: int = 100) -> dict:
     """MPC in the loop of a native vector env of ``n_envs`` random references: env-steps/s of ``predict`` plus the
     vector env's step (``batch="loop"``: one solver call per env from Python; ``"map"``: one mapped call)."""
-    vec = gym.make_vec("WMRTrack-v0", num_envs=n_envs, vectorization_mode="vector_entry_point", scenario="random",
-                       disturbance="random")
-    policy = ADRCMPCPolicy.from_env(vec, batch=batch)
+    vec, policy = _batch_env_and_policy(n_envs, batch)
     obs, _ = vec.reset(seed=0)
     for _ in range(2):  # the cold solves (and building the mapped Functions) are not timed
         obs = vec.step(policy.predict(obs)[0])[0]
@@ -136,9 +141,7 @@ def run_batch(n_envs: int, batch: str, steps: int = 100) -> dict:
 def _batch_worker(conn, n_envs: int, seed: int) -> None:
     """One process of :func:`run_batch_processes`: a native vector env of ``n_envs`` robots and its ADRC+MPC
     (``batch="loop"``), stepped once per message; it sends the observations back."""
-    vec = gym.make_vec("WMRTrack-v0", num_envs=n_envs, vectorization_mode="vector_entry_point", scenario="random",
-                       disturbance="random")
-    policy = ADRCMPCPolicy.from_env(vec, batch="loop")
+    vec, policy = _batch_env_and_policy(n_envs, "loop")
     obs, _ = vec.reset(seed=seed)
     while conn.recv():
         obs = vec.step(policy.predict(obs)[0])[0]
@@ -156,7 +159,7 @@ def run_batch_processes(n_envs: int, steps: int = 100, processes: int = 2) -> di
         return {"n_envs": n_envs, "batch": "procs", "steps_per_s": float("nan"), "fallbacks": 0}
     ctx = mp.get_context("spawn")  # no fork of a process holding CasADi's threads
     pipes, workers = [], []
-    for k, share in enumerate(np.array_split(np.arange(n_envs), processes)):
+    for share in np.array_split(np.arange(n_envs), processes):  # the same references as run_batch's (seed + i)
         parent, child = ctx.Pipe()
         worker = ctx.Process(target=_batch_worker, args=(child, len(share), int(share[0])), daemon=True)
         worker.start()
