@@ -219,4 +219,3 @@ def test_critic_warmup_keeps_the_actor_at_the_base() -> None:
     callback.on_rollout_start()  # what the next rollout would start with
     assert float(model.policy.action_net.weight.detach().abs().max()) == 0.0
     assert float(model.policy.action_net.bias.detach().abs().max()) == 0.0
-
