@@ -20,6 +20,8 @@ def algo_class(algo: str) -> type[BaseAlgorithm]:
 
     :raises ValueError: unknown algorithm.
     """
+    if algo in ("bc", "dagger"):  # a distilled student is a PPO policy (agents.distill)
+        return PPO
     if algo == "tqc":
         from sb3_contrib import TQC
 

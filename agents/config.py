@@ -26,12 +26,15 @@ from wmr_gym.rules import ROBUSTNESS_FIELDS, make_settings
 from wmr_gym.validation import check_choice, check_nonnegative, check_positive, check_whole
 
 CONFIG_DIR = Path(__file__).parent / "configs"
-ALGOS = ("ppo", "sac", "td3", "tqc")
+#: ``bc`` and ``dagger`` distil a baseline into a PPO ``ActorCriticPolicy`` (:mod:`agents.distill`); their configs
+#: have a ``[distill]`` table, and their ``[hyperparams]`` are PPO's (for fine-tuning from the student).
+DISTILL_ALGOS = ("bc", "dagger")
+ALGOS = ("ppo", "sac", "td3", "tqc", *DISTILL_ALGOS)
 MODES = ("command", "residual")
 #: How training envs are vectorized: the native vector env behind SB3's VecEnv (default, fast), or SB3's
 #: DummyVecEnv of single envs.
 VEC_ENVS = ("native", "dummy")
-TOP_LEVEL_KEYS = ("algo", "mode", "run", "env", "hyperparams", "policy_kwargs")
+TOP_LEVEL_KEYS = ("algo", "mode", "run", "env", "hyperparams", "policy_kwargs", "distill")
 
 
 def _check_bool(name: str, value: Any) -> bool:
@@ -201,13 +204,22 @@ def resolve_tables(algo: str, mode: str, raw: dict[str, Any], where: str = "conf
         if not isinstance(raw.get(key, {}), dict):
             raise ValueError(f"{where}: [{key}] must be a table, got {raw[key]!r}")
     run = RunConfig.from_table(raw.get("run", {}))
-    return {
+    config = {
         "algo": algo, "mode": mode,
         "run": dataclasses.asdict(run),
         "env": check_env_table({**ENV_DEFAULTS, **raw.get("env", {})}),
         "hyperparams": check_hyperparams(algo, raw.get("hyperparams", {})),
         "policy_kwargs": check_policy_kwargs(algo, raw.get("policy_kwargs", {})),
     }
+    if algo in DISTILL_ALGOS:
+        from agents.distill import DistillConfig
+
+        if not isinstance(raw.get("distill", {}), dict):
+            raise ValueError(f"{where}: [distill] must be a table, got {raw['distill']!r}")
+        config["distill"] = dataclasses.asdict(DistillConfig.from_table(raw.get("distill", {}), algo))
+    elif "distill" in raw:
+        raise ValueError(f"{where}: [distill] is for --algo {' or '.join(DISTILL_ALGOS)}, not {algo}")
+    return config
 
 
 def load_config(algo: str, mode: str, path: str | Path | None = None) -> dict[str, Any]:

@@ -39,7 +39,7 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecNormalize
 
 from agents.algos import algo_class, make_model, zero_init_actor
-from agents.config import ALGOS, MODES, VEC_ENVS, RunConfig, load_config
+from agents.config import ALGOS, DISTILL_ALGOS, MODES, VEC_ENVS, RunConfig, load_config
 from agents.envs import EVAL_SEEDS, evaluation_configs, make_eval_env, make_native_env, make_vec_env, normalize
 from baselines.policies import BASELINES
 from wmr_gym.disturbances import DISTURBANCES
@@ -167,7 +167,7 @@ def _initialize_from(model: BaseAlgorithm, env: VecNormalize, source: str | Path
     from agents.saved import load_agent
 
     agent = load_agent(source)
-    if agent.config["algo"] != type(model).__name__.lower():
+    if algo_class(agent.config["algo"]) is not type(model):
         raise ValueError(f"--init-from {str(source)!r} is a {agent.config['algo']} agent; this run trains "
                          f"{type(model).__name__.lower()}")
     if agent.model.observation_space.shape != env.observation_space.shape:
@@ -315,6 +315,12 @@ def train(config: dict[str, Any], out: str | Path, resume: bool = False, final_e
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)  # the machine is shared: one core per training process
+    if config["algo"] in DISTILL_ALGOS:
+        from agents.distill import train_distilled
+
+        config = {**config, "command_line": sys.argv}
+        train_distilled(config, out, progress=progress)
+        return _finish(json.loads((out / "config.json").read_text()), out, final_eval, final_suite, summary)
     model, env = build_model(config, out, resume)
     total = int(config["run"]["timesteps"])
     config = {**config, "versions": _versions(), "command_line": sys.argv}
@@ -344,6 +350,12 @@ def train(config: dict[str, Any], out: str | Path, resume: bool = False, final_e
         config["training"]["last_eval_mean_return"] = float(np.mean(evaluation.evaluations_results[-1]))
         config["training"]["best_eval_mean_return"] = float(evaluation.best_mean_reward)
     _write_json(out / "config.json", config)
+    return _finish(config, out, final_eval, final_suite, summary)
+
+
+def _finish(config: dict[str, Any], out: Path, final_eval: bool, final_suite: Sequence[Any] | None,
+            summary: bool) -> Path:
+    """The final benchmark and the summary of a finished run."""
     if final_eval:
         from agents.benchmark import default_suite, run_benchmark
 
@@ -370,7 +382,8 @@ def training_summary(config: dict[str, Any], out: Path, final_eval: bool) -> str
             levels = " (" + ", ".join(f"{k} {v:.4g}" for k, v in data.items()) + " on the same episodes)"
         conditions = len(config["run"].get("eval_conditions") or [])
         under = f" under each of {conditions} conditions" if conditions else ""
-        lines.append(f"  evaluation on {config['run']['eval_episodes']} evaluation seeds{under} (from {EVAL_SEEDS[0]}, "
+        episodes = config.get("distill", config["run"])["eval_episodes"]
+        lines.append(f"  evaluation on {episodes} evaluation seeds{under} (from {EVAL_SEEDS[0]}, "
                      f"not the benchmark's held-out ones): last mean return {t['last_eval_mean_return']:.4g}, best "
                      f"{t['best_eval_mean_return']:.4g}{levels}")
     lines.append(f"  model: {out / 'model.zip'} (best: {out / 'best_model.zip'}), config: {out / 'config.json'}")
@@ -434,6 +447,9 @@ def main(argv: Sequence[str] | None = None) -> None:
                 p.error(f"argument --resume: takes only --timesteps (and --no-progress, --no-final-eval, --device); "
                         f"the run's config.json fixes {', '.join(ignored)}")
             config = json.loads((out / "config.json").read_text())
+            if config.get("algo") in DISTILL_ALGOS:
+                p.error(f"argument --resume: {str(out)!r} is a {config['algo']} run, which does not resume; train "
+                        "it again")
             if args.timesteps is not None:
                 config["run"]["timesteps"] = args.timesteps
         else:
