@@ -159,11 +159,25 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
 
     ## Info
 
-    ``t``, ``pose``, ``reference_pose``, ``reference_velocity``, ``tracking_error`` (true, ``theta_e`` wrapped to
-    ``(-pi, pi]``), ``command`` (the command applied, after any delay), ``constraint_value``, ``velocity`` (true),
-    ``wheel_torques`` (applied, [N m]), ``torque_saturated``, ``disturbance`` (the true ``varpi``),
-    ``action_clipped`` or ``command_projected``, with the ADRC servo ``disturbance_estimate`` (the ESO's ``z2``),
-    and with ``plant_robot`` or ``robot_randomization`` set ``plant_robot``: the true ``(m, I0, r, d, L)``.
+    After ``reset`` and every ``step`` (the true state, not the measured one):
+
+    | key | meaning |
+    |---|---|
+    | ``t`` | time [s] |
+    | ``pose`` | the robot's pose ``(x, y, theta)`` |
+    | ``reference_pose`` | the reference pose ``(x_r, y_r, theta_r)`` |
+    | ``reference_velocity`` | the reference velocities ``(v_r, w_r)`` |
+    | ``tracking_error`` | ``(x_e, y_e, theta_e)`` of (2)-(3), ``theta_e`` wrapped to ``(-pi, pi]`` |
+    | ``command`` | the command ``(v_c, w_c)`` applied, after any delay |
+    | ``constraint_value`` | ``abs(v_c)/a + abs(w_c)/b`` of the applied command (the diamond (25) is ``<= 1``) |
+    | ``velocity`` | the robot's velocities ``(v, w)`` |
+    | ``wheel_torques`` | the applied wheel torques ``(tau_l, tau_r)`` [N m] |
+    | ``torque_saturated`` | whether ``torque_limit`` clipped a torque during the step |
+    | ``disturbance`` | the true disturbance ``varpi`` |
+    | ``action_clipped`` | ``action_mode="normalized"``: whether the action was clipped to ``[-1, 1]`` |
+    | ``command_projected`` | ``action_mode="velocity"``: whether the command was projected onto the diamond |
+    | ``disturbance_estimate`` | ADRC servo only: the ESO's estimate ``z2`` of ``varpi`` |
+    | ``plant_robot`` | with ``plant_robot`` or ``robot_randomization`` set: the true ``(m, I0, r, d, L)`` |
 
     ## Version History
 
