@@ -4,23 +4,30 @@ PY ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: run test test-all bench clean
+.PHONY: run test test-all bench docs clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install --quiet --upgrade pip
-	$(VENV)/bin/python -m pip install --quiet -c constraints.txt -e ".[agents,ray,test,fast]"
+	$(VENV)/bin/python -m pip install --quiet -c constraints.txt -e ".[agents,ray,test,fast,docs]"
 	touch $(STAMP)
 
 run: $(STAMP)
 	$(VENV)/bin/wmr-bench --out results
 	$(VENV)/bin/wmr-benchmark --out results/agents
+	$(VENV)/bin/python -m agents.report --models results/agents --readme ''
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest -n 2
 
+# The Speed page's table (docs/tables/speed.md): every workload as a ratio to Pendulum-v1 timed in the same run.
 bench: $(STAMP)
-	$(VENV)/bin/python benchmarks/env_throughput.py
+	$(VENV)/bin/python benchmarks/speed_table.py --out docs/tables/speed.md
+
+# The documentation site: fill the pages' generated blocks, then build strictly into build/site/.
+docs: $(STAMP)
+	$(VENV)/bin/python docs/_scripts/blocks.py
+	$(VENV)/bin/mkdocs build --strict
 
 clean:
 	rm -rf $(VENV) results

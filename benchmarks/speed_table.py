@@ -1,0 +1,199 @@
+"""The Speed page's table (``make bench``): each workload's rate, median and quartiles over interleaved rounds, and
+as a ratio to Gymnasium's Pendulum-v1 steps/s timed in the same rounds, so tables from two machines compare.
+
+Workloads: the single env (``gym.make``, ADRC servo, paper disturbance, full observation), the native vector env of
+``--num-envs`` robots, both with every robustness option on, one ``rgb_array`` frame, and ADRC+MPC's ``predict``
+on 30 stages (the default real-time iteration) and on the paper's 300-stage grid. Each round times every workload
+once, in turn, so a drift in the machine's speed falls on all of them alike; the first round is a warm-up.
+
+The table's header names the machine (CPU model, cores), the commit, the date and the command.
+Usage: ``python benchmarks/speed_table.py [--rounds R] [--out docs/tables/speed.md] [--tiny]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import gymnasium as gym
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import wmr_gym  # noqa: E402,F401  (registers WMRTrack-v0)
+from env_throughput import ALL_OPTIONS  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+HEADER = "| workload | unit | median | quartiles | ratio to Pendulum-v1 |"
+REFERENCE = "Pendulum-v1 via gym.make"
+
+
+@dataclass
+class Workload:
+    """A timed loop: ``run()`` does ``count`` units of work (env steps, frames, predicts) and returns the seconds
+    they took (set-up such as a reset or a cold start not counted)."""
+
+    name: str
+    unit: str
+    count: int
+    run: Callable[[], float]
+
+
+def machine() -> str:
+    """The CPU's model name and the number of logical cores."""
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{model}, {os.cpu_count()} logical cores"
+
+
+def commit() -> str:
+    """``git describe``-like: the short commit id, with ``+changes`` where the work tree differs from it."""
+    try:
+        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                             check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return sha + (" +changes" if dirty else "")
+
+
+def _env_steps(env: gym.Env | gym.vector.VectorEnv, steps: int, seed: int = 0) -> Callable[[], float]:
+    lanes = getattr(env, "num_envs", None)
+    shape = (lanes, 2) if lanes else env.action_space.shape
+    actions = np.random.default_rng(seed).uniform(-0.3, 0.3, (steps, *shape)).astype(np.float32)
+
+    def run() -> float:
+        env.reset(seed=seed)
+        start = time.perf_counter()
+        for action in actions:
+            _, _, terminated, truncated, _ = env.step(action)
+            if lanes is None and (terminated or truncated):
+                env.reset()
+        return time.perf_counter() - start
+    return run
+
+
+def _frames(frames: int) -> Callable[[], float]:
+    env = gym.make("WMRTrack-v0", render_mode="rgb_array", duration=900.0, max_tracking_error=1e6)
+    action = np.array([0.4, 0.1], np.float32)
+
+    def run() -> float:
+        env.reset(seed=0)
+        env.render()  # the episode's background, drawn once
+        start = time.perf_counter()
+        for _ in range(frames):
+            env.step(action)
+            env.render()
+        return time.perf_counter() - start
+    return run
+
+
+def _predicts(calls: int, paper_grid: bool) -> Callable[[], float]:
+    """ADRC+MPC's ``predict`` on ``calls`` recorded observations of the circle (warm starts as in a closed loop)."""
+    from baselines.mpc import ADRCMPCPolicy, MPCConfig
+
+    kwargs = {"preview_steps": 300, "preview_dt": 0.01} if paper_grid else {}
+    env = gym.make("WMRTrack-v0", scenario="circle", disturbance="paper", **kwargs)
+    policy = ADRCMPCPolicy.from_env(env, MPCConfig.paper() if paper_grid else MPCConfig())
+    obs, _ = env.reset(seed=0)
+    observations = []
+    for _ in range(calls + 1):
+        observations.append(obs)
+        action, _ = policy.predict(obs)
+        obs, *_ = env.step(action)
+
+    def run() -> float:
+        policy.predict(observations[0], episode_start=np.array([True]))  # the episode's cold start, not timed
+        start = time.perf_counter()
+        for o in observations[1:]:
+            policy.predict(o)
+        return time.perf_counter() - start
+    return run
+
+
+def workloads(tiny: bool = False, num_envs: int = 256) -> list[Workload]:
+    """The table's workloads; ``tiny``: a few steps each (for tests)."""
+    steps, vector_steps, frames, predicts = (20, 5, 3, 5) if tiny else (3000, 200, 200, 500)
+    lanes = 4 if tiny else num_envs
+    kwargs = dict(scenario="circle", disturbance="paper", inner_loop="adrc", duration=900.0, max_tracking_error=1e6)
+    vec = dict(num_envs=lanes, vectorization_mode="vector_entry_point")
+    return [
+        Workload(REFERENCE, "steps/s", steps, _env_steps(gym.make("Pendulum-v1", max_episode_steps=10**9), steps)),
+        Workload("WMRTrack-v0 via gym.make, ADRC servo, paper disturbance", "steps/s", steps,
+                 _env_steps(gym.make("WMRTrack-v0", **kwargs), steps)),
+        Workload("the same, every robustness option on", "steps/s", steps,
+                 _env_steps(gym.make("WMRTrack-v0", **kwargs, **ALL_OPTIONS), steps)),
+        Workload(f"native vector env, {lanes} robots", "env-steps/s", vector_steps * lanes,
+                 _env_steps(gym.make_vec("WMRTrack-v0", **vec, **kwargs), vector_steps)),
+        Workload(f"native vector env, {lanes} robots, every robustness option on", "env-steps/s",
+                 vector_steps * lanes, _env_steps(gym.make_vec("WMRTrack-v0", **vec, **kwargs, **ALL_OPTIONS),
+                                                  vector_steps)),
+        Workload("`rgb_array` frame (with its env step)", "frames/s", frames, _frames(frames)),
+        Workload("ADRC+MPC `predict`, 30 stages (default)", "predicts/s", predicts, _predicts(predicts, False)),
+        Workload("ADRC+MPC `predict`, 300 stages (the paper's grid)", "predicts/s", predicts // 5 or 1,
+                 _predicts(predicts // 5 or 1, True)),
+    ]
+
+
+def measure(items: list[Workload], rounds: int) -> dict[str, np.ndarray]:
+    """Rates of every workload over ``rounds`` interleaved rounds, after one warm-up round."""
+    rates: dict[str, list[float]] = {w.name: [] for w in items}
+    for round_ in range(rounds + 1):
+        for w in items:
+            rate = w.count / w.run()
+            if round_:
+                rates[w.name].append(rate)
+    return {k: np.asarray(v) for k, v in rates.items()}
+
+
+def markdown(items: list[Workload], rates: dict[str, np.ndarray], command: str, rounds: int) -> str:
+    """The table, its header naming the machine, commit, date and command."""
+    reference = float(np.median(rates[REFERENCE]))
+    backend = getattr(gym.make("WMRTrack-v0").unwrapped, "physics_backend", "?")
+    lines = [f"Machine: {machine()}; Python {platform.python_version()}, physics backend `{backend}`. ",
+             f"Commit: `{commit()}`; date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC. ",
+             f"Command: `{command}` (medians and quartiles over {rounds} interleaved rounds).", "", HEADER,
+             "|---|---|---|---|---|"]
+    for w in items:
+        r = rates[w.name]
+        q1, med, q3 = np.percentile(r, [25, 50, 75])
+        lines.append(f"| {w.name} | {w.unit} | {med:,.0f} | {q1:,.0f}-{q3:,.0f} | {med / reference:.3g} |")
+    lines += ["", "Ratio: the workload's rate over Pendulum-v1's steps/s in the same rounds (a machine twice as fast "
+              "doubles both). Time per unit is 1/rate: a `predict` at 4,000 predicts/s takes 0.25 ms."]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--rounds", type=int, default=7, help="timed rounds (after one warm-up round)")
+    parser.add_argument("--num-envs", type=int, default=256, help="robots of the vector env")
+    parser.add_argument("--out", default=str(ROOT / "docs" / "tables" / "speed.md"), help="the table's file")
+    parser.add_argument("--tiny", action="store_true", help="a few steps of each workload (tests)")
+    args = parser.parse_args(argv)
+    items = workloads(args.tiny, args.num_envs)
+    rates = measure(items, args.rounds)
+    command = "python benchmarks/speed_table.py" + ("" if argv is None and len(sys.argv) == 1 else
+                                                     " " + " ".join(sys.argv[1:] if argv is None else argv))
+    text = markdown(items, rates, command, args.rounds)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
