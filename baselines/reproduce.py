@@ -117,10 +117,11 @@ def _progress(total: int, enabled: bool) -> Any:
 
 
 TABLE_COLUMNS = [
-    ("policy", "policy", "{}"), ("scenario", "scenario", "{}"), ("return", "return", "{:.4f}"),
+    ("policy", "policy", "{}"), ("scenario", "scenario", "{}"), ("return", "return", "{:.5g}"),
     ("sse_x_e", "SSE x_e", "{:.3g}"), ("sse_y_e", "SSE y_e", "{:.3g}"), ("sse_theta_e", "SSE theta_e", "{:.3g}"),
-    ("max_position_error_after", "max |xi_e| after t_s [m]", "{:.2e}"),
-    ("max_heading_error_after", "max |theta_e| after t_s [rad]", "{:.2e}"),
+    # No bare "|" in a header: markdown tables would split the cell there.
+    ("max_position_error_after", "max ‖xi_e‖ after t_s [m]", "{:.2e}"),
+    ("max_heading_error_after", "max abs(theta_e) after t_s [rad]", "{:.2e}"),
     ("settling_time", "t_s [s]", "{:g}"), ("max_constraint_value", "max constraint", "{:.6f}"),
     ("fallbacks", "fallbacks", "{}"), ("compute_ms_median", "compute median [ms]", "{:.2f}"),
     ("compute_ms_p99", "compute p99 [ms]", "{:.2f}"), ("real_time_factor", "x real time", "{:.0f}"),
