@@ -22,9 +22,10 @@ Run: ``.venv/bin/python benchmarks/mpc_solve_time.py [--settings default sqp-rti
 - Optimality (``--optimality``): per paper scenario (circle, parking, regulation), the closed-loop cost
   (minus the episode return) of each setting against IPOPT solved to 1e-8 every step, and its median predict time.
 
-Targets (issue 9): 30 stages median predict <= 0.25 ms and p99 <= 0.6 ms; 300 stages median <= 3 ms; cost within
-0.5 % of the converged IPOPT setting; >= 3,000 env-steps/s at 64 envs. Timings on a shared machine vary: quote
-medians of repeated runs, and ratios within one run.
+Targets: 30 stages median predict <= 0.25 ms and p99 <= 0.6 ms; 300 stages median <= 3 ms; cost within 0.5 % of
+the converged IPOPT setting; >= 3,000 env-steps/s at 64 envs. Timings on a shared machine vary: quote medians of
+repeated runs, and ratios within one run. ``--markdown docs/tables`` writes the breakdown and optimality tables
+that the Baseline page includes.
 """
 
 from __future__ import annotations
@@ -256,12 +257,24 @@ def breakdown(name: str, repeat: int) -> dict:
     return parts
 
 
-def breakdown_table(names: list[str], repeat: int) -> None:
+def breakdown_table(names: list[str], repeat: int) -> str:
+    """Print the per-part table of one warm ``predict``; return it as markdown (:func:`breakdown_markdown`)."""
     results = {name: breakdown(name, repeat) for name in names}
     print(f"\n{'part of one warm predict (us, medians; whole circle replayed without the env)':<58}" +
           "".join(f"{name:>14}" for name in names))
     for part in results[names[0]]:
         print(f"{part:<58}" + "".join(f"{results[name][part]:>14.1f}" for name in names), flush=True)
+    return breakdown_markdown(results)
+
+
+def breakdown_markdown(results: dict[str, dict[str, float]]) -> str:
+    """``setting -> part -> us`` as a markdown table, one column per setting."""
+    names = list(results)
+    lines = ["| part of one warm `predict` [us] | " + " | ".join(f"`{n}`" for n in names) + " |",
+             "|---|" + "---|" * len(names)]
+    for part in results[names[0]]:
+        lines.append(f"| {part} | " + " | ".join(f"{results[n][part]:.1f}" for n in names) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def median_run(name: str, repeat: int, scenario: str = "circle") -> dict:
@@ -341,8 +354,11 @@ def qp_interface_table(names: list[str], repeat: int) -> None:
               f" {runs[0]['cost']:>12.8g} {max(r['command_gap'] for r in runs):>9.1e}", flush=True)
 
 
-def optimality_table(names: list[str], repeat: int) -> None:
+def optimality_table(names: list[str], repeat: int) -> str:
+    """Print the cost gaps of each setting to IPOPT solved to 1e-8 and its median predict time; return the table as
+    markdown (:func:`optimality_markdown`)."""
     scenarios = ("circle", "parallel_parking", "regulation")
+    table: dict[str, tuple[list[float], float]] = {}
     print(f"\n{'setting':<12} " + " ".join(f"{s + ' cost gap':>24}" for s in scenarios) +
           f" {'median predict (circle)':>24}   (cost gap: closed-loop cost over ipopt-1e-8's, minus 1)")
     reference = {s: run("ipopt-1e-8", s) for s in scenarios}
@@ -351,7 +367,25 @@ def optimality_table(names: list[str], repeat: int) -> None:
         timing = median_run(name, repeat)["median_ms"]
         gaps = [rows[s]["cost"] / reference[s]["cost"] - 1.0 for s in scenarios]
         print(f"{name:<12} " + " ".join(f"{100 * g:>+23.3f}%" for g in gaps) + f" {timing:>21.3f} ms", flush=True)
+        table[name] = (gaps, timing)
     print("reference costs: " + ", ".join(f"{s} {reference[s]['cost']:.6g}" for s in scenarios))
+    return optimality_markdown(table, {s: reference[s]["cost"] for s in scenarios})
+
+
+def optimality_markdown(table: dict[str, tuple[list[float], float]], reference: dict[str, float]) -> str:
+    """``setting -> (cost gap per scenario, median predict [ms])`` as a markdown table, with each setting's time as
+    a ratio to the default's (measured in the same run)."""
+    scenarios = list(reference)
+    base = table.get("default", next(iter(table.values())))[1]
+    lines = ["| setting | " + " | ".join(f"{s} cost gap" for s in scenarios) + " | median `predict` [ms] | "
+             "/ default's |", "|---|" + "---|" * (len(scenarios) + 2)]
+    for name, (gaps, timing) in table.items():
+        lines.append(f"| `{name}` | " + " | ".join(f"{100 * g:+.3f} %" for g in gaps) + f" | {timing:.3f} | "
+                     f"{timing / base:.2f} |")
+    lines += ["", "Cost gap: the closed-loop cost (minus the return, whole episode, paper disturbance) over that of "
+              "IPOPT solved to 1e-8 every step, minus 1; its costs: "
+              + ", ".join(f"{s} {c:.6g}" for s, c in reference.items()) + ". Time: the whole 30 s circle."]
+    return "\n".join(lines) + "\n"
 
 
 def main() -> None:
@@ -371,7 +405,11 @@ def main() -> None:
                         help="also the cost-gap table against IPOPT to 1e-8 (several minutes)")
     parser.add_argument("--optimality-settings", nargs="*",
                         default=["default", "rti-2", "rti-3", "converged", "sqp-rti", "ipopt"], choices=list(SETTINGS))
+    parser.add_argument("--markdown", metavar="DIR",
+                        help="also write the --breakdown and --optimality tables as DIR/mpc-breakdown.md and "
+                             "DIR/mpc-optimality.md (the Baseline page includes docs/tables/)")
     args = parser.parse_args()
+    tables: dict[str, str] = {}
     if args.settings:
         speed_table(args.settings, args.repeat)
     if args.batch:
@@ -392,11 +430,16 @@ def main() -> None:
         print(f"{n_envs:>5} {lo:>17.0f} {ma:>16.0f} {ma / lo:>8.2f}x {per_cpu:>14.0f} {pr:>18.0f} {pr / ma:>9.2f}x"
               f"   fallbacks {loop[0]['fallbacks']}/{mapped[0]['fallbacks']}/{procs[0]['fallbacks']}", flush=True)
     if args.breakdown is not None:
-        breakdown_table(args.breakdown or ["default", "paper"], args.repeat)
+        tables["mpc-breakdown.md"] = breakdown_table(args.breakdown or ["default", "paper"], args.repeat)
     if args.qp_interface is not None:
         qp_interface_table(args.qp_interface or list(QP_TWINS), args.repeat)
     if args.optimality:
-        optimality_table(args.optimality_settings, args.repeat)
+        tables["mpc-optimality.md"] = optimality_table(args.optimality_settings, args.repeat)
+    if args.markdown:
+        os.makedirs(args.markdown, exist_ok=True)
+        for name, text in tables.items():
+            with open(os.path.join(args.markdown, name), "w") as f:
+                f.write(f"Written by `python benchmarks/mpc_solve_time.py {' '.join(sys.argv[1:])}`.\n\n" + text)
 
 
 if __name__ == "__main__":
