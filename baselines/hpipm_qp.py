@@ -31,7 +31,7 @@ from typing import Any, Mapping
 import casadi as ca
 import numpy as np
 
-from baselines.mpc_codegen import compile_library, find_compiler
+from baselines.mpc_codegen import find_compiler, load_external
 
 #: HPIPM's modes, in the order of its ``enum hpipm_mode``.
 HPIPM_MODES = ("speed_abs", "speed", "balance", "robust")
@@ -228,7 +228,7 @@ def hpipm_paths() -> tuple[str, str]:
 def direct_qp(name: str, structure: Mapping[str, Any], hessian: ca.Sparsity, jacobian: ca.Sparsity,
               options: Mapping[str, Any], inf: float = DEFAULT_INF) -> ca.Function:
     """The compiled external Function ``(h, g, a, lba, uba, lbx, ubx) -> (x, lam_a, lam_x, stats)`` (loaded from the
-    cache of :mod:`baselines.mpc_codegen` when present).
+    cache of :mod:`baselines.mpc_codegen` when present and intact, else rebuilt).
 
     :param structure: HPIPM's ``N, nx, nu, ng`` (see :class:`StageMaps`).
     :param options: HPIPM's options (see :func:`qp_source`).
@@ -244,13 +244,13 @@ def direct_qp(name: str, structure: Mapping[str, Any], hessian: ca.Sparsity, jac
         raise RuntimeError(f"the direct HPIPM QP cannot be built: {error}") from error
     source = qp_source(name, StageMaps(structure, hessian, jacobian), hessian, jacobian, options, inf)
     try:
-        library = compile_library(source, name, cc, flags=(f"-I{include}",),
-                                  libs=(f"-L{root}", f"-Wl,-rpath,{root}", "-lhpipm", "-lblasfeo", "-lpthread"))
-    except (OSError, subprocess.CalledProcessError) as error:
+        (function,) = load_external([name], source, name, cc, flags=(f"-I{include}",),
+                                    libs=(f"-L{root}", f"-Wl,-rpath,{root}", "-lhpipm", "-lblasfeo", "-lpthread"))
+    except (OSError, subprocess.SubprocessError) as error:
         detail = getattr(error, "stderr", b"") or b""
         raise RuntimeError(f"compiling the direct HPIPM QP failed: {error} {detail.decode(errors='replace')[:500]}"
                            ) from error
-    return ca.external(name, str(library))
+    return function
 
 
 def warn_conic(reason: str) -> None:
