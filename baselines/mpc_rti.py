@@ -16,11 +16,16 @@ so a control step costs one call from Python. The Gauss-Newton Hessian is positi
 construction, so no convexification is needed (the exact Lagrangian Hessian is indefinite away from the optimum,
 through the rotation terms of (4)). More iterations of the same step on a fixed linearization point converge to
 the NLP's KKT point: the "converged" setting.
+
+:class:`RealTimeIteration` holds the Functions; :class:`RTISolver` runs them as the policy's
+:class:`~baselines.mpc_solver.MPCSolver` (``MPCConfig(solver="rti")``): the warm starts, the acceptance test of
+each step and the statistics.
 """
 
 from __future__ import annotations
 
 import math
+import time
 from typing import Any
 
 import casadi as ca
@@ -28,7 +33,16 @@ import numpy as np
 
 from baselines.hpipm_qp import direct_qp, warn_conic
 from baselines.mpc_codegen import compile_functions
-from baselines.mpc_problem import HorizonExpressions, PlanLayout, Problem, shift_matrices
+from baselines.mpc_problem import (
+    HorizonExpressions,
+    PlanLayout,
+    Problem,
+    build_horizon,
+    build_problem,
+    shift_matrices,
+    stage_function,
+)
+from baselines.mpc_solver import BoolArray, FloatArray, SolverSpec, SolveStats, fallback_command
 
 #: Entries of the ``info`` output of a step Function, in order.
 INFO_FIELDS = ("s0", "s1", "cost", "infeasibility", "sigma", "qp_primal", "qp_dual", "step")
@@ -317,3 +331,156 @@ class RealTimeIteration:
             w, info = self._bound["iterate"](w, p)
             count += 1
         return w, info, count
+
+
+class _WarmStart:
+    """One env's memory: its last usable plan, and whether the next step starts cold."""
+
+    __slots__ = ("w", "cold")
+
+    def __init__(self, w: FloatArray) -> None:
+        self.w, self.cold = w, True
+
+
+class RTISolver:
+    """The real-time iteration as the policy's solver: per control step one Gauss-Newton QP step from the shifted
+    plan (more while a step's inf-norm exceeds ``tol``, up to ``max_iter``; up to ``cold_max_iter`` from law (28)
+    rolled out after a cold start).
+
+    A step is accepted when it is finite, the QP's residuals are below ``qp_tol`` (HPIPM really solved the QP) and
+    the new plan's primal infeasibility is below ``max_infeasibility`` (and within ``time_budget``, if set). A
+    rejected step returns the fallback; its plan still warm-starts the next step when the QP was solved (an
+    iterate that is not yet feasible), else the next step starts cold.
+
+    :param spec: the problem (see :class:`~baselines.mpc_solver.SolverSpec`).
+    """
+
+    def __init__(self, spec: SolverSpec) -> None:
+        cfg, robot, weights = spec.config, spec.robot, spec.weights
+        n, dt = cfg.horizon_steps, cfg.horizon_dt
+        self.spec = spec
+        self.problem = build_problem(
+            robot, weights, n, dt, robot.rho, spec.epsilon, cfg.terminal_constraint, cfg.slack_weight, cfg.k1,
+            cfg.k2, slack_bound_every_node=True)
+        horizon = build_horizon(robot, weights, n, dt, cfg.slack_weight, cfg.k1, cfg.k2)
+        #: The compiled Functions (:class:`RealTimeIteration`).
+        self.rti = RealTimeIteration(self.problem, horizon, stage_function(robot, weights, dt), spec.control_dt / dt,
+                                     cfg.resolved_qpsol, cfg.qp_max_iter, cfg.codegen, hpipm_tol=cfg.hpipm_tol,
+                                     qp_interface=cfg.qp_interface)
+        #: Whether the linearization runs compiled C (False: the CasADi VM).
+        self.compiled = self.rti.compiled
+        #: Whether the QP is HPIPM called directly (:mod:`baselines.hpipm_qp`; False: CasADi's ``conic``).
+        self.direct_qp = self.rti.direct
+        self._times = spec.times
+        self._nw = self.problem.layout.nw
+        self._zeros = np.zeros(self._nw)
+        self.warm: list[_WarmStart] = []
+        self.reset(0)
+
+    def reset(self, n_envs: int) -> None:
+        self.warm = [_WarmStart(self._zeros) for _ in range(n_envs)]
+        # The mapped path's memory: one plan per row, and which env starts cold.
+        self._batch_plans = np.zeros((n_envs, self._nw))
+        self._batch_cold = np.ones(n_envs, dtype=bool)
+
+    def restart(self, envs: BoolArray) -> None:
+        for i in np.flatnonzero(envs):
+            self.warm[i] = _WarmStart(self._zeros)
+        self._batch_cold[envs] = True
+
+    def _verdict(self, values: list[float], wall: float) -> tuple[str | None, bool]:
+        """Why a step is rejected (None: accepted), and whether its plan may warm-start the next step.
+
+        :param values: the step's :data:`INFO_FIELDS` as Python floats.
+        """
+        cfg = self.spec.config
+        if not all(map(math.isfinite, values)):
+            return "QP step rejected: non-finite step", False
+        if values[5] > cfg.qp_tol or values[6] > cfg.qp_tol:
+            return (f"QP step rejected: QP residuals primal {values[5]:.2e}, dual {values[6]:.2e} > qp_tol "
+                    f"{cfg.qp_tol:.0e}"), False
+        if not values[3] <= cfg.max_infeasibility:
+            # Not yet feasible but the QP was solved: the next step continues from it.
+            return f"infeasible iterate ({values[3]:.2e} > max_infeasibility)", True
+        if cfg.time_budget is not None and wall > cfg.time_budget:
+            return f"time budget overrun ({wall * 1e3:.2f} ms > {cfg.time_budget * 1e3:.2f} ms)", True
+        return None, True
+
+    def _stats(self, plan: FloatArray, info: FloatArray, steps: int, wall: float, cold: bool,
+               p: FloatArray) -> tuple[SolveStats, bool]:
+        """One env's step as :class:`SolveStats`, and whether its plan may warm-start the next step."""
+        values = info.tolist()  # Python floats: cheaper to test and store than numpy scalars, this runs every step
+        reason, usable = self._verdict(values, wall)
+        if reason is None:
+            status = "QP step accepted" if steps == 1 else (
+                f"converged after {steps} QP steps" if values[7] <= self.spec.config.tol
+                else f"{steps} QP steps accepted")
+        else:
+            status = f"fallback: {reason}"
+        st = SolveStats(wall_time=wall, iterations=steps, status=status, success=reason is None,
+                        fallback=reason is not None, cost=values[2] if reason is None else math.nan,
+                        slack=values[4], infeasibility=values[3], cold_start=cold, plan=plan, x0=p[:3],
+                        robot=self.spec.robot, times=self._times, layout=self.problem.layout, qp_primal=values[5],
+                        qp_dual=values[6], step=values[7])
+        return st, usable
+
+    def solve(self, i: int, p: FloatArray) -> tuple[FloatArray, SolveStats]:
+        warm, cfg = self.warm[i], self.spec.config
+        cold = warm.cold
+        t0 = time.perf_counter()
+        plan, info, steps = self.rti.solve_one(warm.w, p, cold, cfg.max_iter or 1, cfg.cold_max_iter or 50, cfg.tol)
+        wall = time.perf_counter() - t0
+        st, usable = self._stats(plan, info, steps, wall, cold, p)
+        if usable:
+            warm.w, warm.cold = plan, False
+        else:
+            warm.cold = True
+        return (info[:2] if st.success else fallback_command(p, self.spec)), st
+
+    def solve_batch(self, p: FloatArray) -> tuple[FloatArray, list[SolveStats]]:
+        """All envs in one mapped call of the step (threads), then further iterations for the envs that need them
+        (cold starts, ``max_iter > 1``) in mapped calls of the iteration: the per-env loop's arithmetic exactly."""
+        cfg, rti = self.spec.config, self.rti
+        n_envs = len(p)
+        cold = self._batch_cold.copy()
+        plans_prev = self._batch_plans if self._batch_plans.shape == (n_envs, self._nw) else \
+            np.zeros((n_envs, self._nw))
+        t0 = time.perf_counter()
+        plans, info = rti.mapped("any", n_envs, cfg.batch_threads)(cold, plans_prev, p)
+        steps = np.ones(n_envs, dtype=int)
+        caps = np.where(cold, cfg.cold_max_iter or 50, cfg.max_iter or 1)
+        active = (steps < caps) & (info[:, 7] > cfg.tol) & np.all(np.isfinite(info), axis=1)
+        while active.any():
+            # Only the envs still iterating: a cold start after one env's reset iterates 10-20 times, and mapping
+            # every env's QP for it made a sixth of the calls of residual training over the MPC. The mapped call's
+            # width is the next power of two (padded with repeats of an active env, whose columns are dropped), so
+            # at most log2(N) + 1 mapped Functions are ever built, none after the first few steps.
+            idx = np.flatnonzero(active)
+            width = min(n_envs, 1 << (len(idx) - 1).bit_length())
+            cols = np.resize(idx, width)
+            more, more_info = rti.mapped("iterate", width, cfg.batch_threads)(plans[cols], p[cols])
+            plans[idx], info[idx] = more[:len(idx)], more_info[:len(idx)]
+            steps[idx] += 1
+            active &= (steps < caps) & (info[:, 7] > cfg.tol) & np.all(np.isfinite(info), axis=1)
+        wall = time.perf_counter() - t0
+        commands = np.empty((n_envs, 2))
+        usable = np.zeros(n_envs, dtype=bool)
+        stats: list[SolveStats] = []
+        share = wall / n_envs
+        for i in range(n_envs):
+            st, usable[i] = self._stats(plans[i], info[i], int(steps[i]), share, bool(cold[i]), p[i])
+            stats.append(st)
+            commands[i] = info[i, :2] if st.success else fallback_command(p[i], self.spec)
+        self._batch_plans = plans
+        self._batch_cold = ~usable
+        return commands, stats
+
+    def warm_state(self) -> dict[str, Any]:
+        return {"plans": [ws.w.copy() for ws in self.warm], "cold": [ws.cold for ws in self.warm],
+                "batch_plans": self._batch_plans.copy(), "batch_cold": self._batch_cold.copy()}
+
+    def load_warm_state(self, state: dict[str, Any]) -> None:
+        for ws, w, cold in zip(self.warm, state["plans"], state["cold"]):
+            ws.w, ws.cold = np.array(w), bool(cold)
+        self._batch_plans = np.array(state["batch_plans"])
+        self._batch_cold = np.array(state["batch_cold"], dtype=bool)

@@ -193,11 +193,12 @@ def breakdown(name: str, repeat: int) -> dict:
     config, env_kwargs = SETTINGS[name]
     env = gym.make("WMRTrack-v0", scenario="circle", disturbance="paper", **env_kwargs)
     policy = ADRCMPCPolicy.from_env(env, config)
-    rti = policy._rti
+    solver = policy.backend
+    rti = solver.rti
     obs, _ = env.reset(seed=0)
     observations, records, warm_steps, done = [], [], set(), False
     while not done:
-        warm = policy._warm[0] if policy._warm else None
+        warm = solver.warm[0] if solver.warm else None
         w_prev = warm.w.copy() if warm is not None and not warm.cold else None
         observations.append(obs)
         p = policy._parameters_one(obs.astype(np.float64))
@@ -208,8 +209,8 @@ def breakdown(name: str, repeat: int) -> dict:
         obs, _, terminated, truncated, _ = env.step(action)
         done = terminated or truncated
     env.close()
-    lay = policy._layout
-    row_ub, sigma_ub = policy._problem.ubg[lay.row], policy._problem.ubx[lay.sigma[-1:]]
+    lay = solver.problem.layout
+    row_ub, sigma_ub = solver.problem.ubg[lay.row], solver.problem.ubx[lay.sigma[-1:]]
     # The QP inside an MX Function, called as the step calls it (a FunctionBuffer on the conic itself returned
     # wrong solutions, 0.16 off, in CasADi 3.8.2).
     names = ("h", "g", "a", "lba", "uba", "lbx", "ubx")

@@ -13,6 +13,7 @@ import pytest
 
 import wmr_gym  # noqa: F401  (registers WMRTrack-v0)
 from baselines.mpc import ADRCMPCPolicy, MPCConfig, terminal_radius
+from baselines.mpc_problem import shift_matrices
 from baselines.terminal_controller import terminal_action
 from wmr_gym.model import RobotParams, constraint_value, diamond_to_velocity, velocity_to_diamond
 from wmr_gym.observation import ObservationLayout
@@ -141,11 +142,11 @@ def test_warm_start_shift_moves_the_plan_by_h(horizon_dt: float) -> None:
     held at the end; the slack stays a constant state; multipliers move the same way."""
     policy = ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config=MPCConfig(horizon_steps=30, horizon_dt=horizon_dt))
     policy.predict(observation(0.5, -0.3, 0.2, 1.0, 0.5), episode_start=np.array([True]))
-    lay = policy._layout
+    lay = policy.backend.problem.layout
     rng = np.random.default_rng(0)
     w, lam_g = rng.normal(size=lay.nw), rng.normal(size=lay.ng)
     w[lay.sigma] = 0.7
-    mw, mg = (np.asarray(m) for m in policy._shift_matrices())
+    mw, mg = (np.asarray(m) for m in shift_matrices(lay, policy.control_dt / horizon_dt))
     ws, gs = mw @ w, mg @ lam_g
     nodes, stages, f = np.arange(31.0), np.arange(30.0), 0.01 / horizon_dt
     for c in range(4):
@@ -275,7 +276,7 @@ def test_mapped_batch_equals_per_env_predict(solver: str) -> None:
         starts[:] = False
     assert mapped.solves == 60 and mapped.fallbacks == 0
     if solver == "sqp":
-        assert list(mapped._mapped) == [3]  # built once for the batch size
+        assert list(mapped.backend._mapped) == [3]  # built once for the batch size
     # A single observation goes through the same mapped path (a batch of one) for sqpmethod, the per-env call for
     # the RTI.
     action, _ = mapped.predict(obs[0])

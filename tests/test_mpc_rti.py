@@ -53,7 +53,7 @@ def closed_loop(policy: ADRCMPCPolicy, scenario: str = "circle", steps: int = 60
 def gauss_newton_sqpmethod(policy: ADRCMPCPolicy) -> ca.Function:
     """sqpmethod on the policy's NLP, with the RTI's Gauss-Newton Hessian as its Hessian of the Lagrangian, one
     iteration, full step (no line search): the reference the RTI's first QP step must equal."""
-    pb = policy._problem
+    pb = policy.backend.problem
     lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", pb.layout.ng)
     j_r = ca.jacobian(pb.residuals, pb.w)
     hessian = lam_f * (2 * ca.mtimes(j_r.T, j_r) + ca.hessian(pb.exact_quadratic, pb.w)[0])
@@ -78,7 +78,7 @@ def rti() -> ADRCMPCPolicy:
 def test_first_qp_step_equals_sqpmethods_first_iteration(rti: ADRCMPCPolicy, start: str) -> None:
     """From the same linearization point, one RTI step is sqpmethod's first iteration with the same (Gauss-Newton)
     Hessian: the same QP, solved to HPIPM's tolerance."""
-    pb, machinery = rti._problem, rti._rti
+    pb, machinery = rti.backend.problem, rti.backend.rti
     p = parameters(0.5, -0.3, 0.2, 1.0, 0.5)
     w_lin = np.asarray(machinery.cold(p[:3], p[3:])).ravel()
     if start == "shifted plan":
@@ -144,11 +144,11 @@ def test_direct_qp_gives_the_conic_step(rti: ADRCMPCPolicy, conic: ADRCMPCPolicy
     uses them)."""
     assert rti.direct_qp and not conic.direct_qp
     p = parameters(0.5, -0.3, 0.2, 1.0, 0.5)
-    w_in = np.asarray(rti._rti.cold(p[:3], p[3:])).ravel()
+    w_in = np.asarray(rti.backend.rti.cold(p[:3], p[3:])).ravel()
     if kind != "cold":
-        w_in = np.asarray(rti._rti.iterate(w_in, p)[0]).ravel()
+        w_in = np.asarray(rti.backend.rti.iterate(w_in, p)[0]).ravel()
     step = {"cold": "cold_step", "warm": "warm", "iterate": "iterate"}[kind]
-    (w_d, info_d), (w_c, info_c) = (getattr(policy._rti, step)(w_in, p) for policy in (rti, conic))
+    (w_d, info_d), (w_c, info_c) = (getattr(policy.backend.rti, step)(w_in, p) for policy in (rti, conic))
     np.testing.assert_allclose(np.asarray(w_d).ravel(), np.asarray(w_c).ravel(), rtol=0, atol=1e-7)
     info_d, info_c = np.asarray(info_d).ravel(), np.asarray(info_c).ravel()
     np.testing.assert_allclose(info_d, info_c, rtol=1e-7, atol=1e-12)
@@ -160,16 +160,16 @@ def test_direct_qp_outputs_are_conics(rti: ADRCMPCPolicy, conic: ADRCMPCPolicy) 
     """The QP Functions alone: primal solution and both multipliers equal, and an ill-posed QP (lbx > ubx) fails the
     call in both, as conic's input check does."""
     p = parameters(1.0, 2.0, 0.5, 1.0, 0.75)
-    w_in = np.asarray(rti._rti.cold(p[:3], p[3:])).ravel()
+    w_in = np.asarray(rti.backend.rti.cold(p[:3], p[3:])).ravel()
     names = ("w_lin", "h", "g", "a", "lba", "uba", "lbx", "ubx")
-    qp_in = dict(zip(names, rti._rti.linearization["cold"](w_in, p)))
+    qp_in = dict(zip(names, rti.backend.rti.linearization["cold"](w_in, p)))
     del qp_in["w_lin"]
-    direct, reference = rti._rti.qp(**qp_in), conic._rti.qp(**qp_in)
+    direct, reference = rti.backend.rti.qp(**qp_in), conic.backend.rti.qp(**qp_in)
     for key in ("x", "lam_a", "lam_x"):
         np.testing.assert_allclose(np.asarray(direct[key]), np.asarray(reference[key]), rtol=1e-9, atol=1e-9)
-    assert float(direct["stats"][0]) == 0 and float(direct["stats"][1]) == conic._rti.qp.stats()["iter_count"]
+    assert float(direct["stats"][0]) == 0 and float(direct["stats"][1]) == conic.backend.rti.qp.stats()["iter_count"]
     bad = dict(qp_in, lbx=ca.DM(qp_in["ubx"]) + 1.0)
-    for qp in (rti._rti.qp, conic._rti.qp):
+    for qp in (rti.backend.rti.qp, conic.backend.rti.qp):
         with pytest.raises(RuntimeError):
             qp(**bad)
 
@@ -325,7 +325,7 @@ def test_a_failed_qp_falls_back_to_law_28_and_restarts_cold(qp_interface: str) -
 def test_a_non_finite_step_falls_back(monkeypatch) -> None:
     """A QP that returns garbage (NaN) is rejected the same way."""
     policy = ADRCMPCPolicy(ROBOT, LAYOUT, 0.01)
-    machinery = policy._rti
+    machinery = policy.backend.rti
     real = machinery.solve_one
 
     def broken(*args, **kwargs):
