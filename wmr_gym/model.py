@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from wmr_gym.validation import check_positive
+from wmr_gym.validation import MAX_WEIGHT, check_nonnegative, check_parameter, check_positive, check_weights
 
 def check_positive_number(name: str, value: Any) -> float:
     """``value`` as a float, if it is a finite positive real number (see :func:`wmr_gym.validation.check_positive`).
@@ -46,6 +46,10 @@ def clip_scalar(x: float, low: float, high: float) -> float:
 SCALAR_OPS = SimpleNamespace(cos=math.cos, sin=math.sin, fmax=max, clip=clip_scalar, sqrt=math.sqrt)
 
 
+#: The fields of :class:`RobotParams` and their units.
+_ROBOT_UNITS = {"m": "kg", "L": "m", "r": "m", "d": "m", "I0": "kg m^2", "a": "m/s"}
+
+
 @dataclass(frozen=True)
 class RobotParams:
     """Physical parameters of the robot (paper section 5, borrowed from Huang et al.).
@@ -57,6 +61,9 @@ class RobotParams:
         since the diamond's ``b = a/d``.
     :param I0: moment of inertia ``I_0`` about ``o`` [kg m^2]; must exceed ``m d^2``.
     :param a: maximum linear speed of the driving wheels ``a`` [m/s], the diamond's half-width in ``v``.
+
+    Every parameter is a real number in :data:`wmr_gym.validation.PARAMETER_RANGE` (so every bound derived from
+    them is a finite float32); anything else raises a ``ValueError`` naming the field.
     """
 
     m: float = 4.0
@@ -67,8 +74,8 @@ class RobotParams:
     a: float = 3.0
 
     def __post_init__(self) -> None:
-        for name in ("m", "L", "r", "d", "I0", "a"):
-            check_positive_number(f"RobotParams.{name}", getattr(self, name))
+        for name, unit in _ROBOT_UNITS.items():
+            check_parameter(f"RobotParams.{name}", getattr(self, name), unit)
         if self.I0 <= self.m * self.d**2:
             raise ValueError(
                 f"RobotParams needs I0 > m d^2 so that the reduced inertia I0 - m d^2 is positive; "
@@ -297,6 +304,9 @@ class CostWeights:
     :param P: diagonal of ``P`` (section 5: ``diag(0.1, 0.1)``).
     :param R: diagonal of ``R`` (section 5: ``diag(0.2, 0.4)``).
     :param terminal: weight of the terminal penalty ``g``.
+
+    Each weight is a real number in ``[0, MAX_WEIGHT]`` (:mod:`wmr_gym.validation`), ``P`` and ``R`` two of
+    them; anything else raises a ``ValueError`` naming the field.
     """
 
     P: tuple[float, float] = (0.1, 0.1)
@@ -304,9 +314,6 @@ class CostWeights:
     terminal: float = 0.5
 
     def __post_init__(self) -> None:
-        for name in ("P", "R"):
-            value = getattr(self, name)
-            if len(value) != 2 or not all(math.isfinite(x) and x >= 0 for x in value):
-                raise ValueError(f"CostWeights.{name} must be two finite numbers >= 0, got {value!r}")
-        if not (math.isfinite(self.terminal) and self.terminal >= 0):
-            raise ValueError(f"CostWeights.terminal must be a finite number >= 0, got {self.terminal!r}")
+        check_weights("CostWeights.P", self.P, 2, "(weights of x_e, y_e) >= 0")
+        check_weights("CostWeights.R", self.R, 2, "(weights of u_e1, u_e2) >= 0")
+        check_nonnegative("CostWeights.terminal", self.terminal, high=MAX_WEIGHT)

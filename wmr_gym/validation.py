@@ -24,9 +24,19 @@ from typing import Any, Iterable
 import numpy as np
 
 __all__ = [
-    "as_float", "check_choice", "check_ceiling", "check_instance", "check_nonnegative", "check_number", "check_positive",
-    "check_real_array", "check_vector", "check_whole", "is_real_number", "whole_ratio",
+    "MAX_WEIGHT", "PARAMETER_RANGE", "as_float", "check_choice", "check_ceiling", "check_instance", "check_nonnegative",
+    "check_number", "check_parameter", "check_positive", "check_real_array", "check_vector", "check_weights",
+    "check_whole", "is_real_number", "whole_ratio",
 ]
+
+#: The range of every physical parameter of a robot, in SI units (mass [kg], lengths [m], inertia [kg m^2],
+#: speed [m/s]): a micrometre to a thousand kilometres covers every wheeled robot, and keeps every bound derived
+#: from them a finite float32 (the largest, the observation's turn rate ``10 a / d``, is at most 1e13, and the
+#: reward's squared command errors ``R (2 a / d)^2`` at most 4e30 with :data:`MAX_WEIGHT`).
+PARAMETER_RANGE = (1e-6, 1e6)
+#: The largest cost weight (``P``, ``R``, the terminal weight): with :data:`PARAMETER_RANGE` every reward, and
+#: the early-end penalty ``max(P) max_tracking_error^2`` per second, stays a finite float32.
+MAX_WEIGHT = 1e6
 
 
 def is_real_number(value: Any) -> bool:
@@ -162,6 +172,26 @@ def check_vector(name: str, value: Any, length: int, what: str, low: float | Non
         bounds = f"[{low if low is not None else '-inf'}, {high if high is not None else 'inf'}]"
         raise ValueError(f"{name} must be {expected} in {bounds}, got {_describe(value)}")
     return array
+
+
+def check_parameter(name: str, value: Any, unit: str) -> float:
+    """``value`` as a float, if it is a physical parameter: a finite real number in :data:`PARAMETER_RANGE`.
+
+    :param unit: its unit, for the message (``"kg"``).
+    :raises ValueError: naming ``name``, the range and the value given.
+    """
+    low, high = PARAMETER_RANGE
+    return check_number(name, value, low, high, f"a finite positive number [{unit}]")
+
+
+def check_weights(name: str, value: Any, length: int, what: str) -> np.ndarray:
+    """``value`` as a float64 array of ``length`` cost weights in ``[0, MAX_WEIGHT]`` (a sequence or an array of
+    that many real numbers; one number for a vector is refused, as are bools and strings).
+
+    :param what: the entries as a user reads them (``"(weights of x_e, y_e)"``).
+    :raises ValueError: naming ``name``.
+    """
+    return check_vector(name, value, length, what, low=0.0, high=MAX_WEIGHT)
 
 
 def check_real_array(name: str, value: Any, shape_text: str) -> np.ndarray:
