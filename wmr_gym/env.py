@@ -129,7 +129,7 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
     | ``duration`` | scenario's | episode length [s] |
     | ``initial_pose`` | scenario's | robot start ``(x, y, theta)`` |
     | ``initial_pose_noise`` | 0 | half-widths of uniform start noise, one number or ``(x, y, theta)`` |
-    | ``initial_velocity`` | scenario's | robot start ``(v, w)`` |
+    | ``initial_velocity`` | scenario's | robot start ``(v, w)``, within ``abs(v) <= 10 a``, ``abs(w) <= 10 b`` (the observation space's and the termination's bounds) |
     | ``robot`` | ``RobotParams()`` | the robot's parameters |
     | ``reward_weights`` | ``CostWeights()`` | ``P`` and ``R`` of (26) |
     | ``max_tracking_error`` | 10 | termination bound on ``||xi_e||`` [m] |

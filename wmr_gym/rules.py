@@ -46,6 +46,7 @@ from wmr_gym.observation import ObservationLayout
 from wmr_gym.references import SCENARIOS, Episode, ReferenceTrajectory, Scenario, integrate_reference
 from wmr_gym.servo import SERVOS
 from wmr_gym.validation import (
+    PARAMETER_RANGE,
     check_ceiling,
     check_choice,
     check_instance,
@@ -74,6 +75,9 @@ MAX_PREVIEW_STEPS = 1_000
 MAX_SUBSTEPS = 1_000
 #: Bytes the reference tables of one env may take (the vector env holds one table per distinct reference).
 MAX_TABLE_BYTES = 1 << 30
+#: Bytes a vector env may allocate in all (its lanes' state, reference and observation arrays; see
+#: :func:`vector_env_bytes`), the same 1 GB as the reference tables alone.
+MAX_VECTOR_BYTES = 1 << 30
 #: Largest ``max_tracking_error`` [m] and start noise [m]: far beyond any robot's workspace, and small enough
 #: that the early-end penalty ``max(P) e_max^2`` per second stays a finite float.
 MAX_DISTANCE = 1e6
@@ -311,8 +315,7 @@ def make_settings(render_modes: Sequence[str], config: EnvConfig | None = None, 
                          "(half-widths x [m], y [m], theta [rad]) >= 0", low=0.0, high=MAX_DISTANCE, broadcast=True)
     velocity = None
     if c.initial_velocity is not None:
-        velocity = tuple(check_vector("initial_velocity", c.initial_velocity, 2, "(v [m/s], w [rad/s])",
-                                      low=-VELOCITY_BOUND * robot.b, high=VELOCITY_BOUND * robot.b).tolist())
+        velocity = _check_initial_velocity(c.initial_velocity, robot)
     max_error = check_positive("max_tracking_error", c.max_tracking_error, high=MAX_DISTANCE, unit="m")
     plant_robot = None
     if isinstance(c.plant_robot, Mapping):
@@ -355,6 +358,21 @@ def make_settings(render_modes: Sequence[str], config: EnvConfig | None = None, 
     )
 
 
+def _check_initial_velocity(value: Any, robot: RobotParams) -> tuple[float, float]:
+    """``initial_velocity`` as ``(v, w)``, within the bounds the observation space and the termination use,
+    ``VELOCITY_BOUND (a, b)``: a start beyond them would be observed outside the space and end the first step.
+
+    :raises ValueError: naming ``initial_velocity`` and both bounds.
+    """
+    v, w = check_vector("initial_velocity", value, 2, "(v [m/s], w [rad/s])").tolist()
+    v_max, w_max = VELOCITY_BOUND * robot.a, VELOCITY_BOUND * robot.b
+    if abs(v) > v_max or abs(w) > w_max:
+        raise ValueError(f"initial_velocity must be (v [m/s], w [rad/s]) with |v| <= {v_max:g} and |w| <= {w_max:g} "
+                         f"({VELOCITY_BOUND:g} (a, b) of the robot, the observation space's and the termination's "
+                         f"bounds), got {value!r}")
+    return float(v), float(w)
+
+
 def _check_randomization(value: Any, robot: RobotParams) -> tuple[tuple[str, float], ...]:
     """``robot_randomization`` as ``((name, spread), ...)`` in the order of :data:`RANDOMIZED_PARAMETERS`, spreads
     > 0 only.
@@ -375,6 +393,12 @@ def _check_randomization(value: Any, robot: RobotParams) -> tuple[tuple[str, flo
         spreads = {name: spread for name in names}
     low = {name: 1.0 - spreads.get(name, 0.0) for name in names}
     high = {name: 1.0 + spreads.get(name, 0.0) for name in names}
+    # Every draw is a RobotParams, so it must stay in the parameters' range, as the nominal robot does.
+    for name in names:
+        drawn = (getattr(robot, name) * low[name], getattr(robot, name) * high[name])
+        if drawn[0] < PARAMETER_RANGE[0] or drawn[1] > PARAMETER_RANGE[1]:
+            raise ValueError(f"robot_randomization={value!r} can draw {name} in [{drawn[0]:g}, {drawn[1]:g}], outside "
+                             f"RobotParams' range [{PARAMETER_RANGE[0]:g}, {PARAMETER_RANGE[1]:g}]; narrow its spread")
     if robot.I0 * low["I0"] <= robot.m * high["m"] * (robot.d * high["d"]) ** 2:
         raise ValueError(f"robot_randomization={value!r} can draw I0 <= m d^2 (no positive reduced inertia) for "
                          f"{robot}: narrow the spreads of m, I0 or d")
@@ -392,6 +416,54 @@ def check_table_memory(settings: EnvSettings, tables: int, name: str = "num_envs
                          f"and preview_steps={settings.observation_layout.preview_steps} would hold "
                          f"{total / 1e9:.3g} GB of reference tables, above the limit of {MAX_TABLE_BYTES / 1e9:.3g} GB; "
                          "use fewer envs, a shorter duration or a coarser control_dt")
+
+
+def vector_env_bytes(settings: EnvSettings, num_envs: int, shared_table: bool) -> int:
+    """An upper estimate of the bytes a vector env of ``num_envs`` lanes allocates at its peak (construction,
+    reset and its steps), from its arrays' sizes; from 50 lanes on, ``tracemalloc``'s peak is 60-95 % of it for
+    the default arguments, long previews, noise, delays and random references alike.
+
+    Per lane: about 2 kB of state and bookkeeping (Python objects included); 12 bytes per observation entry (the
+    float32 observation and the step's copies of it); the commands in flight; with noise, the lane's noise
+    generator and three times its float64 noise blocks (``NOISE_BLOCK`` steps of the observation's 5 numbers and
+    the servo's 2 per inner step). Per reference table (one in all for a deterministic scenario, else one a lane):
+    its rows and the reference it was tabulated from, half again while the tables grow, plus four tables' worth
+    once for the tabulation's intermediate arrays.
+
+    :param shared_table: whether the lanes share one reference table (a deterministic scenario).
+    """
+    table = _table_bytes(settings)
+    tables = table if shared_table else num_envs * table * 3 // 2
+    return num_envs * _lane_bytes(settings) + tables + 4 * table
+
+
+def _lane_bytes(settings: EnvSettings) -> int:
+    lane = 2048 + 12 * settings.observation_layout.size + 16 * (settings.action_delay + 1)
+    if settings.noisy:
+        widths = (5 if settings.observation_noise is not None else 0) \
+            + (2 * settings.substeps if settings.servo_noise is not None else 0)
+        lane += 4096 + 3 * 8 * NOISE_BLOCK * widths
+    return lane
+
+
+def _table_bytes(settings: EnvSettings) -> int:
+    return settings.table_bytes + (settings.reference_steps + 1) * 5 * 8
+
+
+def check_vector_memory(settings: EnvSettings, num_envs: int, shared_table: bool) -> None:
+    """Refuse a vector env that would allocate more than :data:`MAX_VECTOR_BYTES` (:func:`vector_env_bytes`).
+
+    :raises ValueError: naming ``num_envs``, the limit, the memory it would have taken and the most lanes that
+        fit with the other arguments as given.
+    """
+    total = vector_env_bytes(settings, num_envs, shared_table)
+    if total > MAX_VECTOR_BYTES:
+        lane, table = _lane_bytes(settings), _table_bytes(settings)
+        room = MAX_VECTOR_BYTES - (5 if shared_table else 4) * table
+        fits = room // lane if shared_table else room // (lane + table * 3 // 2)
+        raise ValueError(f"num_envs={num_envs} would allocate about {total / 1e9:.3g} GB of state, reference and "
+                         f"observation arrays, above the limit of {MAX_VECTOR_BYTES / 1e9:.3g} GB; with these "
+                         f"arguments at most num_envs={max(0, fits):,} fit")
 
 
 # --- the episode's draw and its reference ------------------------------------------------------------------

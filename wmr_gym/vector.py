@@ -89,7 +89,9 @@ class WMRTrackVectorEnv(VectorEnv):
 
     ## Arguments
 
-    * ``num_envs``: number of robots (>= 1).
+    * ``num_envs``: number of robots (>= 1), as many as fit in :data:`wmr_gym.rules.MAX_VECTOR_BYTES` (1 GB) of
+      state, reference and observation arrays (:func:`wmr_gym.rules.vector_env_bytes`): about 370,000 with the
+      default arguments, fewer with a long preview, noise or a random scenario (a table a lane).
     * ``autoreset_mode``: ``"next_step"`` (default), ``"same_step"`` or ``"disabled"`` (Gymnasium's spellings
       ``"NextStep"``, ``"SameStep"``, ``"Disabled"`` too), or an :class:`~gymnasium.vector.AutoresetMode`.
     * every keyword argument of :class:`~wmr_gym.env.WMRTrackEnv`, with the same defaults and the same checks
@@ -120,7 +122,9 @@ class WMRTrackVectorEnv(VectorEnv):
                              "gymnasium.vector.AutoresetMode")
         settings = rules.make_settings(self.metadata["render_modes"], rules.make_config(kwargs))
         # Lanes of a deterministic scenario share one table; a random one's need one each.
-        rules.check_table_memory(settings, 1 if _shares_tables(settings) else n)
+        shared = _shares_tables(settings)
+        rules.check_table_memory(settings, 1 if shared else n)
+        rules.check_vector_memory(settings, n, shared)
         self.settings: rules.EnvSettings = settings
         self.num_envs = n
         self.autoreset_mode = mode
