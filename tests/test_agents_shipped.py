@@ -19,7 +19,7 @@ RUNS = sorted(p.parent for p in MODELS_DIR.glob("*/*/recorded.json"))
 
 def test_the_shipped_families_have_five_seeds_or_more() -> None:
     families = {p.name: sorted(d.name for d in p.iterdir() if (d / "config.json").is_file()) for p in shipped_models()}
-    # The three configurations, and every other shipped family too (the README reports each as 5 seeds).
+    # The command agent, the residuals over (28) and over ADRC+MPC, and every other shipped family: 5 seeds each.
     assert {"ppo-residual-mpc", "ppo-residual-terminal", "ppo-command"} <= set(families), sorted(families)
     for name, seeds in families.items():
         assert len(seeds) >= 5, (name, seeds)

@@ -163,7 +163,7 @@ from wmr_gym import disturbances, kernel, plant as plant_module, servo as servo_
 from wmr_gym.model import SCALAR_OPS, generalized_forces  # noqa: E402
 from wmr_gym.plant import PlantParams, PlantState, advance, plant_params, stack_plant_params  # noqa: E402
 
-#: Today's trajectories (recorded before the options existed): 12 s of a varying command under the paper's
+#: Reference trajectories (recorded without any of the options): 12 s of a varying command under the paper's
 #: disturbance from the circle's start, final (x, y, theta, v, w, tau1, tau2, varpi1, varpi2). ADRC's was
 #: recorded again when fal's sigma = 0.5 gain became ``1 / sqrt`` instead of ``** -0.5`` (wmr_gym.servo); the
 #: recording before that, :data:`RECORDED_POW`, is the same to 1e-15.
@@ -493,7 +493,7 @@ def _env_velocity_iae(inner_loop, plant_robot):
 
 
 def test_through_the_env_a_heavier_plant_slows_the_pi_servo_more_than_adrc():
-    """The issue's known answer, measured on the env: 50 % more mass and inertia than the nominal model the
+    """A known answer, measured on the env: 50 % more mass and inertia than the nominal model the
     servos are tuned for. ADRC's ESO absorbs the model error and keeps its step response (velocity IAE +5 %);
     the PI loop's bandwidth falls with the mass (+45 %)."""
     heavy = RobotParams(m=6.0, I0=3.75)
