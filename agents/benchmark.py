@@ -490,7 +490,7 @@ def scores_markdown(cells: Sequence[dict[str, Any]], scenarios: Sequence[str]) -
 
 
 def training_costs(specs: Sequence[PolicySpec]) -> str:
-    """A markdown table of the agents' training: algorithm, mode, base, env steps and wall time on this machine."""
+    """A markdown table of the agents' training: algorithm, mode, base, env steps and each run's wall time."""
     lines = ["| agent | algo | mode | base | residual scale | train control_dt [s] | env steps | wall time [s] |",
              "|---|---|---|---|---|---|---|---|"]
     for spec in specs:

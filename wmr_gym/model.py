@@ -10,7 +10,7 @@ Every function here is pure and works component by component, so the same code s
 servos of :mod:`wmr_gym.servo` also need ``sqrt``);
 :func:`clip_torque` also needs ``clip`` (numpy's, or :func:`clip_scalar` for floats).
 
-Sign convention (the README's "Choices where the paper is silent"): equation (6) has :math:`F(\\dot q) + \\tau_d` on its left-hand side, so
+Sign convention (docs/paper-notes.md): equation (6) has :math:`F(\\dot q) + \\tau_d` on its left-hand side, so
 multiplying by :math:`S^T` gives :math:`\\varpi = -\\tilde M^{-1} S^T (F + \\tau_d)`. The paper prints
 :math:`\\tilde M^{-1} S (F + \\tau_d)`; its ``S`` must be ``S^T`` for the sizes to agree and its sign is the
 opposite of (6). We follow (6). The ESO does not care about the sign.
