@@ -1,7 +1,7 @@
 """Copy trained runs into ``agents/models/``: only what loading, the benchmark and the record need.
 
 ``python -m agents.ship runs/ppo-residual ppo-residual-mpc`` ships one run as ``agents/models/ppo-residual-mpc/``;
-``python -m agents.ship runs/b1/ppo-residual-mpc ppo-residual-mpc`` ships a directory of seed runs
+``python -m agents.ship runs/ppo-residual-mpc ppo-residual-mpc`` ships a directory of seed runs
 (``seed0``, ``seed1``, ...) as one family, ``agents/models/ppo-residual-mpc/seed<k>/``, which ``wmr-benchmark``
 treats as one policy with the seeds as runs.
 
@@ -9,7 +9,9 @@ Each shipped run gets ``model.zip`` (without the optimizer's state, a third of t
 wall time), ``eval/evaluations.npz`` (the learning curve), ``eval/baselines.json`` (the baselines' level on the same
 evaluation episodes), ``tensorboard.json`` (every TensorBoard scalar: first, last, min, max and 20 points) and
 ``recorded.json`` (the returns of two short check episodes at ship time, which the tests reproduce after
-reloading); a family gets ``README.md``, a table of its seeds. A run is a few hundred kB.
+reloading); a family gets ``README.md``, its model card: config, training, the command that shipped it, held-out
+scores (filled by ``python -m agents.report``) and version history (kept across re-shipping; ``--note`` says why a
+new version ships). A run is a few hundred kB.
 
 ``--seeds 5 --skip-untrained`` ships the first five seeds, in seed order, whose training evaluations beat the
 untrained agent's (the evaluation at step 0): a seed that never did is a failed training run, which a user would
@@ -176,21 +178,75 @@ def choose_runs(runs_dir: str | Path, seeds: int | None = None,
     return chosen, skipped
 
 
-def family_readme(dest: Path, skipped: Sequence[Path] = ()) -> str:
-    """A markdown table of a family's shipped seeds: seed, env steps, wall time, steps/s, evaluation returns; and
-    the seed runs left out because they never beat the untrained agent."""
-    lines = [f"# {dest.name}", "", "| run | seed | env steps | wall time [s] | steps/s | best eval return | "
-             "adrc-mpc on the same episodes | config |", "|---|---|---|---|---|---|---|---|"]
-    for run in sorted(d for d in dest.iterdir() if (d / "config.json").is_file()):
-        c = json.loads((run / "config.json").read_text())
+#: The model card's sections; ``agents.report`` fills the scores block from the benchmark's files.
+SCORES_PLACEHOLDER = "Not benchmarked yet: run `wmr-benchmark` and `python -m agents.report`.\n"
+HISTORY_HEADING = "## Version history"
+
+
+def _config_rows(config: dict[str, Any]) -> list[tuple[str, str]]:
+    """The settings a reader compares families by, from a seed's resolved ``config.json``."""
+    run, env, hyper = config.get("run", {}), config.get("env", {}), config.get("hyperparams", {})
+    rows = [("algorithm, mode", f"{config.get('algo', '?')}, {config.get('mode', '?')}")]
+    if config.get("mode") == "residual":
+        rows.append(("base; residual scale, gate [m], penalty",
+                     f"{run.get('base')}; {run.get('residual_scale')}, {run.get('residual_gate')}, "
+                     f"{run.get('residual_penalty')}"))
+    rows.append(("training env", ", ".join(f"{k}={json.dumps(v)}" for k, v in sorted(env.items())) or "defaults"))
+    if run.get("eval_conditions"):
+        rows.append(("best model chosen on", f"the mean over {len(run['eval_conditions'])} evaluation conditions "
+                     f"({json.dumps(run['eval_conditions'])})"))
+    rows.append(("env steps a seed; robots", f"{run.get('timesteps')}; {run.get('n_envs')}"))
+    rows.append(("evaluation", f"every {run.get('eval_freq')} steps on {run.get('eval_episodes')} episodes "
+                 "(seeds 10000 on, never the benchmark's)"))
+    if hyper:
+        rows.append(("hyperparameters", ", ".join(f"{k}={v}" for k, v in sorted(hyper.items()))))
+    if config.get("policy_kwargs"):
+        rows.append(("policy", ", ".join(f"{k}={v}" for k, v in sorted(config["policy_kwargs"].items()))))
+    return rows
+
+
+def previous_history(card: Path) -> str:
+    """The version-history section of an existing model card (its lines after the heading), or ''."""
+    if not card.is_file():
+        return ""
+    text = card.read_text()
+    if HISTORY_HEADING not in text:
+        return ""
+    return text.split(HISTORY_HEADING, 1)[1].split("\n## ", 1)[0].strip("\n") + "\n"
+
+
+def family_readme(dest: Path, skipped: Sequence[Path] = (), command: str | None = None, history: str = "",
+                  scores: str = SCORES_PLACEHOLDER) -> str:
+    """A family's model card: its config, how it was trained and shipped (a table of its seeds: env steps, wall
+    time, steps/s, evaluation returns; the seed runs left out because they never beat the untrained agent, and the
+    command that shipped them), its held-out scores (a block ``agents.report`` fills) and its version history."""
+    runs = sorted((d for d in dest.iterdir() if (d / "config.json").is_file()), key=lambda d: d.name)
+    configs = {run: json.loads((run / "config.json").read_text()) for run in runs}
+    first = configs[runs[0]] if runs else {}
+    source = first.get("config_file", "?")
+    lines = [f"# {dest.name}", "", f"Model card of a shipped family: {len(runs)} seeds, "
+             f"each `{dest.name}/<seed>/` a saved agent that `wmr-benchmark`, the robustness suite and "
+             "`agents.saved.load_agent` load.", "", "## Config", "",
+             f"`{source}`, resolved in each seed's `config.json`:", "", "| setting | value |", "|---|---|"]
+    lines += [f"| {k} | {v} |" for k, v in _config_rows(first)]
+    lines += ["", "## Training", "", "| run | seed | env steps | wall time [s] | steps/s | best eval return | "
+              "adrc-mpc on the same episodes | config |", "|---|---|---|---|---|---|---|---|"]
+    for run in runs:
+        c = configs[run]
         t = c.get("training", {})
         levels = {}
         if (run / "eval" / "baselines.json").is_file():
             levels = json.loads((run / "eval" / "baselines.json").read_text())["mean_return"]
-        source = Path(c.get("config_file", "?")).name
         lines.append(f"| {run.name} | {c.get('seed')} | {t.get('timesteps')} | {t.get('wall_time_s')} | "
                      f"{t.get('steps_per_s')} | {t.get('best_eval_mean_return', float('nan')):.4f} | "
-                     f"{levels.get('adrc-mpc', float('nan')):.4f} | {source} |")
+                     f"{levels.get('adrc-mpc', float('nan')):.4f} | {Path(c.get('config_file', '?')).name} |")
+    lines += ["", "Each seed trains with the config above and its seed; the model shipped is its best model on the "
+              "training's evaluation episodes (the untrained agent, evaluated at step 0, included)."]
+    if command:
+        lines += ["", f"Shipped with `{command}`" + (
+            ": the first seeds, in seed order, whose training evaluations beat the untrained agent's (the "
+            "evaluation at step 0); the rule reads the training's own evaluation episodes only." if
+            "--skip-untrained" in command else ".")]
     if skipped:
         lines += ["", "Trained and not shipped (`--skip-untrained`: no training evaluation beat the untrained agent's, "
                   "the evaluation at step 0):", "", "| run | seed | step-0 eval return | best later eval return |",
@@ -199,23 +255,35 @@ def family_readme(dest: Path, skipped: Sequence[Path] = ()) -> str:
             untrained, best_later = untrained_and_best_later(run)
             seed = json.loads((run / "config.json").read_text()).get("seed")
             lines.append(f"| {run.name} | {seed} | {untrained:.4f} | {best_later:.4f} |")
-    return "\n".join(lines) + "\n"
+    lines += ["", "## Held-out scores", "", "The benchmark's held-out random references and the paper scenarios "
+              "(`wmr-benchmark`; normalized score 0 = feed-forward, 1 = ADRC+MPC on the same episode), written "
+              "by `python -m agents.report`:", "", "<!-- scores:start -->", scores.rstrip("\n"), "<!-- scores:end -->",
+              "", HISTORY_HEADING, "", history.strip("\n") or "- v1: the seeds above.", ""]
+    return "\n".join(lines)
 
 
 def ship_family(runs_dir: str | Path, name: str, which: str = "best", models_dir: str | Path = MODELS_DIR,
-                seeds: int | None = None, skip_untrained: bool = False) -> Path:
+                seeds: int | None = None, skip_untrained: bool = False, note: str | None = None) -> Path:
     """Ship the seed runs (subdirectories with ``config.json``) of ``runs_dir`` that :func:`choose_runs` picks as
-    ``models_dir/name/<seed dir>``, replacing what was there.
+    ``models_dir/name/<seed dir>``, replacing what was there, with the family's model card (``README.md``): the
+    previous card's version history is kept and a new entry added (``note``: why this version).
 
     :raises ValueError: see :func:`choose_runs`.
     """
     runs, skipped = choose_runs(runs_dir, seeds, skip_untrained)
     dest = Path(models_dir) / name
+    history = previous_history(dest / "README.md")
     if dest.is_dir():
         shutil.rmtree(dest)
     for run in runs:
         ship_run(run, f"{name}/{run.name}", which, models_dir)
-    (dest / "README.md").write_text(family_readme(dest, skipped))
+    command = (f"python -m agents.ship <runs> {name}" + (f" --which {which}" if which != "best" else "")
+               + (f" --seeds {seeds}" if seeds is not None else "") + (" --skip-untrained" if skip_untrained else ""))
+    version = sum(line.startswith("- v") for line in history.splitlines()) + 1
+    entry = (f"- v{version}: seeds {', '.join(str(json.loads((r / 'config.json').read_text()).get('seed')) for r in runs)}"
+             f" shipped with `{command}`" + (f"; {note}" if note else "") + ".")
+    (dest / "README.md").write_text(family_readme(dest, skipped, command, history.rstrip("\n") + "\n" + entry
+                                                  if history else entry))
     return dest
 
 
@@ -229,6 +297,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--skip-untrained", action="store_true",
                    help="for a directory of seed runs: leave out a seed whose training evaluations never beat the "
                         "untrained agent's (step 0)")
+    p.add_argument("--note", help="for a family: the model card's version-history entry, why this version ships")
     args = p.parse_args(argv)
     try:
         run = Path(args.run_dir)
@@ -238,7 +307,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                         f"{str(run)!r} is one run")
             print(ship_run(run, args.name, args.which))
         else:
-            print(ship_family(run, args.name, args.which, seeds=args.seeds, skip_untrained=args.skip_untrained))
+            print(ship_family(run, args.name, args.which, seeds=args.seeds, skip_untrained=args.skip_untrained,
+                              note=args.note))
     except ValueError as exc:
         p.error(str(exc))
 
