@@ -269,12 +269,14 @@ def breakdown_table(names: list[str], repeat: int) -> str:
 
 
 def breakdown_markdown(results: dict[str, dict[str, float]]) -> str:
-    """``setting -> part -> us`` as a markdown table, one column per setting."""
+    """``setting -> part -> us`` as a markdown table, one column per setting: the time and its share of the whole
+    ``predict`` (the share is what carries over to another machine)."""
     names = list(results)
-    lines = ["| part of one warm `predict` [us] | " + " | ".join(f"`{n}`" for n in names) + " |",
-             "|---|" + "---|" * len(names)]
+    lines = ["| part of one warm `predict` | " + " | ".join(f"`{n}` [us] | share" for n in names) + " |",
+             "|---|" + "---|---|" * len(names)]
     for part in results[names[0]]:
-        lines.append(f"| {part} | " + " | ".join(f"{results[n][part]:.1f}" for n in names) + " |")
+        lines.append(f"| {part} | " + " | ".join(
+            f"{results[n][part]:.1f} | {100 * results[n][part] / results[n]['predict']:.0f} %" for n in names) + " |")
     return "\n".join(lines) + "\n"
 
 
