@@ -28,50 +28,25 @@ training), all at the paper's control period ``h = 0.01`` s whatever period an a
 from __future__ import annotations
 
 import argparse
-import csv
 import math
-import re
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
-import gymnasium as gym
 import numpy as np
 
-import wmr_gym  # noqa: F401  (registers WMRTrack-v0)
 from agents.parallel import BACKENDS, run_tasks
 from agents.statistics import BASELINE, TRIVIAL, add_scores, group_statistics, per_scenario_scores
+from agents.suite import PolicySpec, SuiteItem, expand_sources, rollouts, write_csv
 from baselines.metrics import episode_metrics, summarize
 from baselines.policies import BASELINES
 from baselines.plots import plot_comparison
-from baselines.rollout import Trajectory, rollout
+from baselines.rollout import Trajectory
 from wmr_gym.references import PAPER_SCENARIOS
 
 #: Seeds of the benchmark's held-out random references (training uses seeds < 100, its evaluation 10000-10005).
 HELD_OUT_SEEDS = tuple(range(20_000, 20_010))
 SUITES = ("default", "paper", "random", "tiny", "robustness")
 MODELS_DIR = Path(__file__).parent / "models"
-
-
-@dataclass(frozen=True)
-class SuiteItem:
-    """One scenario of a suite, run once per seed.
-
-    :param label: the name in tables and figures.
-    :param scenario: the env's scenario.
-    :param disturbance: the env's disturbance.
-    :param seeds: the reset seeds.
-    :param env_kwargs: further ``gym.make`` kwargs (e.g. ``duration``).
-    """
-
-    label: str
-    scenario: str
-    disturbance: str
-    seeds: tuple[int, ...]
-    env_kwargs: dict[str, Any] = field(default_factory=dict)
-
-    def make_env(self) -> gym.Env:
-        return gym.make("WMRTrack-v0", scenario=self.scenario, disturbance=self.disturbance, **self.env_kwargs)
 
 
 def default_suite(duration: float | None = None, random_seeds: Sequence[int] = HELD_OUT_SEEDS,
@@ -111,67 +86,12 @@ def named_suite(name: str, duration: float | None = None, seeds: Sequence[int] |
     raise ValueError(f"suite={name!r} is not known; valid choices: {list(SUITES)}")
 
 
-class PolicySpec:
-    """A policy of the benchmark: a name and a way to build the policy for an env.
-
-    :param spec: a baseline's name (:data:`BASELINES`) or the path of a saved agent (run or model directory).
-    :raises ValueError: neither a baseline nor a loadable agent.
-    """
-
-    def __init__(self, spec: str | Path, family: str | None = None, run: str | None = None) -> None:
-        text = str(spec)
-        self.agent: Any = None
-        if text in BASELINES:
-            self.name = text
-        else:
-            if not Path(text).exists():
-                raise ValueError(f"policy {text!r} is neither a baseline {list(BASELINES)} nor an existing "
-                                 "run or model directory")
-            from agents.saved import load_agent  # torch and SB3 only when an agent is benchmarked
-
-            self.agent = load_agent(text)
-            directory = Path(text) if Path(text).is_dir() else Path(text).parent
-            if family is None and re.fullmatch(r"seed\d+", directory.name) and directory.parent.name:
-                # One seed of a family, given on its own: named and grouped like the family's expansion.
-                family, run = directory.parent.name, directory.name
-            self.name = self.agent.name if family is None else f"{family}/{run}"
-        #: The statistics' grouping: the family (an agent's seeds together) and this spec's run in it.
-        self.family = family or self.name
-        self.run = run or "0"
-        #: Whether this spec is one seed of a family (its name is ``family/run``).
-        self.grouped = family is not None
-        self.path = None if self.agent is None else Path(text)
-        #: What rebuilds this spec in another process (a worker of the local pool or a Ray task).
-        self.source = text
-
-    def build(self, env: gym.Env) -> Any:
-        """The policy, bound to ``env`` (bases and baselines read the robot and layout from it)."""
-        if self.agent is not None:
-            return self.agent.build(env)
-        from agents.residual import make_base
-
-        return make_base(self.name, env)
-
-    def learning_curve(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """Timesteps, mean and std of the evaluation returns logged while training, if the directory has them."""
-        if self.path is None:
-            return None
-        directory = self.path if self.path.is_dir() else self.path.parent
-        file = directory / "eval" / "evaluations.npz"
-        if not file.is_file():
-            return None
-        data = np.load(file)
-        results = np.asarray(data["results"], dtype=float)
-        return np.asarray(data["timesteps"]), results.mean(axis=1), results.std(axis=1)
-
-
 def evaluate(spec: PolicySpec, item: SuiteItem) -> tuple[list[dict[str, Any]], list[Trajectory]]:
     """Run ``spec`` on every seed of ``item``: one metrics row and one trajectory per episode."""
     env = item.make_env()
     policy = spec.build(env)
     rows, trajectories = [], []
-    for seed in item.seeds:
-        traj = rollout(policy, env, seed=seed, policy_name=spec.name)
+    for _, traj, _ in rollouts(policy, env, item.seeds, spec.name):
         row = episode_metrics(traj)
         row["scenario"] = item.label
         row["clips"] = int(getattr(policy, "clips", 0))
@@ -198,20 +118,8 @@ def expand_policies(policies: Sequence[str | Path | PolicySpec]) -> list[PolicyS
     """Specs of every policy: a directory of seed directories (``<family>/seed<k>/config.json``) becomes one spec
     per seed, of family ``<family>``; ``adrc-mpc`` and ``feedforward`` are added when missing (the normalized
     score needs them)."""
-    specs: list[PolicySpec] = []
-    for p in policies:
-        if isinstance(p, PolicySpec):
-            specs.append(p)
-            continue
-        path = Path(str(p))
-        if str(p) not in BASELINES and path.is_dir() and not (path / "config.json").is_file():
-            seeds = sorted((d for d in path.iterdir() if (d / "config.json").is_file()), key=lambda d: d.name)
-            if not seeds:
-                raise ValueError(f"policy {str(p)!r} is a directory without config.json and without seed "
-                                 "directories holding one")
-            specs += [PolicySpec(d, family=path.name, run=d.name) for d in seeds]
-        else:
-            specs.append(PolicySpec(p))
+    specs = [p if isinstance(p, PolicySpec) else PolicySpec(p, family, run)
+             for p, family, run in expand_sources(policies)]
     names = {s.name for s in specs}
     for required in (TRIVIAL, BASELINE):
         if required not in names:
@@ -263,16 +171,6 @@ def markdown_table(summary: list[dict[str, Any]]) -> str:
                          f"{mean:{fmt}} ± {std:{fmt}}")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
-
-
-def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
-    columns: list[str] = []
-    for row in rows:
-        columns += [c for c in row if c not in columns]
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=columns)
-        writer.writeheader()
-        writer.writerows(rows)
 
 
 def baseline_levels(spec: PolicySpec) -> dict[str, float]:
@@ -382,9 +280,9 @@ def run_benchmark(policies: Sequence[str | Path | PolicySpec], suite: Sequence[S
     add_mean_cost_ratio(summary)
     groups = scenario_groups(suite)
     stats, matrices = group_statistics(rows, groups, reps=reps)
-    _write_csv(out / "episodes.csv", rows)
-    _write_csv(out / "summary.csv", summary)
-    _write_csv(out / "statistics.csv", stats)
+    write_csv(out / "episodes.csv", rows)
+    write_csv(out / "summary.csv", summary)
+    write_csv(out / "statistics.csv", stats)
     (out / "summary.md").write_text(markdown_table(summary))
     from agents.statistics import statistics_markdown
 

@@ -48,7 +48,6 @@ from __future__ import annotations
 import argparse
 import csv
 import math
-import re
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -59,6 +58,7 @@ import gymnasium as gym
 import numpy as np
 
 from agents.parallel import BACKENDS, run_tasks
+from agents.suite import SuiteItem, build_policy, expand_sources, rollouts, seed_run, write_csv
 from wmr_gym.model import RobotParams
 from wmr_gym.references import PAPER_SCENARIOS
 from wmr_gym.rules import REALISTIC_CONDITIONS
@@ -110,15 +110,8 @@ class PolicyVariant:
     conditions: tuple[str, ...] | None = None
 
 
-@dataclass(frozen=True)
-class ScenarioItem:
-    """One scenario of the suite, run once per seed."""
-
-    label: str
-    scenario: str
-    disturbance: str
-    seeds: tuple[int, ...]
-    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+#: One scenario of the suite, run once per seed (:class:`agents.suite.SuiteItem`, the benchmark's too).
+ScenarioItem = SuiteItem
 
 
 #: ADRC+MPC's outer loop over the PI servo, under model mismatch, torque limits and the realistic setting (the
@@ -209,27 +202,16 @@ def as_variant(policy: str | Path | PolicyVariant) -> PolicyVariant:
     path = Path(text)
     if not path.exists():
         raise ValueError(f"policy {text!r} is neither a baseline {list(BASELINES)} nor an existing agent directory")
-    directory = path if path.is_dir() else path.parent
-    if re.fullmatch(r"seed\d+", directory.name) and directory.parent.name:
-        return PolicyVariant(f"{directory.parent.name}/{directory.name}", text)
-    return PolicyVariant(directory.name, text)
+    found = seed_run(path)
+    if found is not None:
+        return PolicyVariant("/".join(found), text)
+    return PolicyVariant((path if path.is_dir() else path.parent).name, text)
 
 
 def expand_variants(policies: Sequence[str | Path | PolicyVariant]) -> list[PolicyVariant]:
     """Variants of every policy: a family's directory (seed directories holding ``config.json``, as shipped in
     ``agents/models/<family>/``) becomes one variant per seed."""
-    variants: list[PolicyVariant] = []
-    for p in policies:
-        path = Path(str(p))
-        if not isinstance(p, PolicyVariant) and path.is_dir() and not (path / "config.json").is_file():
-            seeds = sorted(d for d in path.iterdir() if (d / "config.json").is_file())
-            if not seeds:
-                raise ValueError(f"policy {str(p)!r} is a directory without config.json and without seed "
-                                 "directories holding one")
-            variants += [as_variant(d) for d in seeds]
-        else:
-            variants.append(as_variant(p))
-    return variants
+    return [as_variant(p) for p, _, _ in expand_sources(policies)]
 
 
 def family_of(label: str) -> tuple[str, str]:
@@ -242,15 +224,9 @@ def family_of(label: str) -> tuple[str, str]:
 
 
 def _make_policy(source: str, env: Any) -> Any:
-    from baselines.policies import BASELINES, make_baseline
-
-    if source in BASELINES:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # the MPC warns over a non-ADRC servo: that is the point
-            return make_baseline(source, env)
-    from agents.saved import load_agent  # torch and SB3 only when an agent is measured
-
-    return load_agent(source).build(env)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # the MPC warns over a non-ADRC servo: that is the point
+        return build_policy(source, env)
 
 
 class _SaturationCounter(gym.Wrapper):
@@ -276,19 +252,13 @@ def run_job(variant: PolicyVariant, item: ScenarioItem, env_kwargs: Mapping[str,
     A module-level function, so :func:`agents.parallel.run_tasks` ships it to workers; the policy is built in the
     worker.
     """
-    import wmr_gym  # noqa: F401  (registers WMRTrack-v0)
     from baselines.metrics import episode_metrics
-    from baselines.rollout import rollout
 
-    kwargs = {"scenario": item.scenario, "disturbance": item.disturbance, **item.env_kwargs, **variant.env_kwargs,
-              **env_kwargs}
-    env = gym.make("WMRTrack-v0", **kwargs)
+    env = item.make_env(**{**variant.env_kwargs, **env_kwargs})
     counter = _SaturationCounter(env)
     policy = _make_policy(variant.source, env)
     rows = []
-    for seed in item.seeds:
-        start = time.perf_counter()
-        traj = rollout(policy, counter, seed=seed, policy_name=variant.label)
+    for seed, traj, wall in rollouts(policy, counter, item.seeds, variant.label):
         m = episode_metrics(traj)
         rows.append({
             "policy": variant.label, "scenario": item.label, "seed": seed, "cost": -m["return"],
@@ -296,7 +266,7 @@ def run_job(variant: PolicyVariant, item: ScenarioItem, env_kwargs: Mapping[str,
             "rmse_x_e": m["rmse_x_e"], "rmse_y_e": m["rmse_y_e"], "rmse_theta_e": m["rmse_theta_e"],
             "max_constraint_value": m["max_constraint_value"], "fallbacks": m["fallbacks"],
             "peak_wheel_torque": float(np.max(np.abs(traj.wheel_torques))) if traj.wheel_torques.size else math.nan,
-            "saturated_steps": counter.saturated, "wall_s": time.perf_counter() - start,
+            "saturated_steps": counter.saturated, "wall_s": wall,
         })
     env.close()
     return rows
@@ -475,7 +445,7 @@ def write_statistics(out_dir: str | Path, table: Sequence[Mapping[str, Any]]) ->
     from agents.statistics import statistics_markdown
 
     out = Path(out_dir)
-    _write_csv(out / "robustness-statistics.csv", table)
+    write_csv(out / "robustness-statistics.csv", table)
     text = ("# Normalized score under the robustness conditions\n\n0 = the feed-forward u_c = u_r, 1 = ADRC+MPC on "
             "the same episode under the same setting; the IQM and its 95 % stratified-bootstrap interval are over "
             "runs (seeds) x episodes (every level but the nominal one, of every condition, and each scenario), "
@@ -527,18 +497,6 @@ def aggregate(episodes: Sequence[Mapping[str, Any]], conditions: Sequence[Condit
 
 
 # --- outputs --------------------------------------------------------------------------------------------------
-
-
-def _write_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
-    if not rows:
-        path.write_text("")
-        return
-    columns = list(rows[0])
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=columns)
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: row.get(k) for k in columns})
 
 
 def _fmt(x: float) -> str:
@@ -621,8 +579,8 @@ def write_outputs(out_dir: str | Path, episodes: Sequence[Mapping[str, Any]], ro
     """``robustness.csv``, ``robustness-episodes.csv``, ``robustness.md`` and one ``<condition>.png`` each."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    _write_csv(out / "robustness.csv", rows)
-    _write_csv(out / "robustness-episodes.csv", episodes)
+    write_csv(out / "robustness.csv", rows)
+    write_csv(out / "robustness-episodes.csv", episodes)
     (out / "robustness.md").write_text(markdown(rows, conditions))
     written = [out / "robustness.csv", out / "robustness-episodes.csv", out / "robustness.md"]
     if figures:

@@ -104,7 +104,7 @@ def best_family(stats: Sequence[dict[str, Any]], families: Sequence[str], group:
 
 def video_job(sources: Sequence[tuple[str, str | None, str | None]], item: Any, path: str) -> str:
     """Roll every policy out on ``item``'s first seed and write the video (a picklable job)."""
-    from agents.benchmark import PolicySpec
+    from agents.suite import PolicySpec
     from baselines.rollout import rollout
 
     trajectories, labels = [], []

@@ -1,0 +1,169 @@
+"""Policies over a suite of scenarios, and the tables of what they did: the parts ``wmr-benchmark``
+(:mod:`agents.benchmark`) and the robustness suite (:mod:`agents.robustness`) share.
+
+- A suite is a list of :class:`SuiteItem`: a scenario, its disturbance, its reset seeds and env keywords.
+- A policy is named by its *source*: a baseline's name (:data:`baselines.policies.BASELINES`) or a saved agent's
+  directory. A directory of seed directories (``<family>/seed<k>/config.json``, as shipped in ``agents/models``)
+  is a *family*, one run per seed (:func:`expand_sources`); a seed directory given alone is still that family's
+  run (:func:`seed_run`).
+- :func:`build_policy` builds a source's policy for an env, in the process that runs it (a worker of
+  :func:`agents.parallel.run_tasks` gets the source, not the policy); :func:`rollouts` rolls it out once per seed
+  with :func:`baselines.rollout.rollout`, so every tool measures every policy by the same code.
+- :func:`write_csv` writes a table of rows.
+"""
+
+from __future__ import annotations
+
+import csv
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Mapping, Sequence
+
+import gymnasium as gym
+import numpy as np
+
+import wmr_gym  # noqa: F401  (registers WMRTrack-v0)
+from baselines.policies import BASELINES, make_baseline
+from baselines.rollout import Trajectory, rollout
+
+
+@dataclass(frozen=True)
+class SuiteItem:
+    """One scenario of a suite, run once per seed.
+
+    :param label: the name in tables and figures.
+    :param scenario: the env's scenario.
+    :param disturbance: the env's disturbance.
+    :param seeds: the reset seeds.
+    :param env_kwargs: further ``gym.make`` kwargs (e.g. ``duration``).
+    """
+
+    label: str
+    scenario: str
+    disturbance: str
+    seeds: tuple[int, ...]
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+
+    def make_env(self, **overrides: Any) -> gym.Env:
+        """The item's env; ``overrides`` (a condition's or a policy's keywords) replace its own."""
+        kwargs = {"scenario": self.scenario, "disturbance": self.disturbance, **self.env_kwargs, **overrides}
+        return gym.make("WMRTrack-v0", **kwargs)
+
+
+def seed_run(path: str | Path) -> tuple[str, str] | None:
+    """``(family, run)`` of a seed directory ``<family>/seed<k>`` (or of a file in one), else None."""
+    path = Path(path)
+    directory = path if path.is_dir() else path.parent
+    if re.fullmatch(r"seed\d+", directory.name) and directory.parent.name:
+        return directory.parent.name, directory.name
+    return None
+
+
+def expand_sources(policies: Sequence[Any]) -> list[tuple[Any, str | None, str | None]]:
+    """Each policy as ``(policy, family, run)``: a family's directory (seed directories holding ``config.json``)
+    becomes one entry per seed directory, ``(seed directory, family, seed directory's name)``, in name order;
+    anything else (a baseline's name, a run or model directory, a tool's own policy object) is
+    ``(policy, None, None)``.
+
+    :raises ValueError: a directory without ``config.json`` and without seed directories holding one.
+    """
+    out: list[tuple[Any, str | None, str | None]] = []
+    for p in policies:
+        if not isinstance(p, (str, Path)) or str(p) in BASELINES:
+            out.append((p, None, None))
+            continue
+        path = Path(p)
+        if path.is_dir() and not (path / "config.json").is_file():
+            seeds = sorted((d for d in path.iterdir() if (d / "config.json").is_file()), key=lambda d: d.name)
+            if not seeds:
+                raise ValueError(f"policy {str(p)!r} is a directory without config.json and without seed "
+                                 "directories holding one")
+            out += [(d, path.name, d.name) for d in seeds]
+        else:
+            out.append((p, None, None))
+    return out
+
+
+def build_policy(source: str, env: Any) -> Any:
+    """The policy ``source`` names, bound to ``env`` (bases and baselines read the robot and layout from it)."""
+    if source in BASELINES:
+        return make_baseline(source, env)
+    from agents.saved import load_agent  # torch and SB3 only when an agent is measured
+
+    return load_agent(source).build(env)
+
+
+class PolicySpec:
+    """A policy of the benchmark: a name and a way to build the policy for an env.
+
+    :param spec: a baseline's name (:data:`BASELINES`) or the path of a saved agent (run or model directory).
+    :raises ValueError: neither a baseline nor a loadable agent.
+    """
+
+    def __init__(self, spec: str | Path, family: str | None = None, run: str | None = None) -> None:
+        text = str(spec)
+        self.agent: Any = None
+        if text in BASELINES:
+            self.name = text
+        else:
+            if not Path(text).exists():
+                raise ValueError(f"policy {text!r} is neither a baseline {list(BASELINES)} nor an existing "
+                                 "run or model directory")
+            from agents.saved import load_agent  # torch and SB3 only when an agent is benchmarked
+
+            self.agent = load_agent(text)
+            if family is None and (found := seed_run(text)) is not None:
+                # One seed of a family, given on its own: named and grouped like the family's expansion.
+                family, run = found
+            self.name = self.agent.name if family is None else f"{family}/{run}"
+        #: The statistics' grouping: the family (an agent's seeds together) and this spec's run in it.
+        self.family = family or self.name
+        self.run = run or "0"
+        #: Whether this spec is one seed of a family (its name is ``family/run``).
+        self.grouped = family is not None
+        self.path = None if self.agent is None else Path(text)
+        #: What rebuilds this spec in another process (a worker of the local pool or a Ray task).
+        self.source = text
+
+    def build(self, env: gym.Env) -> Any:
+        """The policy, bound to ``env`` (bases and baselines read the robot and layout from it)."""
+        if self.agent is not None:
+            return self.agent.build(env)
+        return make_baseline(self.name, env)
+
+    def learning_curve(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Timesteps, mean and std of the evaluation returns logged while training, if the directory has them."""
+        if self.path is None:
+            return None
+        directory = self.path if self.path.is_dir() else self.path.parent
+        file = directory / "eval" / "evaluations.npz"
+        if not file.is_file():
+            return None
+        data = np.load(file)
+        results = np.asarray(data["results"], dtype=float)
+        return np.asarray(data["timesteps"]), results.mean(axis=1), results.std(axis=1)
+
+
+def rollouts(policy: Any, env: gym.Env, seeds: Sequence[int], name: str) -> Iterator[tuple[int, Trajectory, float]]:
+    """Roll ``policy`` out on ``env`` once per seed: ``(seed, trajectory, wall seconds)`` each."""
+    for seed in seeds:
+        start = time.perf_counter()
+        traj = rollout(policy, env, seed=seed, policy_name=name)
+        yield seed, traj, time.perf_counter() - start
+
+
+def write_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
+    """``rows`` as a CSV file: every key of any row is a column, in order of first appearance (a row without it
+    leaves the cell empty); no rows, an empty file."""
+    if not rows:
+        path.write_text("")
+        return
+    columns: list[str] = []
+    for row in rows:
+        columns += [c for c in row if c not in columns]
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(rows)
