@@ -223,7 +223,9 @@ def family_readme(dest: Path, skipped: Sequence[Path] = (), command: str | None 
     runs = sorted((d for d in dest.iterdir() if (d / "config.json").is_file()), key=lambda d: d.name)
     configs = {run: json.loads((run / "config.json").read_text()) for run in runs}
     first = configs[runs[0]] if runs else {}
-    source = first.get("config_file", "?")
+    source = str(first.get("config_file", "?"))
+    if "agents/configs/" in source:  # the repository's path, not the training machine's
+        source = "agents/configs/" + source.split("agents/configs/", 1)[1]
     lines = [f"# {dest.name}", "", f"Model card of a shipped family: {len(runs)} seeds, "
              f"each `{dest.name}/<seed>/` a saved agent that `wmr-benchmark`, the robustness suite and "
              "`agents.saved.load_agent` load.", "", "## Config", "",
