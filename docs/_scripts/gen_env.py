@@ -157,7 +157,8 @@ def env_observation() -> str:
     if len(layout.field_names()) != 8 + 2 * defaults.preview_steps:
         raise ValueError("the observation layout's fields do not match the docstring's 8 + 2 N entries")
     prose = [line for line in section.split("\n\n") if not line.lstrip().startswith("|") and ">>>" not in line]
-    return (rst_to_markdown("\n\n".join(prose[:2])) + "\n\n" + _table(table[0], table[1:])
+    return (rst_to_markdown(prose[0]) + "\n\n" + _table(table[0], table[1:]) + "\n"
+            + "".join(rst_to_markdown(p) + "\n" for p in prose[1:])
             + f"\nWith the defaults (`preview_steps={defaults.preview_steps}`, `preview_dt={defaults.preview_dt}`) "
             f"the observation has {layout.size} entries and the preview covers {layout.horizon:g} s.\n")
 
