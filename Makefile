@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed-stamp
 $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install --quiet --upgrade pip
-	$(VENV)/bin/python -m pip install --quiet -c constraints.txt -e ".[agents,ray,test,fast,docs]"
+	$(VENV)/bin/python -m pip install --quiet -c constraints.txt -e ".[agents,ray,test,fast,docs,dataset]"
 	touch $(STAMP)
 
 run: $(STAMP)

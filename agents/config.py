@@ -67,6 +67,9 @@ class RunConfig:
         (e.g. ``[{}, {torque_limit = 8.0}]``: the nominal robot, and the same with 8 N m motors). Every evaluation
         runs ``eval_episodes`` episodes under each, on the same seeds, and the best model is the best on their
         mean. Empty (default): the training's env as it is.
+    :param teacher_coef: PPO fine-tuning (``--init-from``): weight of the cloning term toward the initial policy
+        (:class:`agents.algos.TeacherRegularizedPPO`); 0: plain PPO.
+    :param teacher_decay_steps: env steps over which ``teacher_coef`` decays linearly to 0; 0: it stays.
     """
 
     base: str = "adrc-mpc"
@@ -85,6 +88,8 @@ class RunConfig:
     critic_warmup_steps: int = 0
     vec_env: str = "native"
     eval_conditions: list[dict[str, Any]] = field(default_factory=list)
+    teacher_coef: float = 0.0
+    teacher_decay_steps: int = 0
 
     def __post_init__(self) -> None:
         from baselines.policies import BASELINES
@@ -101,6 +106,8 @@ class RunConfig:
             setattr(self, name, check_whole(f"[run] {name}", getattr(self, name), low=1))
         self.n_envs = check_whole("[run] n_envs", self.n_envs, low=1, high=4096)
         self.critic_warmup_steps = check_whole("[run] critic_warmup_steps", self.critic_warmup_steps, low=0)
+        self.teacher_coef = check_nonnegative("[run] teacher_coef", self.teacher_coef, high=1e6)
+        self.teacher_decay_steps = check_whole("[run] teacher_decay_steps", self.teacher_decay_steps, low=0)
         self.vec_env = check_choice("[run] vec_env", self.vec_env, VEC_ENVS)
         if not isinstance(self.eval_conditions, list) or not all(isinstance(c, dict) for c in self.eval_conditions):
             raise ValueError("[run] eval_conditions must be a list of tables of robustness conditions (e.g. [{}, "

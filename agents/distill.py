@@ -54,7 +54,7 @@ import torch
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
-from agents.algos import make_model
+from agents.algos import actor_parameters, make_model, mean_action
 from agents.envs import ConcatVecEnv, make_native_env
 from baselines.policies import BASELINES, make_baseline
 from wmr_gym.validation import check_choice, check_nonnegative, check_positive, check_whole
@@ -210,18 +210,6 @@ def student_space(config: dict[str, Any], layout_size: int) -> StudentSpace:
         raise ValueError(f"a distilled student in residual mode needs [run] residual_gate = 0, got "
                          f"{run['residual_gate']}: where the gate closes no output reaches the teacher's action")
     return StudentSpace(config["mode"] == "residual", float(run["residual_scale"]), layout_size)
-
-
-def mean_action(policy: Any, obs: torch.Tensor) -> torch.Tensor:
-    """The deterministic action (the Gaussian's mean) of an SB3 ``ActorCriticPolicy`` on normalized ``obs``."""
-    features = policy.pi_features_extractor(obs)
-    return policy.action_net(policy.mlp_extractor.forward_actor(features))
-
-
-def actor_parameters(policy: Any) -> list[torch.nn.Parameter]:
-    """The parameters of the deterministic action: the actor's MLP and its output layer."""
-    return [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters(),
-            *policy.pi_features_extractor.parameters()]
 
 
 # --- collection --------------------------------------------------------------------------------------------------

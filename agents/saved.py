@@ -27,6 +27,8 @@ from agents.algos import algo_class
 from agents.residual import augment_observation, combine_actions, make_base, residual_gate
 
 WHICH = ("best", "final")
+#: How :class:`AgentPolicy` runs the model: its numpy forward pass, or SB3's ``predict``.
+BACKENDS = ("numpy", "sb3")
 
 
 @dataclass
@@ -50,9 +52,10 @@ class SavedAgent:
     def mode(self) -> str:
         return self.config["mode"]
 
-    def build(self, env: gym.Env) -> "AgentPolicy":
-        """A policy acting on ``env`` (in residual mode with its own base policy built for ``env``)."""
-        return AgentPolicy(self, env)
+    def build(self, env: gym.Env, backend: str = "numpy") -> "AgentPolicy":
+        """A policy acting on ``env`` (in residual mode with its own base policy built for ``env``); ``backend``
+        as :class:`AgentPolicy`'s."""
+        return AgentPolicy(self, env, backend)
 
 
 def _model_files(directory: Path, which: str) -> tuple[Path, Path]:
@@ -111,12 +114,28 @@ class AgentPolicy:
     for the residual and returns ``clip(base + scale * residual, -1, 1)``. ``clips`` counts the steps since
     :meth:`reset` whose sum was clipped; ``last_stats`` is the base's (so MPC fallbacks are counted).
 
+    The model's deterministic action comes from its numpy forward pass (:class:`agents.export.NumpyActor`, equal
+    to SB3's ``predict`` to float32 rounding and a tenth of its time or less); ``backend="sb3"``, a stochastic
+    ``predict`` (``deterministic=False``) or a policy the export does not know go through SB3's ``predict``.
+
     :param agent: the loaded agent.
     :param env: the env it will act on (the base is built from it).
+    :param backend: ``"numpy"`` (default) or ``"sb3"``.
+    :raises ValueError: an unknown backend.
     """
 
-    def __init__(self, agent: SavedAgent, env: gym.Env) -> None:
+    def __init__(self, agent: SavedAgent, env: gym.Env, backend: str = "numpy") -> None:
+        from agents.export import NumpyActor
+
+        if backend not in BACKENDS:
+            raise ValueError(f"backend={backend!r} is not known; valid choices: {list(BACKENDS)}")
         self.agent = agent
+        self.actor: NumpyActor | None = None
+        if backend == "numpy":
+            try:
+                self.actor = NumpyActor.from_agent(agent)
+            except ValueError:
+                self.actor = None  # a policy of another shape: SB3's predict serves it
         run = agent.config["run"]
         self.residual = agent.mode == "residual"
         self.base = make_base(run["base"], env) if self.residual else None
@@ -139,16 +158,21 @@ class AgentPolicy:
         vn = self.agent.vecnormalize
         return obs if vn is None else vn.normalize_obs(obs).astype(np.float32)
 
+    def _model_action(self, obs: np.ndarray, state: Any, episode_start: Any, deterministic: bool) -> tuple[Any, Any]:
+        if self.actor is not None and deterministic:
+            return self.actor(obs), state
+        return self.agent.model.predict(self._normalize(obs), state, episode_start, deterministic)
+
     def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
                 deterministic: bool = True) -> tuple[np.ndarray, Any]:
         """SB3-style ``predict`` on the plain env's observation(s); returns the env's normalized action(s)."""
         obs = np.asarray(observation, dtype=np.float32)
         if not self.residual:
-            action, state = self.agent.model.predict(self._normalize(obs), state, episode_start, deterministic)
+            action, state = self._model_action(obs, state, episode_start, deterministic)
             return np.clip(action, -1.0, 1.0).astype(np.float32), state
         base_action, _ = self.base.predict(obs, episode_start=episode_start, deterministic=True)
-        residual, state = self.agent.model.predict(self._normalize(augment_observation(obs, base_action)), state,
-                                                   episode_start, deterministic)
+        residual, state = self._model_action(augment_observation(obs, base_action), state, episode_start,
+                                             deterministic)
         gate = residual_gate(obs, self.layout, self.residual_gate)
         action, clipped = combine_actions(base_action, residual, self.residual_scale, gate)
         self.clips += int(np.sum(clipped))

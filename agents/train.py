@@ -38,7 +38,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Check
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecNormalize
 
-from agents.algos import algo_class, make_model, zero_init_actor
+from agents.algos import TeacherRegularizedPPO, algo_class, make_model, zero_init_actor
 from agents.config import ALGOS, DISTILL_ALGOS, MODES, VEC_ENVS, RunConfig, load_config
 from agents.envs import EVAL_SEEDS, evaluation_configs, make_eval_env, make_native_env, make_vec_env, normalize
 from baselines.policies import BASELINES
@@ -167,7 +167,7 @@ def _initialize_from(model: BaseAlgorithm, env: VecNormalize, source: str | Path
     from agents.saved import load_agent
 
     agent = load_agent(source)
-    if algo_class(agent.config["algo"]) is not type(model):
+    if not isinstance(model, algo_class(agent.config["algo"])):
         raise ValueError(f"--init-from {str(source)!r} is a {agent.config['algo']} agent; this run trains "
                          f"{type(model).__name__.lower()}")
     if agent.model.observation_space.shape != env.observation_space.shape:
@@ -192,12 +192,18 @@ def build_model(config: dict[str, Any], out: Path, resume: bool) -> tuple[BaseAl
         venv = make_native_env(config, run["n_envs"], seed + steps)
     else:
         venv = make_vec_env(config, run["n_envs"], seed + steps, monitor_dir=str(out / "monitor"))
+    teacher = float(run.get("teacher_coef", 0.0))
+    if teacher > 0 and (config["algo"] != "ppo" or not config.get("init_from") or resume):
+        raise ValueError(f"[run] teacher_coef={teacher} pulls PPO toward the policy it starts from: it needs --algo "
+                         "ppo and --init-from AGENT_DIR, and a run that does not --resume")
     if not resume:
         env = normalize(venv, config, training=True)
         model = make_model(config["algo"], env, config["hyperparams"], config["policy_kwargs"], seed,
-                           config["device"], str(out / "tb"))
+                           config["device"], str(out / "tb"), cls=TeacherRegularizedPPO if teacher > 0 else None)
         if config.get("init_from"):
             _initialize_from(model, env, config["init_from"])
+            if teacher > 0:
+                model.set_teacher(teacher, int(run.get("teacher_decay_steps", 0)))
         elif config["mode"] == "residual" and run["zero_init"]:
             zero_init_actor(model)
         return model, env

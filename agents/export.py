@@ -1,0 +1,178 @@
+"""A saved MLP agent as a plain numpy forward pass: its observation normalization, its actor's layers and its output
+squashing, with no torch and no SB3 at call time.
+
+SB3's ``predict`` on one observation costs about half a millisecond (tensor conversion, distribution objects,
+checks), as much as ADRC+MPC's whole solve; the same network as a numpy float32 forward pass takes a few tens of
+microseconds. :class:`NumpyActor` is what :class:`agents.saved.AgentPolicy` calls (``wmr-benchmark``, the robustness
+suite, the videos), and what a user's loop can call::
+
+    from agents.export import NumpyActor
+    from agents.saved import load_agent
+
+    actor = NumpyActor.from_agent(load_agent("agents/models/dagger-mpc/seed0"))
+    action = actor(observation)          # the model's deterministic action, as SB3's predict gives it
+
+It equals ``model.predict(vecnormalize.normalize_obs(obs), deterministic=True)`` to float32 rounding (tested for
+PPO, SAC, TD3 and TQC). :meth:`NumpyActor.save` writes it as one ``.npz`` file (the arrays and the layer list),
+and :func:`load_actor` reads it back without torch.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: Activations a layer list may name, as numpy functions that work in place on float32 arrays.
+ACTIVATIONS = ("tanh", "relu", "elu", "leaky_relu")
+
+
+def _activate(name: str, x: np.ndarray) -> np.ndarray:
+    if name == "tanh":
+        return np.tanh(x, out=x)
+    if name == "relu":
+        return np.maximum(x, 0.0, out=x)
+    if name == "elu":
+        return np.where(x > 0, x, np.expm1(np.minimum(x, 0.0))).astype(np.float32)
+    if name == "leaky_relu":
+        return np.where(x > 0, x, np.float32(0.01) * x).astype(np.float32)
+    raise ValueError(f"activation {name!r} is not known; valid choices: {list(ACTIVATIONS)}")
+
+
+class NumpyActor:
+    """The deterministic action of an MLP actor: ``squash(layers(clip((obs - mean) / std, -clip, clip)))``, then
+    clipped to ``[-1, 1]`` (the agents' action space).
+
+    :param layers: ``("linear", W, b)`` (``x @ W + b``, float32) and ``("act", name)`` entries, in order.
+    :param mean: the observation's normalization mean, or None (no normalization).
+    :param std: ``sqrt(var + epsilon)`` of the normalization.
+    :param clip_obs: the normalized observation's bound.
+    :param squash: ``"none"`` (PPO: the Gaussian's mean) or ``"tanh"`` (SAC, TQC; TD3's last layer is a tanh
+        activation of its own).
+    """
+
+    def __init__(self, layers: list[tuple], mean: np.ndarray | None = None, std: np.ndarray | None = None,
+                 clip_obs: float = 10.0, squash: str = "none") -> None:
+        if squash not in ("none", "tanh"):
+            raise ValueError(f"squash={squash!r} is not known; valid choices: ['none', 'tanh']")
+        for layer in layers:
+            if layer[0] == "act" and layer[1] not in ACTIVATIONS:
+                raise ValueError(f"activation {layer[1]!r} is not known; valid choices: {list(ACTIVATIONS)}")
+        self.layers = [(kind, *(np.ascontiguousarray(a, dtype=np.float32) for a in rest)) if kind == "linear"
+                       else (kind, *rest) for kind, *rest in layers]
+        self.mean = None if mean is None else np.asarray(mean, dtype=np.float64)
+        self.inv_std = None if std is None else 1.0 / np.asarray(std, dtype=np.float64)
+        self.clip_obs = float(clip_obs)
+        self.squash = squash
+        self.input_size = int(self.layers[0][1].shape[0])
+
+    def __call__(self, observation: Any) -> np.ndarray:
+        """The action(s) for one observation ``(dim,)`` or a batch ``(n, dim)``, float32 in ``[-1, 1]``."""
+        x = np.asarray(observation)
+        if x.shape[-1:] != (self.input_size,):
+            raise ValueError(f"observation has shape {x.shape}; this actor takes {self.input_size} entries on the "
+                             "last axis")
+        if self.mean is not None:
+            # Normalized in float64 and cast, as SB3's VecNormalize.normalize_obs and AgentPolicy do.
+            x = np.clip((x - self.mean) * self.inv_std, -self.clip_obs, self.clip_obs)
+        x = x.astype(np.float32)
+        for layer in self.layers:
+            if layer[0] == "linear":
+                x = x @ layer[1]
+                x += layer[2]
+            else:
+                x = _activate(layer[1], x)
+        if self.squash == "tanh":
+            x = np.tanh(x)
+        return np.clip(x, -1.0, 1.0)
+
+    # --- from SB3 ------------------------------------------------------------------------------------------------
+
+    @classmethod
+    def from_agent(cls, agent: Any) -> "NumpyActor":
+        """The actor of a loaded :class:`agents.saved.SavedAgent` (PPO, SAC, TD3 or TQC with an ``MlpPolicy``).
+
+        :raises ValueError: a policy that is not an MLP of known layers.
+        """
+        mean = std = None
+        clip_obs = 10.0
+        vn = agent.vecnormalize
+        if vn is not None and getattr(vn, "norm_obs", True):
+            mean, std, clip_obs = vn.obs_rms.mean, np.sqrt(vn.obs_rms.var + vn.epsilon), vn.clip_obs
+        return cls(_sb3_layers(agent.model), mean=mean, std=std, clip_obs=clip_obs)
+
+    # --- to and from a file --------------------------------------------------------------------------------------
+
+    def save(self, path: str | Path) -> Path:
+        """Write the actor to one ``.npz`` file that :func:`load_actor` reads without torch."""
+        arrays: dict[str, np.ndarray] = {}
+        spec = []
+        for i, layer in enumerate(self.layers):
+            if layer[0] == "linear":
+                arrays[f"W{i}"], arrays[f"b{i}"] = layer[1], layer[2]
+                spec.append(["linear", i])
+            else:
+                spec.append(["act", layer[1]])
+        if self.mean is not None:
+            arrays["mean"], arrays["std"] = self.mean, 1.0 / self.inv_std
+        meta = {"layers": spec, "clip_obs": self.clip_obs, "squash": self.squash}
+        path = Path(path)
+        np.savez(path, meta=np.array(json.dumps(meta)), **arrays)
+        return path
+
+
+def load_actor(path: str | Path) -> NumpyActor:
+    """Read an actor written by :meth:`NumpyActor.save`.
+
+    :raises ValueError: the file is not such an actor, naming it.
+    """
+    try:
+        with np.load(path) as data:
+            meta = json.loads(str(data["meta"]))
+            layers = [("linear", data[f"W{i}"], data[f"b{i}"]) if kind == "linear" else ("act", i)
+                      for kind, i in meta["layers"]]
+            mean = data["mean"] if "mean" in data else None
+            std = data["std"] if "std" in data else None
+    except (OSError, KeyError, ValueError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{str(path)!r} is not an actor written by NumpyActor.save ({exc})") from None
+    return NumpyActor(layers, mean, std, meta["clip_obs"], meta["squash"])
+
+
+def _sequential_layers(module: Any) -> list[tuple]:
+    from torch import nn
+
+    names = {nn.Tanh: "tanh", nn.ReLU: "relu", nn.ELU: "elu", nn.LeakyReLU: "leaky_relu"}
+    out: list[tuple] = []
+    for m in (module if isinstance(module, nn.Sequential) else [module]):
+        if isinstance(m, nn.Linear):
+            bias = m.bias.detach().numpy() if m.bias is not None else np.zeros(m.out_features, np.float32)
+            out.append(("linear", m.weight.detach().numpy().T, bias))
+        elif isinstance(m, nn.Flatten | nn.Identity):
+            continue
+        elif type(m) in names:
+            if isinstance(m, nn.LeakyReLU) and m.negative_slope != 0.01:
+                raise ValueError(f"LeakyReLU with slope {m.negative_slope} is not supported (only 0.01)")
+            out.append(("act", names[type(m)]))
+        elif isinstance(m, nn.Sequential):
+            out += _sequential_layers(m)
+        else:
+            raise ValueError(f"cannot export a {type(m).__name__} layer; only Linear layers and "
+                             f"{sorted(names.values())} activations")
+    return out
+
+
+def _sb3_layers(model: Any) -> list[tuple]:
+    """The layers of an SB3 model's deterministic action (SAC's and TQC's tanh as a last activation)."""
+    policy = model.policy
+    if hasattr(policy, "action_net"):  # PPO's ActorCriticPolicy: the Gaussian's mean
+        if getattr(policy, "squash_output", False):
+            raise ValueError("cannot export a PPO policy with squash_output=True (a gSDE option)")
+        return _sequential_layers(policy.mlp_extractor.policy_net) + _sequential_layers(policy.action_net)
+    actor = getattr(policy, "actor", None)
+    if actor is not None and hasattr(actor, "latent_pi"):  # SAC, TQC: tanh(mu(latent_pi(x)))
+        return _sequential_layers(actor.latent_pi) + _sequential_layers(actor.mu) + [("act", "tanh")]
+    if actor is not None and hasattr(actor, "mu"):  # TD3: mu ends with its own tanh
+        return _sequential_layers(actor.mu)
+    raise ValueError(f"cannot export the policy of {type(model).__name__}: not an MLP actor of a known shape")

@@ -1,0 +1,253 @@
+"""Policies taught by ADRC+MPC (agents.distill), the numpy forward pass of saved agents (agents.export) and PPO
+fine-tuning from a taught policy (agents.algos.TeacherRegularizedPPO)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("stable_baselines3")
+
+from agents.config import load_config  # noqa: E402
+from agents.distill import (  # noqa: E402
+    DistillConfig, StudentSpace, Student, collect, collection_env, evaluate_student, evaluation_seeds, load_rollouts,
+    loss_weights, _vector_env,
+)
+from agents.saved import load_agent  # noqa: E402
+from baselines.policies import make_baseline  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = {"rounds": 1, "first_round_envs": 3, "round_envs": 2, "round_steps": 60, "first_epochs": 3, "round_epochs": 2,
+        "batch_size": 64, "eval_episodes": 2}
+
+
+def tiny_config(tmp_path: Path, algo: str = "dagger", **distill: object) -> Path:
+    """The shipped config of ``algo`` at a tiny size (1 s episodes), as a file."""
+    text = (ROOT / "agents" / "configs" / f"{algo}-residual.toml").read_text()
+    lines = []
+    section = None
+    values = {**TINY, **distill}
+    if algo == "bc":
+        values.pop("rounds")
+    for line in text.splitlines():
+        stripped = line.strip()
+        if stripped.startswith("["):
+            section = stripped
+        key = stripped.split("=")[0].strip()
+        if section == "[distill]" and key in values:
+            line = f"{key} = {json.dumps(values[key])}"
+        lines.append(line)
+        if stripped == "[env]":
+            lines.append("duration = 1.0")
+    path = tmp_path / f"{algo}-tiny.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def train_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "agents.train", *args], capture_output=True, text=True, cwd=ROOT,
+                          timeout=600)
+
+
+@pytest.fixture(scope="module")
+def dagger_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    tmp = tmp_path_factory.mktemp("dagger")
+    out = tmp / "run"
+    result = train_cli("--algo", "dagger", "--config", str(tiny_config(tmp)), "--out", str(out), "--no-final-eval",
+                       "--no-progress", "--seed", "3")
+    assert result.returncode == 0, result.stderr[-3000:]
+    return out
+
+
+def test_dagger_through_the_command_line_writes_the_agent_layout(dagger_run: Path) -> None:
+    for name in ("model.zip", "vecnormalize.pkl", "best_model.zip", "best_vecnormalize.pkl", "config.json",
+                 "eval/evaluations.npz", "eval/baselines.json", "data/round0.npz", "data/round1.npz"):
+        assert (dagger_run / name).is_file(), name
+    config = json.loads((dagger_run / "config.json").read_text())
+    rounds = config["distill"]["rounds_record"]
+    # Aggregation: each round adds its robots' states to all the earlier ones.
+    assert [r["states"] for r in rounds] == [3 * 60, 2 * 60]
+    assert [r["labelled_states"] for r in rounds] == [180, 300]
+    assert config["training"]["labelled_states"] == 300
+    curve = np.load(dagger_run / "eval" / "evaluations.npz")
+    assert curve["timesteps"].tolist() == [180, 300] and curve["results"].shape == (2, 2)
+    # DAgger's round is driven by the student: its executed actions are not the labels.
+    round1 = load_rollouts(dagger_run / "data" / "round1.npz")
+    assert len(round1.label) == 120 and not np.allclose(round1.action, round1.label)
+    assert round1.checked >= round1.relabelled >= 0
+
+
+def test_the_distilled_agent_reloads_and_reproduces_its_recorded_evaluation(dagger_run: Path) -> None:
+    config = json.loads((dagger_run / "config.json").read_text())
+    best = config["distill"]["best_round"]
+    agent = load_agent(dagger_run)  # the best model
+    assert agent.config["algo"] == "dagger" and agent.mode == "residual"
+    space = StudentSpace(True, 2.0, agent.model.observation_space.shape[0] - 2)
+    returns = evaluate_student(config, Student(agent.model.policy, agent.vecnormalize, space),
+                               evaluation_seeds(config["distill"]["eval_episodes"]))
+    recorded = np.load(dagger_run / "eval" / "evaluations.npz")["results"][best]
+    np.testing.assert_allclose(returns, recorded, rtol=1e-5)
+
+
+def test_the_expert_labels_are_the_baselines_predict_on_the_same_observations(tmp_path: Path) -> None:
+    config = load_config("dagger", "residual", tiny_config(tmp_path))
+    venv = collection_env(config, 3, 123, 0.34, [1.0, 1.0, 0.5])
+    expert = make_baseline("adrc-mpc", _vector_env(venv))
+    space = StudentSpace(True, 2.0, _vector_env(venv).observation_layout.size)
+    data = collect(venv, expert, 40, space, np.random.default_rng(0), noise=0.1)
+    # A fresh ADRC+MPC fed the recorded observations, robot by robot, with its warm start along them.
+    fresh = make_baseline("adrc-mpc", _vector_env(venv))
+    obs, labels = data.obs.reshape(40, 3, -1), data.label.reshape(40, 3, 2)
+    for i in range(3):
+        fresh.reset()
+        for t in range(40):
+            action, _ = fresh.predict(obs[t, i], episode_start=t == 0)
+            np.testing.assert_array_equal(action, labels[t, i])
+    # DART: the executed action is the label plus noise (clipped to the square).
+    assert not np.allclose(data.action, data.label)
+    np.testing.assert_allclose(np.clip(data.action, -1, 1), data.action)
+
+
+def test_the_wide_start_share_starts_farther_off(tmp_path: Path) -> None:
+    config = load_config("dagger", "residual", tiny_config(tmp_path))
+    venv = collection_env(config, 40, 7, 0.5, [3.0, 3.0, 1.5])
+    obs = venv.reset()
+    err = np.hypot(obs[:, 0], obs[:, 1])
+    assert err[:20].max() <= 2.0 * np.sqrt(2) + 1e-6  # the random scenario's own starts
+    assert err[20:].max() > 2.0 * np.sqrt(2)
+
+
+def test_bc_through_the_command_line_and_its_config_errors(tmp_path: Path) -> None:
+    out = tmp_path / "bc"
+    result = train_cli("--algo", "bc", "--config", str(tiny_config(tmp_path, "bc")), "--out", str(out),
+                       "--no-final-eval", "--no-progress")
+    assert result.returncode == 0, result.stderr[-3000:]
+    config = json.loads((out / "config.json").read_text())
+    assert [r["round"] for r in config["distill"]["rounds_record"]] == [0]
+    bad = tiny_config(tmp_path, "dagger", loss_weight="cost")
+    result = train_cli("--algo", "dagger", "--config", str(bad), "--out", str(tmp_path / "x"))
+    assert result.returncode == 2 and "[distill] loss_weight" in result.stderr and "'uniform'" in result.stderr
+
+
+def test_distill_config_refuses_bad_values() -> None:
+    with pytest.raises(ValueError, match="unknown key"):
+        DistillConfig.from_table({"round": 3}, "dagger")
+    with pytest.raises(ValueError, match="bc is round 0 alone"):
+        DistillConfig.from_table({"rounds": 2}, "bc")
+    with pytest.raises(ValueError, match="max_labels"):
+        DistillConfig.from_table({"round_steps": 100_000, "rounds": 10, "round_envs": 100}, "dagger")
+    with pytest.raises(ValueError, match="expert"):
+        DistillConfig.from_table({"expert": "mpc"}, "dagger")
+    with pytest.raises(ValueError, match="wide_start"):
+        DistillConfig.from_table({"wide_start": 1.0}, "dagger")
+
+
+def test_the_error_weight_is_heavier_near_the_reference() -> None:
+    obs = np.zeros((3, 10), np.float32)
+    obs[:, 0] = [0.0, 0.5, 3.0]
+    w = loss_weights(obs, 10, "error", 0.2)
+    assert w.mean() == pytest.approx(1.0) and w[0] > w[1] > w[2]
+    assert np.all(loss_weights(obs, 10, "uniform", 0.2) == 1)
+
+
+def test_fine_tuning_starts_exactly_at_the_distilled_policy(dagger_run: Path, tmp_path: Path) -> None:
+    from agents.algos import TeacherRegularizedPPO
+    from agents.train import build_model, resolve_config, parser
+
+    args = parser().parse_args(["--algo", "ppo", "--mode", "residual", "--config",
+                                str(ROOT / "agents" / "configs" / "ppo-from-dagger.toml"), "--init-from",
+                                str(dagger_run), "--n-envs", "2"])
+    config = resolve_config(args)
+    model, env = build_model(config, tmp_path / "ft", resume=False)
+    assert isinstance(model, TeacherRegularizedPPO) and model.current_teacher_coef() == 1.0
+    student = load_agent(dagger_run)
+    obs = np.random.default_rng(0).normal(size=(50, student.model.observation_space.shape[0])).astype(np.float32)
+    np.testing.assert_array_equal(env.normalize_obs(obs), student.vecnormalize.normalize_obs(obs))
+    x = student.vecnormalize.normalize_obs(obs).astype(np.float32)
+    np.testing.assert_array_equal(model.predict(x, deterministic=True)[0],
+                                  student.model.predict(x, deterministic=True)[0])
+    model.num_timesteps = config["run"]["teacher_decay_steps"] // 2
+    assert model.current_teacher_coef() == pytest.approx(0.5)
+    env.close()
+
+
+def test_a_teacher_needs_init_from(tmp_path: Path) -> None:
+    result = train_cli("--algo", "ppo", "--mode", "residual", "--config",
+                       str(ROOT / "agents" / "configs" / "ppo-from-dagger.toml"), "--out", str(tmp_path / "ft"),
+                       "--timesteps", "10")
+    assert result.returncode == 2 and "teacher_coef" in result.stderr and "--init-from" in result.stderr
+
+
+@pytest.mark.parametrize("algo", ["ppo", "sac", "td3", "tqc"])
+def test_the_numpy_actor_equals_sb3s_predict(algo: str, tmp_path: Path) -> None:
+    from agents.algos import make_model
+    from agents.envs import make_native_env, normalize
+    from agents.export import NumpyActor, load_actor
+    from agents.saved import SavedAgent
+
+    config = load_config(algo, "command")
+    config["env"]["duration"] = 1.0
+    venv = normalize(make_native_env(config, 1, 0, training=False, monitor=False), config, training=False)
+    rng = np.random.default_rng(1)
+    venv.obs_rms.mean = rng.normal(size=venv.obs_rms.mean.shape)
+    venv.obs_rms.var = rng.uniform(0.1, 4.0, size=venv.obs_rms.var.shape)
+    params = {} if algo == "ppo" else {"buffer_size": 1000}
+    model = make_model(algo, venv, params, {"net_arch": [32, 16]}, 0)
+    agent = SavedAgent("x", model, config, venv, tmp_path / "m.zip")
+    actor = NumpyActor.from_agent(agent)
+    obs = (rng.normal(size=(200, venv.observation_space.shape[0])) * 3).astype(np.float32)
+    expected, _ = model.predict(venv.normalize_obs(obs).astype(np.float32), deterministic=True)
+    np.testing.assert_allclose(actor(obs), expected, atol=2e-6)
+    np.testing.assert_allclose(actor(obs[0]), expected[0], atol=2e-6)
+    np.testing.assert_array_equal(load_actor(actor.save(tmp_path / "actor.npz"))(obs), actor(obs))
+    with pytest.raises(ValueError, match="entries on the last axis"):
+        actor(obs[:, :5])
+    venv.close()
+
+
+def test_agent_policy_runs_the_numpy_actor_and_matches_sb3(dagger_run: Path) -> None:
+    import gymnasium as gym
+
+    agent = load_agent(dagger_run)
+    env = gym.make("WMRTrack-v0", scenario="random", disturbance="random", duration=1.0)
+    fast, slow = agent.build(env), agent.build(env, backend="sb3")
+    assert fast.actor is not None and slow.actor is None
+    obs, _ = env.reset(seed=5)
+    for _ in range(20):
+        a, _ = fast.predict(obs)
+        b, _ = slow.predict(obs)
+        np.testing.assert_allclose(a, b, atol=5e-6)
+        obs, *_ = env.step(a)
+    with pytest.raises(ValueError, match="backend"):
+        agent.build(env, backend="onnx")
+    env.close()
+
+
+def test_the_minari_export_reads_back(dagger_run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    minari = pytest.importorskip("minari", reason="the Minari export needs the optional 'dataset' extra")
+    from agents.dataset import episodes, export_minari
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    dataset = export_minari(dagger_run, "wmrtrack/test-dagger-v0", rounds=[0])
+    loaded = minari.load_dataset("wmrtrack/test-dagger-v0")
+    round0 = load_rollouts(dagger_run / "data" / "round0.npz")
+    expected = list(episodes(round0))
+    assert loaded.total_episodes == dataset.total_episodes == len(expected)
+    for got, want in zip(loaded.iterate_episodes(), expected):
+        np.testing.assert_array_equal(got.observations, want["observations"])
+        np.testing.assert_array_equal(got.actions, want["actions"])
+        np.testing.assert_array_equal(got.infos["expert_action"][:-1], want["expert_action"][:-1])
+        assert len(got.observations) == len(got.actions) + 1
+        assert got.terminations[-1] or got.truncations[-1]
+    # Every transition of the round is in the dataset, but for the last step of an episode the round cut short.
+    assert loaded.total_steps >= len(round0.label) - 3
+    baselines = json.loads((dagger_run / "eval" / "baselines.json").read_text())["mean_return"]
+    assert float(minari.get_normalized_score(loaded, np.array([baselines["adrc-mpc"]]))[0]) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="rounds \\[7\\]"):
+        export_minari(dagger_run, "wmrtrack/test-x-v0", rounds=[7])
