@@ -45,7 +45,8 @@ def _policy_kwargs(raw: dict[str, Any]) -> dict[str, Any]:
 
 
 def make_model(algo: str, env: VecEnv, hyperparams: dict[str, Any], policy_kwargs: dict[str, Any], seed: int,
-               device: str = "cpu", tensorboard_log: str | None = None) -> BaseAlgorithm:
+               device: str = "cpu", tensorboard_log: str | None = None,
+               cls: type[BaseAlgorithm] | None = None) -> BaseAlgorithm:
     """A fresh SB3 model with an ``MlpPolicy``.
 
     :param algo: ``ppo``, ``sac``, ``td3`` or ``tqc``.
@@ -55,13 +56,14 @@ def make_model(algo: str, env: VecEnv, hyperparams: dict[str, Any], policy_kwarg
     :param seed: the model's seed.
     :param device: torch device (CPU by default: these networks are small).
     :param tensorboard_log: TensorBoard directory, or None.
+    :param cls: the class to build instead of ``algo``'s (e.g. :class:`TeacherRegularizedPPO`).
     """
     params = dict(hyperparams)
     sigma = params.pop("action_noise_sigma", None)
     if sigma is not None:
         dim = env.action_space.shape[0]
         params["action_noise"] = NormalActionNoise(np.zeros(dim), float(sigma) * np.ones(dim))
-    cls = algo_class(algo)
+    cls = cls or algo_class(algo)
     try:
         return cls("MlpPolicy", env, policy_kwargs=_policy_kwargs(policy_kwargs), seed=seed, device=device,
                    tensorboard_log=tensorboard_log, verbose=0, **params)
@@ -104,3 +106,80 @@ def zero_init_actor(model: BaseAlgorithm) -> None:
     target = getattr(model, "actor_target", None)
     if target is not None:
         target.load_state_dict(model.actor.state_dict())
+
+
+def mean_action(policy: Any, obs: torch.Tensor) -> torch.Tensor:
+    """The deterministic action (the Gaussian's mean) of an SB3 ``ActorCriticPolicy`` on normalized ``obs``."""
+    features = policy.pi_features_extractor(obs)
+    return policy.action_net(policy.mlp_extractor.forward_actor(features))
+
+
+def actor_parameters(policy: Any) -> list[nn.Parameter]:
+    """The parameters of an ``ActorCriticPolicy``'s deterministic action: the actor's MLP and its output layer."""
+    return [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters(),
+            *policy.pi_features_extractor.parameters()]
+
+
+class TeacherRegularizedPPO(PPO):
+    """PPO that, after every update, pulls the actor's mean action toward a frozen teacher's on the rollout's
+    observations: ``coef * ||mu(o) - mu_teacher(o)||^2`` minimized for ``n_epochs`` passes of ``batch_size``
+    minibatches, with ``coef`` decaying linearly from ``teacher_coef`` to 0 over ``teacher_decay_steps`` env steps
+    (never, when 0).
+
+    For two Gaussians of the same standard deviation ``sigma`` the KL divergence is ``||mu - mu_t||^2 / (2
+    sigma^2)``, so this is a cloning term toward the teacher, kept out of PPO's clipped objective so that PPO's
+    own statistics (its ratio, its clip fraction) stay what they are. The teacher is a copy of the policy when
+    :meth:`set_teacher` is called (after ``--init-from``: the distilled student), so fine-tuning starts at the
+    teacher and may leave it as the term fades. Saved and loaded as a plain PPO model (the teacher is not saved).
+    """
+
+    teacher: Any = None
+    teacher_coef: float = 0.0
+    teacher_decay_steps: int = 0
+
+    def set_teacher(self, coef: float, decay_steps: int = 0) -> None:
+        """Freeze a copy of the current policy as the teacher."""
+        import copy
+
+        self.teacher = copy.deepcopy(self.policy)
+        self.teacher.set_training_mode(False)
+        for p in self.teacher.parameters():
+            p.requires_grad_(False)
+        self.teacher_coef, self.teacher_decay_steps = float(coef), int(decay_steps)
+
+    def current_teacher_coef(self) -> float:
+        """The cloning term's weight now."""
+        if self.teacher is None or self.teacher_coef <= 0:
+            return 0.0
+        if self.teacher_decay_steps <= 0:
+            return self.teacher_coef
+        return self.teacher_coef * max(0.0, 1.0 - self.num_timesteps / self.teacher_decay_steps)
+
+    def train(self) -> None:
+        super().train()
+        coef = self.current_teacher_coef()
+        self.logger.record("train/teacher_coef", coef)
+        if coef <= 0.0:
+            return
+        obs = torch.as_tensor(self.rollout_buffer.observations.reshape(-1, *self.observation_space.shape),
+                              device=self.device).float()
+        with torch.no_grad():
+            target = mean_action(self.teacher, obs)
+        self.policy.set_training_mode(True)
+        losses = []
+        for _ in range(self.n_epochs):
+            order = torch.randperm(len(obs), device=self.device)
+            for start in range(0, len(obs), self.batch_size):
+                idx = order[start:start + self.batch_size]
+                err = mean_action(self.policy, obs[idx]) - target[idx]
+                loss = coef * (err * err).sum(dim=1).mean()
+                self.policy.optimizer.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+                self.policy.optimizer.step()
+                losses.append(loss.item())
+        self.policy.set_training_mode(False)
+        self.logger.record("train/teacher_loss", float(np.mean(losses)))
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "teacher"]
