@@ -69,6 +69,11 @@ def make_model(algo: str, env: VecEnv, hyperparams: dict[str, Any], policy_kwarg
                    tensorboard_log=tensorboard_log, verbose=0, **params)
     except TypeError as exc:
         raise ValueError(f"a [hyperparams] entry is not an argument of {cls.__name__}: {exc}") from exc
+    except (AssertionError, ValueError) as exc:
+        # SB3 checks some values by assert (PPO's batch_size > 1) or on use (SAC's ent_coef "auto_<number>"):
+        # still a config error of one line, not a traceback.
+        raise ValueError(f"{cls.__name__} refused the run's [hyperparams] or [policy_kwargs]: "
+                         f"{' '.join(str(exc).split()) or type(exc).__name__}") from None
 
 
 def _last_linear(module: nn.Module) -> nn.Linear:

@@ -163,16 +163,112 @@ _EXTRA_HYPERPARAMS = {"td3": {"action_noise_sigma"}, "sac": {"action_noise_sigma
 
 
 def check_hyperparams(algo: str, table: dict[str, Any]) -> dict[str, Any]:
-    """:raises ValueError: a key that is not a constructor argument of the algorithm, naming the valid ones."""
+    """Check ``[hyperparams]`` against the algorithm's constructor: its keys, and each value's type against the
+    constructor's annotation (so a bad value is refused before training starts, not deep inside SB3).
+
+    :raises ValueError: a key that is not a constructor argument of the algorithm, naming the valid ones; a value
+        of a type the argument does not take, naming the key and what it takes.
+    """
     from agents.algos import algo_class
 
     cls = algo_class(algo)
-    valid = sorted((set(inspect.signature(cls.__init__).parameters) - _SET_BY_MAKE_MODEL)
-                   | _EXTRA_HYPERPARAMS.get(algo, set()))
+    parameters = inspect.signature(cls.__init__).parameters
+    valid = sorted((set(parameters) - _SET_BY_MAKE_MODEL) | _EXTRA_HYPERPARAMS.get(algo, set()))
     unknown = sorted(set(table) - set(valid))
     if unknown:
         raise ValueError(f"[hyperparams] has unknown key(s) {unknown} for {algo}; valid keys: {valid}")
-    return copy.deepcopy(table)
+    checked = copy.deepcopy(table)
+    for key, value in table.items():
+        if key == "action_noise_sigma":
+            check_nonnegative("[hyperparams] action_noise_sigma", value)
+            continue
+        annotation = parameters[key].annotation
+        if _accepts(annotation, value) is False:
+            raise ValueError(f"[hyperparams] {key} = {value!r} is not valid for {cls.__name__}: it takes "
+                             f"{_describe_type(annotation)}")
+        if isinstance(value, list) and _accepts(annotation, tuple(value)) and not _accepts(annotation, []):
+            # TOML has lists only; SB3 tells a tuple (train_freq = [1, "episode"]) from a list.
+            checked[key] = tuple(checked[key])
+    return checked
+
+
+def _type_arguments(annotation: Any) -> tuple[Any, Any]:
+    """``(origin, args)`` of a typing annotation (``X | Y`` and ``Union[X, Y]`` alike)."""
+    import types
+    import typing
+
+    if isinstance(annotation, types.UnionType):
+        return typing.Union, annotation.__args__
+    return typing.get_origin(annotation), typing.get_args(annotation)
+
+
+def _accepts(annotation: Any, value: Any) -> bool | None:
+    """Whether a config value (TOML's: a bool, a number, a string, a list or a table) has a type ``annotation``
+    takes; None where the annotation is not understood here (a name SB3 imports only for type checkers): SB3
+    judges it then."""
+    import collections.abc
+    import typing
+
+    if annotation is inspect.Parameter.empty or annotation is Any:
+        return True
+    if isinstance(annotation, (str, typing.ForwardRef)):
+        return None
+    origin, args = _type_arguments(annotation)
+    if origin is typing.Union:
+        verdicts = [_accepts(a, value) for a in args]
+        return True if True in verdicts else None if None in verdicts else False
+    if annotation is type(None):
+        return value is None
+    if annotation is bool:
+        return isinstance(value, bool)
+    if annotation is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if annotation is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if origin is collections.abc.Callable or annotation is collections.abc.Callable:
+        return callable(value)
+    if origin in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            return False
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(value) != len(args):
+                return False
+            verdicts = [_accepts(a, v) for a, v in zip(args, value)]
+        else:
+            verdicts = [_accepts(args[0], v) for v in value] if args else []
+        return False if False in verdicts else None if None in verdicts else True
+    if origin is dict or annotation is dict:
+        return isinstance(value, dict)
+    if origin is type:
+        return isinstance(value, type)
+    if isinstance(annotation, type):
+        return isinstance(value, annotation)
+    return None
+
+
+def _describe_type(annotation: Any) -> str:
+    """What ``annotation`` takes, as a config's author reads it (TOML's names)."""
+    import collections.abc
+    import typing
+
+    origin, args = _type_arguments(annotation)
+    if origin is typing.Union:
+        return " or ".join(dict.fromkeys(_describe_type(a) for a in args if a is not type(None)))
+    names = {bool: "true or false", int: "a whole number", float: "a number", str: "a string",
+             dict: "a table"}
+    if annotation in names:
+        return names[annotation]
+    if origin is collections.abc.Callable or annotation is collections.abc.Callable:
+        return "a schedule (a Python callable: not in a config file)"
+    if origin in (tuple, list):
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            return "a list [" + ", ".join(_describe_type(a) for a in args) + "]"
+        return f"a list of {_describe_type(args[0]) if args else 'values'}"
+    if origin is dict:
+        return "a table"
+    if origin is type:
+        return "a Python class (not in a config file)"
+    return f"a Python {getattr(annotation, '__name__', annotation)} object (not in a config file)"
 
 
 def check_policy_kwargs(algo: str, table: dict[str, Any]) -> dict[str, Any]:

@@ -77,7 +77,8 @@ def load_agent(path: str | Path, which: str = "best", device: str = "cpu") -> Sa
     :param path: a run directory (``wmr-train --out``), a shipped model directory, or a model ``.zip`` inside one.
     :param which: ``best`` (the EvalCallback's best model, where there is one) or ``final``.
     :param device: torch device.
-    :raises ValueError: the path is not a saved agent, or lacks its ``config.json`` or normalization statistics.
+    :raises ValueError: the path is not a saved agent, lacks its ``config.json`` or normalization statistics, or
+        one of its files is unreadable (naming the file).
     """
     # These networks are small: one thread is faster than several, and the machine is shared.
     torch.set_num_threads(1)
@@ -94,17 +95,59 @@ def load_agent(path: str | Path, which: str = "best", device: str = "cpu") -> Sa
     if not config_file.is_file():
         raise ValueError(f"{str(directory)!r} has no config.json; it is needed to rebuild the agent's env "
                          "(mode, base, residual scale, env kwargs)")
-    config = json.loads(config_file.read_text())
-    model = algo_class(config["algo"]).load(model_file, device=device)
+    config = read_run_config(config_file)
+    cls = algo_class(config["algo"])
+    try:
+        model = cls.load(model_file, device=device)
+    except Exception as exc:  # noqa: BLE001  (a damaged zip fails in zipfile, torch or pickle alike: name the file)
+        raise ValueError(f"{str(model_file)!r} cannot be loaded as a {cls.__name__} model "
+                         f"({type(exc).__name__}: {_one_line(exc)}); copy it again from the run") from None
     vecnormalize = None
     if config["run"].get("normalize_obs", False):
         if not stats.is_file():
             raise ValueError(f"{str(directory)!r} trained with normalized observations but has no {stats.name}; "
                              "copy the VecNormalize statistics saved beside the model")
-        with open(stats, "rb") as f:
-            vecnormalize = pickle.load(f)
+        try:
+            with open(stats, "rb") as f:
+                vecnormalize = pickle.load(f)
+        except Exception as exc:  # noqa: BLE001  (truncated or foreign pickles raise anything)
+            raise ValueError(f"{str(stats)!r} is not readable VecNormalize statistics ({type(exc).__name__}: "
+                             f"{_one_line(exc)}); copy them again from the run") from None
+        if not isinstance(vecnormalize, VecNormalize):
+            raise ValueError(f"{str(stats)!r} holds a {type(vecnormalize).__name__}, not VecNormalize statistics")
         vecnormalize.training = False
     return SavedAgent(name=directory.name, model=model, config=config, vecnormalize=vecnormalize, path=model_file)
+
+
+def _one_line(error: BaseException) -> str:
+    return " ".join(str(error).split())[:300] or "no message"
+
+
+def read_run_config(config_file: Path) -> dict[str, Any]:
+    """A saved agent's ``config.json``: a JSON object with ``algo`` (a known algorithm), ``mode`` and a ``run``
+    table.
+
+    :raises ValueError: naming the file, where it is unreadable, not JSON or lacks what rebuilding the agent needs.
+    """
+    try:
+        config = json.loads(config_file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{str(config_file)!r} is not a readable run configuration ({type(exc).__name__}: "
+                         f"{_one_line(exc)}); it is the config.json wmr-train wrote beside the model") from None
+    if not isinstance(config, dict):
+        raise ValueError(f"{str(config_file)!r} holds a JSON {type(config).__name__}, not a run configuration "
+                         "(an object with algo, mode and run)")
+    missing = [key for key in ("algo", "mode", "run") if key not in config]
+    if missing:
+        raise ValueError(f"{str(config_file)!r} lacks {', '.join(missing)}: not a run configuration written by "
+                         "wmr-train")
+    if not isinstance(config["run"], dict):
+        raise ValueError(f"{str(config_file)!r}: run must be an object, got {config['run']!r}")
+    try:
+        algo_class(config["algo"])
+    except ValueError as exc:
+        raise ValueError(f"{str(config_file)!r}: {exc}") from None
+    return config
 
 
 class AgentPolicy:

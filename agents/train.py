@@ -452,7 +452,9 @@ def main(argv: Sequence[str] | None = None) -> None:
             if ignored:
                 p.error(f"argument --resume: takes only --timesteps (and --no-progress, --no-final-eval, --device); "
                         f"the run's config.json fixes {', '.join(ignored)}")
-            config = json.loads((out / "config.json").read_text())
+            from agents.saved import read_run_config
+
+            config = read_run_config(out / "config.json")
             if config.get("algo") in DISTILL_ALGOS:
                 p.error(f"argument --resume: {str(out)!r} is a {config['algo']} run, which does not resume; train "
                         "it again")
