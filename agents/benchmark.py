@@ -35,7 +35,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from agents.parallel import BACKENDS, run_tasks
-from agents.statistics import BASELINE, TRIVIAL, add_scores, group_statistics, per_scenario_scores
+from agents.statistics import (BASELINE, NO_SCORE, TRIVIAL, add_scores, group_statistics, has_score,
+                               per_scenario_scores, summarize_scores)
 from agents.suite import PolicySpec, SuiteItem, expand_sources, rollouts, write_csv
 from baselines.metrics import episode_metrics, summarize
 from baselines.policies import BASELINES
@@ -157,7 +158,8 @@ def add_mean_cost_ratio(summary: list[dict[str, Any]], reference: str = "adrc-mp
 
 
 def markdown_table(summary: list[dict[str, Any]]) -> str:
-    """The summary as a markdown table, ``mean ± std`` over seeds."""
+    """The summary as a markdown table, ``mean ± std`` over seeds (the score's over the episodes that have one;
+    :data:`agents.statistics.NO_SCORE` where none has)."""
     head = ["policy", "scenario", "episodes"] + [h for _, h, _ in TABLE_COLUMNS]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for s in summary:
@@ -167,8 +169,18 @@ def markdown_table(summary: list[dict[str, Any]]) -> str:
                 mean, std = s[key], math.nan
             else:
                 mean, std = s.get(f"{key}_mean", math.nan), s.get(f"{key}_std", math.nan)
-            cells.append(f"{mean:{fmt}}" if s["episodes"] == 1 or not math.isfinite(std) else
-                         f"{mean:{fmt}} ± {std:{fmt}}")
+            if not has_score(mean):
+                # Never a bare nan: no score where the feed-forward is not worse, no figure after the settling
+                # time in an episode that ends before it.
+                cells.append(NO_SCORE if key == "score" else
+                             "n/a: ends before 10 s" if key == "max_position_error_after" else "n/a")
+                continue
+            cell = (f"{mean:{fmt}}" if s["episodes"] == 1 or not math.isfinite(std) else
+                    f"{mean:{fmt}} ± {std:{fmt}}")
+            scored = s.get("score_episodes", s["episodes"]) if key == "score" else s["episodes"]
+            # The mean is over the episodes that have a score: say so where some have none.
+            cells.append(cell if scored in ("", None) or int(scored) == int(s["episodes"]) else
+                         f"{cell} ({scored} of {s['episodes']} with a score)")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -277,6 +289,7 @@ def run_benchmark(policies: Sequence[str | Path | PolicySpec], suite: Sequence[S
             plot_comparison(first, out / "figures" / f"{slug}.png", title=f"{item.label}: seed {item.seeds[0]}")
     add_scores(rows)
     summary = summarize(rows)
+    summarize_scores(summary, rows)
     add_mean_cost_ratio(summary)
     groups = scenario_groups(suite)
     stats, matrices = group_statistics(rows, groups, reps=reps)
@@ -368,8 +381,8 @@ def scenario_groups(suite: Sequence[SuiteItem]) -> dict[str, list[str]]:
 
 
 def scores_markdown(cells: Sequence[dict[str, Any]], scenarios: Sequence[str]) -> str:
-    """A table of the normalized score, policies x scenarios: IQM over runs x episodes (min where there are
-    several)."""
+    """A table of the normalized score, policies x scenarios: IQM over the runs x episodes that have a score (min
+    where there are several; :data:`agents.statistics.NO_SCORE` where none has)."""
     families = list(dict.fromkeys(c["policy"] for c in cells))
     index = {(c["policy"], c["scenario"]): c for c in cells}
     lines = ["| policy | " + " | ".join(scenarios) + " |", "|---|" + "---|" * len(scenarios)]
@@ -377,12 +390,17 @@ def scores_markdown(cells: Sequence[dict[str, Any]], scenarios: Sequence[str]) -
         out = []
         for sc in scenarios:
             c = index.get((f, sc))
+            unscored = int(c.get("unscored") or 0) if c is not None else 0
             if c is None:
                 out.append("-")
+            elif not has_score(c["iqm"]):
+                out.append(NO_SCORE)
             elif c["n"] > 1:
                 out.append(f"{c['iqm']:.6f} (min {c['min']:.6f})")
             else:
                 out.append(f"{c['iqm']:.6f}")
+            if unscored and has_score(c["iqm"]):
+                out[-1] += f" ({c['n']} of {c['n'] + unscored} with a score)"
         lines.append(f"| {f} | " + " | ".join(out) + " |")
     return "\n".join(lines) + "\n"
 

@@ -412,9 +412,9 @@ def robustness_statistics(episodes: Sequence[Mapping[str, Any]], conditions: Seq
     rows = _score_rows(episodes)
     add_scores(rows)
     # An episode where the feed-forward is not worse than ADRC+MPC has no scale (its score is NaN): the lane
-    # change, which starts on the reference, under enough pose noise. Such episodes are left out of every group.
+    # change, which starts on the reference, under enough pose noise. group_statistics leaves such episodes out of
+    # every group (a group of none of the others says so in its row); they are named here.
     unscaled = sorted({(r["scenario"], r["seed"]) for r in rows if r["policy"] == BASELINE and math.isnan(r["score"])})
-    rows = [r for r in rows if (r["scenario"], r["seed"]) not in set(unscaled)]
     groups: dict[str, list[str]] = {"robustness suite": sorted({r["scenario"] for r in rows
                                                                 if r["condition"] != "none"})}
     for condition in conditions:

@@ -36,6 +36,24 @@ TRIVIAL = "feedforward"
 DEFAULT_REPS = 2000
 #: Performance profiles' thresholds.
 DEFAULT_TAUS = np.linspace(0.9, 1.05, 61)
+#: What a table says where a score does not exist: the feed-forward is not worse than ADRC+MPC on the episode (the
+#: lane change that starts on its reference, an episode cut short), so the score has no scale.
+NO_SCORE = "n/a: feed-forward not worse"
+
+
+def has_score(value: Any) -> bool:
+    """Whether ``value`` is a score (a finite number; NaN where :func:`normalized_score` has no scale, also as
+    read back from a CSV file)."""
+    try:
+        return math.isfinite(float(value))
+    except (TypeError, ValueError):
+        return False
+
+
+def format_score(value: Any, fmt: str = ".6f") -> str:
+    """A score for a table: the number in ``fmt``, or :data:`NO_SCORE` where there is none (never a bare
+    ``nan``)."""
+    return f"{float(value):{fmt}}" if has_score(value) else NO_SCORE
 
 
 def normalized_score(cost: Any, trivial_cost: Any, baseline_cost: Any) -> np.ndarray:
@@ -74,6 +92,26 @@ def add_scores(rows: list[dict[str, Any]], baseline: str = BASELINE, trivial: st
         c, c1 = -float(row["return"]), costs[baseline][key]
         row["score"] = float(normalized_score(c, costs[trivial][key], c1))
         row["cost_ratio"] = c / c1 if c1 > 0 else math.nan
+
+
+def summarize_scores(summary: list[dict[str, Any]], rows: Iterable[dict[str, Any]],
+                     by: tuple[str, ...] = ("policy", "scenario")) -> None:
+    """Set each summary row's ``score_mean`` and ``score_std`` (:func:`baselines.metrics.summarize`'s, which a
+    single missing score makes NaN) over its episodes that have a score, and ``score_episodes`` to their count;
+    NaN where none has.
+
+    :param summary: rows of :func:`baselines.metrics.summarize` over ``rows``, grouped by ``by``.
+    :param rows: the episode rows with ``score`` (:func:`add_scores`).
+    """
+    scores: dict[tuple, list[float]] = defaultdict(list)
+    for row in rows:
+        if has_score(row.get("score")):
+            scores[tuple(row[k] for k in by)].append(float(row["score"]))
+    for s in summary:
+        values = scores.get(tuple(s[k] for k in by), [])
+        s["score_mean"] = float(np.mean(values)) if values else math.nan
+        s["score_std"] = float(np.std(values)) if values else math.nan
+        s["score_episodes"] = len(values)
 
 
 def score_matrix(rows: Iterable[dict[str, Any]], family: str, tasks: Sequence[tuple[str, int]]) -> np.ndarray:
@@ -182,6 +220,11 @@ def group_statistics(rows: list[dict[str, Any]], groups: Mapping[str, Sequence[s
     """Per scenario group and policy family: IQM and CI of the normalized score, probability of improvement over
     the baseline, median and mean score, the share of episodes above the baseline, and the IQM of the cost ratio.
 
+    Only episodes with a score count (the score does not exist where the feed-forward is not worse than the
+    baseline, on every policy alike): ``episodes`` is how many have one and ``unscored_episodes`` how many do not.
+    A group with none has one row per family with NaN statistics and ``note`` :data:`NO_SCORE` (else ``note`` is
+    empty), and no matrix.
+
     :param rows: the benchmark's episode rows with ``score``, ``family`` and ``run`` (:func:`add_scores`).
     :param groups: ``group name -> scenario labels`` (e.g. ``{"paper": [...], "random (held out)": [...]}``).
     :return: ``(table, matrices)``: one summary row per group and family, and ``group -> family -> matrix``.
@@ -192,8 +235,23 @@ def group_statistics(rows: list[dict[str, Any]], groups: Mapping[str, Sequence[s
         grouped = [r for r in rows if r["scenario"] in labels]
         if not grouped:
             continue
-        tasks = sorted({(r["scenario"], r["seed"]) for r in grouped if r["family"] == baseline})
+        episodes = sorted({(r["scenario"], r["seed"]) for r in grouped if r["family"] == baseline})
+        scored = {(r["scenario"], r["seed"]) for r in grouped if r["family"] == baseline and has_score(r["score"])}
+        tasks = [t for t in episodes if t in scored]
+        unscored = len(episodes) - len(tasks)
         families = list(dict.fromkeys(r["family"] for r in grouped))
+        if not tasks:
+            for family in families:
+                runs = len({r["run"] for r in grouped if r["family"] == family})
+                table.append({
+                    "group": group, "policy": family, "runs": runs, "episodes": 0, "unscored_episodes": unscored,
+                    "iqm": math.nan, "ci_low": math.nan, "ci_high": math.nan, "median": math.nan, "mean": math.nan,
+                    "min": math.nan, "p_improvement": math.nan, "p_improvement_low": math.nan,
+                    "p_improvement_high": math.nan, "share_better": math.nan, "cost_ratio_iqm": math.nan,
+                    "note": NO_SCORE,
+                })
+            continue
+        grouped = [r for r in grouped if (r["scenario"], r["seed"]) in scored]
         matrices = {f: score_matrix(grouped, f, tasks) for f in families}
         all_matrices[group] = matrices
         # A family of one run (a deterministic baseline) resamples to itself: its interval is its point, so the
@@ -214,35 +272,57 @@ def group_statistics(rows: list[dict[str, Any]], groups: Mapping[str, Sequence[s
             p, p_low, p_high = improvement[family]
             table.append({
                 "group": group, "policy": family, "runs": matrix.shape[0], "episodes": matrix.shape[1],
+                "unscored_episodes": unscored,
                 "iqm": point, "ci_low": low, "ci_high": high, "median": float(np.median(matrix)),
                 "mean": float(np.mean(matrix)), "min": float(np.min(matrix)),
                 "p_improvement": p, "p_improvement_low": p_low, "p_improvement_high": p_high,
                 "share_better": float(np.mean(matrix > 1.0)),
                 "cost_ratio_iqm": iqm(ratios) if np.all(np.isfinite(ratios)) else math.nan,
+                "note": "",
             })
     return table, all_matrices
 
 
+def _number(value: Any, fmt: str, why: str) -> str:
+    """A statistic for a table, or ``why`` where it is not a number."""
+    return f"{float(value):{fmt}}" if has_score(value) else why
+
+
 def statistics_markdown(table: Sequence[dict[str, Any]]) -> str:
-    """The group statistics as a markdown table."""
+    """The group statistics as a markdown table; a group without a scored episode says :data:`NO_SCORE` in its
+    cells, and the episodes without a score are counted beside the ones with."""
     lines = ["| group | policy | runs x episodes | IQM score [95 % CI] | median | min | P(better than adrc-mpc) "
              "[95 % CI] | episodes above 1 | IQM cost ratio |", "|---|---|---|---|---|---|---|---|---|"]
     for s in table:
-        lines.append(
-            f"| {s['group']} | {s['policy']} | {s['runs']} x {s['episodes']} | {s['iqm']:.6f} "
-            f"[{s['ci_low']:.6f}, {s['ci_high']:.6f}] | {s['median']:.6f} | {s['min']:.6f} | {s['p_improvement']:.2f} "
-            f"[{s['p_improvement_low']:.2f}, {s['p_improvement_high']:.2f}] | {100 * s['share_better']:.0f} % | "
-            f"{s['cost_ratio_iqm']:.4f} |")
+        unscored = int(s.get("unscored_episodes") or 0)
+        size = f"{s['runs']} x {s['episodes']}" + (f" (+{unscored} without a score)" if unscored else "")
+        if not has_score(s["iqm"]):
+            cells = [NO_SCORE] * 5 + [_number(s["cost_ratio_iqm"], ".4f", "n/a: no episode with a score")]
+        else:
+            cells = [f"{s['iqm']:.6f} [{s['ci_low']:.6f}, {s['ci_high']:.6f}]", f"{s['median']:.6f}",
+                     f"{s['min']:.6f}",
+                     f"{s['p_improvement']:.2f} [{s['p_improvement_low']:.2f}, {s['p_improvement_high']:.2f}]",
+                     f"{100 * s['share_better']:.0f} %" + (" of those with a score" if unscored else ""),
+                     _number(s["cost_ratio_iqm"], ".4f", "n/a: adrc-mpc's cost is 0 on an episode")]
+        lines.append(f"| {s['group']} | {s['policy']} | {size} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
 def per_scenario_scores(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per scenario label and family: IQM, min and max of the normalized score over runs x episodes."""
+    """Per scenario label and family: IQM, min and max of the normalized score over the runs x episodes that
+    have one (``n`` of them; ``unscored`` without), NaN where none has."""
     cells: dict[tuple[str, str], list[float]] = defaultdict(list)
+    unscored: dict[tuple[str, str], int] = defaultdict(int)
     for r in rows:
-        cells[(r["scenario"], r["family"])].append(r["score"])
-    return [{"scenario": s, "policy": f, "n": len(v), "iqm": iqm(np.array(v)), "min": float(np.min(v)),
-             "max": float(np.max(v))} for (s, f), v in cells.items()]
+        key = (r["scenario"], r["family"])
+        cells[key]  # every cell, in the rows' order, scored or not
+        if has_score(r["score"]):
+            cells[key].append(float(r["score"]))
+        else:
+            unscored[key] += 1
+    return [{"scenario": s, "policy": f, "n": len(v), "unscored": unscored[(s, f)],
+             "iqm": iqm(np.array(v)) if v else math.nan, "min": float(np.min(v)) if v else math.nan,
+             "max": float(np.max(v)) if v else math.nan} for (s, f), v in cells.items()]
 
 
 def plot_performance_profiles(matrices: Mapping[str, np.ndarray], path: str | Path, title: str = "",
