@@ -439,10 +439,13 @@ def main() -> None:
     if args.optimality:
         tables["mpc-optimality.md"] = optimality_table(args.optimality_settings, args.repeat)
     if args.markdown:
+        from speed_table import commit, machine  # this script's folder is on the path
+
         os.makedirs(args.markdown, exist_ok=True)
         for name, text in tables.items():
             with open(os.path.join(args.markdown, name), "w") as f:
-                f.write(f"Written by `python benchmarks/mpc_solve_time.py {' '.join(sys.argv[1:])}`.\n\n" + text)
+                f.write(f"Written by `python benchmarks/mpc_solve_time.py {' '.join(sys.argv[1:])}` on {machine()}, "
+                        f"commit `{commit()}`, {time.strftime('%Y-%m-%d', time.gmtime())}.\n\n" + text)
 
 
 if __name__ == "__main__":
