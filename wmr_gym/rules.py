@@ -450,20 +450,26 @@ def _table_bytes(settings: EnvSettings) -> int:
     return settings.table_bytes + (settings.reference_steps + 1) * 5 * 8
 
 
+def max_num_envs(settings: EnvSettings, shared_table: bool) -> int:
+    """The most lanes whose :func:`vector_env_bytes` fit in :data:`MAX_VECTOR_BYTES` with these settings (0 where
+    not even one does)."""
+    lane, table = _lane_bytes(settings), _table_bytes(settings)
+    room = MAX_VECTOR_BYTES - (5 if shared_table else 4) * table
+    return max(0, room // lane if shared_table else room // (lane + table * 3 // 2))
+
+
 def check_vector_memory(settings: EnvSettings, num_envs: int, shared_table: bool) -> None:
     """Refuse a vector env that would allocate more than :data:`MAX_VECTOR_BYTES` (:func:`vector_env_bytes`).
 
     :raises ValueError: naming ``num_envs``, the limit, the memory it would have taken and the most lanes that
-        fit with the other arguments as given.
+        fit with the other arguments as given (:func:`max_num_envs`).
     """
     total = vector_env_bytes(settings, num_envs, shared_table)
     if total > MAX_VECTOR_BYTES:
-        lane, table = _lane_bytes(settings), _table_bytes(settings)
-        room = MAX_VECTOR_BYTES - (5 if shared_table else 4) * table
-        fits = room // lane if shared_table else room // (lane + table * 3 // 2)
+        fits = max_num_envs(settings, shared_table)
         raise ValueError(f"num_envs={num_envs} would allocate about {total / 1e9:.3g} GB of state, reference and "
                          f"observation arrays, above the limit of {MAX_VECTOR_BYTES / 1e9:.3g} GB; with these "
-                         f"arguments at most num_envs={max(0, fits):,} fit")
+                         f"arguments at most num_envs={fits:,} fit")
 
 
 # --- the episode's draw and its reference ------------------------------------------------------------------

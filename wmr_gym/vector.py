@@ -89,9 +89,10 @@ class WMRTrackVectorEnv(VectorEnv):
 
     ## Arguments
 
-    * ``num_envs``: number of robots (>= 1), as many as fit in :data:`wmr_gym.rules.MAX_VECTOR_BYTES` (1 GB) of
-      state, reference and observation arrays (:func:`wmr_gym.rules.vector_env_bytes`): about 370,000 with the
-      default arguments, fewer with a long preview, noise or a random scenario (a table a lane).
+    * ``num_envs``: number of robots (>= 1), as many as fit in :data:`wmr_gym.rules.MAX_VECTOR_BYTES` (1 GiB) of
+      state, reference and observation arrays (:func:`wmr_gym.rules.vector_env_bytes`,
+      :func:`wmr_gym.rules.max_num_envs`): about 370,000 with the default arguments, fewer with a long preview,
+      noise or a random scenario (a table a lane).
     * ``autoreset_mode``: ``"next_step"`` (default), ``"same_step"`` or ``"disabled"`` (Gymnasium's spellings
       ``"NextStep"``, ``"SameStep"``, ``"Disabled"`` too), or an :class:`~gymnasium.vector.AutoresetMode`.
     * every keyword argument of :class:`~wmr_gym.env.WMRTrackEnv`, with the same defaults and the same checks

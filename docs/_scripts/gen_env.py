@@ -254,9 +254,12 @@ def _angle(value: float) -> str:
 
 
 def env_bounds() -> str:
-    """The ceilings ``wmr_gym.rules`` checks at construction."""
+    """The ceilings ``wmr_gym.rules`` checks at construction (and the parameters' ranges of
+    ``wmr_gym.validation``)."""
     from wmr_gym import rules
+    from wmr_gym.validation import MAX_WEIGHT, PARAMETER_RANGE
 
+    default_lanes = rules.max_num_envs(rules.make_settings([]), shared_table=True)
     rows = [
         ["reference table rows (`duration / control_dt` plus the preview)", f"{rules.MAX_REFERENCE_ROWS:,}"],
         ["preview points `preview_steps`", f"{rules.MAX_PREVIEW_STEPS:,}"],
@@ -269,6 +272,12 @@ def env_bounds() -> str:
         ["`robot_randomization` spread", f"{rules.MAX_SPREAD:g}"],
         ["reference tables of a vector env (one per lane for `random`, one shared otherwise)",
          f"{rules.MAX_TABLE_BYTES / 2**30:g} GiB"],
+        ["`num_envs`: a vector env's state, reference and observation arrays (`wmr_gym.rules.vector_env_bytes`; "
+         f"{default_lanes:,} lanes with the defaults)", f"{rules.MAX_VECTOR_BYTES / 2**30:g} GiB"],
+        ["`initial_velocity`", f"`abs(v) <= {rules.VELOCITY_BOUND:g} a`, `abs(w) <= {rules.VELOCITY_BOUND:g} b` (the "
+         "observation space's and the termination's bounds)"],
+        ["every `RobotParams` field (SI units)", f"[{PARAMETER_RANGE[0]:g}, {PARAMETER_RANGE[1]:g}]"],
+        ["every `CostWeights` weight", f"[0, {MAX_WEIGHT:g}]"],
     ]
     return _table(["what", "ceiling"], rows)
 
