@@ -126,6 +126,25 @@ def _predicts(calls: int, paper_grid: bool) -> Callable[[], float]:
     return run
 
 
+def _mpc_in_the_loop(n_envs: int, steps: int) -> Callable[[], float]:
+    """ADRC+MPC's batched ``predict`` (one call mapped over 2 threads) in the loop of a native vector env of
+    ``n_envs`` random references, ``steps`` steps after the cold solves."""
+    from baselines.mpc import ADRCMPCPolicy
+
+    vec = gym.make_vec("WMRTrack-v0", num_envs=n_envs, vectorization_mode="vector_entry_point", scenario="random",
+                       disturbance="random")
+    policy = ADRCMPCPolicy.from_env(vec)
+
+    def run() -> float:
+        obs, _ = vec.reset(seed=0)
+        obs = vec.step(policy.predict(obs, episode_start=np.ones(n_envs, bool))[0])[0]  # cold solves, not timed
+        start = time.perf_counter()
+        for _ in range(steps):
+            obs = vec.step(policy.predict(obs)[0])[0]
+        return time.perf_counter() - start
+    return run
+
+
 def workloads(tiny: bool = False, num_envs: int = 256) -> list[Workload]:
     """The table's workloads; ``tiny``: a few steps each (for tests)."""
     steps, vector_steps, frames, predicts = (20, 5, 3, 5) if tiny else (3000, 200, 200, 500)
@@ -147,6 +166,9 @@ def workloads(tiny: bool = False, num_envs: int = 256) -> list[Workload]:
         Workload("ADRC+MPC `predict`, 30 stages (default)", "predicts/s", predicts, _predicts(predicts, False)),
         Workload("ADRC+MPC `predict`, 300 stages (the paper's grid)", "predicts/s", predicts // 5 or 1,
                  _predicts(predicts // 5 or 1, True)),
+        Workload(f"ADRC+MPC in the loop of the native vector env, {4 if tiny else 64} robots (batched `predict`)",
+                 "env-steps/s", (4 if tiny else 64) * (2 if tiny else 50),
+                 _mpc_in_the_loop(4 if tiny else 64, 2 if tiny else 50)),
     ]
 
 
