@@ -94,7 +94,12 @@ class RunConfig:
     def __post_init__(self) -> None:
         from baselines.policies import BASELINES
 
-        self.base = check_choice("[run] base", self.base, list(BASELINES))
+        if self.base not in BASELINES:
+            from agents.residual import saved_agent_dir
+
+            if not isinstance(self.base, str) or saved_agent_dir(self.base) is None:
+                raise ValueError(f"[run] base={self.base!r} is not known; valid choices: {list(BASELINES)}, or a "
+                                 "saved agent's directory (with its config.json)")
         if not isinstance(self.base_kwargs, dict):
             raise ValueError(f"[run] base_kwargs must be a table, got {self.base_kwargs!r}")
         self.residual_scale = check_positive("[run] residual_scale", self.residual_scale, high=2.0)

@@ -27,6 +27,7 @@ on one observation) and :class:`VecResidualWrapper` (an SB3 ``VecEnvWrapper`` ov
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -40,15 +41,31 @@ from wmr_gym.validation import check_nonnegative, check_positive
 BASE_ACTION_FIELDS = ("base_s1", "base_s2")
 
 
+def saved_agent_dir(name: str) -> Path | None:
+    """The saved agent directory ``name`` names (as given, or relative to the repository's root), or None."""
+    for candidate in (Path(name), Path(__file__).resolve().parent.parent / name):
+        if (candidate / "config.json").is_file():
+            return candidate
+    return None
+
+
 def make_base(name: str, env: Any, **kwargs: Any) -> Any:
-    """Build the base policy ``name`` (a key of :data:`baselines.policies.BASELINES`) for ``env`` (a single or
-    a native vector env); see :func:`baselines.policies.make_baseline`.
+    """Build the base policy ``name`` for ``env`` (a single or a native vector env): a key of
+    :data:`baselines.policies.BASELINES` (see :func:`baselines.policies.make_baseline`), or the directory of a
+    saved agent (``agents/models/dagger-mpc/seed0``: a residual over a distilled student, a base a tenth of the
+    MPC's cost), which acts through :class:`agents.saved.AgentPolicy` on the whole batch.
 
     :raises ValueError: unknown name.
     """
-    if name not in BASELINES:
-        raise ValueError(f"base={name!r} is not known; valid choices: {list(BASELINES)}")
-    return make_baseline(name, env, **kwargs)
+    if name in BASELINES:
+        return make_baseline(name, env, **kwargs)
+    directory = saved_agent_dir(name)
+    if directory is None:
+        raise ValueError(f"base={name!r} is not known; valid choices: {list(BASELINES)}, or a saved agent's "
+                         "directory (with its config.json)")
+    from agents.saved import load_agent
+
+    return load_agent(directory).build(env, **kwargs)
 
 
 def check_residual_scale(scale: Any) -> float:

@@ -404,7 +404,8 @@ def parser() -> argparse.ArgumentParser:
                                 epilog="See agents/train.py's docstring for the run directory and --resume.")
     p.add_argument("--algo", choices=ALGOS, default="ppo", help="the SB3 algorithm (default: ppo)")
     p.add_argument("--mode", choices=MODES, default="residual", help="command or residual (default: residual)")
-    p.add_argument("--base", choices=list(BASELINES), help="residual mode's base policy (default: the config's)")
+    p.add_argument("--base", help=f"residual mode's base policy: one of {list(BASELINES)} or a saved agent's directory "
+                   "(default: the config's)")
     p.add_argument("--residual-scale", type=float, help="factor on the agent's residual, in (0, 2]")
     p.add_argument("--residual-gate", type=float,
                    help="residual mode: the residual is scaled by min(1, (e/GATE)^2), e the position error [m]; 0: off")

@@ -251,3 +251,27 @@ def test_the_minari_export_reads_back(dagger_run: Path, tmp_path: Path, monkeypa
     assert float(minari.get_normalized_score(loaded, np.array([baselines["adrc-mpc"]]))[0]) == pytest.approx(1.0)
     with pytest.raises(ValueError, match="rounds \\[7\\]"):
         export_minari(dagger_run, "wmrtrack/test-x-v0", rounds=[7])
+
+
+def test_a_residual_over_the_distilled_student(dagger_run: Path) -> None:
+    from agents.residual import VecResidualWrapper, make_base
+    from agents.vec_adapter import make_native_vec_env
+
+    venv = VecResidualWrapper(make_native_vec_env(3, scenario="random", disturbance="random", duration=0.5),
+                              base=str(dagger_run), residual_scale=0.25)
+    obs = venv.reset()
+    single = load_agent(dagger_run)
+    import gymnasium as gym
+
+    env = gym.make("WMRTrack-v0", scenario="random", disturbance="random", duration=0.5)
+    own = single.build(env)
+    for _ in range(10):
+        for i in range(3):
+            expected, _ = own.predict(obs[i, :-2])
+            np.testing.assert_allclose(obs[i, -2:], expected, atol=1e-6)
+        obs, *_ = venv.step(np.zeros((3, 2), np.float32))
+    with pytest.raises(ValueError, match="saved agent"):
+        make_base("no/such/agent", env)
+    result = train_cli("--algo", "ppo", "--mode", "residual", "--base", "nowhere", "--timesteps", "10")
+    assert result.returncode == 2 and "saved agent" in result.stderr
+    venv.close()
