@@ -13,7 +13,9 @@
 
 ``python -m agents.report --from results/agents`` first copies a ``wmr-benchmark --out results/agents`` run (its
 ``episodes.csv``, ``summary.csv``, ``statistics.csv`` and ``figures/``) into ``agents/models/``: the step after
-``make run`` that publishes its numbers.
+``make run`` that publishes its numbers. With ``--merge`` only the run's families replace (or join) the shipped
+ones: ``wmr-benchmark --policy agents/models/<new family> --out results/new`` and then
+``python -m agents.report --from results/new --merge`` add a family without benchmarking the others again.
 
 Every family found in the files is reported, in the files' order; nothing here names one.
 """
@@ -299,13 +301,71 @@ def update_model_cards(models_dir: str | Path = MODELS_DIR) -> list[Path]:
     return written
 
 
-def publish(source: str | Path, models_dir: str | Path = MODELS_DIR) -> list[Path]:
+#: The baselines every benchmark run has; a merged run must agree with the shipped files on them.
+ALWAYS_RUN = ("adrc-mpc", "feedforward")
+
+
+def _family(kind: str, row: dict[str, Any]) -> str:
+    return str(row["family"] if kind == "episodes" else row["policy"]).split("/")[0]
+
+
+def merge_rows(kind: str, shipped: list[dict[str, Any]], new: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """``shipped`` with every family of ``new`` (but the always-run baselines) replaced by ``new``'s rows, in
+    place, and families ``shipped`` lacks appended.
+
+    :raises ValueError: the two runs' ADRC+MPC episodes differ (not the same suite).
+    """
+    if kind == "episodes":
+        def key(r: dict[str, Any]) -> tuple:
+            return r["scenario"], r["seed"], r["return"]
+        if ({key(r) for r in new if r["family"] == BASELINE} != {key(r) for r in shipped if r["family"] == BASELINE}):
+            raise ValueError("the run to merge and the shipped benchmark differ in ADRC+MPC's episodes: not the same "
+                             "suite; run wmr-benchmark's default suite, or publish the whole run without --merge")
+    families = {_family(kind, r) for r in new} - set(ALWAYS_RUN)
+
+    def slot(r: dict[str, Any]) -> tuple[str, Any]:  # a family's rows of one scenario (or statistics group)
+        return _family(kind, r), r["group" if kind == "statistics" else "scenario"]
+
+    by_slot: dict[tuple[str, Any], list[dict[str, Any]]] = defaultdict(list)
+    for r in new:
+        if _family(kind, r) in families:
+            by_slot[slot(r)].append(r)
+    out, done = [], set()
+    for r in shipped:
+        if _family(kind, r) not in families:
+            out.append(r)
+        elif slot(r) not in done:
+            out += by_slot.get(slot(r), [])
+            done.add(slot(r))
+    out += [r for s, rows in by_slot.items() if s not in done for r in rows]
+    return out
+
+
+def _write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
+    columns: list[str] = []
+    for row in rows:
+        columns += [c for c in row if c not in columns]
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def publish(source: str | Path, models_dir: str | Path = MODELS_DIR, merge: bool = False) -> list[Path]:
     """Copy a ``wmr-benchmark`` output directory's files into ``models_dir`` under their shipped names, with its
-    figures."""
+    figures; ``merge``: replace (or add) only the run's families in the shipped files, keeping the others (for a
+    run of some families on the default suite)."""
     src, dest = Path(source), Path(models_dir)
     copied = []
     for kind, (_, shipped) in FILES.items():
+        if merge:
+            rows = merge_rows(kind, read_csv(find_file(dest, kind)), read_csv(find_file(src, kind)))
+            _write_rows(dest / shipped, rows)
+            copied.append(dest / shipped)
+            continue
         copied.append(Path(shutil.copy2(find_file(src, kind), dest / shipped)))
+    if merge:
+        return copied  # the figures overlay every family: they stay the full run's
     if (src / "figures").is_dir():
         (dest / "figures").mkdir(exist_ok=True)
         for png in sorted((src / "figures").glob("*.png")):
@@ -317,12 +377,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="python -m agents.report", description=__doc__.split("\n\n")[0])
     p.add_argument("--from", dest="source", metavar="DIR",
                    help="a wmr-benchmark output directory to publish into agents/models first (e.g. results/agents)")
+    p.add_argument("--merge", action="store_true",
+                   help="with --from: replace only that run's families in the shipped files (a wmr-benchmark run of "
+                        "some families on the default suite), keeping the others")
     p.add_argument("--models", default=str(MODELS_DIR), help="the shipped benchmark's directory (agents/models)")
     p.add_argument("--readme", default=str(ROOT / "README.md"),
                    help="the README whose include blocks are filled in ('' for none)")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap repetitions of the cost ratio's interval")
     args = p.parse_args(argv)
-    written = publish(args.source, args.models) if args.source else []
+    if args.merge and not args.source:
+        p.error("--merge needs --from DIR")
+    written = publish(args.source, args.models, args.merge) if args.source else []
     written += write_report(args.models, args.reps) + update_model_cards(args.models)
     if args.readme and Path(args.readme).is_file():
         readme = Path(args.readme)

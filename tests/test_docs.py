@@ -252,3 +252,43 @@ def test_mpc_tables_writers():
         if shipped.startswith("Not measured"):
             continue
         assert _header_and_widths(text)[0].split(" | ")[0] == _header_and_widths(shipped)[0].split(" | ")[0], name
+
+
+@needs_agents
+def test_report_merge_adds_a_family_and_keeps_the_others(tmp_path):
+    """`python -m agents.report --from DIR --merge`: a run of some families on the default suite replaces (or adds)
+    only those in the shipped files; re-merging a shipped family's own rows changes nothing."""
+    from agents import report
+
+    models, run = tmp_path / "models", tmp_path / "run"
+    models.mkdir()
+    run.mkdir()
+    shipped = {}
+    for kind, (name, shipped_name) in report.FILES.items():
+        (models / shipped_name).write_bytes((ROOT / "agents" / "models" / shipped_name).read_bytes())
+        rows = report.read_csv(models / shipped_name)
+        shipped[kind] = rows
+        ours = []
+        for r in rows:
+            family = report._family(kind, r)
+            if family in ("adrc-mpc", "feedforward", "ppo-residual-mpc"):
+                ours.append(dict(r))
+            if family == "ppo-residual-mpc-dr":  # a "new" family: the same numbers under another name
+                copy = dict(r)
+                for field in ("family", "policy"):
+                    if field in copy:
+                        copy[field] = str(copy[field]).replace("ppo-residual-mpc-dr", "new-family")
+                ours.append(copy)
+        report._write_rows(run / name, ours)
+    report.publish(run, models, merge=True)
+    for kind, (_, shipped_name) in report.FILES.items():
+        merged = report.read_csv(models / shipped_name)
+        assert merged[:len(shipped[kind])] == shipped[kind], kind  # the others kept, in place
+        assert {report._family(kind, r) for r in merged[len(shipped[kind]):]} == {"new-family"}, kind
+    report.write_report(models, reps=50)
+    assert "| `new-family` | 5 |" in (models / "headline.md").read_text()
+    other = [r for r in report.read_csv(models / "benchmark-episodes.csv") if r["family"] == "adrc-mpc"]
+    other[0]["return"] = -1.0
+    report._write_rows(run / "episodes.csv", other)
+    with pytest.raises(ValueError, match="not the same suite"):
+        report.merge_rows("episodes", report.read_csv(models / "benchmark-episodes.csv"), other)
