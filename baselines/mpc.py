@@ -27,7 +27,7 @@ The policy is a shell: it checks observations, turns each into the problem's par
 the reference preview on the grid) and hands them to a solver (:mod:`baselines.mpc_solver`, where the interface
 and how to add a solver are described): ``"rti"`` (default), the acados-style real-time iteration of
 :mod:`baselines.mpc_rti` (one Gauss-Newton QP step per control step, compiled linearization, HPIPM);
-``"sqp-rti"`` (alias ``"sqp"``), the former default, CasADi ``sqpmethod`` capped at one iteration, and ``"ipopt"``,
+``"sqp-rti"`` (alias ``"sqp"``), CasADi ``sqpmethod`` capped at one iteration (for comparison), and ``"ipopt"``,
 interior point to convergence (both :mod:`baselines.mpc_nlp`). The settings are :class:`MPCConfig`
 (:mod:`baselines.mpc_config`).
 """

@@ -34,7 +34,7 @@ class MPCConfig:
         the paper-faithful grid is 300 x 0.01 s (``dt = h``), see :meth:`paper`.
     :param solver: ``"rti"`` (default: the real-time iteration of :mod:`baselines.mpc_rti`, Gauss-Newton QP steps
         from compiled linearizations), ``"sqp-rti"`` or its alias ``"sqp"`` (CasADi ``sqpmethod`` + ``qpsol``,
-        exact Hessian: the former default, kept to compare against) or ``"ipopt"`` (interior point, full
+        exact Hessian, kept to compare against) or ``"ipopt"`` (interior point, full
         primal-dual warm start): a name of :data:`baselines.mpc_solver.SOLVER_FACTORIES`.
     :param max_iter: iteration cap of a warm-started solve; ``None``: 1 for ``"rti"`` and ``"sqp-rti"`` (one QP step
         per control step from the shifted plan), 100 for IPOPT. With ``"rti"``, more iterations stop early once a
