@@ -117,7 +117,8 @@ def test_env_tables_fail_on_drift():
 def test_no_history_talk():
     """The repository speaks of the software, not of its making (CHANGELOG.md and the model cards hold history)."""
     files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True).stdout.split()
-    pattern = re.compile(r"\bsessions?\b|\bissue \d|\bissue's\b|\btoday\b|this machine|fast state|slow state",
+    pattern = re.compile(r"\bsessions?\b|\bissue \d|\bissue.s\b|\btoday\b|this (\d-core )?machine|fast state|slow state"
+                         r"|former default",
                          re.I)
     hits = []
     for name in files:
