@@ -25,17 +25,20 @@ ERROR_NAMES = ("x_e", "y_e", "theta_e")
 def sum_squared_error(traj: Trajectory) -> np.ndarray:
     """The paper's SSE: for each component of ``q_e = (x_e, y_e, theta_e)``, the sum over the control steps
     (the reset's sample included) of its square."""
-    return np.sum(traj.tracking_error**2, axis=0)
+    sse: np.ndarray = np.sum(traj.tracking_error**2, axis=0)
+    return sse
 
 
 def root_mean_squared_error(traj: Trajectory) -> np.ndarray:
     """RMSE of each component of ``q_e`` over the control steps."""
-    return np.sqrt(np.mean(traj.tracking_error**2, axis=0))
+    rmse: np.ndarray = np.sqrt(np.mean(traj.tracking_error**2, axis=0))
+    return rmse
 
 
 def integral_absolute_error(traj: Trajectory) -> np.ndarray:
     """``int |q_e| dt`` of each component: ``dt`` times the sum over the same samples as the SSE."""
-    return np.sum(np.abs(traj.tracking_error), axis=0) * traj.control_dt
+    iae: np.ndarray = np.sum(np.abs(traj.tracking_error), axis=0) * traj.control_dt
+    return iae
 
 
 def max_error_after(traj: Trajectory, settling_time: float) -> tuple[float, float]:
@@ -99,7 +102,7 @@ def summarize(rows: list[dict[str, Any]], by: tuple[str, ...] = ("policy", "scen
 
     Columns come out as ``<name>_mean`` and ``<name>_std``, plus ``episodes``.
     """
-    groups: dict[tuple, list[dict[str, Any]]] = {}
+    groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
     for row in rows:
         groups.setdefault(tuple(row[k] for k in by), []).append(row)
     out = []

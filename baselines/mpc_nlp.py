@@ -232,7 +232,7 @@ class NLPSolver:
                 continue
             if not usable[i]:
                 reason = "non-finite iterate"
-            elif over_budget:
+            elif over_budget and cfg.time_budget is not None:
                 reason = f"time budget overrun ({wall * 1e3:.2f} ms > {cfg.time_budget * 1e3:.2f} ms)"
             else:
                 reason = f"infeasible iterate ({infeasibility[i]:.2e} > max_infeasibility)"

@@ -70,9 +70,9 @@ class BoundCall:
         self._buffer, self._trigger = fn.buffer()
         self._ret = self._buffer.ret
         for i, a in enumerate(self.args):
-            self._buffer.set_arg(i, memoryview(a))
+            self._buffer.set_arg(i, a.data)
         for i, r in enumerate(self.res):
-            self._buffer.set_res(i, memoryview(r))
+            self._buffer.set_res(i, r.data)
 
     def __call__(self, *inputs: Any) -> list[np.ndarray]:
         """Evaluate at ``inputs``; return copies of the outputs (NaN where the evaluation failed)."""
@@ -209,18 +209,28 @@ class RealTimeIteration:
         row_jac = ca.vertcat(2 * nodes[:2, :], ca.MX.zeros(1, n), -ca.MX.ones(1, n))  # d r_k / d X_k
 
         # Values: [vec(jac) (24 N), vec(row_jac) (4 N), -1]; triplets of A refer to them by index.
-        a_rows, a_cols, a_vals = [], [], []
+        a_rows: list[int] = []
+        a_cols: list[int] = []
+        a_vals: list[int] = []
         for k in range(n):
             cols = np.concatenate((lay.x[k], lay.u[k]))
             for i in range(4):
                 for j in range(6):
-                    a_rows.append(lay.gap[k, i]), a_cols.append(cols[j]), a_vals.append(24 * k + 4 * j + i)
-                a_rows.append(lay.gap[k, i]), a_cols.append(lay.x[k + 1, i]), a_vals.append(28 * n)
+                    a_rows.append(int(lay.gap[k, i]))
+                    a_cols.append(int(cols[j]))
+                    a_vals.append(24 * k + 4 * j + i)
+                a_rows.append(int(lay.gap[k, i]))
+                a_cols.append(int(lay.x[k + 1, i]))
+                a_vals.append(28 * n)
             for j in range(4):
-                a_rows.append(lay.row[k]), a_cols.append(lay.x[k + 1, j]), a_vals.append(24 * n + 4 * k + j)
+                a_rows.append(int(lay.row[k]))
+                a_cols.append(int(lay.x[k + 1, j]))
+                a_vals.append(24 * n + 4 * k + j)
         a_values = ca.vertcat(ca.vec(jac), ca.vec(row_jac), -1)
         # Values: [vec(hess) (36 N), the terminal block (16)].
-        h_rows, h_cols, h_vals = [], [], []
+        h_rows: list[int] = []
+        h_cols: list[int] = []
+        h_vals: list[int] = []
         for k in range(n + 1):
             cols = np.concatenate((lay.x[k], lay.u[k])) if k < n else lay.x[n]
             size = len(cols)
@@ -228,7 +238,8 @@ class RealTimeIteration:
                 for i in range(size):
                     if k == n and term_hess[i, j] == 0:
                         continue
-                    h_rows.append(cols[i]), h_cols.append(cols[j])
+                    h_rows.append(int(cols[i]))
+                    h_cols.append(int(cols[j]))
                     h_vals.append(36 * k + 6 * j + i if k < n else 36 * n + 4 * j + i)
         h_values = ca.vertcat(ca.vec(hess), ca.vec(ca.DM(term_hess)))
         a_matrix = RealTimeIteration._scatter(lay.ng, lay.nw, a_rows, a_cols, a_vals, a_values)
@@ -238,7 +249,8 @@ class RealTimeIteration:
                            ["H", "grad", "A", "g"])
 
     @staticmethod
-    def _scatter(nrow: int, ncol: int, rows: list, cols: list, value_index: list, values: ca.MX) -> ca.MX:
+    def _scatter(nrow: int, ncol: int, rows: list[int], cols: list[int], value_index: list[int],
+                 values: ca.MX) -> ca.MX:
         """The sparse matrix with entry ``values[value_index[t]]`` at ``(rows[t], cols[t])`` (one gather)."""
         sparsity, mapping = ca.Sparsity.triplet(nrow, ncol, [int(r) for r in rows], [int(c) for c in cols], False)
         order = np.asarray(value_index)[np.asarray(mapping, dtype=int)]  # mapping[nz]: the triplet of nonzero nz

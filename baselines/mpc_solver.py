@@ -95,7 +95,7 @@ class SolverSpec:
     @property
     def times(self) -> FloatArray:
         """``(N + 1,)`` times of the grid's nodes relative to now [s]."""
-        return np.arange(self.config.horizon_steps + 1) * self.config.horizon_dt
+        return np.asarray(np.arange(self.config.horizon_steps + 1) * self.config.horizon_dt, dtype=np.float64)
 
 
 class SolveStats:
@@ -143,7 +143,7 @@ class SolveStats:
     @property
     def states(self) -> FloatArray:
         """``(N + 1, 3)`` predicted error states ``(x_e, y_e, theta_e)``, the measured one first."""
-        if self._plan is None or self._layout is None:
+        if self._plan is None or self._layout is None or self._x0 is None:
             return np.zeros((0, 3))
         return np.vstack((self._x0, self._plan_array()[self._layout.x[1:, :3]]))
 

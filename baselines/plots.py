@@ -7,14 +7,14 @@ written on a machine without a display.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
 from baselines.rollout import Trajectory
 
 
-def _pyplot():
+def _pyplot() -> Any:
     import matplotlib
 
     if "MPLBACKEND" not in __import__("os").environ:
@@ -24,7 +24,7 @@ def _pyplot():
     return plt
 
 
-def _equal_aspect_if_compact(ax, points: np.ndarray) -> None:
+def _equal_aspect_if_compact(ax: Any, points: np.ndarray) -> None:
     """Equal axes for a compact path; a long thin one (the double lane change, 100 m by 6 m) keeps free axes,
     as the paper plots it, or its lateral motion would vanish."""
     span = np.ptp(points, axis=0)

@@ -13,16 +13,16 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Sequence, cast
 
 import gymnasium as gym
-import numpy as np
 
 import wmr_gym  # noqa: F401  (registers WMRTrack-v0)
 from baselines.metrics import ERROR_NAMES, PAPER_LANE_CHANGE_SSE, PREDECESSOR_LANE_CHANGE_SSE, episode_metrics
 from baselines.mpc import SOLVERS
 from baselines.rollout import Trajectory, rollout
 from baselines.policies import BASELINES, make_baseline
+from wmr_gym.env import WMRTrackEnv
 from wmr_gym.references import PAPER_SCENARIOS, SCENARIOS
 
 #: Where each scenario's transient is over, for the "max error after" columns [s].
@@ -76,7 +76,7 @@ def run(
     out = Path(out_dir)
     (out / "figures").mkdir(parents=True, exist_ok=True)
     envs = {s: gym.make("WMRTrack-v0", **env_kwargs(s, grid)) for s in scenarios}
-    total = sum(e.unwrapped.max_steps for e in envs.values()) * len(policies)
+    total = sum(cast(WMRTrackEnv, e.unwrapped).max_steps for e in envs.values()) * len(policies)
     bar = _progress(total, progress)
     rows, trajectories = [], {}
     for policy_name in policies:

@@ -122,7 +122,7 @@ def rollout(
     states = {k: [info[k]] for k in _STATE_KEYS}
     t = [info["t"]]
     estimate = [info.get("disturbance_estimate", np.full(2, np.nan))]
-    steps: dict[str, list] = {k: [] for k in ("command", "constraint_value", "reward", "compute_time", "fallback",
+    steps: dict[str, list[Any]] = {k: [] for k in ("command", "constraint_value", "reward", "compute_time", "fallback",
                                               "solver_iterations")}
     predictions: list[Any] = []
     policy_state, episode_start = None, np.ones(1, dtype=bool)

@@ -65,7 +65,8 @@ def terminal_action(
     v_c, w_c = project_onto_diamond(v_c, w_c, robot)
     s1, s2 = velocity_to_diamond(np.asarray(v_c, dtype=float), np.asarray(w_c, dtype=float), robot)
     # The projection lands on the diamond's edge; rounding may put it 1 ulp outside the square.
-    return np.clip(np.stack([s1, s2], axis=-1), -1.0, 1.0)
+    action: np.ndarray = np.clip(np.stack([s1, s2], axis=-1), -1.0, 1.0)
+    return action
 
 
 def check_normalized_actions(env: Any, policy: str) -> Any:

@@ -130,7 +130,7 @@ class RandomDisturbance:
         return f"RandomDisturbance(scale={self.scale!r})"
 
     def sample_parameters(self, np_random: np.random.Generator) -> np.ndarray:
-        draws = np_random.uniform(self._low, self._high, size=(3, len(self.RANGES))) * self._gain
+        draws: np.ndarray = np_random.uniform(self._low, self._high, size=(3, len(self.RANGES))) * self._gain
         return draws.ravel()
 
     def force(self, t: Any, theta: Any, v_c: Any, w_c: Any, params: Any, ops: Any) -> tuple[Any, Any, Any]:

@@ -7,10 +7,11 @@ same functions the vector env calls on arrays) and the plant of :mod:`wmr_gym.pl
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
+from gymnasium import spaces
 
 from wmr_gym.plant import PlantState, advance, plant_params
 from wmr_gym.references import ReferenceTrajectory
@@ -242,7 +243,8 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
 
     # --- reset ---------------------------------------------------------------------------------------------
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         start = draw_episode(self.settings, self.np_random)
         self._disturbance_params = tuple(float(p) for p in start.disturbance_params)
@@ -261,6 +263,7 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
         self.state = PlantState(x=x, y=y, theta=theta, v=v, w=w)
         self.servo.reset(v, w)
         if self.settings.plant_differs:
+            assert start.plant_robot is not None  # draw_episode draws a plant whenever it may differ
             self._plant = plant_params(start.plant_robot)
             self._plant_info = plant_info(start.plant_robot)
         self._noise_rng = start.noise_rng
@@ -279,7 +282,7 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
 
     # --- step ----------------------------------------------------------------------------------------------
 
-    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if not self._episode_ready:
             raise RuntimeError("call reset() before step(), and again after an episode ends")
         settings, s = self.settings, self.state
@@ -313,7 +316,7 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
         observation = self._observation()
         if terminated:
             reward = early_end_reward(reward, self._step, settings, SCALAR_RULES)
-            observation = clip_terminal_observation(observation, self.observation_space)
+            observation = clip_terminal_observation(observation, cast(spaces.Box, self.observation_space))
         if terminated or truncated:
             self._episode_ready = False
         if self.render_mode is not None:
@@ -327,12 +330,14 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
     def _tracking_error(self, k: int) -> tuple[float, float, float]:
         s = self.state
         x_r, y_r, th_r = self._ref_pose[k]
-        return SCALAR_RULES.tracking_error(s.x, s.y, s.theta, x_r, y_r, th_r)
+        error: tuple[float, float, float] = SCALAR_RULES.tracking_error(s.x, s.y, s.theta, x_r, y_r, th_r)
+        return error
 
     def _cost(self, k: int, v_c: float, w_c: float) -> float:
         x_e, y_e, th_e = self._error
         v_r, w_r = self._ref_velocity[k]
-        return step_cost(x_e, y_e, th_e, v_r, w_r, v_c, w_c, self.robot, self.weights, SCALAR_RULES)
+        cost: float = step_cost(x_e, y_e, th_e, v_r, w_r, v_c, w_c, self.robot, self.weights, SCALAR_RULES)
+        return cost
 
     def _observation(self) -> np.ndarray:
         obs = np.empty(self.observation_layout.size, dtype=np.float32)
@@ -387,7 +392,8 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
 
         if self._renderer is None:
             self._renderer = Renderer(self.render_mode, self.robot)
-        return self._renderer.draw(frame)
+        image: np.ndarray | None = self._renderer.draw(frame)
+        return image
 
     def close(self) -> None:
         if self._renderer is not None:

@@ -37,7 +37,7 @@ import os
 import types
 from collections import namedtuple
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -49,17 +49,13 @@ try:  # optional dependency: the ``fast`` extra
     import numba
     from numba.extending import register_jitable
 except ImportError:  # pragma: no cover - exercised only where numba is absent
-    numba = None
+    numba = None  # type: ignore[assignment]
 
 AVAILABLE = numba is not None
 
 #: ``ops`` for compiled code: a module (numba resolves its attributes at compile time), not a SimpleNamespace.
 NB_OPS = types.ModuleType("wmr_nb_ops")
-NB_OPS.cos = math.cos
-NB_OPS.sin = math.sin
-NB_OPS.fmax = max
-NB_OPS.sqrt = math.sqrt
-NB_OPS.clip = model.clip_scalar
+vars(NB_OPS).update(cos=math.cos, sin=math.sin, fmax=max, sqrt=math.sqrt, clip=model.clip_scalar)
 
 #: The robot parameters the equations read, as a tuple numba can pass (a frozen dataclass it cannot); the same
 #: fields as :class:`wmr_gym.plant.PlantParams`.
@@ -82,7 +78,7 @@ _EQUATIONS = (
 def _source_hash() -> str:
     digest = hashlib.sha256()
     for module in (model, servo, disturbances):
-        digest.update(Path(module.__file__).read_bytes())
+        digest.update(Path(str(module.__file__)).read_bytes())
     digest.update(Path(__file__).read_bytes())
     return digest.hexdigest()
 
@@ -235,17 +231,19 @@ def kernel_constants(servo_object: servo.Servo, disturbance: disturbances.Distur
     ``k_tau, b0, sigma, delta`` of the NLSEF; PI's ``kp, ki``) and ``disturbance_constants`` (the paper
     disturbance's step time and size) of a built-in servo and disturbance."""
     gains = np.zeros((2, 9))
-    if SERVO_KINDS[servo_object.name] == 0:
-        g, b0 = servo_object.gains, servo_object.b0
+    if SERVO_KINDS[servo_object.name] == 0:  # the built-in classes only (supports())
+        adrc = cast(servo.ADRCServo, servo_object)
+        g, b0 = adrc.gains, adrc.b0
         for row in range(2):
             gains[row] = (g.beta1[row], g.beta2[row], b0[row], g.sigma, g.delta, g.k_tau[row], b0[row], g.sigma,
                           g.delta)
     else:
-        g = servo_object.gains
-        gains[:, 0], gains[:, 1] = g.kp, g.ki
+        pi = cast(servo.PIServo, servo_object).gains
+        gains[:, 0], gains[:, 1] = pi.kp, pi.ki
     constants = np.zeros(2)
     if DISTURBANCE_KINDS[type(disturbance)] == 1:
-        constants[:] = disturbance.step_time, disturbance.step_size
+        paper = cast(disturbances.PaperDisturbance, disturbance)
+        constants[:] = paper.step_time, paper.step_size
     return gains, constants
 
 
@@ -386,6 +384,7 @@ class KernelPlant(_CompiledPlant):
               servo_noise: Any, noise_phase: Any = None) -> None:
         arrays = self._state_arrays(state)
         n = arrays[0].shape[0]
+        plant_arrays: tuple[np.ndarray, ...]
         if plant is None:
             has_plant, plant_arrays = False, (_EMPTY1,) * 5
         else:

@@ -19,11 +19,10 @@ opposite of (6). We follow (6). The ESO does not care about the sign.
 from __future__ import annotations
 
 import math
-import numbers
 from dataclasses import dataclass
 from functools import cached_property
 from types import SimpleNamespace
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -150,7 +149,27 @@ def pose_step(
 # --- reduced dynamics (7) and the torque map --------------------------------------------------------------
 
 
-def velocity_rate(tau1: Any, tau2: Any, varpi1: Any, varpi2: Any, robot: RobotParams) -> tuple[Any, Any]:
+class MassParams(Protocol):
+    """What the dynamics read from a robot: a :class:`RobotParams`, or a
+    :class:`wmr_gym.plant.PlantParams` (floats, or one array per field for many robots)."""
+
+    @property
+    def m(self) -> Any: ...
+
+    @property
+    def reduced_inertia(self) -> Any: ...
+
+    @property
+    def d(self) -> Any: ...
+
+    @property
+    def r(self) -> Any: ...
+
+    @property
+    def L(self) -> Any: ...
+
+
+def velocity_rate(tau1: Any, tau2: Any, varpi1: Any, varpi2: Any, robot: MassParams) -> tuple[Any, Any]:
     """Reduced dynamics (7): ``eta' = M~^-1 tau~ + varpi`` with ``M~ = diag(m, I0 - m d^2)``.
 
     :param tau1: generalized force ``tau_1`` driving ``v`` [N].
@@ -162,12 +181,12 @@ def velocity_rate(tau1: Any, tau2: Any, varpi1: Any, varpi2: Any, robot: RobotPa
     return tau1 / robot.m + varpi1, tau2 / robot.reduced_inertia + varpi2
 
 
-def generalized_forces(tau_l: Any, tau_r: Any, robot: RobotParams) -> tuple[Any, Any]:
+def generalized_forces(tau_l: Any, tau_r: Any, robot: MassParams) -> tuple[Any, Any]:
     """``tau~ = (1/r) [[1, 1], [L, -L]] tau`` of (7), from the wheel torques ``(tau_l, tau_r)``."""
     return (tau_l + tau_r) / robot.r, robot.L * (tau_l - tau_r) / robot.r
 
 
-def wheel_torques(tau1: Any, tau2: Any, robot: RobotParams) -> tuple[Any, Any]:
+def wheel_torques(tau1: Any, tau2: Any, robot: MassParams) -> tuple[Any, Any]:
     """Inverse of :func:`generalized_forces`: wheel torques ``(tau_l, tau_r)`` that produce ``(tau_1, tau_2)``."""
     return 0.5 * robot.r * (tau1 + tau2 / robot.L), 0.5 * robot.r * (tau1 - tau2 / robot.L)
 
@@ -181,7 +200,7 @@ def clip_torque(tau: Any, limit: Any, ops: Any = np) -> Any:
 
 
 def disturbance_acceleration(
-    theta: Any, g1: Any, g2: Any, g3: Any, robot: RobotParams, ops: Any = np
+    theta: Any, g1: Any, g2: Any, g3: Any, robot: MassParams, ops: Any = np
 ) -> tuple[Any, Any]:
     """Total disturbance ``varpi = -M~^-1 S(q)^T (F + tau_d)`` entering (7), from the generalized disturbance
     force ``g = F(q') + tau_d`` of (6) (three components, world frame ``x``, ``y`` and ``theta``).

@@ -102,7 +102,8 @@ class PlantState:
     def zeros(cls, n: int) -> "PlantState":
         """A state of ``n`` robots at rest at the origin: float64 arrays of shape ``(n,)`` for every field and a bool
         array for ``saturated`` (what :class:`wmr_gym.kernel.KernelPlant` writes in place)."""
-        return cls(*(np.zeros(n) for _ in range(11)), saturated=np.zeros(n, dtype=bool))
+        x, y, theta, v, w, tau1, tau2, varpi1, varpi2, tau_l, tau_r = (np.zeros(n) for _ in range(11))
+        return cls(x, y, theta, v, w, tau1, tau2, varpi1, varpi2, tau_l, tau_r, saturated=np.zeros(n, dtype=bool))
 
 
 def _noise_columns(servo_noise: Any, substeps: int) -> tuple[Any, Any]:
@@ -175,7 +176,7 @@ def advance(
     if noisy:
         nv, nw = _noise_columns(servo_noise, substeps)
     limited = torque_limit is not None
-    if limited:
+    if torque_limit is not None:
         limit_l, limit_r = torque_limit
         low_l, low_r = -limit_l, -limit_r
         clip = ops.clip

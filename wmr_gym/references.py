@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -243,11 +243,17 @@ class FixedDraw:
     def __call__(self, np_random: np.random.Generator, robot: RobotParams | None = None) -> Episode:
         v0, w0 = (float(np.asarray(c).reshape(-1)[0]) for c in self.profile(np.zeros(1)))
         velocity = (v0, w0) if self.start_moving else (0.0, 0.0)
-        return Episode(self.profile, tuple(self.reference_start), tuple(self.robot_pose), velocity)
+        return Episode(self.profile, _triple(self.reference_start), _triple(self.robot_pose), velocity)
 
 
-def _fixed(profile: VelocityProfile, reference_start, robot_pose, start_moving: bool) -> FixedDraw:
-    return FixedDraw(profile, tuple(reference_start), tuple(robot_pose), start_moving)
+def _triple(values: Sequence[float]) -> tuple[float, float, float]:
+    a, b, c = values
+    return a, b, c
+
+
+def _fixed(profile: VelocityProfile, reference_start: Sequence[float], robot_pose: Sequence[float],
+           start_moving: bool) -> FixedDraw:
+    return FixedDraw(profile, _triple(reference_start), _triple(robot_pose), start_moving)
 
 
 def _zero_velocity(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -258,8 +264,8 @@ def _draw_random(np_random: np.random.Generator, robot: RobotParams | None = Non
     profile = sample_random_profile(np_random, robot)
     start = (0.0, 0.0, float(np_random.uniform(-np.pi, np.pi)))
     offset = np_random.uniform([-2.0, -2.0, -np.pi / 2], [2.0, 2.0, np.pi / 2])
-    robot = tuple(float(s + o) for s, o in zip(start, offset))
-    return Episode(profile, start, robot, (0.0, 0.0))
+    pose = _triple([float(s + o) for s, o in zip(start, offset)])
+    return Episode(profile, start, pose, (0.0, 0.0))
 
 
 _parking_start = tuple(float(c[0]) for c in parking_path(np.zeros(1)))

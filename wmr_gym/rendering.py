@@ -102,8 +102,10 @@ class Renderer:
         # draws only the moving artists (about ten times faster than redrawing the figure).
         for name in ("trail", "body", "target", "text"):
             self._artists[name].set_animated(True)
-        self.figure.canvas.draw()
-        self._background = self.figure.canvas.copy_from_bbox(self.figure.bbox)
+        # The backend's canvas (Agg's, or the window's): blitting is its own, not FigureCanvasBase's.
+        canvas: Any = self.figure.canvas
+        canvas.draw()
+        self._background = canvas.copy_from_bbox(self.figure.bbox)
 
     def draw(self, frame: RenderFrame) -> np.ndarray | None:
         """Draw ``frame``: an ``(H, W, 3)`` uint8 image in ``rgb_array`` mode, None in ``human`` mode."""
@@ -127,7 +129,7 @@ class Renderer:
             f"t = {frame.t:6.2f} s\n|xi_e| = {math.hypot(x_e, y_e):.4f} m\ntheta_e = {th_e:+.4f} rad\n"
             f"|v_c|/a + |w_c|/b = {value:.3f}"
         )
-        canvas = self.figure.canvas
+        canvas: Any = self.figure.canvas
         canvas.restore_region(self._background)
         for name in ("trail", "body", "target", "text"):
             self.axes.draw_artist(self._artists[name])

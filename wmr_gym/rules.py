@@ -606,7 +606,8 @@ def preview_rows(settings: EnvSettings, reference: ReferenceTrajectory) -> np.nd
     preview; a strided gather of the 2 N points costs ten times more)."""
     n = settings.max_steps + 1
     index = np.arange(n)[:, None] + settings.preview_stride * np.arange(1, settings.observation_layout.preview_steps + 1)
-    return reference.velocity[index].reshape(n, -1).astype(np.float32)
+    rows: np.ndarray = reference.velocity[index].reshape(n, -1).astype(np.float32)
+    return rows
 
 
 # --- the rules of a step, generic over floats (one robot) and numpy arrays (many) ---------------------------
@@ -699,7 +700,8 @@ def observation_head(error: tuple[Any, Any, Any], v: Any, w: Any, v_r: Any, w_r:
 def clip_terminal_observation(observation: np.ndarray, space: spaces.Box) -> np.ndarray:
     """The observation of a step that terminates, in ``space``: the step may carry a velocity or error past the
     bound that ended the episode; NaN is read as 0 (documented)."""
-    return np.clip(np.nan_to_num(observation, nan=0.0), space.low, space.high)
+    clipped: np.ndarray = np.clip(np.nan_to_num(observation, nan=0.0), space.low, space.high)
+    return clipped
 
 
 #: The info fields that are numbers, in order, with their widths (1 = a scalar); then come the bools (the

@@ -107,10 +107,11 @@ def check_whole(name: str, value: Any, low: int = 0, high: int | None = None) ->
     """
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
         raise ValueError(f"{name} must be a whole number >= {low}, got {_describe(value)}")
-    if value < low or (high is not None and value > high):
+    number = int(value)
+    if number < low or (high is not None and number > high):
         upper = f" and <= {high}" if high is not None else ""
         raise ValueError(f"{name} must be a whole number >= {low}{upper}, got {_describe(value)}")
-    return int(value)
+    return number
 
 
 def check_choice(name: str, value: Any, choices: Iterable[Any], extra: str = "") -> Any:

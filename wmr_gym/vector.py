@@ -12,9 +12,10 @@ environment forces the numpy path, and ``env.physics_backend`` says which one ru
 from __future__ import annotations
 
 import inspect
-from typing import Any, Sequence
+from typing import Any, Sequence, cast
 
 import numpy as np
+from gymnasium import spaces
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
@@ -114,7 +115,7 @@ class WMRTrackVectorEnv(VectorEnv):
         """
         n = check_whole("num_envs", num_envs, low=1)
         # Gymnasium's own values ("NextStep") and their snake-case spellings ("next_step") both name a mode.
-        modes = {m.value.lower(): m for m in AutoresetMode}
+        modes: dict[str | None, AutoresetMode] = {m.value.lower(): m for m in AutoresetMode}
         name = autoreset_mode.replace("_", "").lower() if isinstance(autoreset_mode, str) else None
         mode = autoreset_mode if isinstance(autoreset_mode, AutoresetMode) else modes.get(name)
         if mode is None:
@@ -173,6 +174,8 @@ class WMRTrackVectorEnv(VectorEnv):
         self._slot_key: list[Any] = []
         self._slot_reference: list[ReferenceTrajectory | None] = []
         self._slot_path: list[np.ndarray | None] = []
+        self._table: np.ndarray  # (slots, steps, 5): pose and velocity of every slot's reference, by _grow_slots
+        self._preview: np.ndarray  # every slot's preview rows (rules.preview_rows), by _grow_slots
         self._grow_slots(1)
         # Every lane's state exists from here on (at rest, no episode yet): reset() starts the episodes.
         self._start_state()
@@ -226,28 +229,30 @@ class WMRTrackVectorEnv(VectorEnv):
 
     def reference(self, lane: int) -> ReferenceTrajectory:
         """The reference of lane ``lane``'s current episode (as the single env's ``env.reference``)."""
-        return self._slot_reference[self._slot[lane]]
+        reference: ReferenceTrajectory = self._slot_reference[self._slot[lane]]
+        return reference
 
     # --- reset ---------------------------------------------------------------------------------------------
 
-    @property
+    # One generator per lane, as SyncVectorEnv's: VectorEnv's annotation says one generator for the batch.
+    @property  # type: ignore[override]
     def np_random(self) -> tuple[np.random.Generator, ...]:
         """Each lane's generator, as :class:`~gymnasium.vector.SyncVectorEnv` returns its envs'."""
         for i, rng in enumerate(self._rngs):
             if rng is None:
                 self._rngs[i], self._seeds[i] = seeding.np_random()
-        return tuple(self._rngs)
+        return tuple(cast(list[np.random.Generator], self._rngs))
 
-    @np_random.setter
+    @np_random.setter  # type: ignore[override]
     def np_random(self, value: Sequence[np.random.Generator]) -> None:
         if len(value) != self.num_envs:
             raise ValueError(f"np_random needs one generator per env (num_envs={self.num_envs}), got {len(value)}")
         self._rngs, self._seeds = list(value), [-1] * self.num_envs
 
     @property
-    def np_random_seed(self) -> tuple[int, ...]:
+    def np_random_seed(self) -> tuple[int, ...]:  # type: ignore[override]
         self.np_random  # noqa: B018  (creates the unseeded generators)
-        return tuple(self._seeds)
+        return tuple(cast(list[int], self._seeds))
 
     def reset(self, *, seed: int | Sequence[int | None] | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
@@ -331,9 +336,12 @@ class WMRTrackVectorEnv(VectorEnv):
             return
         for i in lanes:
             observation, servo = rules.draw_noise_block(self.settings, self._noise_rngs[i])
+            # A block is drawn only for the noise that is on, whose array exists.
             if observation is not None:
+                assert self._observation_noise is not None
                 self._observation_noise[i] = observation
             if servo is not None:
+                assert self._servo_noise is not None
                 self._servo_noise[i] = servo
 
     def _reset_lanes(self, lanes: np.ndarray) -> None:
@@ -364,6 +372,7 @@ class WMRTrackVectorEnv(VectorEnv):
             live[lanes] = new
         if self._plant is not None:
             for i, start in zip(lanes, starts):
+                assert start.plant_robot is not None  # draw_episode draws a plant whenever it may differ
                 for field, value in zip(PlantParams._fields, plant_params(start.plant_robot)):
                     getattr(self._plant, field)[i] = value
                 self._plant_info[i] = rules.plant_info(start.plant_robot)
@@ -403,7 +412,7 @@ class WMRTrackVectorEnv(VectorEnv):
         if self._delay is not None:
             v_c, w_c = self._delay.push(v_c, w_c, self._step)
         cost_start = self._cost(v_c, w_c)
-        options = dict(plant=self._plant, torque_limit=settings.torque_limit)
+        options: dict[str, Any] = dict(plant=self._plant, torque_limit=settings.torque_limit)
         if self._kernel_plant is not None:
             # The kernel reads each lane's row of its noise block in place.
             phase = None if self._servo_noise is None else self._step % rules.NOISE_BLOCK
@@ -458,8 +467,9 @@ class WMRTrackVectorEnv(VectorEnv):
     def _cost(self, v_c: np.ndarray, w_c: np.ndarray) -> np.ndarray:
         x_e, y_e, th_e = self._error
         ref = self._ref
-        return rules.step_cost(x_e, y_e, th_e, ref[:, 3], ref[:, 4], v_c, w_c, self.robot, self.settings.weights,
-                         rules.ARRAY_RULES)
+        cost: np.ndarray = rules.step_cost(x_e, y_e, th_e, ref[:, 3], ref[:, 4], v_c, w_c, self.robot,
+                                           self.settings.weights, rules.ARRAY_RULES)
+        return cost
 
     def _measure(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Look up every lane's reference at its step and compute the tracking error (2)-(3)."""
@@ -491,7 +501,8 @@ class WMRTrackVectorEnv(VectorEnv):
         rows += self._step
         np.take(self._preview, rows, axis=0, out=obs[:, 8:])
         if terminated is not None and terminated.any():
-            obs[terminated] = rules.clip_terminal_observation(obs[terminated], self.single_observation_space)
+            obs[terminated] = rules.clip_terminal_observation(obs[terminated],
+                                                              cast(spaces.Box, self.single_observation_space))
 
         columns = rules.info_columns(self._t, s, ref[:, :3].T, ref[:, 3:].T, self._error, self._command, self.robot)
         if self._has_estimate:
@@ -525,11 +536,12 @@ class WMRTrackVectorEnv(VectorEnv):
             raise RuntimeError("call reset() before render()")
         s, step = self.state, int(self._step[lane])
         reference = self.reference(lane)
+        x_e, y_e, th_e = self._error
         return RenderFrame(
             t=float(self._t[lane]), pose=(float(s.x[lane]), float(s.y[lane]), float(s.theta[lane])),
             trail=self._trails[lane], reference_path=self._slot_path[self._slot[lane]],
             reference_now=(float(reference.pose[step, 0]), float(reference.pose[step, 1])),
-            tracking_error=tuple(float(e[lane]) for e in self._error),
+            tracking_error=(float(x_e[lane]), float(y_e[lane]), float(th_e[lane])),
             command=(float(self._command[0][lane]), float(self._command[1][lane])),
             render_fps=self.metadata["render_fps"],
         )
