@@ -127,7 +127,8 @@ class DelayCompensatedMPCPolicy:
                 deterministic: bool = True) -> tuple[np.ndarray, Any]:
         """SB3-style ``predict``, one observation or a batch: the MPC's command for the predicted observation."""
         if self.delay == 0:
-            return self.mpc.predict(observation, state, episode_start, deterministic)
+            plain: tuple[np.ndarray, Any] = self.mpc.predict(observation, state, episode_start, deterministic)
+            return plain
         obs = np.asarray(observation, dtype=np.float64)
         single = obs.ndim == 1
         batch = np.atleast_2d(obs)
