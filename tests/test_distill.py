@@ -275,3 +275,19 @@ def test_a_residual_over_the_distilled_student(dagger_run: Path) -> None:
     result = train_cli("--algo", "ppo", "--mode", "residual", "--base", "nowhere", "--timesteps", "10")
     assert result.returncode == 2 and "saved agent" in result.stderr
     venv.close()
+
+
+def test_the_taught_table_is_what_its_command_writes(tmp_path: Path) -> None:
+    from agents.report import MODELS_DIR, find_file, read_csv
+    from agents.taught import BASELINE_FAMILIES, write_taught
+
+    result = subprocess.run([sys.executable, "-m", "agents.taught", "--out", str(tmp_path)], capture_output=True,
+                            text=True, cwd=ROOT, timeout=300)
+    assert result.returncode == 0, result.stderr
+    text = (tmp_path / "taught.md").read_text()
+    families = {e["family"] for e in read_csv(find_file(MODELS_DIR, "episodes"))} - set(BASELINE_FAMILIES)
+    rows = [line for line in text.splitlines() if line.startswith("| `")]
+    assert {r.split("`")[1] for r in rows} == families
+    assert all(r.count("|") == 13 for r in rows)
+    assert write_taught(MODELS_DIR, tmp_path / "again" if (tmp_path / "again").mkdir() is None else None,
+                        reps=200).read_text().splitlines()[2] == text.splitlines()[2]

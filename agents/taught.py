@@ -1,0 +1,139 @@
+"""The taught policies' table: every learned family of a benchmark run measured against the goals of a policy
+taught by ADRC+MPC, from the files ``wmr-benchmark`` writes (no rollout is run again).
+
+``python -m agents.taught`` reads ``agents/models/benchmark-episodes.csv`` (or ``--from DIR``'s ``episodes.csv``)
+and the families' ``config.json`` files, and writes ``agents/models/taught.md``, which the Distillation page
+includes. Per family: the held-out random references' IQM cost ratio to ADRC+MPC over seeds x episodes with its
+95 % stratified-bootstrap interval and the worst episode; the IQM over seeds of the cost ratio on the circle, the
+parking and regulation; the lane change's largest sum of squared errors over seeds, per error component, beside
+the paper's ADRC+MPC (5.2: 0.0026, 0.0051, 0.0019); terminations; compute per step as a ratio to ADRC+MPC's in the
+same run (medians of the episodes' medians); labelled states or env steps, and wall time, per seed. A goal met is
+marked ``yes``, one missed ``no``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from agents.report import BASELINE, MODELS_DIR, cost_ratio_intervals, find_file, read_csv
+
+#: The paper's ADRC+MPC on the double lane change (section 5.2): SSE of x_e, y_e, theta_e.
+PAPER_LANE_CHANGE_SSE = (0.0026, 0.0051, 0.0019)
+#: The goals of a taught policy: held-out random IQM cost ratio, each other paper scenario's, compute share.
+GOALS = {"random": 1.005, "scenario": 1.01, "compute": 0.1}
+OTHER_SCENARIOS = ("circle", "parallel_parking", "regulation")
+LANE_CHANGE = "double_lane_change"
+BASELINE_FAMILIES = ("adrc-mpc", "adrc-mpc-delay", "terminal", "feedforward")
+
+
+def _iqm(values: Sequence[float]) -> float:
+    from agents.statistics import iqm
+
+    return iqm(np.asarray(values, dtype=float)[:, None]) if len(values) else math.nan
+
+
+def _mark(ok: bool) -> str:
+    return "yes" if ok else "no"
+
+
+def family_training(family: str, models_dir: Path) -> tuple[str, str]:
+    """Labelled states (or env steps) and wall time per seed, from the family's ``config.json`` files."""
+    states, walls = [], []
+    for config_file in sorted(Path(models_dir, family).glob("*/config.json")):
+        training = json.loads(config_file.read_text()).get("training", {})
+        states.append(training.get("labelled_states", training.get("timesteps")))
+        walls.append(training.get("wall_time_s"))
+    if not states:
+        return "?", "?"
+    count = f"{max(s or 0 for s in states):,}"
+    wall = f"{min(w or 0 for w in walls) / 60:.0f}-{max(w or 0 for w in walls) / 60:.0f} min"
+    return count, wall
+
+
+def taught_rows(episodes: Sequence[dict[str, Any]], models_dir: Path = MODELS_DIR,
+                reps: int = 2000) -> list[dict[str, Any]]:
+    """One row per learned family of the episodes (baselines left out, ADRC+MPC's own compute as the reference)."""
+    paper = set(OTHER_SCENARIOS) | {LANE_CHANGE}
+    held_out = {e["scenario"] for e in episodes} - paper  # the held-out random references' label
+    intervals = cost_ratio_intervals(episodes, held_out, reps)
+    by: dict[str, dict[str, list[dict[str, Any]]]] = defaultdict(lambda: defaultdict(list))
+    for e in episodes:
+        by[e["family"]][e["scenario"]].append(e)
+    base_compute = float(np.median([e["compute_ms_median"] for s in by[BASELINE].values() for e in s]))
+    rows = []
+    for family, scenarios in by.items():
+        if family in BASELINE_FAMILIES:
+            continue
+        every = [e for s in scenarios.values() for e in s]
+        lane = scenarios.get(LANE_CHANGE, [])
+        sse = tuple(max((float(e[f"sse_{c}"]) for e in lane), default=math.nan) for c in ("x_e", "y_e", "theta_e"))
+        states, wall = family_training(family, models_dir)
+        rows.append({
+            "family": family, "seeds": len({e["run"] for e in every}),
+            "random": intervals.get(family, (math.nan,) * 3),
+            "worst": max((float(e["cost_ratio"]) for s in held_out for e in scenarios.get(s, [])), default=math.nan),
+            "scenarios": {s: _iqm([float(e["cost_ratio"]) for e in scenarios.get(s, [])]) for s in OTHER_SCENARIOS},
+            "lane_sse": sse, "terminations": int(sum(int(e["terminations"]) for e in every)),
+            "compute": float(np.median([e["compute_ms_median"] for e in every])) / base_compute,
+            "states": states, "wall": wall})
+    return rows
+
+
+def taught_markdown(rows: Sequence[dict[str, Any]]) -> str:
+    """The table of :func:`taught_rows`, each measured value beside whether it meets its goal."""
+    head = ("| family | seeds | held-out random: IQM cost ratio [95 % CI] | worst episode | circle | parking | "
+            "regulation | lane change SSE x_e, y_e, theta_e (max over seeds) | terminations | compute / ADRC+MPC's "
+            "| labelled states or env steps per seed | wall time per seed |")
+    lines = [head, "|" + "---|" * 12]
+    for r in rows:
+        point, low, high = r["random"]
+        random = (f"{point:.4f} [{low:.4f}, {high:.4f}] ({_mark(high <= GOALS['random'])})"
+                  if math.isfinite(point) else "n/a")
+        scenario = [f"{r['scenarios'][s]:.4f} ({_mark(r['scenarios'][s] <= GOALS['scenario'])})"
+                    if math.isfinite(r["scenarios"][s]) else "n/a" for s in OTHER_SCENARIOS]
+        sse_ok = all(v < p for v, p in zip(r["lane_sse"], PAPER_LANE_CHANGE_SSE))
+        sse = ", ".join(f"{v:.2g}" for v in r["lane_sse"]) + f" ({_mark(sse_ok)})"
+        lines.append(f"| `{r['family']}` | {r['seeds']} | {random} | {r['worst']:.4f} | {' | '.join(scenario)} | "
+                     f"{sse} | {r['terminations']} ({_mark(r['terminations'] == 0)}) | "
+                     f"{r['compute']:.3f} ({_mark(r['compute'] <= GOALS['compute'])}) | {r['states']} | "
+                     f"{r['wall']} |")
+    lines += ["", f"Goals of a policy taught by ADRC+MPC: the random references' interval at or below "
+              f"{GOALS['random']} (its upper end), each of the circle, parking and regulation at or below "
+              f"{GOALS['scenario']} (IQM over seeds), every lane-change SSE below the paper's ADRC+MPC "
+              f"{PAPER_LANE_CHANGE_SSE}, no termination, at most {GOALS['compute']:g} of ADRC+MPC's compute per "
+              "step measured in the same run. The benchmark's episodes are held out: never used in training, model "
+              "selection or tuning."]
+    return "\n".join(lines) + "\n"
+
+
+def write_taught(source: str | Path = MODELS_DIR, out: str | Path | None = None,
+                 models_dir: str | Path = MODELS_DIR, reps: int = 2000) -> Path:
+    """Write ``taught.md`` from the benchmark files of ``source`` into ``out`` (default: ``source``)."""
+    episodes = read_csv(find_file(source, "episodes"))
+    path = Path(out or source) / "taught.md"
+    path.write_text("# Learned policies against the goals of a taught policy\n\n"
+                    + taught_markdown(taught_rows(episodes, Path(models_dir), reps)))
+    return path
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m agents.taught", description=__doc__.split("\n\n")[0])
+    p.add_argument("--from", dest="source", default=str(MODELS_DIR),
+                   help="a wmr-benchmark output directory or agents/models (default)")
+    p.add_argument("--out", help="where taught.md goes (default: the --from directory)")
+    args = p.parse_args(argv)
+    try:
+        print(write_taught(args.source, args.out))
+    except (FileNotFoundError, ValueError) as exc:
+        p.error(str(exc))
+
+
+if __name__ == "__main__":
+    main()
