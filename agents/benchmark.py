@@ -35,12 +35,20 @@ from typing import Any, Sequence
 import numpy as np
 
 from agents.parallel import BACKENDS, run_tasks
-from agents.statistics import (BASELINE, NO_SCORE, TRIVIAL, add_scores, group_statistics, has_score,
-                               per_scenario_scores, summarize_scores)
+from agents.statistics import (
+    BASELINE,
+    NO_SCORE,
+    TRIVIAL,
+    add_scores,
+    group_statistics,
+    has_score,
+    per_scenario_scores,
+    summarize_scores,
+)
 from agents.suite import PolicySpec, SuiteItem, expand_sources, rollouts, write_csv
 from baselines.metrics import episode_metrics, summarize
-from baselines.policies import BASELINES
 from baselines.plots import plot_comparison
+from baselines.policies import BASELINES
 from baselines.rollout import Trajectory
 from wmr_gym.references import PAPER_SCENARIOS
 

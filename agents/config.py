@@ -16,11 +16,10 @@ from __future__ import annotations
 import copy
 import dataclasses
 import inspect
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-
-import tomllib
 
 from wmr_gym.rules import ROBUSTNESS_FIELDS, make_settings
 from wmr_gym.validation import check_choice, check_nonnegative, check_positive, check_whole
@@ -129,7 +128,7 @@ class RunConfig:
         self.eval_conditions = [dict(c) for c in self.eval_conditions]
 
     @classmethod
-    def from_table(cls, table: dict[str, Any], where: str = "[run]") -> "RunConfig":
+    def from_table(cls, table: dict[str, Any], where: str = "[run]") -> RunConfig:
         """:raises ValueError: an unknown key (naming it and the valid ones) or a bad value."""
         valid = [f.name for f in dataclasses.fields(cls)]
         unknown = sorted(set(table) - set(valid))

@@ -159,7 +159,7 @@ class DistillConfig:
         return self.round_steps * (self.first_round_envs + self.rounds * self.round_envs)
 
     @classmethod
-    def from_table(cls, table: dict[str, Any], algo: str) -> "DistillConfig":
+    def from_table(cls, table: dict[str, Any], algo: str) -> DistillConfig:
         """:raises ValueError: an unknown key (naming the valid ones) or a bad value; ``bc`` with DAgger rounds."""
         valid = [f.name for f in dataclasses.fields(cls)]
         unknown = sorted(set(table) - set(valid))

@@ -91,7 +91,7 @@ class NumpyActor:
     # --- from SB3 ------------------------------------------------------------------------------------------------
 
     @classmethod
-    def from_agent(cls, agent: Any) -> "NumpyActor":
+    def from_agent(cls, agent: Any) -> NumpyActor:
         """The actor of a loaded :class:`agents.saved.SavedAgent` (PPO, SAC, TD3 or TQC with an ``MlpPolicy``).
 
         :raises ValueError: a policy that is not an MLP of known layers.

@@ -52,7 +52,7 @@ class SavedAgent:
     def mode(self) -> str:
         return self.config["mode"]
 
-    def build(self, env: gym.Env, backend: str = "numpy") -> "AgentPolicy":
+    def build(self, env: gym.Env, backend: str = "numpy") -> AgentPolicy:
         """A policy acting on ``env`` (in residual mode with its own base policy built for ``env``); ``backend``
         as :class:`AgentPolicy`'s."""
         return AgentPolicy(self, env, backend)

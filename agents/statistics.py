@@ -169,8 +169,7 @@ def iqm_interval(matrices: Mapping[str, np.ndarray], reps: int = DEFAULT_REPS, s
 
     :return: ``name -> (iqm, low, high)``.
     """
-    from rliable import library as rly
-    from rliable import metrics
+    from rliable import library as rly, metrics
 
     def aggregate(x: np.ndarray) -> np.ndarray:
         return np.array([metrics.aggregate_iqm(x)])
@@ -188,8 +187,7 @@ def probability_of_improvement(matrices: Mapping[str, np.ndarray], reference: np
 
     :return: ``name -> (probability, low, high)``.
     """
-    from rliable import library as rly
-    from rliable import metrics
+    from rliable import library as rly, metrics
 
     pairs = {k: (np.asarray(x, float), np.broadcast_to(np.asarray(reference, float)[:1], np.shape(x)).copy())
              for k, x in matrices.items()}

@@ -4,7 +4,7 @@ SB3's ``predict``; and the rollout and metrics that measure every policy the sam
 Nothing here imports torch or SB3.
 """
 
-from baselines.metrics import PAPER_LANE_CHANGE_SSE, episode_metrics, summarize, sum_squared_error
+from baselines.metrics import PAPER_LANE_CHANGE_SSE, episode_metrics, sum_squared_error, summarize
 from baselines.mpc import ADRCMPCPolicy, MPCConfig
 from baselines.policies import BASELINES, make_baseline
 from baselines.rollout import Trajectory, rollout

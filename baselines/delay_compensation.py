@@ -103,7 +103,7 @@ class DelayCompensatedMPCPolicy:
         self.commands_in_flight = np.zeros((0, self.delay, 2))
 
     @classmethod
-    def from_env(cls, env: Any, **mpc_kwargs: Any) -> "DelayCompensatedMPCPolicy":
+    def from_env(cls, env: Any, **mpc_kwargs: Any) -> DelayCompensatedMPCPolicy:
         """Build for a ``WMRTrack-v0`` env (single or native vector): the MPC of :meth:`ADRCMPCPolicy.from_env`
         (``mpc_kwargs`` its settings) and the env's ``action_delay``."""
         from baselines.mpc import ADRCMPCPolicy

@@ -184,7 +184,7 @@ class ADRCMPCPolicy:
     # --- construction -------------------------------------------------------------------------------------
 
     @classmethod
-    def from_env(cls, env: Any, config: MPCConfig | None = None, **config_overrides: Any) -> "ADRCMPCPolicy":
+    def from_env(cls, env: Any, config: MPCConfig | None = None, **config_overrides: Any) -> ADRCMPCPolicy:
         """Build from a ``WMRTrack-v0`` env (wrapped, or a vector env's sub-env): reads ``robot``, ``weights``,
         ``control_dt`` and ``observation_layout``. Warns if the env's servo is not ADRC (then this is not the
         paper's dual closed-loop controller).

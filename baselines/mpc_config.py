@@ -171,12 +171,12 @@ class MPCConfig:
         return self.horizon_steps * self.horizon_dt
 
     @classmethod
-    def paper(cls, **overrides: Any) -> "MPCConfig":
+    def paper(cls, **overrides: Any) -> MPCConfig:
         """The paper-faithful grid: 300 stages of ``h = 0.01`` s (T = 3 s)."""
         return cls(**{"horizon_steps": 300, "horizon_dt": 0.01, **overrides})
 
     @classmethod
-    def converged(cls, **overrides: Any) -> "MPCConfig":
+    def converged(cls, **overrides: Any) -> MPCConfig:
         """The real-time iteration's machinery run to convergence every step (up to 50 Gauss-Newton QP steps,
         stopping when a step's inf-norm is below 1e-8): the NLP's optimum, at several times the time."""
         return cls(**{"solver": "rti", "max_iter": 50, "tol": 1e-8, **overrides})

@@ -20,8 +20,8 @@ import gymnasium as gym
 import wmr_gym  # noqa: F401  (registers WMRTrack-v0)
 from baselines.metrics import ERROR_NAMES, PAPER_LANE_CHANGE_SSE, PREDECESSOR_LANE_CHANGE_SSE, episode_metrics
 from baselines.mpc import SOLVERS
-from baselines.rollout import Trajectory, rollout
 from baselines.policies import BASELINES, make_baseline
+from baselines.rollout import Trajectory, rollout
 from wmr_gym.env import WMRTrackEnv
 from wmr_gym.references import PAPER_SCENARIOS, SCENARIOS
 

@@ -161,7 +161,7 @@ class TerminalControllerPolicy:
         self.k2 = check_positive("k2", k2)
 
     @classmethod
-    def from_env(cls, env: Any, k1: float = 1.5, k2: float = 1.5) -> "TerminalControllerPolicy":
+    def from_env(cls, env: Any, k1: float = 1.5, k2: float = 1.5) -> TerminalControllerPolicy:
         """Build from a ``WMRTrack-v0`` env (wrapped or not, single or native vector): reads ``robot`` and
         ``observation_layout``."""
         base = check_normalized_actions(env, "TerminalControllerPolicy")
@@ -204,7 +204,7 @@ class FeedForwardPolicy:
         self.layout = check_instance("layout", layout, ObservationLayout, "a wmr_gym.ObservationLayout")
 
     @classmethod
-    def from_env(cls, env: Any) -> "FeedForwardPolicy":
+    def from_env(cls, env: Any) -> FeedForwardPolicy:
         """Build from a ``WMRTrack-v0`` env (wrapped or not, single or native vector)."""
         base = check_normalized_actions(env, "FeedForwardPolicy")
         return cls(base.robot, base.observation_layout)

@@ -59,9 +59,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         sys.path.insert(0, str(old_package(args.base, Path(tmp))))
         import gymnasium as gym
+        import wmr_gym_old
 
         import wmr_gym
-        import wmr_gym_old
 
         rng = np.random.default_rng(0)
         single_actions = rng.uniform(-0.3, 0.3, (2000, 2)).astype(np.float32)

@@ -28,8 +28,9 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-import wmr_gym  # noqa: E402,F401  (registers WMRTrack-v0)
 from env_throughput import ALL_OPTIONS  # noqa: E402
+
+import wmr_gym  # noqa: E402,F401  (registers WMRTrack-v0)
 
 ROOT = Path(__file__).resolve().parent.parent
 HEADER = "| workload | unit | median | quartiles | ratio to Pendulum-v1 |"
@@ -188,7 +189,7 @@ def markdown(items: list[Workload], rates: dict[str, np.ndarray], command: str, 
     reference = float(np.median(rates[REFERENCE]))
     backend = getattr(gym.make("WMRTrack-v0").unwrapped, "physics_backend", "?")
     lines = [f"Machine: {machine()}; Python {platform.python_version()}, physics backend `{backend}`. ",
-             f"Commit: `{commit()}`; date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC. ",
+             f"Commit: `{commit()}`; date: {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC. ",
              f"Command: `{command}` (medians and quartiles over {rounds} interleaved rounds).", "", HEADER,
              "|---|---|---|---|---|"]
     for w in items:

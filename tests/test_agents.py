@@ -12,8 +12,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 import wmr_gym  # noqa: F401
 from agents.algos import make_model, zero_init_actor

@@ -15,8 +15,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv  # noqa: E402
 
 import wmr_gym  # noqa: E402,F401
 from agents.config import RunConfig, load_config, resolve_tables  # noqa: E402
-from agents.residual import (ResidualWrapper, VecResidualWrapper, combine_actions, make_base,  # noqa: E402
-                             residual_gate)
+from agents.residual import ResidualWrapper, VecResidualWrapper, combine_actions, make_base, residual_gate  # noqa: E402
 from agents.train import main as train_main, train  # noqa: E402
 from agents.vec_adapter import make_native_vec_env  # noqa: E402
 from wmr_gym.observation import ObservationLayout  # noqa: E402

@@ -11,8 +11,14 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 from agents.benchmark import MODELS_DIR, shipped_models  # noqa: E402
-from agents.ship import CHECK_EPISODES, beat_untrained, choose_runs, family_readme, record_checks  # noqa: E402
-from agents.ship import main as ship_main  # noqa: E402
+from agents.ship import (  # noqa: E402
+    CHECK_EPISODES,
+    beat_untrained,
+    choose_runs,
+    family_readme,
+    main as ship_main,  # noqa: E402
+    record_checks,
+)
 
 RUNS = sorted(p.parent for p in MODELS_DIR.glob("*/*/recorded.json"))
 

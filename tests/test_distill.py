@@ -16,8 +16,16 @@ pytest.importorskip("stable_baselines3")
 
 from agents.config import load_config  # noqa: E402
 from agents.distill import (  # noqa: E402
-    DistillConfig, StudentSpace, Student, collect, collection_env, evaluate_student, evaluation_seeds, load_rollouts,
-    loss_weights, _vector_env,
+    DistillConfig,
+    Student,
+    StudentSpace,
+    _vector_env,
+    collect,
+    collection_env,
+    evaluate_student,
+    evaluation_seeds,
+    load_rollouts,
+    loss_weights,
 )
 from agents.saved import load_agent  # noqa: E402
 from baselines.policies import make_baseline  # noqa: E402
@@ -158,7 +166,7 @@ def test_the_error_weight_is_heavier_near_the_reference() -> None:
 
 def test_fine_tuning_starts_exactly_at_the_distilled_policy(dagger_run: Path, tmp_path: Path) -> None:
     from agents.algos import TeacherRegularizedPPO
-    from agents.train import build_model, resolve_config, parser
+    from agents.train import build_model, parser, resolve_config
 
     args = parser().parse_args(["--algo", "ppo", "--mode", "residual", "--config",
                                 str(ROOT / "agents" / "configs" / "ppo-from-dagger.toml"), "--init-from",

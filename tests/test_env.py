@@ -9,7 +9,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import wmr_gym
 from wmr_gym import SCENARIOS, SERVOS, WMRTrackEnv
 from wmr_gym.model import RobotParams, velocity_to_diamond
 

@@ -1,7 +1,6 @@
 """Physics checks with known answers: kinematics, references, the ADRC servo against the paper's disturbance."""
 
 import math
-import pickle
 
 import numpy as np
 import pytest
@@ -10,12 +9,12 @@ from wmr_gym import SCENARIOS, WMRTrackEnv
 from wmr_gym.model import RobotParams, kinematics, velocity_to_diamond
 from wmr_gym.references import (
     LANE_CHANGE_SPEED,
+    PARKING_END,
     figure_eight_path,
     integrate_reference,
     lane_change_path,
     parking_path,
     parking_velocity,
-    PARKING_END,
 )
 
 ROBOT = RobotParams()
@@ -159,7 +158,7 @@ def test_pi_servo_does_visibly_worse_on_the_disturbance():
 
 # --- the plant's options (model mismatch, torque limit, servo noise), at the plant's level -------------------
 
-from wmr_gym import disturbances, kernel, plant as plant_module, servo as servo_module  # noqa: E402
+from wmr_gym import disturbances, kernel, servo as servo_module  # noqa: E402
 from wmr_gym.model import SCALAR_OPS, generalized_forces  # noqa: E402
 from wmr_gym.plant import PlantParams, PlantState, advance, plant_params, stack_plant_params  # noqa: E402
 

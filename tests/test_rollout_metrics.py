@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import wmr_gym  # noqa: F401
-from baselines.metrics import episode_metrics, max_error_after, summarize, sum_squared_error
+from baselines.metrics import episode_metrics, max_error_after, sum_squared_error, summarize
 from baselines.rollout import Trajectory, rollout
 
 

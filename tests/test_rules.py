@@ -10,10 +10,8 @@ import tracemalloc
 import gymnasium as gym
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+from hypothesis import HealthCheck, given, settings, strategies as st
 
-import wmr_gym
 from wmr_gym import SCENARIOS, SERVOS, WMRTrackEnv
 from wmr_gym.model import RobotParams, constraint_value
 from wmr_gym.rules import CONFIG_FIELDS, MAX_PREVIEW_STEPS, MAX_REFERENCE_ROWS, MAX_SUBSTEPS

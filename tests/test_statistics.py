@@ -6,11 +6,19 @@ import numpy as np
 import pytest
 
 pytest.importorskip("rliable")
-from rliable import library as rly  # noqa: E402
-from rliable import metrics  # noqa: E402
+from rliable import (
+    library as rly,  # noqa: E402
+    metrics,  # noqa: E402
+)
 
-from agents.statistics import (add_scores, group_statistics, iqm, iqm_interval, normalized_score,  # noqa: E402
-                               probability_of_improvement)
+from agents.statistics import (  # noqa: E402
+    add_scores,
+    group_statistics,
+    iqm,
+    iqm_interval,
+    normalized_score,
+    probability_of_improvement,
+)
 
 TABLE = np.array([[1.01, 0.99, 1.02, 1.00, 0.97],
                   [1.03, 1.00, 0.98, 1.01, 1.02],

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 pytest.importorskip("stable_baselines3")
+import gymnasium as gym  # noqa: E402
 from stable_baselines3 import PPO  # noqa: E402
 from stable_baselines3.common.vec_env import DummyVecEnv, VecCheckNan, VecMonitor, VecNormalize  # noqa: E402
 
-import gymnasium as gym  # noqa: E402
 import wmr_gym  # noqa: E402,F401
 from agents.vec_adapter import GymnasiumVecEnvAdapter, make_native_vec_env  # noqa: E402
 

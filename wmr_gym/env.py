@@ -43,8 +43,6 @@ from wmr_gym.rules import (
 )
 from wmr_gym.servo import SERVOS
 
-
-
 #: ``(key, first column, width)`` of each field of :data:`~wmr_gym.rules.INFO_FIELDS` in :func:`info_columns`' list.
 _INFO_LAYOUT = tuple((key, sum(w for _, w in INFO_FIELDS[:i]), width) for i, (key, width) in enumerate(INFO_FIELDS))
 

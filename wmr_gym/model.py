@@ -28,6 +28,7 @@ import numpy as np
 
 from wmr_gym.validation import MAX_WEIGHT, check_nonnegative, check_parameter, check_positive, check_weights
 
+
 def check_positive_number(name: str, value: Any) -> float:
     """``value`` as a float, if it is a finite positive real number (see :func:`wmr_gym.validation.check_positive`).
 

@@ -99,7 +99,7 @@ class PlantState:
     saturated: Any = False
 
     @classmethod
-    def zeros(cls, n: int) -> "PlantState":
+    def zeros(cls, n: int) -> PlantState:
         """A state of ``n`` robots at rest at the origin: float64 arrays of shape ``(n,)`` for every field and a bool
         array for ``saturated`` (what :class:`wmr_gym.kernel.KernelPlant` writes in place)."""
         x, y, theta, v, w, tau1, tau2, varpi1, varpi2, tau_l, tau_r = (np.zeros(n) for _ in range(11))

@@ -31,8 +31,8 @@ from gymnasium import spaces
 from wmr_gym.disturbances import make_disturbance
 from wmr_gym.model import (
     CostWeights,
-    clip_scalar,
     RobotParams,
+    clip_scalar,
     constraint_value,
     diamond_to_velocity,
     kinematic_error_control,

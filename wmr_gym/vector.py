@@ -20,12 +20,13 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from wmr_gym import rules
 from wmr_gym.plant import PlantParams, PlantState, advance, plant_params
 from wmr_gym.references import ReferenceTrajectory
 from wmr_gym.rendering import RenderFrame
-from wmr_gym import rules
 from wmr_gym.servo import SERVOS
 from wmr_gym.validation import check_whole
+
 
 def _only(info: dict[str, Any], lanes: np.ndarray) -> dict[str, Any]:
     """The info of the masked lanes alone, laid out as SyncVectorEnv lays out the infos of some envs: zeros and

@@ -27,8 +27,9 @@ ROOT = HERE.parent.parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(ROOT))
 
-from agents.report import fill_includes  # noqa: E402
 from gen_env import GENERATORS  # noqa: E402
+
+from agents.report import fill_includes  # noqa: E402
 
 GENERATE = re.compile(r"(<!-- generate: (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- end generate -->)", re.S)
 

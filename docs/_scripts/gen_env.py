@@ -147,8 +147,8 @@ def env_robustness() -> str:
 
 def env_observation() -> str:
     """The observation table of the docstring, checked against ``ObservationLayout`` of the default env."""
-    from wmr_gym.rules import EnvConfig
     from wmr_gym.observation import ObservationLayout
+    from wmr_gym.rules import EnvConfig
 
     section = docstring_sections()["Observation Space"]
     table = parse_tables(section)[0]
