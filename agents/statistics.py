@@ -103,7 +103,7 @@ def summarize_scores(summary: list[dict[str, Any]], rows: Iterable[dict[str, Any
     :param summary: rows of :func:`baselines.metrics.summarize` over ``rows``, grouped by ``by``.
     :param rows: the episode rows with ``score`` (:func:`add_scores`).
     """
-    scores: dict[tuple, list[float]] = defaultdict(list)
+    scores: dict[tuple[Any, ...], list[float]] = defaultdict(list)
     for row in rows:
         if has_score(row.get("score")):
             scores[tuple(row[k] for k in by)].append(float(row["score"]))
@@ -204,8 +204,9 @@ def _single_run_improvement(matrix: np.ndarray, reference: np.ndarray) -> float:
                         np.asarray(reference, float)[:1]))
 
 
-def performance_profiles(matrices: Mapping[str, np.ndarray], taus: np.ndarray = DEFAULT_TAUS,
-                         reps: int = DEFAULT_REPS, seed: int = 0) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+def performance_profiles(
+    matrices: Mapping[str, np.ndarray], taus: np.ndarray = DEFAULT_TAUS, reps: int = DEFAULT_REPS, seed: int = 0,
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Score-distribution performance profiles (fraction of runs x tasks with score > tau) and their intervals
     (``rliable.library.create_performance_profile``)."""
     from rliable import library as rly
@@ -240,9 +241,9 @@ def group_statistics(rows: list[dict[str, Any]], groups: Mapping[str, Sequence[s
         families = list(dict.fromkeys(r["family"] for r in grouped))
         if not tasks:
             for family in families:
-                runs = len({r["run"] for r in grouped if r["family"] == family})
+                n_runs = len({r["run"] for r in grouped if r["family"] == family})
                 table.append({
-                    "group": group, "policy": family, "runs": runs, "episodes": 0, "unscored_episodes": unscored,
+                    "group": group, "policy": family, "runs": n_runs, "episodes": 0, "unscored_episodes": unscored,
                     "iqm": math.nan, "ci_low": math.nan, "ci_high": math.nan, "median": math.nan, "mean": math.nan,
                     "min": math.nan, "p_improvement": math.nan, "p_improvement_low": math.nan,
                     "p_improvement_high": math.nan, "share_better": math.nan, "cost_ratio_iqm": math.nan,
