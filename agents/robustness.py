@@ -362,7 +362,7 @@ def run_robustness(
     results = run_tasks(runner, [jobs[i] for i in order], backend=backend, workers=workers, address=address)
     by_job = {job: rows for job, rows in zip(order, results)}
     episodes = []
-    for (condition, li, label, scenario), job in where.items():
+    for (condition, li, _, _), job in where.items():
         level = next(c for c in conditions if c.name == condition).levels[li]
         for row in by_job[job]:
             episodes.append({"condition": condition, "level": level.label, "level_index": li,
@@ -637,7 +637,8 @@ def redraw(out_dir: str | Path, conditions: Sequence[Condition] | None = None) -
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m agents.robustness", description=__doc__.splitlines()[0])
     p.add_argument("--policy", action="append", default=None,
-                   help="a baseline's name, a saved agent's directory or a family's (its seeds); repeat (default: adrc-mpc, terminal)")
+                   help="a baseline's name, a saved agent's directory or a family's (its seeds); repeat "
+                        "(default: adrc-mpc, terminal)")
     p.add_argument("--out", default="results/robustness", help="output directory")
     p.add_argument("--conditions", nargs="+", default=None,
                    help="only these conditions (mass, pose_noise, delay, torque_limit, realistic)")

@@ -5,13 +5,13 @@
 (``seed0``, ``seed1``, ...) as one family, ``agents/models/ppo-residual-mpc/seed<k>/``, which ``wmr-benchmark``
 treats as one policy with the seeds as runs.
 
-Each shipped run gets ``model.zip`` (without the optimizer's state, a third of the size), ``vecnormalize.pkl``, ``config.json`` (seed, resolved config, env steps and
-wall time), ``eval/evaluations.npz`` (the learning curve), ``eval/baselines.json`` (the baselines' level on the same
-evaluation episodes), ``tensorboard.json`` (every TensorBoard scalar: first, last, min, max and 20 points) and
-``recorded.json`` (the returns of two short check episodes at ship time, which the tests reproduce after
-reloading); a family gets ``README.md``, its model card: config, training, the command that shipped it, held-out
-scores (filled by ``python -m agents.report``) and version history (kept across re-shipping; ``--note`` says why a
-new version ships). A run is a few hundred kB.
+Each shipped run gets ``model.zip`` (without the optimizer's state, a third of the size), ``vecnormalize.pkl``,
+``config.json`` (seed, resolved config, env steps and wall time), ``eval/evaluations.npz`` (the learning curve),
+``eval/baselines.json`` (the baselines' level on the same evaluation episodes), ``tensorboard.json`` (every
+TensorBoard scalar: first, last, min, max and 20 points) and ``recorded.json`` (the returns of two short check
+episodes at ship time, which the tests reproduce after reloading); a family gets ``README.md``, its model card:
+config, training, the command that shipped it, held-out scores (filled by ``python -m agents.report``) and version
+history (kept across re-shipping; ``--note`` says why a new version ships). A run is a few hundred kB.
 
 ``--seeds 5 --skip-untrained`` ships the first five seeds, in seed order, whose training evaluations beat the
 untrained agent's (the evaluation at step 0): a seed that never did is a failed training run, which a user would
@@ -282,7 +282,8 @@ def ship_family(runs_dir: str | Path, name: str, which: str = "best", models_dir
     command = (f"python -m agents.ship <runs> {name}" + (f" --which {which}" if which != "best" else "")
                + (f" --seeds {seeds}" if seeds is not None else "") + (" --skip-untrained" if skip_untrained else ""))
     version = sum(line.startswith("- v") for line in history.splitlines()) + 1
-    entry = (f"- v{version}: seeds {', '.join(str(json.loads((r / 'config.json').read_text()).get('seed')) for r in runs)}"
+    seeds_shipped = ", ".join(str(json.loads((r / "config.json").read_text()).get("seed")) for r in runs)
+    entry = (f"- v{version}: seeds {seeds_shipped}"
              f" shipped with `{command}`" + (f"; {note}" if note else "") + ".")
     (dest / "README.md").write_text(family_readme(dest, skipped, command, history.rstrip("\n") + "\n" + entry
                                                   if history else entry))

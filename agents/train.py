@@ -409,7 +409,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--residual-scale", type=float, help="factor on the agent's residual, in (0, 2]")
     p.add_argument("--residual-gate", type=float,
                    help="residual mode: the residual is scaled by min(1, (e/GATE)^2), e the position error [m]; 0: off")
-    p.add_argument("--residual-penalty", type=float, help="residual mode: weight of |residual|^2 in the training reward")
+    p.add_argument("--residual-penalty", type=float,
+                   help="residual mode: weight of |residual|^2 in the training reward")
     p.add_argument("--vec-env", choices=VEC_ENVS,
                    help="native (the native vector env, default) or dummy (SB3's DummyVecEnv of single envs)")
     p.add_argument("--scenario", help="training scenario (default: the config's, 'random')")

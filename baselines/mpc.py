@@ -136,7 +136,8 @@ class ADRCMPCPolicy:
         self.epsilon = config.epsilon if config.epsilon is not None else \
             terminal_radius(self.rho, config.horizon, self.control_dt, k)
         if config.terminal_constraint != "none" and not self.epsilon < self.rho:
-            raise ValueError(f"MPCConfig.epsilon={self.epsilon} must be below rho={self.rho:.6g} ((33) needs eps < rho)")
+            raise ValueError(
+                f"MPCConfig.epsilon={self.epsilon} must be below rho={self.rho:.6g} ((33) needs eps < rho)")
         self.qpsol = config.resolved_qpsol
 
         # The observation gives u_r at 0, dp, ..., P dp; the grid needs it at 0, dt, ..., N dt.

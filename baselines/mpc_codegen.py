@@ -68,7 +68,9 @@ def _warn_vm(reason: str) -> None:
                       "to use compiled code", RuntimeWarning, stacklevel=3)
 
 
-def compile_functions(functions: Sequence[ca.Function], prefix: str, mode: str = "auto") -> tuple[list[ca.Function], bool]:
+def compile_functions(
+    functions: Sequence[ca.Function], prefix: str, mode: str = "auto",
+) -> tuple[list[ca.Function], bool]:
     """The Functions compiled to C (loaded from the cache when present), or the Functions themselves.
 
     :param functions: CasADi Functions (SX, no free variables) with distinct names.

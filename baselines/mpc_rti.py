@@ -133,16 +133,16 @@ class RealTimeIteration:
             # this well-conditioned QP (robust and balance: 1.13x the time). "speed_abs" skips the residuals per
             # iteration but leaves the gaps' multipliers at 0 (the dual check then fails on every step) and, with
             # them computed (comp_dual_sol_eq), stops on mu alone: plans 2e-3 off, dual residuals 1e-4.
-            # Tolerances: HPIPM stops after ~3 iterations (p99 7-9; 30 and 300 stages), on the stationarity one
-            # at 300 stages and the complementarity one at 30. hpipm_tol=1e-8 (the default) solves the QP to
-            # ~3e-7 in the plan (the gradient is ~1e3, the slack's penalty, and speed mode's 1e-6 moved the
-            # converged plan by ~5e-6); 1e-5 saves one iteration (QP 0.80x at 30 stages, 0.78-0.85x at 300, same
-            # QPs replayed), with the plan ~1e-3 off the QP's solution and closed-loop costs within 0.09 % of
-            # 1e-8's: the default stays exact (a step is the QP's solution, as sqpmethod's is) and 1e-5 is the
-            # named "fast" setting of benchmarks/mpc_solve_time.py. Measured without gain (within 2 %, same QPs replayed): cond_pred_corr 0, mu0 1e2 (1 and 0.1
-            # no better), inf 1e4 for the clipped infinite bounds (1e12 stalls at iter_max), warm_start 1 even
-            # from the exact solution (HPIPM pushes its slacks 0.1 inside, and conic passes no multipliers);
-            # pred_corr 0 is 0.88x at the median but doubles the p99 iterations (7 -> 11).
+            # Tolerances: HPIPM stops after ~3 iterations (p99 7-9; 30 and 300 stages), on the stationarity one at 300
+            # stages and the complementarity one at 30. hpipm_tol=1e-8 (the default) solves the QP to ~3e-7 in the plan
+            # (the gradient is ~1e3, the slack's penalty, and speed mode's 1e-6 moved the converged plan by ~5e-6); 1e-5
+            # saves one iteration (QP 0.80x at 30 stages, 0.78-0.85x at 300, same QPs replayed), with the plan ~1e-3 off
+            # the QP's solution and closed-loop costs within 0.09 % of 1e-8's: the default stays exact (a step is the
+            # QP's solution, as sqpmethod's is) and 1e-5 is the named "fast" setting of benchmarks/mpc_solve_time.py.
+            # Measured without gain (within 2 %, same QPs replayed): cond_pred_corr 0, mu0 1e2 (1 and 0.1 no better),
+            # inf 1e4 for the clipped infinite bounds (1e12 stalls at iter_max), warm_start 1 even from the exact
+            # solution (HPIPM pushes its slacks 0.1 inside, and conic passes no multipliers); pred_corr 0 is 0.88x at
+            # the median but doubles the p99 iterations (7 -> 11).
             qp_opts: dict[str, Any] = {**lay.hpipm_structure(), "error_on_fail": False,
                                        "hpipm": {"mode": "speed", "iter_max": qp_iter_max, "res_g_max": hpipm_tol,
                                                  "res_m_max": hpipm_tol}}

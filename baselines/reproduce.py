@@ -31,7 +31,8 @@ SETTLING_TIMES = {"circle": 10.0, "double_lane_change": 5.0, "parallel_parking":
 
 
 def make_policy(name: str, env: gym.Env, grid: str = "default", solver: str | None = None) -> Any:
-    """A baseline policy by name (:data:`baselines.policies.BASELINES`), built for ``env``; ``grid`` and ``solver`` set the MPC."""
+    """A baseline policy by name (:data:`baselines.policies.BASELINES`), built for ``env``; ``grid`` and ``solver``
+    set the MPC."""
     if name != "adrc-mpc":
         return make_baseline(name, env)
     from baselines.mpc import MPCConfig

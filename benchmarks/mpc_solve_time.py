@@ -6,9 +6,10 @@ Run: ``.venv/bin/python benchmarks/mpc_solve_time.py [--settings default sqp-rti
 
 - Per setting: ``predict`` wall time median/p99 (the whole call from Python: input checks, the solve, its
   statistics), the solver's own median, the median CPU time of the calling thread in ``predict`` (what a loaded
-  machine inflates least; the threads of a mapped batch are not in it), the fallback count, the real-time factor ``episode duration / wall time``
-  with the policy and the env in the loop, and the ratio of the median predict time to the one-iteration ``sqpmethod``
-  (``sqp-rti``: ``sqpmethod`` capped at one iteration) measured in the same run.
+  machine inflates least; the threads of a mapped batch are not in it), the fallback count, the real-time factor
+  ``episode duration / wall time`` with the policy and the env in the loop, and the ratio of the median predict
+  time to the one-iteration ``sqpmethod`` (``sqp-rti``: ``sqpmethod`` capped at one iteration) measured in the same
+  run.
 - Batch (``--batch``): env-steps/s of a native vector env of N robots with the policy in the loop, the policy's
   batched ``predict`` looping over the envs (``loop``), one call mapped over 2 threads (``map``), or 2 worker
   processes holding half the robots each (``procs``: the loop in each, stepped in lock step from this process
@@ -71,7 +72,8 @@ SETTINGS: dict[str, tuple[MPCConfig, dict]] = {
     "paper-ipopt": (MPCConfig.paper(solver="ipopt"), PAPER_GRID),
 }
 
-#: The setting each one's speed is compared with in the same run (sqp-rti, sqpmethod capped at one iteration, on the same grid).
+#: The setting each one's speed is compared with in the same run (sqp-rti, sqpmethod capped at one iteration, on the
+#: same grid).
 BASELINE = {name: ("paper-sqp-rti" if name.startswith("paper") else "sqp-rti") for name in SETTINGS}
 
 #: Per grid, the default (the direct HPIPM QP) and its twin through CasADi's conic plugin (--qp-interface).
@@ -290,10 +292,10 @@ def median_run(name: str, repeat: int, scenario: str = "circle") -> dict:
 
 def speed_table(names: list[str], repeat: int) -> None:
     print(f"{'setting':<14} {'N':>4} {'solver':<8} {'predict':>8} {'p99':>7} {'max':>7} {'solve':>7} {'cpu':>7} "
-          f"{'cpu p99':>7} {'first':>7} {'ratio':>6} {'fallback':>9} {'max c(u)':>9} {'RTF':>6}  (ms; whole 30 s circle, paper "
-          "disturbance; cpu: this thread's CPU time in predict, median; "
-          f"ratio: median predict / sqpmethod capped at one iteration's ({'/'.join(sorted(set(BASELINE[n] for n in names)))}) "
-          "in this run)")
+          f"{'cpu p99':>7} {'first':>7} {'ratio':>6} {'fallback':>9} {'max c(u)':>9} {'RTF':>6}  "
+          "(ms; whole 30 s circle, paper disturbance; cpu: this thread's CPU time in predict, median; "
+          f"ratio: median predict / sqpmethod capped at one iteration's "
+          f"({'/'.join(sorted(set(BASELINE[n] for n in names)))}) in this run)")
     needed = list(dict.fromkeys([BASELINE[n] for n in names] + names))
     results = {name: median_run(name, repeat) for name in needed}
     for name in names:

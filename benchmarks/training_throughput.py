@@ -3,8 +3,8 @@ config's envs, VecMonitor, VecNormalize, callbacks and updates), in env steps pe
 
 Rows: PPO in command mode, PPO residual over the terminal controller, PPO residual over ADRC+MPC (the shipped
 configs, on the native vector env), and the off-policy algorithms (SAC, TD3, TQC in command mode, their shipped
-configs); with ``--dummy``, also PPO command mode on SB3's DummyVecEnv of single envs (``vec_env = "dummy"``). The evaluation
-callback is pushed past the run (it is not training), checkpoints off. Medians over ``--repeats``.
+configs); with ``--dummy``, also PPO command mode on SB3's DummyVecEnv of single envs (``vec_env = "dummy"``). The
+evaluation callback is pushed past the run (it is not training), checkpoints off. Medians over ``--repeats``.
 
 Usage: ``python benchmarks/training_throughput.py [--scale 1.0] [--repeats 3] [--only ppo-command ...]``.
 Targets on 2 cores: PPO command >= 12,000, PPO residual over (28) >= 8,000, PPO residual over

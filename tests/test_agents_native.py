@@ -38,7 +38,8 @@ def tiny_config_file(path: Path, mode: str) -> Path:
     """:func:`tiny`'s sizes as a config file for the command line (the rest: the config tables' defaults)."""
     path.write_text(f'algo = "ppo"\nmode = "{mode}"\n[run]\neval_freq = 32\neval_episodes = 2\n'
                     'checkpoint_freq = 1_000_000\ncritic_warmup_steps = 0\n[env]\nduration = 1.0\n'
-                    '[hyperparams]\nn_steps = 16\nbatch_size = 32\nn_epochs = 1\n[policy_kwargs]\nnet_arch = [16, 16]\n')
+                    '[hyperparams]\nn_steps = 16\nbatch_size = 32\nn_epochs = 1\n'
+                    '[policy_kwargs]\nnet_arch = [16, 16]\n')
     return path
 
 

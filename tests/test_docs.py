@@ -147,7 +147,8 @@ def test_headline_and_benchmark_report_are_what_the_report_writes(tmp_path):
     report.write_report(tmp_path, reps=50)
     models = ROOT / "agents" / "models"
     for name in ("headline.md", "statistics.md"):
-        ours, shipped = _header_and_widths((tmp_path / name).read_text()), _header_and_widths((models / name).read_text())
+        ours = _header_and_widths((tmp_path / name).read_text())
+        shipped = _header_and_widths((models / name).read_text())
         assert ours == shipped, name
     assert _header_and_widths((tmp_path / "headline.md").read_text())[0] == report.HEADLINE_HEADER
     ours = _header_and_widths((tmp_path / "scores.md").read_text())  # one column per scenario of the suite
@@ -158,7 +159,7 @@ def test_headline_and_benchmark_report_are_what_the_report_writes(tmp_path):
     # The committed tables regenerate from the committed files exactly (the README's block is headline.md).
     copy = tmp_path / "models"
     copy.mkdir()
-    for kind, (_, shipped) in report.FILES.items():
+    for _, shipped in report.FILES.values():
         (copy / shipped).write_bytes((models / shipped).read_bytes())
     (copy / "figures").symlink_to(models / "figures")
     report.write_report(copy)

@@ -146,7 +146,7 @@ def test_terminated_beyond_the_error_bound_with_a_penalty_for_the_time_left():
     env = WMRTrackEnv(scenario="regulation", inner_loop="ideal", disturbance="none", initial_pose=(0, 0, 0),
                       max_tracking_error=0.05, duration=10.0)
     env.reset(seed=0)
-    for k in range(1, 100):
+    for _ in range(1, 100):
         _, reward, terminated, truncated, info = env.step(np.array([1.0, 1.0], np.float32))
         if terminated:
             break

@@ -16,7 +16,8 @@ def test_wmr_bench_writes_figures_and_tables(tmp_path, capsys):
     assert "| ours: terminal |" in table
     with open(tmp_path / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 2 and {"sse_x_e", "rmse_theta_e", "fallbacks", "compute_ms_p99", "real_time_factor"} <= set(rows[0])
+    columns = {"sse_x_e", "rmse_theta_e", "fallbacks", "compute_ms_p99", "real_time_factor"}
+    assert len(rows) == 2 and columns <= set(rows[0])
     assert float(rows[0]["max_constraint_value"]) <= 1.0 + 1e-9
     for name in ("double_lane_change-terminal.png", "regulation-terminal.png"):
         assert (tmp_path / "figures" / name).stat().st_size > 10_000

@@ -24,9 +24,9 @@ about 45 us of its 75 us a control step (the Python calls of about 60 small func
 the compiled call about 10 us, so the env steps 2.5-3x faster (``benchmarks/env_throughput.py``).
 
 numba is optional (``pip install wmrtrack[fast]``): without it :data:`AVAILABLE` is False and the vector env
-steps with :func:`~wmr_gym.plant.advance` on numpy arrays, the single env on floats. The kernel is compiled on first use and cached on
-disk (``cache=True``); the cache entry is keyed on a hash of the four source files it compiles, so editing an
-equation recompiles it (numba alone only watches this file).
+steps with :func:`~wmr_gym.plant.advance` on numpy arrays, the single env on floats. The kernel is compiled on first
+use and cached on disk (``cache=True``); the cache entry is keyed on a hash of the four source files it compiles, so
+editing an equation recompiles it (numba alone only watches this file).
 """
 
 from __future__ import annotations

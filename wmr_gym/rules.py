@@ -414,7 +414,8 @@ def check_table_memory(settings: EnvSettings, tables: int, name: str = "num_envs
     if total > MAX_TABLE_BYTES:
         raise ValueError(f"{name}={tables} with duration={settings.duration:g} s, control_dt={settings.control_dt:g} "
                          f"and preview_steps={settings.observation_layout.preview_steps} would hold "
-                         f"{total / 1e9:.3g} GB of reference tables, above the limit of {MAX_TABLE_BYTES / 1e9:.3g} GB; "
+                         f"{total / 1e9:.3g} GB of reference tables, above the limit of "
+                         f"{MAX_TABLE_BYTES / 1e9:.3g} GB; "
                          "use fewer envs, a shorter duration or a coarser control_dt")
 
 
@@ -605,7 +606,8 @@ def preview_rows(settings: EnvSettings, reference: ReferenceTrajectory) -> np.nd
     ``v_r, w_r`` at steps ``k + j preview_stride``, ``j = 1..N``, interleaved (one row gather fills a step's
     preview; a strided gather of the 2 N points costs ten times more)."""
     n = settings.max_steps + 1
-    index = np.arange(n)[:, None] + settings.preview_stride * np.arange(1, settings.observation_layout.preview_steps + 1)
+    steps = np.arange(1, settings.observation_layout.preview_steps + 1)
+    index = np.arange(n)[:, None] + settings.preview_stride * steps
     rows: np.ndarray = reference.velocity[index].reshape(n, -1).astype(np.float32)
     return rows
 
@@ -677,7 +679,8 @@ def is_terminated(x_e: Any, y_e: Any, theta: Any, v: Any, w: Any, settings: EnvS
     """Whether the episode ends here: ``||xi_e|| > max_tracking_error``, a state that is no longer finite, or a
     measured velocity beyond ``VELOCITY_BOUND (a, b)`` (the servo has diverged)."""
     robot = settings.robot
-    return (ops.logical_not(ops.isfinite(x_e + y_e + theta + v + w)) | (ops.hypot(x_e, y_e) > settings.max_tracking_error)
+    return (ops.logical_not(ops.isfinite(x_e + y_e + theta + v + w))
+            | (ops.hypot(x_e, y_e) > settings.max_tracking_error)
             | (abs(v) > VELOCITY_BOUND * robot.a) | (abs(w) > VELOCITY_BOUND * robot.b))
 
 

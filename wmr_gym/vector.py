@@ -444,7 +444,8 @@ class WMRTrackVectorEnv(VectorEnv):
             reward[pending] = 0.0
         if terminated.any():
             truncated &= ~terminated
-            reward[terminated] = rules.early_end_reward(reward[terminated], self._step[terminated], settings, rules.ARRAY_RULES)
+            reward[terminated] = rules.early_end_reward(reward[terminated], self._step[terminated], settings,
+                                                        rules.ARRAY_RULES)
         self._done = terminated | truncated
         if self.render_mode is not None:
             for i in self._lanes:
@@ -532,7 +533,8 @@ class WMRTrackVectorEnv(VectorEnv):
     # --- rendering -----------------------------------------------------------------------------------------
 
     def render_frame(self, lane: int) -> RenderFrame:
-        """What lane ``lane``'s frame of :meth:`render` shows (the single env's :meth:`~wmr_gym.env.WMRTrackEnv.render_frame`)."""
+        """What lane ``lane``'s frame of :meth:`render` shows (the single env's
+        :meth:`~wmr_gym.env.WMRTrackEnv.render_frame`)."""
         if not self._ready:
             raise RuntimeError("call reset() before render()")
         s, step = self.state, int(self._step[lane])
