@@ -4,7 +4,7 @@ PY ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: run test test-all bench docs clean
+.PHONY: run test test-all lint bench docs clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m venv $(VENV)
@@ -17,8 +17,14 @@ run: $(STAMP)
 	$(VENV)/bin/wmr-benchmark --out results/agents
 	$(VENV)/bin/python -m agents.report --models results/agents --readme ''
 
-test: $(STAMP)
+# Lint and type check first, then the tests (.pre-commit-config.yaml runs the same checks on a commit).
+test: $(STAMP) lint
 	$(VENV)/bin/python -m pytest -n 2
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
 
 # The Speed page's table (docs/tables/speed.md): every workload as a ratio to Pendulum-v1 timed in the same run.
 bench: $(STAMP)
