@@ -78,8 +78,9 @@ def expand_sources(policies: Sequence[Any]) -> list[tuple[Any, str | None, str |
         if path.is_dir() and not (path / "config.json").is_file():
             seeds = sorted((d for d in path.iterdir() if (d / "config.json").is_file()), key=lambda d: d.name)
             if not seeds:
-                raise ValueError(f"policy {str(p)!r} is a directory without config.json and without seed "
-                                 "directories holding one")
+                raise ValueError(
+                    f"policy {str(p)!r} is a directory without config.json and without seed directories holding one"
+                )
             out += [(d, path.name, d.name) for d in seeds]
         else:
             out.append((p, None, None))
@@ -109,8 +110,9 @@ class PolicySpec:
             self.name = text
         else:
             if not Path(text).exists():
-                raise ValueError(f"policy {text!r} is neither a baseline {list(BASELINES)} nor an existing "
-                                 "run or model directory")
+                raise ValueError(
+                    f"policy {text!r} is neither a baseline {list(BASELINES)} nor an existing run or model directory"
+                )
             from agents.saved import load_agent  # torch and SB3 only when an agent is benchmarked
 
             self.agent = load_agent(text)

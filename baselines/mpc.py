@@ -59,8 +59,16 @@ from wmr_gym.observation import ObservationLayout
 from wmr_gym.validation import check_instance, check_positive
 
 __all__ = [
-    "ADRCMPCPolicy", "BATCH_MODES", "CODEGEN_MODES", "MPCConfig", "QP_INTERFACES", "QP_SOLVERS", "SOLVERS",
-    "SolveStats", "TERMINAL_CONSTRAINTS", "terminal_radius",
+    "ADRCMPCPolicy",
+    "BATCH_MODES",
+    "CODEGEN_MODES",
+    "MPCConfig",
+    "QP_INTERFACES",
+    "QP_SOLVERS",
+    "SOLVERS",
+    "SolveStats",
+    "TERMINAL_CONSTRAINTS",
+    "terminal_radius",
 ]
 
 
@@ -124,7 +132,8 @@ class ADRCMPCPolicy:
                 f"{layout.preview_dt} = {layout.horizon:g} s, less than the MPC horizon horizon_steps x horizon_dt = "
                 f"{config.horizon_steps} x {config.horizon_dt} = {config.horizon:g} s; make the env with a longer "
                 f"preview (e.g. preview_steps={math.ceil(config.horizon / layout.preview_dt - 1e-9)}) or shorten the "
-                "horizon")
+                "horizon"
+            )
         self.robot = robot
         self.layout = layout
         self.control_dt = float(control_dt)
@@ -133,11 +142,15 @@ class ADRCMPCPolicy:
         self.solver = config.resolved_solver
         self.rho = robot.rho
         k = min(config.k1, config.k2)
-        self.epsilon = config.epsilon if config.epsilon is not None else \
-            terminal_radius(self.rho, config.horizon, self.control_dt, k)
+        self.epsilon = (
+            config.epsilon
+            if config.epsilon is not None
+            else terminal_radius(self.rho, config.horizon, self.control_dt, k)
+        )
         if config.terminal_constraint != "none" and not self.epsilon < self.rho:
             raise ValueError(
-                f"MPCConfig.epsilon={self.epsilon} must be below rho={self.rho:.6g} ((33) needs eps < rho)")
+                f"MPCConfig.epsilon={self.epsilon} must be below rho={self.rho:.6g} ((33) needs eps < rho)"
+            )
         self.qpsol = config.resolved_qpsol
 
         # The observation gives u_r at 0, dp, ..., P dp; the grid needs it at 0, dt, ..., N dt.
@@ -172,9 +185,12 @@ class ADRCMPCPolicy:
     # --- pickling: the settings and the warm starts, never the solver ------------------------------------------
 
     def __getstate__(self) -> dict[str, Any]:
-        return {"args": (self.robot, self.layout, self.control_dt, self.weights, self.config),
-                "n_envs": len(self.last_stats), "warm": self.backend.warm_state(),
-                "counters": (self.solves, self.fallbacks, self.slack_active)}
+        return {
+            "args": (self.robot, self.layout, self.control_dt, self.weights, self.config),
+            "n_envs": len(self.last_stats),
+            "warm": self.backend.warm_state(),
+            "counters": (self.solves, self.fallbacks, self.slack_active),
+        }
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         ADRCMPCPolicy.__init__(self, *state["args"])
@@ -208,7 +224,9 @@ class ADRCMPCPolicy:
             warnings.warn(
                 f"the env's inner loop is {base.inner_loop!r}, not 'adrc': ADRCMPCPolicy then runs the MPC outer loop "
                 "without the paper's ADRC servo, which is not the paper's dual closed-loop controller",
-                UserWarning, stacklevel=2)
+                UserWarning,
+                stacklevel=2,
+            )
         return cls(base.robot, base.observation_layout, base.control_dt, base.weights, config)
 
     # --- the policy ---------------------------------------------------------------------------------------
@@ -220,7 +238,11 @@ class ADRCMPCPolicy:
         self.last_stats = [SolveStats() for _ in range(count)]
 
     def predict(
-        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True,
+        self,
+        observation: Any,
+        state: Any = None,
+        episode_start: Any = None,
+        deterministic: bool = True,
     ) -> tuple[np.ndarray, Any]:
         """SB3-style ``predict``: solve the MPC for each observation and return the first planned command (35).
 
@@ -280,8 +302,12 @@ class ADRCMPCPolicy:
 
         :raises ValueError: naming ``observation``.
         """
-        if isinstance(observation, np.ndarray) and observation.dtype.kind == "f" \
-                and observation.shape[-1:] == (self.layout.size,) and observation.ndim <= 2:
+        if (
+            isinstance(observation, np.ndarray)
+            and observation.dtype.kind == "f"
+            and observation.shape[-1:] == (self.layout.size,)
+            and observation.ndim <= 2
+        ):
             obs = observation.astype(np.float64, copy=False)
             if obs.ndim == 1:
                 obs = obs[None, :]
@@ -308,7 +334,7 @@ class ADRCMPCPolicy:
         e0 = self.layout.tracking_error.start
         # np.arctan2, not math.atan2: the batch path's vectorized arctan2 and math.atan2 differ in the last bit in ~7 %
         # of cases, and per-env and batched plans must be equal.
-        return np.concatenate((obs[e0:e0 + 2], (np.arctan2(obs[h0], obs[h0 + 1]),), ur))
+        return np.concatenate((obs[e0 : e0 + 2], (np.arctan2(obs[h0], obs[h0 + 1]),), ur))
 
     # --- statistics ---------------------------------------------------------------------------------------
 

@@ -122,11 +122,15 @@ class MPCConfig:
         check_choice("MPCConfig.codegen", self.codegen, CODEGEN_MODES)
         check_choice("MPCConfig.qp_interface", self.qp_interface, QP_INTERFACES)
         if self.qp_interface == "direct" and self.resolved_qpsol != "hpipm":
-            raise ValueError(f"MPCConfig.qp_interface='direct' calls HPIPM; it needs qpsol 'hpipm' or 'auto', got "
-                             f"qpsol={self.qpsol!r} (use qp_interface 'auto' or 'conic')")
+            raise ValueError(
+                f"MPCConfig.qp_interface='direct' calls HPIPM; it needs qpsol 'hpipm' or 'auto', got "
+                f"qpsol={self.qpsol!r} (use qp_interface 'auto' or 'conic')"
+            )
         if self.qp_interface == "direct" and self.codegen == "vm":
-            raise ValueError("MPCConfig.qp_interface='direct' is compiled code; codegen='vm' never compiles (use "
-                             "codegen 'auto' or 'c', or qp_interface 'auto' or 'conic')")
+            raise ValueError(
+                "MPCConfig.qp_interface='direct' is compiled code; codegen='vm' never compiles (use "
+                "codegen 'auto' or 'c', or qp_interface 'auto' or 'conic')"
+            )
         check_choice("MPCConfig.terminal_constraint", self.terminal_constraint, TERMINAL_CONSTRAINTS)
         put("batch_threads", check_whole("MPCConfig.batch_threads", self.batch_threads, low=1, high=256))
         put("qp_max_iter", check_whole("MPCConfig.qp_max_iter", self.qp_max_iter, low=1, high=100_000))
@@ -198,4 +202,3 @@ def terminal_radius(rho: float, horizon: float, control_dt: float, k: float) -> 
     :return: ``max(rho (T - h) / T, rho e^(-k h))`` [m], below ``rho``.
     """
     return max(rho * (horizon - control_dt) / horizon, rho * math.exp(-k * control_dt))
-

@@ -48,8 +48,18 @@ class NLPSolver:
         self.spec = spec
         self.solver = cfg.resolved_solver
         self.problem = build_problem(
-            robot, spec.weights, cfg.horizon_steps, cfg.horizon_dt, robot.rho, spec.epsilon,
-            cfg.terminal_constraint, cfg.slack_weight, cfg.k1, cfg.k2, slack_bound_every_node=self.solver != "ipopt")
+            robot,
+            spec.weights,
+            cfg.horizon_steps,
+            cfg.horizon_dt,
+            robot.rho,
+            spec.epsilon,
+            cfg.terminal_constraint,
+            cfg.slack_weight,
+            cfg.k1,
+            cfg.k2,
+            slack_bound_every_node=self.solver != "ipopt",
+        )
         #: Whether the solver runs compiled C (never: CasADi's VM).
         self.compiled = False
         self._times = spec.times
@@ -61,8 +71,9 @@ class NLPSolver:
         self._accepted = _IPOPT_ACCEPTED if self.solver == "ipopt" else _SQP_ACCEPTED
         n_par = self.problem.p.numel()
         self._step_warm = self._wrap_solver(self._make_solver(nlp, warm_iter, "adrc_mpc"), None, n_par)
-        self._step_cold = self._wrap_solver(self._make_solver(nlp, cold_iter, "adrc_mpc_cold"),
-                                            self.problem.cold_guess, n_par)
+        self._step_cold = self._wrap_solver(
+            self._make_solver(nlp, cold_iter, "adrc_mpc_cold"), self.problem.cold_guess, n_par
+        )
         # The batched path: one Function that runs the warm (0) or the cold (1) step, mapped over the batch.
         self._step_any = ca.Function.conditional("mpc_step_any", [self._step_warm], self._step_cold)
         self._mapped: dict[int, ca.Function] = {}
@@ -73,12 +84,19 @@ class NLPSolver:
         cfg = self.spec.config
         if self.solver == "ipopt":
             ipopt: dict[str, Any] = {
-                "print_level": 0, "sb": "yes", "tol": cfg.tol, "acceptable_tol": 1e-4, "max_iter": max_iter,
+                "print_level": 0,
+                "sb": "yes",
+                "tol": cfg.tol,
+                "acceptable_tol": 1e-4,
+                "max_iter": max_iter,
                 # The full warm start: without these IPOPT pushes the shifted solution away from the bounds and
                 # restarts mu at 0.1, which costs it most of the warm start's gain.
-                "warm_start_init_point": "yes", "mu_init": 1e-3,
-                "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
-                "warm_start_slack_bound_push": 1e-6, "warm_start_bound_frac": 1e-6,
+                "warm_start_init_point": "yes",
+                "mu_init": 1e-3,
+                "warm_start_bound_push": 1e-6,
+                "warm_start_mult_bound_push": 1e-6,
+                "warm_start_slack_bound_push": 1e-6,
+                "warm_start_bound_frac": 1e-6,
                 "warm_start_slack_bound_frac": 1e-6,
             }
             if cfg.time_budget is not None:
@@ -86,17 +104,28 @@ class NLPSolver:
             return ca.nlpsol(name, "ipopt", nlp, {"expand": True, "print_time": False, "ipopt": ipopt})
         qpsol = cfg.resolved_qpsol
         if qpsol == "hpipm":
-            qp_opts: dict[str, Any] = {**self._layout.hpipm_structure(), "hpipm": {"mode": "robust", "iter_max": 50},
-                                       "error_on_fail": False}
+            qp_opts: dict[str, Any] = {
+                **self._layout.hpipm_structure(),
+                "hpipm": {"mode": "robust", "iter_max": 50},
+                "error_on_fail": False,
+            }
         else:
             qp_opts = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
         opts = {
-            "expand": True, "print_time": False, "print_header": False, "print_iteration": False,
-            "print_status": False, "qpsol": qpsol, "qpsol_options": qp_opts,
+            "expand": True,
+            "print_time": False,
+            "print_header": False,
+            "print_iteration": False,
+            "print_status": False,
+            "qpsol": qpsol,
+            "qpsol_options": qp_opts,
             "hessian_approximation": "exact",
             # The exact Hessian of the Lagrangian is indefinite away from the optimum (the rotation terms of (4)).
             "convexify_strategy": "regularize",
-            "max_iter": max_iter, "tol_pr": cfg.tol, "tol_du": cfg.tol, "error_on_fail": False,
+            "max_iter": max_iter,
+            "tol_pr": cfg.tol,
+            "tol_du": cfg.tol,
+            "error_on_fail": False,
         }
         return ca.nlpsol(name, "sqpmethod", nlp, opts)
 
@@ -136,11 +165,21 @@ class NLPSolver:
         violation += [ca.mmax(ca.fabs(s_all)) - 1.0, -ca.mmin(w[lay.sigma.tolist()]), 0]
         infeasibility = ca.mmax(ca.vertcat(*violation))
         u0 = lay.u[0]
-        return ca.Function("mpc_step", [w_prev, lx_prev, lg_prev, p],
-                           [w, sol["lam_x"], sol["lam_g"], sol["f"], infeasibility, w[int(u0[0]):int(u0[1]) + 1],
-                            w[int(lay.sigma[-1])]],
-                           ["w_prev", "lam_x_prev", "lam_g_prev", "p"],
-                           ["w", "lam_x", "lam_g", "f", "infeasibility", "s0", "sigma"])
+        return ca.Function(
+            "mpc_step",
+            [w_prev, lx_prev, lg_prev, p],
+            [
+                w,
+                sol["lam_x"],
+                sol["lam_g"],
+                sol["f"],
+                infeasibility,
+                w[int(u0[0]) : int(u0[1]) + 1],
+                w[int(lay.sigma[-1])],
+            ],
+            ["w_prev", "lam_x_prev", "lam_g_prev", "p"],
+            ["w", "lam_x", "lam_g", "f", "infeasibility", "s0", "sigma"],
+        )
 
     def reset(self, n_envs: int) -> None:
         self.warm = [_WarmStart(self._nw, self._ng) for _ in range(n_envs)]
@@ -172,10 +211,22 @@ class NLPSolver:
             reason = f"infeasible iterate ({infeasibility:.2e} > max_infeasibility) after {status}"
         elif cfg.time_budget is not None and wall > cfg.time_budget:
             reason = f"time budget overrun ({wall * 1e3:.2f} ms > {cfg.time_budget * 1e3:.2f} ms)"
-        st = SolveStats(wall_time=wall, iterations=int(stats.get("iter_count", 0)), status=status,
-                        success=reason is None, fallback=reason is not None, cost=float(f), slack=float(sigma),
-                        infeasibility=infeasibility, cold_start=cold, plan=w, x0=p[:3], robot=self.spec.robot,
-                        times=self._times, layout=self._layout)
+        st = SolveStats(
+            wall_time=wall,
+            iterations=int(stats.get("iter_count", 0)),
+            status=status,
+            success=reason is None,
+            fallback=reason is not None,
+            cost=float(f),
+            slack=float(sigma),
+            infeasibility=infeasibility,
+            cold_start=cold,
+            plan=w,
+            x0=p[:3],
+            robot=self.spec.robot,
+            times=self._times,
+            layout=self._layout,
+        )
         if reason is None:
             warm.w, warm.lam_x, warm.lam_g, warm.cold = w, lam_x, lam_g, False
             return np.array(s0.nonzeros()), st
@@ -206,7 +257,8 @@ class NLPSolver:
         step = self._mapped_step(n_envs)
         t0 = time.perf_counter()
         w, lam_x, lam_g, f, infeasibility, s0, sigma = step.call(
-            [ca.DM(cold.astype(float)).T, *self._stack, ca.DM(p.T)])
+            [ca.DM(cold.astype(float)).T, *self._stack, ca.DM(p.T)]
+        )
         wall = time.perf_counter() - t0
         plans = np.asarray(w)
         f, infeasibility, sigma = (np.asarray(v).ravel() for v in (f, infeasibility, sigma))
@@ -223,10 +275,22 @@ class NLPSolver:
         share = wall / n_envs
         stats = []
         for i in range(n_envs):
-            st = SolveStats(wall_time=share, iterations=-1, status="mapped", success=bool(accepted[i]),
-                            fallback=not accepted[i], cost=float(f[i]), slack=float(sigma[i]),
-                            infeasibility=float(infeasibility[i]), cold_start=bool(cold[i]), plan=plans[:, i],
-                            x0=p[i, :3], robot=self.spec.robot, times=self._times, layout=self._layout)
+            st = SolveStats(
+                wall_time=share,
+                iterations=-1,
+                status="mapped",
+                success=bool(accepted[i]),
+                fallback=not accepted[i],
+                cost=float(f[i]),
+                slack=float(sigma[i]),
+                infeasibility=float(infeasibility[i]),
+                cold_start=bool(cold[i]),
+                plan=plans[:, i],
+                x0=p[i, :3],
+                robot=self.spec.robot,
+                times=self._times,
+                layout=self._layout,
+            )
             stats.append(st)
             if accepted[i]:
                 continue
@@ -243,8 +307,10 @@ class NLPSolver:
         return commands, stats
 
     def warm_state(self) -> dict[str, Any]:
-        warm = [(np.asarray(ws.w).ravel(), np.asarray(ws.lam_x).ravel(), np.asarray(ws.lam_g).ravel(), ws.cold)
-                for ws in self.warm]
+        warm = [
+            (np.asarray(ws.w).ravel(), np.asarray(ws.lam_x).ravel(), np.asarray(ws.lam_g).ravel(), ws.cold)
+            for ws in self.warm
+        ]
         return {"warm": warm, "stack": [np.asarray(m) for m in self._stack], "stack_cold": self._stack_cold.copy()}
 
     def load_warm_state(self, state: dict[str, Any]) -> None:

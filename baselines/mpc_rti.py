@@ -107,9 +107,19 @@ class RealTimeIteration:
         ``qpsol="qrqp"``.
     """
 
-    def __init__(self, problem: Problem, horizon: HorizonExpressions, stage: ca.Function, fraction: float,
-                 qpsol: str, qp_iter_max: int, codegen: str, name: str = "wmr_rti",
-                 hpipm_tol: float = 1e-8, qp_interface: str = "auto") -> None:
+    def __init__(
+        self,
+        problem: Problem,
+        horizon: HorizonExpressions,
+        stage: ca.Function,
+        fraction: float,
+        qpsol: str,
+        qp_iter_max: int,
+        codegen: str,
+        name: str = "wmr_rti",
+        hpipm_tol: float = 1e-8,
+        qp_interface: str = "auto",
+    ) -> None:
         self.problem = problem
         lay = problem.layout
         ur, x0 = horizon.ur, horizon.x0
@@ -143,18 +153,24 @@ class RealTimeIteration:
             # inf 1e4 for the clipped infinite bounds (1e12 stalls at iter_max), warm_start 1 even from the exact
             # solution (HPIPM pushes its slacks 0.1 inside, and conic passes no multipliers); pred_corr 0 is 0.88x at
             # the median but doubles the p99 iterations (7 -> 11).
-            qp_opts: dict[str, Any] = {**lay.hpipm_structure(), "error_on_fail": False,
-                                       "hpipm": {"mode": "speed", "iter_max": qp_iter_max, "res_g_max": hpipm_tol,
-                                                 "res_m_max": hpipm_tol}}
+            qp_opts: dict[str, Any] = {
+                **lay.hpipm_structure(),
+                "error_on_fail": False,
+                "hpipm": {"mode": "speed", "iter_max": qp_iter_max, "res_g_max": hpipm_tol, "res_m_max": hpipm_tol},
+            }
         else:
-            qp_opts = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False,
-                       "max_iter": qp_iter_max}
+            qp_opts = {
+                "print_iter": False,
+                "print_header": False,
+                "print_info": False,
+                "error_on_fail": False,
+                "max_iter": qp_iter_max,
+            }
         #: Whether the QP is :mod:`baselines.hpipm_qp`'s direct HPIPM call (else CasADi's ``conic``).
         self.direct = False
         if qpsol == "hpipm" and (qp_interface == "direct" or (qp_interface == "auto" and self.compiled)):
             try:
-                self.qp = direct_qp(f"{name}_qp_direct", lay.hpipm_structure(), hessian_sp, jac_sp,
-                                    qp_opts["hpipm"])
+                self.qp = direct_qp(f"{name}_qp_direct", lay.hpipm_structure(), hessian_sp, jac_sp, qp_opts["hpipm"])
                 self.direct = True
             except RuntimeError as error:
                 if qp_interface == "direct":
@@ -171,13 +187,14 @@ class RealTimeIteration:
         self.cold_step = self._step("cold", f"{name}_cold")
         # The batched path: the warm (0) or the cold (1) step per column, mapped over the batch.
         self.any = ca.Function.conditional(f"{name}_any", [self.warm], self.cold_step)
-        self._bound = {kind: BoundCall(fn) for kind, fn in
-                       (("warm", self.warm), ("iterate", self.iterate), ("cold", self.cold_step))}
+        self._bound = {
+            kind: BoundCall(fn)
+            for kind, fn in (("warm", self.warm), ("iterate", self.iterate), ("cold", self.cold_step))
+        }
         self._mapped: dict[tuple[str, int, int], BoundCall] = {}
 
     @staticmethod
-    def _prepare_function(lay: PlanLayout, horizon: HorizonExpressions, stage: ca.Function,
-                          name: str) -> ca.Function:
+    def _prepare_function(lay: PlanLayout, horizon: HorizonExpressions, stage: ca.Function, name: str) -> ca.Function:
         """``(w, u_r) -> (H, grad, A, g)``: the QP's matrices at ``w``, stage by stage.
 
         One SX Function linearizes a stage (its gap's Jacobian in ``(X_k, s_k)``, the Gauss-Newton block
@@ -192,15 +209,17 @@ class RealTimeIteration:
         z = ca.vertcat(xk, sk)
         f_k = ca.vertcat(x_next, xk[3])
         j_r = ca.jacobian(r, z)
-        lin = ca.Function("stage_lin", [xk, sk, ur0, ur1],
-                          [ca.densify(ca.jacobian(f_k, z)), ca.densify(2 * ca.mtimes(j_r.T, j_r)),
-                           ca.densify(ca.gradient(q, z))])
+        lin = ca.Function(
+            "stage_lin",
+            [xk, sk, ur0, ur1],
+            [ca.densify(ca.jacobian(f_k, z)), ca.densify(2 * ca.mtimes(j_r.T, j_r)), ca.densify(ca.gradient(q, z))],
+        )
         w, ur = horizon.w, horizon.ur
-        blocks = ca.reshape(w[:6 * n], 6, n)
+        blocks = ca.reshape(w[: 6 * n], 6, n)
         urs = ca.reshape(ur, 2, n + 1)
         jac, hess, grad = lin.map(n, "serial")(blocks[:4, :], blocks[4:6, :], urs[:, :n], urs[:, 1:])
-        x_end = w[6 * n:]
-        term_grad = ca.gradient(horizon.exact_quadratic, w)[6 * n:]
+        x_end = w[6 * n :]
+        term_grad = ca.gradient(horizon.exact_quadratic, w)[6 * n :]
         # The terminal block: the exact Hessian of the (quadratic) terminal and slack terms, a constant.
         quadratic = ca.Function("quadratic", [w], [horizon.exact_quadratic])
         t_sym = ca.SX.sym("t", 4)
@@ -245,12 +264,14 @@ class RealTimeIteration:
         a_matrix = RealTimeIteration._scatter(lay.ng, lay.nw, a_rows, a_cols, a_vals, a_values)
         h_matrix = RealTimeIteration._scatter(lay.nw, lay.nw, h_rows, h_cols, h_vals, h_values)
         gradient = ca.vertcat(ca.vec(grad), term_grad)
-        return ca.Function(name, [w, ur], [h_matrix, gradient, a_matrix, horizon.g], ["w", "ur"],
-                           ["H", "grad", "A", "g"])
+        return ca.Function(
+            name, [w, ur], [h_matrix, gradient, a_matrix, horizon.g], ["w", "ur"], ["H", "grad", "A", "g"]
+        )
 
     @staticmethod
-    def _scatter(nrow: int, ncol: int, rows: list[int], cols: list[int], value_index: list[int],
-                 values: ca.MX) -> ca.MX:
+    def _scatter(
+        nrow: int, ncol: int, rows: list[int], cols: list[int], value_index: list[int], values: ca.MX
+    ) -> ca.MX:
         """The sparse matrix with entry ``values[value_index[t]]`` at ``(rows[t], cols[t])`` (one gather)."""
         sparsity, mapping = ca.Sparsity.triplet(nrow, ncol, [int(r) for r in rows], [int(c) for c in cols], False)
         order = np.asarray(value_index)[np.asarray(mapping, dtype=int)]  # mapping[nz]: the triplet of nonzero nz
@@ -266,12 +287,22 @@ class RealTimeIteration:
         s_all = w[np.asarray(lay.u).ravel().tolist()]
         sigma = w[lay.sigma.tolist()]
         # An infinite row bound (terminal_constraint="none") gives -inf, which max() ignores.
-        violation = ca.vertcat(ca.mmax(ca.fabs(gap)), ca.mmax(ca.fabs(w[:3] - horizon.x0)),
-                               ca.mmax(g[lay.row.tolist()] - row_ub), ca.mmax(ca.fabs(s_all)) - 1.0,
-                               -ca.mmin(sigma), ca.mmax(sigma) - sigma_ub, 0)
-        return ca.Function(name, [w, horizon.x0, horizon.ur, row_ub, sigma_ub],
-                           [horizon.f, ca.mmax(violation), w[int(lay.sigma[-1])]],
-                           ["w", "x0", "ur", "row_ub", "sigma_ub"], ["cost", "infeasibility", "sigma"])
+        violation = ca.vertcat(
+            ca.mmax(ca.fabs(gap)),
+            ca.mmax(ca.fabs(w[:3] - horizon.x0)),
+            ca.mmax(g[lay.row.tolist()] - row_ub),
+            ca.mmax(ca.fabs(s_all)) - 1.0,
+            -ca.mmin(sigma),
+            ca.mmax(sigma) - sigma_ub,
+            0,
+        )
+        return ca.Function(
+            name,
+            [w, horizon.x0, horizon.ur, row_ub, sigma_ub],
+            [horizon.f, ca.mmax(violation), w[int(lay.sigma[-1])]],
+            ["w", "x0", "ur", "row_ub", "sigma_ub"],
+            ["cost", "infeasibility", "sigma"],
+        )
 
     def _step(self, kind: str, name: str) -> ca.Function:
         """One RTI step ``(w_in, p) -> (w, info)``: from the shifted ``w_in`` (``"warm"``), from ``w_in`` itself
@@ -303,18 +334,24 @@ class RealTimeIteration:
         w_new = w_lin + dw
         # The QP's own residuals: the honest status of the step (is dw the QP's solution?).
         a_dw = ca.mtimes(jac_g, dw)
-        primal = ca.mmax(ca.vertcat(ca.fmax(lba - a_dw, 0), ca.fmax(a_dw - uba, 0),
-                                    ca.fmax(lbx - dw, 0), ca.fmax(dw - ubx, 0)))
+        primal = ca.mmax(
+            ca.vertcat(ca.fmax(lba - a_dw, 0), ca.fmax(a_dw - uba, 0), ca.fmax(lbx - dw, 0), ca.fmax(dw - ubx, 0))
+        )
         dual = ca.mmax(ca.fabs(ca.mtimes(hessian, dw) + grad + ca.mtimes(jac_g.T, lam_a) + lam_x))
         dual = dual / ca.fmax(1.0, ca.mmax(ca.fabs(grad)))
         cost, infeasibility, sigma = self.evaluate(w_new, x0, ur, self._row_ub, self._sigma_ub)
         u0 = lay.u[0]
-        info = ca.vertcat(w_new[int(u0[0])], w_new[int(u0[1])], cost, infeasibility, sigma, primal, dual,
-                          ca.mmax(ca.fabs(dw)))
+        info = ca.vertcat(
+            w_new[int(u0[0])], w_new[int(u0[1])], cost, infeasibility, sigma, primal, dual, ca.mmax(ca.fabs(dw))
+        )
         # The QP a step solves, for profiling (benchmarks/mpc_solve_time.py --breakdown): never called per step.
-        self.linearization[kind] = ca.Function(f"{name}_linearization", [w_in, p],
-                                               [w_lin, hessian, grad, jac_g, lba, uba, lbx, ubx], ["w_in", "p"],
-                                               ["w_lin", "h", "g", "a", "lba", "uba", "lbx", "ubx"])
+        self.linearization[kind] = ca.Function(
+            f"{name}_linearization",
+            [w_in, p],
+            [w_lin, hessian, grad, jac_g, lba, uba, lbx, ubx],
+            ["w_in", "p"],
+            ["w_lin", "h", "g", "a", "lba", "uba", "lbx", "ubx"],
+        )
         return ca.Function(name, [w_in, p], [w_new, info], ["w_in", "p"], ["w", "info"])
 
     def mapped(self, kind: str, n: int, threads: int) -> BoundCall:
@@ -329,8 +366,9 @@ class RealTimeIteration:
             self._mapped[key] = call
         return call
 
-    def solve_one(self, w_prev: np.ndarray, p: np.ndarray, cold: bool, max_iter: int, cold_max_iter: int,
-                  tol: float) -> tuple[np.ndarray, np.ndarray, int]:
+    def solve_one(
+        self, w_prev: np.ndarray, p: np.ndarray, cold: bool, max_iter: int, cold_max_iter: int, tol: float
+    ) -> tuple[np.ndarray, np.ndarray, int]:
         """The step of one env: cold (law (28) rolled out) or warm (the shifted previous plan), then more iterations at
         the same time while the step's inf-norm exceeds ``tol``, at most ``max_iter`` (``cold_max_iter``) in all.
 
@@ -372,13 +410,31 @@ class RTISolver:
         n, dt = cfg.horizon_steps, cfg.horizon_dt
         self.spec = spec
         self.problem = build_problem(
-            robot, weights, n, dt, robot.rho, spec.epsilon, cfg.terminal_constraint, cfg.slack_weight, cfg.k1,
-            cfg.k2, slack_bound_every_node=True)
+            robot,
+            weights,
+            n,
+            dt,
+            robot.rho,
+            spec.epsilon,
+            cfg.terminal_constraint,
+            cfg.slack_weight,
+            cfg.k1,
+            cfg.k2,
+            slack_bound_every_node=True,
+        )
         horizon = build_horizon(robot, weights, n, dt, cfg.slack_weight, cfg.k1, cfg.k2)
         #: The compiled Functions (:class:`RealTimeIteration`).
-        self.rti = RealTimeIteration(self.problem, horizon, stage_function(robot, weights, dt), spec.control_dt / dt,
-                                     cfg.resolved_qpsol, cfg.qp_max_iter, cfg.codegen, hpipm_tol=cfg.hpipm_tol,
-                                     qp_interface=cfg.qp_interface)
+        self.rti = RealTimeIteration(
+            self.problem,
+            horizon,
+            stage_function(robot, weights, dt),
+            spec.control_dt / dt,
+            cfg.resolved_qpsol,
+            cfg.qp_max_iter,
+            cfg.codegen,
+            hpipm_tol=cfg.hpipm_tol,
+            qp_interface=cfg.qp_interface,
+        )
         #: Whether the linearization runs compiled C (False: the CasADi VM).
         self.compiled = self.rti.compiled
         #: Whether the QP is HPIPM called directly (:mod:`baselines.hpipm_qp`; False: CasADi's ``conic``).
@@ -409,8 +465,9 @@ class RTISolver:
         if not all(map(math.isfinite, values)):
             return "QP step rejected: non-finite step", False
         if values[5] > cfg.qp_tol or values[6] > cfg.qp_tol:
-            return (f"QP step rejected: QP residuals primal {values[5]:.2e}, dual {values[6]:.2e} > qp_tol "
-                    f"{cfg.qp_tol:.0e}"), False
+            return (
+                f"QP step rejected: QP residuals primal {values[5]:.2e}, dual {values[6]:.2e} > qp_tol {cfg.qp_tol:.0e}"
+            ), False
         if not values[3] <= cfg.max_infeasibility:
             # Not yet feasible but the QP was solved: the next step continues from it.
             return f"infeasible iterate ({values[3]:.2e} > max_infeasibility)", True
@@ -418,22 +475,43 @@ class RTISolver:
             return f"time budget overrun ({wall * 1e3:.2f} ms > {cfg.time_budget * 1e3:.2f} ms)", True
         return None, True
 
-    def _stats(self, plan: FloatArray, info: FloatArray, steps: int, wall: float, cold: bool,
-               p: FloatArray) -> tuple[SolveStats, bool]:
+    def _stats(
+        self, plan: FloatArray, info: FloatArray, steps: int, wall: float, cold: bool, p: FloatArray
+    ) -> tuple[SolveStats, bool]:
         """One env's step as :class:`SolveStats`, and whether its plan may warm-start the next step."""
         values = info.tolist()  # Python floats: cheaper to test and store than numpy scalars, this runs every step
         reason, usable = self._verdict(values, wall)
         if reason is None:
-            status = "QP step accepted" if steps == 1 else (
-                f"converged after {steps} QP steps" if values[7] <= self.spec.config.tol
-                else f"{steps} QP steps accepted")
+            status = (
+                "QP step accepted"
+                if steps == 1
+                else (
+                    f"converged after {steps} QP steps"
+                    if values[7] <= self.spec.config.tol
+                    else f"{steps} QP steps accepted"
+                )
+            )
         else:
             status = f"fallback: {reason}"
-        st = SolveStats(wall_time=wall, iterations=steps, status=status, success=reason is None,
-                        fallback=reason is not None, cost=values[2] if reason is None else math.nan,
-                        slack=values[4], infeasibility=values[3], cold_start=cold, plan=plan, x0=p[:3],
-                        robot=self.spec.robot, times=self._times, layout=self.problem.layout, qp_primal=values[5],
-                        qp_dual=values[6], step=values[7])
+        st = SolveStats(
+            wall_time=wall,
+            iterations=steps,
+            status=status,
+            success=reason is None,
+            fallback=reason is not None,
+            cost=values[2] if reason is None else math.nan,
+            slack=values[4],
+            infeasibility=values[3],
+            cold_start=cold,
+            plan=plan,
+            x0=p[:3],
+            robot=self.spec.robot,
+            times=self._times,
+            layout=self.problem.layout,
+            qp_primal=values[5],
+            qp_dual=values[6],
+            step=values[7],
+        )
         return st, usable
 
     def solve(self, i: int, p: FloatArray) -> tuple[FloatArray, SolveStats]:
@@ -455,8 +533,9 @@ class RTISolver:
         cfg, rti = self.spec.config, self.rti
         n_envs = len(p)
         cold = self._batch_cold.copy()
-        plans_prev = self._batch_plans if self._batch_plans.shape == (n_envs, self._nw) else \
-            np.zeros((n_envs, self._nw))
+        plans_prev = (
+            self._batch_plans if self._batch_plans.shape == (n_envs, self._nw) else np.zeros((n_envs, self._nw))
+        )
         t0 = time.perf_counter()
         plans, info = rti.mapped("any", n_envs, cfg.batch_threads)(cold, plans_prev, p)
         steps = np.ones(n_envs, dtype=int)
@@ -471,7 +550,7 @@ class RTISolver:
             width = min(n_envs, 1 << (len(idx) - 1).bit_length())
             cols = np.resize(idx, width)
             more, more_info = rti.mapped("iterate", width, cfg.batch_threads)(plans[cols], p[cols])
-            plans[idx], info[idx] = more[:len(idx)], more_info[:len(idx)]
+            plans[idx], info[idx] = more[: len(idx)], more_info[: len(idx)]
             steps[idx] += 1
             active &= (steps < caps) & (info[:, 7] > cfg.tol) & np.all(np.isfinite(info), axis=1)
         wall = time.perf_counter() - t0
@@ -488,8 +567,12 @@ class RTISolver:
         return commands, stats
 
     def warm_state(self) -> dict[str, Any]:
-        return {"plans": [ws.w.copy() for ws in self.warm], "cold": [ws.cold for ws in self.warm],
-                "batch_plans": self._batch_plans.copy(), "batch_cold": self._batch_cold.copy()}
+        return {
+            "plans": [ws.w.copy() for ws in self.warm],
+            "cold": [ws.cold for ws in self.warm],
+            "batch_plans": self._batch_plans.copy(),
+            "batch_cold": self._batch_cold.copy(),
+        }
 
     def load_warm_state(self, state: dict[str, Any]) -> None:
         for ws, w, cold in zip(self.warm, state["plans"], state["cold"]):

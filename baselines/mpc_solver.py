@@ -116,15 +116,46 @@ class SolveStats:
     :ivar step: ``"rti"``: inf-norm of the last QP step.
     """
 
-    __slots__ = ("wall_time", "iterations", "status", "success", "fallback", "cost", "slack", "infeasibility",
-                 "cold_start", "qp_primal", "qp_dual", "step", "_plan", "_x0", "_robot", "_times", "_layout")
+    __slots__ = (
+        "wall_time",
+        "iterations",
+        "status",
+        "success",
+        "fallback",
+        "cost",
+        "slack",
+        "infeasibility",
+        "cold_start",
+        "qp_primal",
+        "qp_dual",
+        "step",
+        "_plan",
+        "_x0",
+        "_robot",
+        "_times",
+        "_layout",
+    )
 
-    def __init__(self, wall_time: float = 0.0, iterations: int = 0, status: str = "not solved",
-                 success: bool = False, fallback: bool = False, cost: float = math.nan, slack: float = 0.0,
-                 infeasibility: float = math.nan, cold_start: bool = False, plan: Any = None,
-                 x0: FloatArray | None = None, robot: RobotParams | None = None,
-                 times: FloatArray | None = None, layout: PlanLayout | None = None, qp_primal: float = math.nan,
-                 qp_dual: float = math.nan, step: float = math.nan) -> None:
+    def __init__(
+        self,
+        wall_time: float = 0.0,
+        iterations: int = 0,
+        status: str = "not solved",
+        success: bool = False,
+        fallback: bool = False,
+        cost: float = math.nan,
+        slack: float = 0.0,
+        infeasibility: float = math.nan,
+        cold_start: bool = False,
+        plan: Any = None,
+        x0: FloatArray | None = None,
+        robot: RobotParams | None = None,
+        times: FloatArray | None = None,
+        layout: PlanLayout | None = None,
+        qp_primal: float = math.nan,
+        qp_dual: float = math.nan,
+        step: float = math.nan,
+    ) -> None:
         self.wall_time, self.iterations, self.status = wall_time, iterations, status
         self.success, self.fallback, self.cost, self.slack = success, fallback, cost, slack
         self.infeasibility, self.cold_start = infeasibility, cold_start
@@ -156,10 +187,12 @@ class SolveStats:
         return np.column_stack(diamond_to_velocity(s[:, 0], s[:, 1], self._robot))
 
     def __repr__(self) -> str:
-        return (f"SolveStats(wall_time={self.wall_time:.3g}, iterations={self.iterations}, status={self.status!r}, "
-                f"fallback={self.fallback}, cost={self.cost:.6g}, slack={self.slack:.3g}, "
-                f"infeasibility={self.infeasibility:.3g}, qp_primal={self.qp_primal:.3g}, "
-                f"qp_dual={self.qp_dual:.3g}, step={self.step:.3g}, cold_start={self.cold_start})")
+        return (
+            f"SolveStats(wall_time={self.wall_time:.3g}, iterations={self.iterations}, status={self.status!r}, "
+            f"fallback={self.fallback}, cost={self.cost:.6g}, slack={self.slack:.3g}, "
+            f"infeasibility={self.infeasibility:.3g}, qp_primal={self.qp_primal:.3g}, "
+            f"qp_dual={self.qp_dual:.3g}, step={self.step:.3g}, cold_start={self.cold_start})"
+        )
 
 
 class MPCSolver(Protocol):
@@ -199,8 +232,9 @@ class MPCSolver(Protocol):
 def fallback_command(p: FloatArray, spec: SolverSpec) -> FloatArray:
     """The fallback of every solver: law (28) with ``config.k1``, ``config.k2``, projected onto the diamond, as the
     normalized command, for one parameter vector ``p`` or rows of them (only the first five entries are read)."""
-    return terminal_action(p[..., 0], p[..., 1], p[..., 2], p[..., 3], p[..., 4], spec.robot, spec.config.k1,
-                           spec.config.k2)
+    return terminal_action(
+        p[..., 0], p[..., 1], p[..., 2], p[..., 3], p[..., 4], spec.robot, spec.config.k1, spec.config.k2
+    )
 
 
 def _rti(spec: SolverSpec) -> MPCSolver:
