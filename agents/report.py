@@ -43,7 +43,7 @@ BASELINE = "adrc-mpc"
 PAPER_GROUP = "paper"
 #: Headline table's header, which :func:`headline_markdown` writes and the tests check.
 HEADLINE_HEADER = ("| policy | seeds | held-out cost / ADRC+MPC's, IQM [95 % CI] | P(better than ADRC+MPC) [95 % CI] "
-                   "| compute per step [ms] |")
+                   "| worst episode's cost ratio | compute per step [ms] |")
 INCLUDE = re.compile(r"(<!-- include: (?P<path>[^ ]+?) -->\n)(?P<body>.*?)(<!-- end include -->)", re.S)
 
 
@@ -128,8 +128,10 @@ def headline_rows(statistics: Sequence[dict[str, Any]], episodes: Sequence[dict[
         if s["group"] != group:
             continue
         family = s["policy"]
+        worst = max((float(e["cost_ratio"]) for e in episodes if e["family"] == family and e["scenario"] in labels),
+                    default=math.nan)
         rows.append({"policy": family, "seeds": int(s["runs"]), "episodes": int(s["episodes"]),
-                     "cost_ratio": intervals[family],
+                     "cost_ratio": intervals[family], "worst": worst,
                      "p_better": (s["p_improvement"], s["p_improvement_low"], s["p_improvement_high"]),
                      "compute_ms": float(np.median(compute[family])) if compute[family] else math.nan})
     return rows
@@ -144,12 +146,13 @@ def _interval(values: tuple[float, float, float], fmt: str) -> str:
 
 def headline_markdown(rows: Sequence[dict[str, Any]]) -> str:
     """The headline table: every policy's held-out cost ratio to ADRC+MPC, P(better) and compute per step."""
-    lines = [HEADLINE_HEADER, "|---|---|---|---|---|"]
+    lines = [HEADLINE_HEADER, "|---|---|---|---|---|---|"]
     for r in rows:
         reference = r["policy"] == BASELINE
         ratio = "1 (the reference)" if reference else _interval(r["cost_ratio"], ".4f")
         better = "-" if reference else _interval(r["p_better"], ".2f")
-        lines.append(f"| `{r['policy']}` | {r['seeds']} | {ratio} | {better} | {r['compute_ms']:.2f} |")
+        worst = "-" if reference else f"{r['worst']:.4f}"
+        lines.append(f"| `{r['policy']}` | {r['seeds']} | {ratio} | {better} | {worst} | {r['compute_ms']:.2f} |")
     n = rows[0]["episodes"] if rows else 0
     lines += ["", f"Held-out: {n} random references with random disturbances (seeds never used in training or model "
               "selection), at the paper's h = 0.01 s; the interval is over seeds x episodes, and a deterministic "
@@ -228,6 +231,9 @@ def write_report(directory: str | Path = MODELS_DIR, reps: int = 2000) -> list[P
         "statistics.md": statistics_markdown(statistics),
         "training.md": training_markdown(out, families),
     }
+    from agents.taught import write_taught
+
+    taught = write_taught(out, models_dir=out)
     figures = [f for f in ("figures/profile-random.png", "figures/profile-paper.png",
                            "figures/learning_curves.png") if (out / f).is_file()]
     parts = ["# Shipped agents against ADRC+MPC", "",
@@ -243,7 +249,7 @@ def write_report(directory: str | Path = MODELS_DIR, reps: int = 2000) -> list[P
     parts += ["## Training", "", files["training.md"],
               "## Raw metrics (mean ± std over seeds and episodes)", "", markdown_table(summary)]
     files["BENCHMARK.md"] = "\n".join(parts)
-    written = []
+    written = [taught]
     for name, text in files.items():
         (out / name).write_text(text)
         written.append(out / name)

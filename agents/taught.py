@@ -46,7 +46,8 @@ def _mark(ok: bool) -> str:
 def family_training(family: str, models_dir: Path) -> tuple[str, str]:
     """Labelled states (or env steps) and wall time per seed, from the family's ``config.json`` files."""
     states, walls = [], []
-    for config_file in sorted(Path(models_dir, family).glob("*/config.json")):
+    found = [d for d in (Path(models_dir, family), MODELS_DIR / family) if any(d.glob("*/config.json"))]
+    for config_file in sorted(found[0].glob("*/config.json")) if found else []:
         training = json.loads(config_file.read_text()).get("training", {})
         states.append(training.get("labelled_states", training.get("timesteps")))
         walls.append(training.get("wall_time_s"))
