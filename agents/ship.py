@@ -195,6 +195,26 @@ def _config_rows(config: dict[str, Any]) -> list[tuple[str, str]]:
     if run.get("eval_conditions"):
         rows.append(("best model chosen on", f"the mean over {len(run['eval_conditions'])} evaluation conditions "
                      f"({json.dumps(run['eval_conditions'])})"))
+    distill = config.get("distill")
+    if distill:  # agents.distill: the teacher's labels, not env steps of RL
+        rows.append(("teacher; rounds", f"{distill.get('expert')}; round 0 (behaviour cloning, DART sigma "
+                     f"{distill.get('dart_sigma')}) + {distill.get('rounds')} DAgger rounds"))
+        rows.append(("robots x steps a round", f"{distill.get('first_round_envs')} x {distill.get('round_steps')} "
+                     f"(round 0), {distill.get('round_envs')} x {distill.get('round_steps')} (DAgger rounds); "
+                     f"{distill.get('wide_start_share')} of them started up to {distill.get('wide_start')} farther "
+                     "off"))
+        rows.append(("fit", f"{distill.get('first_epochs')} passes after round 0, {distill.get('round_epochs')} after "
+                     f"each DAgger round; batch {distill.get('batch_size')}, Adam {distill.get('learning_rate')}; "
+                     f"loss weight {distill.get('loss_weight')} (e_0 {distill.get('loss_weight_scale')} m)"))
+        rows.append(("evaluation", f"after each round on {distill.get('eval_episodes')} episodes (seeds 10000 on, "
+                     "never the benchmark's); the round of the lowest mean cost ratio to the teacher is shipped"))
+        if config.get("policy_kwargs"):
+            rows.append(("policy", ", ".join(f"{k}={v}" for k, v in sorted(config["policy_kwargs"].items()))))
+        return rows
+    if config.get("init_from"):
+        rows.append(("initialised from", f"`{config['init_from']}` (its weights and observation statistics); "
+                     f"teacher term {run.get('teacher_coef', 0.0)}, fading over {run.get('teacher_decay_steps', 0)} "
+                     f"steps; actor held for {run.get('critic_warmup_steps', 0)} steps"))
     rows.append(("env steps a seed; robots", f"{run.get('timesteps')}; {run.get('n_envs')}"))
     rows.append(("evaluation", f"every {run.get('eval_freq')} steps on {run.get('eval_episodes')} episodes "
                  "(seeds 10000 on, never the benchmark's)"))
@@ -242,8 +262,23 @@ def family_readme(dest: Path, skipped: Sequence[Path] = (), command: str | None 
         lines.append(f"| {run.name} | {c.get('seed')} | {t.get('timesteps')} | {t.get('wall_time_s')} | "
                      f"{t.get('steps_per_s')} | {t.get('best_eval_mean_return', float('nan')):.4f} | "
                      f"{levels.get('adrc-mpc', float('nan')):.4f} | {Path(c.get('config_file', '?')).name} |")
-    lines += ["", "Each seed trains with the config above and its seed; the model shipped is its best model on the "
-              "training's evaluation episodes (the untrained agent, evaluated at step 0, included)."]
+    if first.get("distill"):
+        lines += ["", "Env steps are the labelled states. Each seed's rounds (the training's evaluation episodes; the "
+                  "mean and the largest per-episode cost ratio to the teacher, `relabelled` the labels replaced by a "
+                  "cold solve of the `checked` ones):", "",
+                  "| run | round | labelled states | relabelled / checked | loss | mean cost ratio | max cost ratio | "
+                  "shipped |", "|---|---|---|---|---|---|---|---|"]
+        for run in runs:
+            d = configs[run]["distill"]
+            for r in d.get("rounds_record", []):
+                lines.append(f"| {run.name} | {r['round']} | {r['labelled_states']:,} | {r['relabelled']} / "
+                             f"{r['checked']} | {r['loss']:.3g} | {r['eval_mean_cost_ratio']:.4f} | "
+                             f"{r['eval_max_cost_ratio']:.4f} | {'yes' if r['round'] == d.get('best_round') else ''} |")
+        lines += ["", "Round 0 is behaviour cloning (the teacher drives, with DART noise); the model shipped is each "
+                  "seed's round of the lowest mean cost ratio on the training's evaluation episodes."]
+    else:
+        lines += ["", "Each seed trains with the config above and its seed; the model shipped is its best model on "
+                  "the training's evaluation episodes (the untrained agent, evaluated at step 0, included)."]
     if command:
         lines += ["", f"Shipped with `{command}`" + (
             ": the first seeds, in seed order, whose training evaluations beat the untrained agent's (the "
