@@ -27,7 +27,7 @@ def _run(env, actions, seed=0):
 
 def test_every_option_at_its_off_value_is_the_paper_plant_bit_for_bit():
     off = dict(plant_robot=None, robot_randomization=0.0, observation_noise=0.0, servo_noise=[0.0, 0.0],
-               action_delay=0, torque_limit=None)
+               action_delay=0, torque_limit=None, command_history=0)
     actions = np.random.default_rng(0).uniform(-1, 1, (400, 2)).astype(np.float32)
     for scenario in ("circle", "random"):
         a = _run(WMRTrackEnv(scenario=scenario, disturbance="random", **off), actions)

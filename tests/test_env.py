@@ -391,3 +391,47 @@ def test_ideal_servo_and_user_disturbances_keep_the_float_physics():
 
     assert WMRTrackEnv(disturbance=Push()).physics_backend == "python"
     assert WMRTrackEnv(inner_loop="ideal").physics_backend == "python"
+
+
+def test_command_history_appends_the_last_commands_given() -> None:
+    """The observation option command_history = K: the env's observation, then the last K commands given, oldest
+    first, as normalized actions (clipped; the projected command's in velocity mode; before the delay), zero at
+    reset; off (0) it is the paper's observation."""
+    import gymnasium as gym
+
+    from baselines.mpc import ADRCMPCPolicy
+    from wmr_gym.model import diamond_to_velocity, project_onto_diamond, velocity_to_diamond
+
+    kwargs = dict(scenario="random", disturbance="random", action_delay=2)
+    plain = gym.make("WMRTrack-v0", **kwargs)
+    env = gym.make("WMRTrack-v0", command_history=3, **kwargs)
+    layout = env.unwrapped.observation_layout
+    assert layout.size == plain.unwrapped.observation_layout.size + 6 == env.observation_space.shape[0]
+    assert layout.field_names()[-2:] == ["s1[-1]", "s2[-1]"]
+    a, _ = plain.reset(seed=3)
+    b, _ = env.reset(seed=3)
+    np.testing.assert_array_equal(b[:a.size], a)
+    assert not b[layout.commands].any()
+    mpc = ADRCMPCPolicy.from_env(env)
+    assert np.array_equal(mpc.predict(b)[0], ADRCMPCPolicy.from_env(plain).predict(a)[0])  # it reads its fields
+    actions = np.random.default_rng(1).uniform(-1.3, 1.3, (12, 2)).astype(np.float32)
+    for t, action in enumerate(actions):
+        a, *_ = plain.step(action)
+        b, *_ = env.step(action)
+        np.testing.assert_array_equal(b[:a.size], a)
+        given = np.clip(actions[max(0, t - 2):t + 1], -1, 1)
+        expected = np.zeros((3, 2), np.float32)
+        expected[3 - len(given):] = given
+        np.testing.assert_allclose(layout.unpack(b)["commands"], expected, atol=1e-6)
+        assert env.observation_space.contains(b)
+    b, _ = env.reset(seed=4)
+    assert not b[layout.commands].any()
+    velocity = gym.make("WMRTrack-v0", command_history=1, action_mode="velocity")
+    velocity.reset(seed=0)
+    obs, *_ = velocity.step(np.array([3.0, 12.0], np.float32))  # outside the diamond: projected
+    robot = velocity.unwrapped.robot
+    v, w = project_onto_diamond(3.0, 12.0, robot)
+    np.testing.assert_allclose(obs[-2:], velocity_to_diamond(v, w, robot), atol=1e-6)
+    np.testing.assert_allclose(diamond_to_velocity(*obs[-2:], robot), (v, w), atol=1e-5)
+    with pytest.raises(ValueError, match="command_history"):
+        gym.make("WMRTrack-v0", command_history=-1)

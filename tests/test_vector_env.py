@@ -412,6 +412,7 @@ ROBUSTNESS_OPTIONS = {
     "servo_noise": dict(servo_noise=0.02),
     "action_delay": dict(action_delay=3),
     "torque_limit": dict(torque_limit=(4.0, 5.0)),
+    "command_history": dict(command_history=4),  # an observation option, beside the conditions
 }
 EVERY_OPTION = {k: v for option in ROBUSTNESS_OPTIONS.values() for k, v in option.items() if k != "plant_robot"}
 

@@ -37,6 +37,7 @@ from wmr_gym.rules import (
     observation_head,
     plant_info,
     preview_rows,
+    push_command_history,
     reference_key,
     step_cost,
     step_reward,
@@ -86,7 +87,10 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
     | 9 + 2(k-1) | ``w_r(t + k preview_dt)`` | ``-b``            | ``b``            | rad/s      |
 
     (``e_max = max_tracking_error``, ``h = control_dt``; with ``observation_noise`` the error and velocity
-    bounds widen by 6 standard deviations.)
+    bounds widen by 6 standard deviations.) With ``command_history = K > 0`` (off by default) ``2 K`` entries
+    follow, ``env.observation_layout.commands``: the last ``K`` commands given, oldest first, each as its
+    normalized action ``(s1, s2)`` in ``[-1, 1]`` (after clipping, or of the projected command in
+    ``action_mode="velocity"``; the command given, before any ``action_delay``), zero at reset.
 
     >>> import gymnasium as gym, wmr_gym
     >>> env = gym.make("WMRTrack-v0", scenario="circle")
@@ -133,6 +137,7 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
     | ``reward_weights`` | ``CostWeights()`` | ``P`` and ``R`` of (26) |
     | ``max_tracking_error`` | 10 | termination bound on ``||xi_e||`` [m] |
     | ``action_mode`` | ``"normalized"`` | ``normalized`` or ``velocity`` |
+    | ``command_history`` | 0 | the last ``K`` commands given appended to the observation (see Observation Space); 0: off, the paper's observation |
     | ``render_mode`` | None | ``human`` or ``rgb_array`` (``human`` without a display warns and draws nothing) |
 
     Robustness conditions, each off by default (and then the paper's plant, bit for bit). ``robot`` stays the
@@ -237,6 +242,8 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
         self._observation_noise: np.ndarray | None = None
         self._servo_noise: np.ndarray | None = None
         self._delay = CommandDelay(settings.action_delay) if settings.action_delay else None
+        # The observation option command_history: the last commands given, oldest first (empty when off).
+        self._history = np.zeros((self.observation_layout.command_history, 2))
         self._flag_key = settings.flag_key
 
     # --- reset ---------------------------------------------------------------------------------------------
@@ -269,6 +276,7 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
             self._observation_noise, self._servo_noise = draw_noise_block(self.settings, self._noise_rng)
         if self._delay is not None:
             self._delay.clear()
+        self._history[...] = 0.0
         self._step = 0
         self._t = 0.0
         self._command = (0.0, 0.0)
@@ -286,6 +294,8 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
         settings, s = self.settings, self.state
         s1, s2 = as_action_pair(action)
         v_c, w_c, self._action_changed = action_to_command(s1, s2, self.action_mode, self.robot, SCALAR_RULES)
+        if len(self._history):
+            push_command_history(self._history, v_c, w_c, self.robot)
         if self._delay is not None:
             v_c, w_c = self._delay.push(v_c, w_c, self._step)
         self._command = (v_c, w_c)
@@ -349,7 +359,11 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
             nx, ny, nth, nv, nw = self._observation_noise[self._step % NOISE_BLOCK].tolist()
             error = SCALAR_RULES.tracking_error(s.x + nx, s.y + ny, s.theta + nth, x_r, y_r, th_r)
             obs[:8] = observation_head(error, s.v + nv, s.w + nw, v_r, w_r, SCALAR_RULES)
-        obs[8:] = self._preview[self._step]
+        if len(self._history):
+            obs[self.observation_layout.preview] = self._preview[self._step]
+            obs[self.observation_layout.commands] = self._history.ravel()
+        else:
+            obs[8:] = self._preview[self._step]
         return obs
 
     def _info(self) -> dict[str, Any]:

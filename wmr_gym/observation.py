@@ -2,7 +2,9 @@
 
 ``[x_e, y_e, sin theta_e, cos theta_e, v, w, v_r, w_r, v_r(t + dt_p), w_r(t + dt_p), ..., v_r(t + N dt_p),
 w_r(t + N dt_p)]`` with ``N = preview_steps`` and ``dt_p = preview_dt``: the tracking error (2)-(3), the measured
-velocities, the reference velocities now and over the preview. A model-based policy plans from it alone.
+velocities, the reference velocities now and over the preview. A model-based policy plans from it alone. With the
+env's ``command_history = k > 0`` (off by default) the last ``k`` commands given follow, oldest first, each as its
+normalized action ``(s1, s2)``.
 """
 
 from __future__ import annotations
@@ -14,13 +16,15 @@ import numpy as np
 
 @dataclass(frozen=True)
 class ObservationLayout:
-    """Field slices of the observation of an env with ``preview_steps`` preview points ``preview_dt`` apart.
+    """Field slices of the observation of an env with ``preview_steps`` preview points ``preview_dt`` apart, and
+    ``command_history`` past commands after them.
 
     Every slice indexes the last axis, so they apply to one observation or to a batch alike.
     """
 
     preview_steps: int
     preview_dt: float
+    command_history: int = 0
 
     tracking_error = slice(0, 2)  # x_e, y_e [m], robot frame (2)
     heading_error = slice(2, 4)  # sin theta_e, cos theta_e (3)
@@ -33,8 +37,14 @@ class ObservationLayout:
         return slice(8, 8 + 2 * self.preview_steps)
 
     @property
+    def commands(self) -> slice:
+        """The last ``command_history`` commands given, oldest first, as normalized actions ``(s1, s2)``,
+        interleaved; reshape to ``(k, 2)``. Empty when the option is off."""
+        return slice(8 + 2 * self.preview_steps, self.size)
+
+    @property
     def size(self) -> int:
-        return 8 + 2 * self.preview_steps
+        return 8 + 2 * self.preview_steps + 2 * self.command_history
 
     @property
     def horizon(self) -> float:
@@ -46,6 +56,8 @@ class ObservationLayout:
         names = ["x_e", "y_e", "sin_theta_e", "cos_theta_e", "v", "w", "v_r", "w_r"]
         for k in range(1, self.preview_steps + 1):
             names += [f"v_r[+{k}]", f"w_r[+{k}]"]
+        for k in range(self.command_history, 0, -1):
+            names += [f"s1[-{k}]", f"s2[-{k}]"]
         return names
 
     def unpack(self, observation: np.ndarray) -> dict[str, np.ndarray]:
@@ -57,12 +69,16 @@ class ObservationLayout:
         obs = np.asarray(observation)
         if obs.shape[-1] != self.size:
             raise ValueError(f"observation has {obs.shape[-1]} entries on its last axis; this layout needs "
-                             f"{self.size} (8 + 2 x preview_steps={self.preview_steps})")
+                             f"{self.size} (8 + 2 x preview_steps={self.preview_steps} + 2 x command_history="
+                             f"{self.command_history})")
         heading = obs[..., self.heading_error]
-        return {
+        fields = {
             "tracking_error": obs[..., self.tracking_error],
             "theta_e": np.arctan2(heading[..., 0], heading[..., 1]),
             "velocity": obs[..., self.velocity],
             "reference_velocity": obs[..., self.reference_velocity],
             "preview": obs[..., self.preview].reshape(obs.shape[:-1] + (self.preview_steps, 2)),
         }
+        if self.command_history:
+            fields["commands"] = obs[..., self.commands].reshape(obs.shape[:-1] + (self.command_history, 2))
+        return fields

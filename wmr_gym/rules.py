@@ -39,6 +39,7 @@ from wmr_gym.model import (
     project_onto_diamond,
     stage_cost,
     tracking_error,
+    velocity_to_diamond,
     wrap_angle,
     wrap_angle_scalar,
 )
@@ -87,6 +88,8 @@ MAX_CONTROL_DT = 10.0
 MAX_NOISE = 100.0
 #: Longest action delay [control steps].
 MAX_ACTION_DELAY = 1_000
+#: The most past commands the observation may hold (``command_history``).
+MAX_COMMAND_HISTORY = 100
 #: Largest wheel torque limit [N m].
 MAX_TORQUE = 1e6
 #: Largest relative spread of ``robot_randomization`` (a parameter stays positive).
@@ -143,6 +146,8 @@ class EnvConfig:
     servo_noise: float | Sequence[float] = 0.0
     action_delay: int = 0
     torque_limit: float | Sequence[float] | None = None
+    # An observation option, off by default (and then the paper's observation, bit for bit).
+    command_history: int = 0
 
 
 CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(EnvConfig))
@@ -248,7 +253,10 @@ class EnvSettings:
             sx, sy, _, sv, sw = NOISE_SIGMAS * self.observation_noise
             error, speed, turn = error + math.hypot(sx, sy), speed + sv, turn + sw
         head = [error, error, 1.0, 1.0, speed, turn, a, b]
-        return np.array(head + [a, b] * self.observation_layout.preview_steps, dtype=np.float32)
+        layout = self.observation_layout
+        # The past commands are normalized actions, in [-1, 1] each.
+        return np.array(head + [a, b] * layout.preview_steps + [1.0, 1.0] * layout.command_history,
+                        dtype=np.float32)
 
     def observation_space(self) -> spaces.Box:
         """The observation space of one robot."""
@@ -338,6 +346,7 @@ def make_settings(render_modes: Sequence[str], config: EnvConfig | None = None, 
     servo_noise = check_vector("servo_noise", c.servo_noise, 2, "(standard deviations of v [m/s], w [rad/s]) >= 0",
                                low=0.0, high=MAX_NOISE, broadcast=True)
     delay = check_whole("action_delay", c.action_delay, low=0, high=MAX_ACTION_DELAY)
+    history = check_whole("command_history", c.command_history, low=0, high=MAX_COMMAND_HISTORY)
     torque_limit = None
     if c.torque_limit is not None:
         limits = check_vector("torque_limit", c.torque_limit, 2, "(left, right wheel torque limits [N m]) > 0",
@@ -351,7 +360,7 @@ def make_settings(render_modes: Sequence[str], config: EnvConfig | None = None, 
         control_dt=control_dt, inner_dt=inner_dt, substeps=substeps, preview_stride=preview_stride,
         duration=duration, max_steps=steps, initial_pose=pose, initial_pose_noise=noise, initial_velocity=velocity,
         max_tracking_error=max_error, action_mode=action_mode, render_mode=render_mode,
-        observation_layout=ObservationLayout(preview_steps, preview_dt),
+        observation_layout=ObservationLayout(preview_steps, preview_dt, history),
         plant_robot=plant_robot, robot_randomization=spreads,
         observation_noise=observation_noise if np.any(observation_noise > 0) else None,
         servo_noise=servo_noise if np.any(servo_noise > 0) else None, action_delay=delay, torque_limit=torque_limit,
@@ -532,6 +541,17 @@ def draw_noise_block(settings: EnvSettings, rng: np.random.Generator) -> tuple[n
         servo = np.clip(rng.standard_normal((NOISE_BLOCK, settings.substeps, 2)), -NOISE_SIGMAS, NOISE_SIGMAS)
         servo *= settings.servo_noise
     return observation, servo
+
+
+def push_command_history(history: np.ndarray, v_c: Any, w_c: Any, robot: RobotParams) -> None:
+    """Shift the last commands (``(k, 2)``, or ``(lanes, k, 2)``) by one, oldest out, and put the command given
+    ``(v_c, w_c)`` last as its normalized action (the exact inverse of the diamond's map)."""
+    if history.shape[-2] == 0:
+        return
+    history[..., :-1, :] = history[..., 1:, :]
+    s1, s2 = velocity_to_diamond(v_c, w_c, robot)
+    history[..., -1, 0] = s1
+    history[..., -1, 1] = s2
 
 
 class CommandDelay:

@@ -307,6 +307,8 @@ class WMRTrackVectorEnv(VectorEnv):
         self._servo_noise = (np.zeros((n, rules.NOISE_BLOCK, settings.substeps, 2)) if settings.servo_noise is not None
                              else None)
         self._delay = rules.CommandDelay(settings.action_delay, n) if settings.action_delay else None
+        # The observation option command_history: per lane the last commands given, oldest first.
+        self._history = np.zeros((n, self.observation_layout.command_history, 2))
         # Lanes hold no slot until their reset; the tables stay, so a deterministic reference is not re-tabulated.
         self._slot[:] = -1
         self._slot_users[:] = 0
@@ -385,6 +387,7 @@ class WMRTrackVectorEnv(VectorEnv):
             self._draw_noise(lanes)
         if self._delay is not None:
             self._delay.clear(lanes)
+        self._history[lanes] = 0.0
         s.tau_l[lanes] = s.tau_r[lanes] = 0.0
         s.saturated[lanes] = False
         self._step[lanes] = 0
@@ -410,6 +413,8 @@ class WMRTrackVectorEnv(VectorEnv):
         settings, s = self.settings, self.state
         a = rules.as_actions(actions, (self.num_envs, 2), name="actions")
         v_c, w_c, changed = rules.action_to_command(a[:, 0], a[:, 1], self.action_mode, self.robot, rules.ARRAY_RULES)
+        if self._history.shape[1]:
+            rules.push_command_history(self._history, v_c, w_c, self.robot)
         if self._delay is not None:
             v_c, w_c = self._delay.push(v_c, w_c, self._step)
         cost_start = self._cost(v_c, w_c)
@@ -501,7 +506,11 @@ class WMRTrackVectorEnv(VectorEnv):
             obs[:, :8] = np.array(head).T  # half the time of np.stack(axis=1) into the strided columns
         rows = self._slot * (self.max_steps + 1)
         rows += self._step
-        np.take(self._preview, rows, axis=0, out=obs[:, 8:])
+        if self._history.shape[1]:
+            obs[:, self.observation_layout.preview] = np.take(self._preview, rows, axis=0)
+            obs[:, self.observation_layout.commands] = self._history.reshape(n, -1)
+        else:
+            np.take(self._preview, rows, axis=0, out=obs[:, 8:])
         if terminated is not None and terminated.any():
             obs[terminated] = rules.clip_terminal_observation(obs[terminated],
                                                               cast(spaces.Box, self.single_observation_space))
