@@ -422,8 +422,8 @@ def training_costs(specs: Sequence[PolicySpec]) -> str:
             continue
         c = spec.agent.config
         run, training = c["run"], c.get("training", {})
-        base = run["base"] if c["mode"] == "residual" else "-"
-        scale = run["residual_scale"] if c["mode"] == "residual" else "-"
+        base = run.base if c["mode"] == "residual" else "-"
+        scale = run.residual_scale if c["mode"] == "residual" else "-"
         steps = training.get("total_timesteps", training.get("timesteps", "?"))
         wall = training.get("total_wall_time_s", training.get("wall_time_s", "?"))
         lines.append(f"| {spec.name} | {c['algo']} | {c['mode']} | {base} | {scale} | "

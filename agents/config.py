@@ -7,8 +7,10 @@ constructor arguments) and ``[policy_kwargs]``. Every table is checked: an unkno
 ``[run]``, a misspelt env kwarg, a hyperparameter the algorithm does not take) is a ``ValueError`` naming the key
 and the valid ones, and every ``[run]`` value is checked by :mod:`wmr_gym.validation`.
 
-:func:`load_config` returns the configuration as a plain dict (``asdict`` of :class:`RunConfig` under ``"run"``),
-the form that is saved in a run's ``config.json`` and read back by :mod:`agents.saved`.
+:func:`load_config` returns the configuration as a dict of its tables, ``"run"`` the :class:`RunConfig` itself (read
+its fields as attributes; change them with ``dataclasses.replace``, which checks them again). A run's
+``config.json`` holds it as a table (:func:`json_default` writes it); :func:`run_from_saved` reads one back, from
+files written before a field existed too (:data:`SAVED_DEFAULTS`).
 """
 
 from __future__ import annotations
@@ -139,6 +141,26 @@ class RunConfig:
 
 #: Defaults of ``[run]`` for settings a file leaves out.
 RUN_DEFAULTS: dict[str, Any] = dataclasses.asdict(RunConfig())
+#: What a saved ``config.json`` without the field ran with, where that is not today's default: a run saved before
+#: ``vec_env`` existed trained on SB3's DummyVecEnv.
+SAVED_DEFAULTS: dict[str, Any] = {"vec_env": "dummy"}
+
+
+def run_from_saved(table: dict[str, Any], where: str = "run") -> RunConfig:
+    """The :class:`RunConfig` of a saved ``config.json``'s ``run`` table; fields the file lacks take
+    :data:`SAVED_DEFAULTS`, else their defaults.
+
+    :raises ValueError: an unknown key or a bad value, naming ``where``.
+    """
+    return RunConfig.from_table({**SAVED_DEFAULTS, **table}, where)
+
+
+def json_default(value: Any) -> Any:
+    """``json.dumps``' ``default`` for a configuration: a :class:`RunConfig` (any dataclass) as its table, anything
+    else JSON lacks (a path, a numpy number) as its ``str``."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return dataclasses.asdict(value)
+    return str(value)
 #: The training env, unless the file says otherwise: randomized references and disturbances.
 ENV_DEFAULTS: dict[str, Any] = {"scenario": "random", "disturbance": "random"}
 
@@ -313,7 +335,7 @@ def resolve_tables(algo: str, mode: str, raw: dict[str, Any], where: str = "conf
     run = RunConfig.from_table(raw.get("run", {}))
     config = {
         "algo": algo, "mode": mode,
-        "run": dataclasses.asdict(run),
+        "run": run,
         "env": check_env_table({**ENV_DEFAULTS, **raw.get("env", {})}),
         "hyperparams": check_hyperparams(algo, raw.get("hyperparams", {})),
         "policy_kwargs": check_policy_kwargs(algo, raw.get("policy_kwargs", {})),

@@ -55,6 +55,7 @@ from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from agents.algos import actor_parameters, make_model, mean_action
+from agents.config import json_default
 from agents.envs import ConcatVecEnv, make_native_env
 from baselines.policies import BASELINES, make_baseline
 from wmr_gym.validation import check_choice, check_nonnegative, check_positive, check_whole
@@ -206,10 +207,10 @@ class StudentSpace:
 def student_space(config: dict[str, Any], layout_size: int) -> StudentSpace:
     """:raises ValueError: residual mode with a gate (its target is not defined where the gate closes)."""
     run = config["run"]
-    if config["mode"] == "residual" and run["residual_gate"] > 0:
+    if config["mode"] == "residual" and run.residual_gate > 0:
         raise ValueError(f"a distilled student in residual mode needs [run] residual_gate = 0, got "
-                         f"{run['residual_gate']}: where the gate closes no output reaches the teacher's action")
-    return StudentSpace(config["mode"] == "residual", float(run["residual_scale"]), layout_size)
+                         f"{run.residual_gate}: where the gate closes no output reaches the teacher's action")
+    return StudentSpace(config["mode"] == "residual", run.residual_scale, layout_size)
 
 
 # --- collection --------------------------------------------------------------------------------------------------
@@ -486,7 +487,7 @@ def evaluate_expert(config: dict[str, Any], name: str, kwargs: dict[str, Any], s
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
-    path.write_text(json.dumps(data, indent=2, sort_keys=True, default=str) + "\n")
+    path.write_text(json.dumps(data, indent=2, sort_keys=True, default=json_default) + "\n")
 
 
 def train_distilled(config: dict[str, Any], out: str | Path, progress: bool = True) -> Path:

@@ -18,7 +18,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper, VecMonitor, VecNormalize
 
 import wmr_gym  # noqa: F401  (registers WMRTrack-v0)
-from agents.config import MODES
+from agents.config import MODES, RunConfig
 from agents.residual import ResidualWrapper, VecResidualWrapper
 from agents.vec_adapter import make_native_vec_env
 from wmr_gym.rules import ROBUSTNESS_FIELDS
@@ -51,10 +51,10 @@ class CycleSeeds(gym.Wrapper):
         return self.env.reset(seed=next(self._next), options=options)
 
 
-def residual_kwargs(run: dict[str, Any], training: bool = True) -> dict[str, Any]:
+def residual_kwargs(run: RunConfig, training: bool = True) -> dict[str, Any]:
     """The residual wrapper's settings of a ``[run]`` table (no penalty outside training)."""
-    return {"residual_scale": run["residual_scale"], "residual_gate": run.get("residual_gate", 0.0),
-            "residual_penalty": run.get("residual_penalty", 0.0) if training else 0.0}
+    return {"residual_scale": run.residual_scale, "residual_gate": run.residual_gate,
+            "residual_penalty": run.residual_penalty if training else 0.0}
 
 
 def make_env(mode: str, env_kwargs: dict[str, Any], base: str = "adrc-mpc", residual_scale: float = 0.25,
@@ -89,7 +89,7 @@ def make_native_env(config: dict[str, Any], n_envs: int, seed: int, training: bo
     run = config["run"]
     venv: VecEnv = make_native_vec_env(n_envs, **config["env"])
     if config["mode"] == "residual":
-        venv = VecResidualWrapper(venv, base=run["base"], base_kwargs=run.get("base_kwargs") or {},
+        venv = VecResidualWrapper(venv, base=run.base, base_kwargs=run.base_kwargs,
                                   **residual_kwargs(run, training))
     if monitor:
         venv = VecMonitor(venv)
@@ -231,7 +231,7 @@ def make_vec_env(config: dict[str, Any], n_envs: int, seed: int, eval_seeds: Ite
 
     def factory(i: int):
         def make() -> gym.Env:
-            env = make_env(config["mode"], config["env"], run["base"], **residual_kwargs(run, training))
+            env = make_env(config["mode"], config["env"], run.base, **residual_kwargs(run, training))
             if eval_seeds is not None:
                 env = CycleSeeds(env, eval_seeds)
             return Monitor(env, filename=None if monitor_dir is None else f"{monitor_dir}/{i}")
@@ -245,7 +245,7 @@ def make_vec_env(config: dict[str, Any], n_envs: int, seed: int, eval_seeds: Ite
 def evaluation_configs(config: dict[str, Any]) -> list[dict[str, Any]]:
     """The run configuration of each evaluation condition of ``[run] eval_conditions``: ``[env]`` without its
     robustness conditions, then the condition's; the configuration as it is where there are none."""
-    conditions = config["run"].get("eval_conditions") or []
+    conditions = config["run"].eval_conditions
     if not conditions:
         return [config]
     env = {k: v for k, v in config["env"].items() if k not in ROBUSTNESS_FIELDS}
@@ -261,9 +261,7 @@ def make_eval_env(config: dict[str, Any], seeds: Iterable[int]) -> VecEnv:
     cycling through the seeds.
     """
     seeds = list(seeds)
-    # The same default as the training env's (agents.train.build_model): a run saved before vec_env was a key ran
-    # on the dummy path.
-    if config["run"].get("vec_env", "dummy") == "native":
+    if config["run"].vec_env == "native":
         parts = [make_native_env(c, len(seeds), seeds[0], training=False, monitor=False)
                  for c in evaluation_configs(config)]
         venv: VecEnv = VecMonitor(parts[0] if len(parts) == 1 else ConcatVecEnv(parts))
@@ -277,6 +275,6 @@ def make_eval_env(config: dict[str, Any], seeds: Iterable[int]) -> VecEnv:
 def normalize(venv: VecEnv, config: dict[str, Any], training: bool) -> VecNormalize:
     """Wrap ``venv`` in ``VecNormalize`` as the configuration says; evaluation envs never normalize rewards."""
     run = config["run"]
-    return VecNormalize(venv, training=training, norm_obs=bool(run["normalize_obs"]),
-                        norm_reward=bool(run["normalize_reward"]) and training, gamma=config["hyperparams"].get(
+    return VecNormalize(venv, training=training, norm_obs=run.normalize_obs,
+                        norm_reward=run.normalize_reward and training, gamma=config["hyperparams"].get(
                             "gamma", 0.99))

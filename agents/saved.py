@@ -24,6 +24,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.vec_env import VecNormalize
 
 from agents.algos import algo_class
+from agents.config import run_from_saved
 from agents.residual import augment_observation, combine_actions, make_base, residual_gate
 
 WHICH = ("best", "final")
@@ -103,7 +104,7 @@ def load_agent(path: str | Path, which: str = "best", device: str = "cpu") -> Sa
         raise ValueError(f"{str(model_file)!r} cannot be loaded as a {cls.__name__} model "
                          f"({type(exc).__name__}: {_one_line(exc)}); copy it again from the run") from None
     vecnormalize = None
-    if config["run"].get("normalize_obs", False):
+    if config["run"].normalize_obs:
         if not stats.is_file():
             raise ValueError(f"{str(directory)!r} trained with normalized observations but has no {stats.name}; "
                              "copy the VecNormalize statistics saved beside the model")
@@ -145,6 +146,7 @@ def read_run_config(config_file: Path) -> dict[str, Any]:
         raise ValueError(f"{str(config_file)!r}: run must be an object, got {config['run']!r}")
     try:
         algo_class(config["algo"])
+        config["run"] = run_from_saved(config["run"])
     except ValueError as exc:
         raise ValueError(f"{str(config_file)!r}: {exc}") from None
     return config
@@ -181,9 +183,9 @@ class AgentPolicy:
                 self.actor = None  # a policy of another shape: SB3's predict serves it
         run = agent.config["run"]
         self.residual = agent.mode == "residual"
-        self.base = make_base(run["base"], env) if self.residual else None
-        self.residual_scale = float(run.get("residual_scale", 0.0))
-        self.residual_gate = float(run.get("residual_gate", 0.0))
+        self.base = make_base(run.base, env) if self.residual else None
+        self.residual_scale = run.residual_scale
+        self.residual_gate = run.residual_gate
         self.layout = env.unwrapped.observation_layout
         self.clips = 0
 

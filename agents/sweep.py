@@ -14,6 +14,7 @@ are jobs too. Results land in ``<out>/<algo>-<mode>-s<seed>/`` (the runs, as ``w
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 from pathlib import Path
 from typing import Any, Sequence
@@ -35,9 +36,12 @@ def train_job(algo: str, mode: str, seed: int, timesteps: int | None, out: str,
         if table not in ("run", "env", "hyperparams", "policy_kwargs"):
             raise ValueError(f"overrides table {table!r} is not known; valid choices: "
                              "['run', 'env', 'hyperparams', 'policy_kwargs']")
-        config[table].update(entries)
+        if table == "run":
+            config["run"] = dataclasses.replace(config["run"], **entries)
+        else:
+            config[table].update(entries)
     if timesteps is not None:
-        config["run"]["timesteps"] = timesteps
+        config["run"] = dataclasses.replace(config["run"], timesteps=timesteps)
     config.update(seed=seed, device="cpu", init_from=None)
     return str(train(config, out, final_eval=False, progress=False))
 

@@ -39,7 +39,7 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecNormalize
 
 from agents.algos import TeacherRegularizedPPO, algo_class, make_model, zero_init_actor
-from agents.config import ALGOS, DISTILL_ALGOS, MODES, VEC_ENVS, RunConfig, load_config
+from agents.config import ALGOS, DISTILL_ALGOS, MODES, VEC_ENVS, json_default, load_config
 from agents.envs import EVAL_SEEDS, evaluation_configs, make_eval_env, make_native_env, make_vec_env, normalize
 from baselines.policies import BASELINES
 from wmr_gym.disturbances import DISTURBANCES
@@ -117,21 +117,17 @@ def resolve_config(args: argparse.Namespace) -> dict[str, Any]:
     :raises ValueError: a bad override.
     """
     config = load_config(args.algo, args.mode, args.config)
-    run, env = config["run"], config["env"]
-    for key in ("base", "residual_scale", "residual_gate", "residual_penalty", "n_envs", "timesteps", "vec_env"):
-        value = getattr(args, key)
-        if value is not None:
-            run[key] = value
+    env = config["env"]
+    overrides = {key: getattr(args, key) for key in ("base", "residual_scale", "residual_gate", "residual_penalty",
+                                                     "n_envs", "timesteps", "vec_env", "eval_freq")}
     for key in ("scenario", "disturbance"):
         value = getattr(args, key)
         if value is not None:
             env[key] = value
     if args.control_dt is not None:
         env["control_dt"] = args.control_dt
-    if args.eval_freq is not None:
-        run["eval_freq"] = args.eval_freq
     # The typed [run] checks every value again, command-line overrides included.
-    config["run"] = dataclasses.asdict(RunConfig.from_table(run))
+    config["run"] = dataclasses.replace(config["run"], **{k: v for k, v in overrides.items() if v is not None})
     config["seed"] = args.seed
     config["device"] = args.device
     config["init_from"] = args.init_from
@@ -147,7 +143,7 @@ def _versions() -> dict[str, str]:
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
-    path.write_text(json.dumps(data, indent=2, sort_keys=True, default=str) + "\n")
+    path.write_text(json.dumps(data, indent=2, sort_keys=True, default=json_default) + "\n")
 
 
 def _latest_checkpoint(out: Path) -> tuple[Path, int]:
@@ -188,11 +184,11 @@ def build_model(config: dict[str, Any], out: Path, resume: bool) -> tuple[BaseAl
     if resume:
         checkpoint, steps = _latest_checkpoint(out)
     # A resumed run draws new episodes: seeding with the run's seed again would replay its first ones.
-    if run.get("vec_env", "dummy") == "native":
-        venv = make_native_env(config, run["n_envs"], seed + steps)
+    if run.vec_env == "native":
+        venv = make_native_env(config, run.n_envs, seed + steps)
     else:
-        venv = make_vec_env(config, run["n_envs"], seed + steps, monitor_dir=str(out / "monitor"))
-    teacher = float(run.get("teacher_coef", 0.0))
+        venv = make_vec_env(config, run.n_envs, seed + steps, monitor_dir=str(out / "monitor"))
+    teacher = run.teacher_coef
     if teacher > 0 and (config["algo"] != "ppo" or not config.get("init_from") or resume):
         raise ValueError(f"[run] teacher_coef={teacher} pulls PPO toward the policy it starts from: it needs --algo "
                          "ppo and --init-from AGENT_DIR, and a run that does not --resume")
@@ -203,8 +199,8 @@ def build_model(config: dict[str, Any], out: Path, resume: bool) -> tuple[BaseAl
         if config.get("init_from"):
             _initialize_from(model, env, config["init_from"])
             if teacher > 0:
-                model.set_teacher(teacher, int(run.get("teacher_decay_steps", 0)))
-        elif config["mode"] == "residual" and run["zero_init"]:
+                model.set_teacher(teacher, run.teacher_decay_steps)
+        elif config["mode"] == "residual" and run.zero_init:
             zero_init_actor(model)
         return model, env
     stats = out / "checkpoints" / f"rl_model_vecnormalize_{steps}_steps.pkl"
@@ -257,7 +253,7 @@ def _continue_evaluations(evaluation: EvalCallback, log: Path) -> None:
 
 def eval_seeds(config: dict[str, Any]) -> tuple[int, ...]:
     """The training evaluation's seeds: ``eval_episodes`` seeds from 10000 on (the benchmark's are 20000 on)."""
-    return tuple(range(EVAL_SEEDS[0], EVAL_SEEDS[0] + int(config["run"]["eval_episodes"])))
+    return tuple(range(EVAL_SEEDS[0], EVAL_SEEDS[0] + config["run"].eval_episodes))
 
 
 def baseline_levels(config: dict[str, Any], names: Sequence[str] = ("adrc-mpc", "feedforward")) -> dict[str, float]:
@@ -284,21 +280,21 @@ def baseline_levels(config: dict[str, Any], names: Sequence[str] = ("adrc-mpc", 
 def callbacks(config: dict[str, Any], out: Path, total: int, resume: bool = False) -> CallbackList:
     """Progress bar, evaluation on the evaluation seeds (best model kept) and checkpoints."""
     run = config["run"]
-    n_envs = run["n_envs"]
+    n_envs = run.n_envs
     eval_env = normalize(make_eval_env(config, eval_seeds(config)), config, training=False)
     evaluation = SeededEvalCallback(
-        eval_env, n_eval_episodes=run["eval_episodes"] * len(evaluation_configs(config)),
-        eval_freq=max(1, run["eval_freq"] // n_envs),
+        eval_env, n_eval_episodes=run.eval_episodes * len(evaluation_configs(config)),
+        eval_freq=max(1, run.eval_freq // n_envs),
         best_model_save_path=str(out), log_path=str(out / "eval"), deterministic=True, verbose=0,
         callback_on_new_best=SaveVecNormalizeCallback(out / "best_vecnormalize.pkl"))
     if resume:
         evaluation.initial = False
         _continue_evaluations(evaluation, out / "eval" / "evaluations.npz")
     checkpoint = CheckpointCallback(
-        save_freq=max(1, run["checkpoint_freq"] // n_envs), save_path=str(out / "checkpoints"),
+        save_freq=max(1, run.checkpoint_freq // n_envs), save_path=str(out / "checkpoints"),
         save_vecnormalize=True, save_replay_buffer=config["algo"] != "ppo")
     extra: list[BaseCallback] = []
-    warmup = int(run.get("critic_warmup_steps", 0))
+    warmup = run.critic_warmup_steps
     if warmup > 0:
         extra.append(CriticWarmupCallback(warmup))
     return CallbackList([TqdmCallback(total), evaluation, checkpoint, *extra])
@@ -326,9 +322,11 @@ def train(config: dict[str, Any], out: str | Path, resume: bool = False, final_e
 
         config = {**config, "command_line": sys.argv}
         train_distilled(config, out, progress=progress)
-        return _finish(json.loads((out / "config.json").read_text()), out, final_eval, final_suite, summary)
+        from agents.saved import read_run_config
+
+        return _finish(read_run_config(out / "config.json"), out, final_eval, final_suite, summary)
     model, env = build_model(config, out, resume)
-    total = int(config["run"]["timesteps"])
+    total = config["run"].timesteps
     config = {**config, "versions": _versions(), "command_line": sys.argv}
     _write_json(out / "config.json", config)
     (out / "eval").mkdir(parents=True, exist_ok=True)
@@ -377,7 +375,7 @@ def training_summary(config: dict[str, Any], out: Path, final_eval: bool) -> str
     the same episodes, and where everything is."""
     t = config["training"]
     lines = [f"wmr-train: {config['algo']} {config['mode']}"
-             + (f" over {config['run']['base']}" if config["mode"] == "residual" else "")
+             + (f" over {config['run'].base}" if config["mode"] == "residual" else "")
              + f", seed {config.get('seed')}: {t['timesteps']} env steps in {t['wall_time_s']:.1f} s "
              f"({t['steps_per_s']:,.0f} steps/s)"]
     if "last_eval_mean_return" in t:
@@ -386,9 +384,9 @@ def training_summary(config: dict[str, Any], out: Path, final_eval: bool) -> str
         if file.is_file():
             data = json.loads(file.read_text())["mean_return"]
             levels = " (" + ", ".join(f"{k} {v:.4g}" for k, v in data.items()) + " on the same episodes)"
-        conditions = len(config["run"].get("eval_conditions") or [])
+        conditions = len(config["run"].eval_conditions)
         under = f" under each of {conditions} conditions" if conditions else ""
-        episodes = config.get("distill", config["run"])["eval_episodes"]
+        episodes = config["distill"]["eval_episodes"] if "distill" in config else config["run"].eval_episodes
         lines.append(f"  evaluation on {episodes} evaluation seeds{under} (from {EVAL_SEEDS[0]}, "
                      f"not the benchmark's held-out ones): last mean return {t['last_eval_mean_return']:.4g}, best "
                      f"{t['best_eval_mean_return']:.4g}{levels}")
@@ -460,13 +458,13 @@ def main(argv: Sequence[str] | None = None) -> None:
             if config.get("algo") in DISTILL_ALGOS:
                 p.error(f"argument --resume: {str(out)!r} is a {config['algo']} run, which does not resume; train "
                         "it again")
-            if args.timesteps is not None:
-                config["run"]["timesteps"] = args.timesteps
         else:
             config = resolve_config(args)
             out = Path(args.out or f"runs/{args.algo}-{args.mode}")
         if args.timesteps is not None and args.timesteps < 1:
             p.error(f"argument --timesteps: must be >= 1, got {args.timesteps}")
+        if args.resume and args.timesteps is not None:
+            config["run"] = dataclasses.replace(config["run"], timesteps=args.timesteps)
         if args.scenario is not None:
             from wmr_gym.references import SCENARIOS
 

@@ -14,6 +14,7 @@ ADRC+MPC >= 2,500 env steps/s.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import tempfile
 from pathlib import Path
@@ -37,10 +38,11 @@ ROWS = {
 def steps_per_second(algo: str, mode: str, config_file: str | None, steps: int, seed: int,
                      vec_env: str = "native") -> float:
     config = load_config(algo, mode, config_file)
-    run = config["run"]
-    run.update(timesteps=steps, eval_freq=10**9, checkpoint_freq=10**9, critic_warmup_steps=0, vec_env=vec_env)
+    run = dataclasses.replace(config["run"], timesteps=steps, eval_freq=10**9, checkpoint_freq=10**9,
+                              critic_warmup_steps=0, vec_env=vec_env)
     if vec_env == "dummy":
-        run["n_envs"] = min(run["n_envs"], 16)
+        run = dataclasses.replace(run, n_envs=min(run.n_envs, 16))
+    config["run"] = run
     config.update(seed=seed, device="cpu")
     with tempfile.TemporaryDirectory() as out:
         train(config, Path(out), final_eval=False, progress=False, summary=False)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import dataclasses
 import importlib.util
 import json
 from pathlib import Path
@@ -38,8 +39,8 @@ def smoke_config(algo: str, mode: str, timesteps: int = 256) -> dict:
     config = load_config(algo, mode)
     config["hyperparams"].update(SMOKE_HYPERPARAMS[algo])
     config["policy_kwargs"] = {"net_arch": [16, 16]}
-    config["run"].update(base="terminal", n_envs=1, timesteps=timesteps, eval_freq=128, eval_episodes=1,
-                         checkpoint_freq=128)
+    config["run"] = dataclasses.replace(config["run"], base="terminal", n_envs=1, timesteps=timesteps,
+                                        eval_freq=128, eval_episodes=1, checkpoint_freq=128)
     config["env"].update(duration=2.0)
     config.update(seed=0, device="cpu")
     return config
@@ -104,7 +105,7 @@ def test_bad_cli_input_names_the_argument(argv: list[str], needle: str, capsys: 
 @pytest.mark.parametrize("algo", ["ppo", "sac", "td3"])
 def test_zero_residual_is_exactly_the_base_trajectory(algo: str, base: str) -> None:
     config = smoke_config(algo, "residual")
-    config["run"]["base"] = base
+    config["run"] = dataclasses.replace(config["run"], base=base)
     config["env"].update(scenario="circle", disturbance="paper", control_dt=0.01)
     model = make_model(algo, normalize(make_vec_env(config, 1, 0), config, True), config["hyperparams"],
                        config["policy_kwargs"], seed=0)

@@ -3,6 +3,7 @@ against the per-env one, the gated residual, typed configs, the end-of-run summa
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -27,8 +28,8 @@ def tiny(mode: str, base: str = "terminal", n_envs: int = 2, vec_env: str = "nat
     config = load_config("ppo", mode)
     config["hyperparams"].update(n_steps=16, batch_size=32, n_epochs=1)
     config["policy_kwargs"] = {"net_arch": [16, 16]}
-    config["run"].update(base=base, n_envs=n_envs, timesteps=64, eval_freq=32, eval_episodes=2,
-                         checkpoint_freq=10**6, critic_warmup_steps=0, vec_env=vec_env)
+    config["run"] = dataclasses.replace(config["run"], base=base, n_envs=n_envs, timesteps=64, eval_freq=32,
+                                        eval_episodes=2, checkpoint_freq=10**6, critic_warmup_steps=0, vec_env=vec_env)
     config["env"].update(duration=1.0)
     config.update(seed=0, device="cpu")
     return config
@@ -209,7 +210,7 @@ def test_eval_conditions_evaluate_each_condition_on_the_same_seeds(tmp_path: Pat
 
     config = tiny("residual", "terminal")
     config["env"].update(observation_noise=0.02)
-    config["run"]["eval_conditions"] = [{}, {"torque_limit": 2.0}]
+    config["run"] = dataclasses.replace(config["run"], eval_conditions=[{}, {"torque_limit": 2.0}])
     out = train(config, tmp_path / "run", final_eval=False, progress=False, summary=False)
     curve = np.load(out / "eval" / "evaluations.npz")
     assert curve["results"].shape[1] == 4  # 2 episodes under each of 2 conditions

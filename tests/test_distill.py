@@ -27,7 +27,7 @@ from agents.distill import (  # noqa: E402
     load_rollouts,
     loss_weights,
 )
-from agents.saved import load_agent  # noqa: E402
+from agents.saved import load_agent, read_run_config  # noqa: E402
 from baselines.policies import make_baseline  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -92,7 +92,7 @@ def test_dagger_through_the_command_line_writes_the_agent_layout(dagger_run: Pat
 
 
 def test_the_distilled_agent_reloads_and_reproduces_its_recorded_evaluation(dagger_run: Path) -> None:
-    config = json.loads((dagger_run / "config.json").read_text())
+    config = read_run_config(dagger_run / "config.json")
     best = config["distill"]["best_round"]
     agent = load_agent(dagger_run)  # the best model
     assert agent.config["algo"] == "dagger" and agent.mode == "residual"
@@ -180,7 +180,7 @@ def test_fine_tuning_starts_exactly_at_the_distilled_policy(dagger_run: Path, tm
     x = student.vecnormalize.normalize_obs(obs).astype(np.float32)
     np.testing.assert_array_equal(model.predict(x, deterministic=True)[0],
                                   student.model.predict(x, deterministic=True)[0])
-    model.num_timesteps = config["run"]["teacher_decay_steps"] // 2
+    model.num_timesteps = config["run"].teacher_decay_steps // 2
     assert model.current_teacher_coef() == pytest.approx(0.5)
     env.close()
 
