@@ -24,7 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any, Sequence
 
 import numpy as np
@@ -93,6 +93,51 @@ def record_checks(directory: Path) -> dict[str, float]:
     return returns
 
 
+#: The keys of a run's ``config.json`` that hold paths, which :func:`shipped_config` records repository-neutral.
+PATH_KEYS = ("config_file", "init_from")
+
+
+def neutral_path(path: str) -> str:
+    """A path as a shipped file records it, naming no machine: a config file or a shipped agent of the repository
+    from ``agents/configs/`` or ``agents/models/`` on; else an absolute path, or one through a ``runs`` directory
+    or ``..``, by its last two components (a run's family and seed directory: ``runs/b1/ppo-command/seed0`` and
+    ``/home/me/wmrtrack/runs/distill/dagger-mpc/seed0`` give ``ppo-command/seed0`` and ``dagger-mpc/seed0``;
+    ``runs/ppo-residual`` gives ``ppo-residual``); anything else (a relative path, a word, a number) as it is."""
+    for kept in ("agents/configs/", "agents/models/"):
+        if kept in path:
+            return kept + path.split(kept, 1)[1]
+    parts = PurePosixPath(path).parts
+    if not (path.startswith("/") or "runs" in parts or ".." in parts):
+        return path
+    tail = [p for p in parts if p not in ("/", ".", "..")][-2:]
+    if tail and tail[0] == "runs":
+        tail = tail[1:]
+    return "/".join(tail)
+
+
+def neutral_argument(argument: str) -> str:
+    """A command-line argument with its path, if any (``--out runs/x/seed0``'s value, ``--out=runs/x/seed0``),
+    reduced by :func:`neutral_path`."""
+    if argument.startswith("-") and "=" in argument:
+        option, value = argument.split("=", 1)
+        return f"{option}={neutral_path(value)}"
+    return neutral_path(argument)
+
+
+def shipped_config(config: dict[str, Any], run: str | Path, model: str) -> dict[str, Any]:
+    """The ``config.json`` a shipped copy of ``run`` holds: ``config`` with ``shipped_from`` (the run as
+    ``<family>/<seed dir>`` and the model file it was copied from) and its paths (the command line's arguments and
+    :data:`PATH_KEYS`) reduced by :func:`neutral_path`, so that it names no machine's directories."""
+    out = dict(config)
+    if isinstance(out.get("command_line"), list):
+        out["command_line"] = [neutral_argument(a) if isinstance(a, str) else a for a in out["command_line"]]
+    for key in PATH_KEYS:
+        if isinstance(out.get(key), str):
+            out[key] = neutral_path(out[key])
+    out["shipped_from"] = {"run": neutral_path(str(Path(run).resolve())), "model": model}
+    return out
+
+
 def ship_run(run_dir: str | Path, name: str, which: str = "best", models_dir: str | Path = MODELS_DIR) -> Path:
     """Copy the ``which`` model of ``run_dir`` (with its statistics, config, learning curve and summaries) to
     ``models_dir/name``.
@@ -112,7 +157,7 @@ def ship_run(run_dir: str | Path, name: str, which: str = "best", models_dir: st
     save_without_optimizer_state(model, dest / "model.zip", config["algo"])
     if stats.is_file():
         shutil.copy2(stats, dest / "vecnormalize.pkl")
-    config["shipped_from"] = {"run": str(run), "model": model.name}
+    config = shipped_config(config, run, model.name)
     (dest / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
     for file in ("evaluations.npz", "baselines.json"):
         if (run / "eval" / file).is_file():

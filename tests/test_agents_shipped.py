@@ -18,6 +18,7 @@ from agents.ship import (  # noqa: E402
     family_readme,
     main as ship_main,  # noqa: E402
     record_checks,
+    shipped_config,
 )
 
 RUNS = sorted(p.parent for p in MODELS_DIR.glob("*/*/recorded.json"))
@@ -92,3 +93,32 @@ def test_ship_cli_rejects_seed_choice_for_one_run(tmp_path: Path, capsys: pytest
     with pytest.raises(SystemExit):
         ship_main([str(run), "x", "--skip-untrained"])
     assert "--seeds and --skip-untrained choose among the seed runs" in capsys.readouterr().err
+
+
+def test_a_shipped_config_names_no_local_path(tmp_path: Path) -> None:
+    """The run, the command line's paths, the config file and the agent it started from, each repository-neutral;
+    every other key as it was."""
+    run = tmp_path / "runs" / "distill" / "ppo-from-dagger" / "seed0"
+    config = {
+        "algo": "ppo", "seed": 0, "training": {"timesteps": 10},
+        "command_line": ["/home/me/wmrtrack/agents/train.py", "--config", "/home/me/wmrtrack/agents/configs/x.toml",
+                         "--init-from", "/home/me/wmrtrack/runs/distill/dagger-mpc/seed0", "--seed", "0",
+                         "--out", str(run), "--base=runs/b2/ppo-residual-mpc/seed1", "--timesteps", "-1"],
+        "config_file": "/home/me/wmrtrack/agents/configs/x.toml",
+        "init_from": "/home/me/wmrtrack/runs/distill/dagger-mpc/seed0",
+    }
+    shipped = shipped_config(config, run, "best_model.zip")
+    assert shipped["shipped_from"] == {"run": "ppo-from-dagger/seed0", "model": "best_model.zip"}
+    assert shipped["command_line"] == ["agents/train.py", "--config", "agents/configs/x.toml", "--init-from",
+                                       "dagger-mpc/seed0", "--seed", "0", "--out", "ppo-from-dagger/seed0",
+                                       "--base=ppo-residual-mpc/seed1", "--timesteps", "-1"]
+    assert shipped["config_file"] == "agents/configs/x.toml" and shipped["init_from"] == "dagger-mpc/seed0"
+    assert {k: v for k, v in shipped.items() if k not in ("command_line", "config_file", "init_from",
+                                                          "shipped_from")} == {"algo": "ppo", "seed": 0,
+                                                                               "training": {"timesteps": 10}}
+    assert config["init_from"].startswith("/home/") and "shipped_from" not in config  # the input is untouched
+    # A single run under runs/, a relative path of the repository and a missing init_from.
+    shipped = shipped_config({"init_from": None, "command_line": ["--base", "agents/models/dagger-mpc/seed0"]},
+                             tmp_path / "runs" / "ppo-residual", "final_model.zip")
+    assert shipped["shipped_from"]["run"] == "ppo-residual" and shipped["init_from"] is None
+    assert shipped["command_line"] == ["--base", "agents/models/dagger-mpc/seed0"]

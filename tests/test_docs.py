@@ -115,14 +115,21 @@ def test_env_tables_fail_on_drift():
 
 
 def test_no_history_talk():
-    """The repository speaks of the software, not of its making (CHANGELOG.md and the model cards hold history)."""
+    """The repository speaks of the software, not of its making (CHANGELOG.md and the model cards hold history),
+    and the shipped agents' config.json files name no local path."""
     files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True).stdout.split()
     pattern = re.compile(r"\bsessions?\b|\bissue \d|\bissue.s\b|\btoday\b|this (\d-core )?machine|fast state|slow state"
                          r"|former default",
                          re.I)
+    # A shipped agent's config.json names no machine's directory: no absolute path, no local runs/ directory.
+    local_path = re.compile(r'"/|(?<![\w-])runs/')
     hits = []
     for name in files:
         path = ROOT / name
+        if name.startswith("agents/models/") and name.endswith("/config.json") and path.is_file():
+            hits += [f"{name}:{n}: {line.strip()[:100]}" for n, line in enumerate(path.read_text().splitlines(), 1)
+                     if local_path.search(line)]
+            continue
         if path.suffix not in (".py", ".md", ".toml", ".yml", ".yaml", ".cff", ".txt", "") or not path.is_file():
             continue
         if name.startswith("agents/models/") and path.suffix != ".md":
