@@ -1,11 +1,11 @@
 """A numba-compiled :func:`wmr_gym.plant.advance` for the built-in servos and disturbances, in both envs.
 
-Why it exists: with numpy arrays, one control step of 256 robots in :func:`~wmr_gym.plant.advance` costs about
-740 us (about 100 numpy operations per inner step, each a Python call and a pass over 256 floats, times 10 inner
-steps), which held the native vector env at 250,000-290,000 env-steps/s. One compiled loop over robots and inner
-steps does the same arithmetic in about 230 us. Measured with ``benchmarks/env_throughput.py`` on the 2-core
-reference machine (ADRC servo, paper disturbance, 256 robots, medians of several runs): 268,000 env-steps/s on
-numpy, 624,000 (585,000-640,000) with this kernel.
+Why it exists: with numpy arrays, one control step of 256 robots in :func:`~wmr_gym.plant.advance` is about 100
+numpy operations per inner step, each a Python call and a pass over 256 floats, times 10 inner steps. One compiled
+loop over robots and inner steps does the same arithmetic in about a third of the time, and the native vector env
+(ADRC servo, paper disturbance, 256 robots) steps about 2.3x as fast as on numpy (``benchmarks/env_throughput.py``
+measures both paths; the Speed page, ``docs/speed.md``, gives the compiled path's rates as ratios to a reference
+workload, written by ``make bench``).
 
 The plant's options (:mod:`wmr_gym.plant`: per-lane true plant parameters, wheel torque limits, servo noise) are
 the kernel's too, with the same arithmetic in the same order; off, the kernel does exactly what it did without
@@ -19,9 +19,10 @@ disturbance map, the exact pose step of (1)), :mod:`wmr_gym.servo` (ESO (12)-(13
 state, the disturbance at the inner step's start, forward Euler on (7) and on the servo, the pose step at the
 mean of the old and new velocity. Results match the numpy path to rounding (about 1e-15 relative).
 
-The single env runs the same kernel for its one robot (:class:`OneRobotPlant`): its interpreted inner loop cost
-about 45 us of its 75 us a control step (the Python calls of about 60 small functions, not their arithmetic),
-the compiled call about 10 us, so the env steps 2.5-3x faster (``benchmarks/env_throughput.py``).
+The single env runs the same kernel for its one robot (:class:`OneRobotPlant`): interpreted, its inner loop is
+about three fifths of a control step's time (the Python calls of about 60 small functions, not their arithmetic);
+the compiled call takes under a quarter of that, so the env steps 2.5-3x as fast as on Python floats
+(``benchmarks/env_throughput.py``).
 
 numba is optional (``pip install wmrtrack[fast]``): without it :data:`AVAILABLE` is False and the vector env
 steps with :func:`~wmr_gym.plant.advance` on numpy arrays, the single env on floats. The kernel is compiled on first
