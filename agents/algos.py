@@ -9,6 +9,7 @@ import torch
 from stable_baselines3 import PPO, SAC, TD3
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.noise import NormalActionNoise
+from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
 
@@ -125,6 +126,20 @@ def actor_parameters(policy: Any) -> list[nn.Parameter]:
             *policy.pi_features_extractor.parameters()]
 
 
+class FrozenRunningMeanStd(RunningMeanStd):
+    """Observation statistics that ``VecNormalize`` no longer updates: a fine-tuned student and its teacher must
+    see the observation normalized as in distillation (drifting statistics move both away from what was taught)."""
+
+    @classmethod
+    def of(cls, rms: RunningMeanStd) -> FrozenRunningMeanStd:
+        frozen = cls(shape=rms.mean.shape)
+        frozen.mean, frozen.var, frozen.count = rms.mean.copy(), rms.var.copy(), rms.count
+        return frozen
+
+    def update(self, arr: np.ndarray) -> None:
+        return None
+
+
 class TeacherRegularizedPPO(PPO):
     """PPO that, after every update, pulls the actor's mean action toward a frozen teacher's on the rollout's
     observations: ``coef * ||mu(o) - mu_teacher(o)||^2`` minimized for ``n_epochs`` passes of ``batch_size``
@@ -135,7 +150,9 @@ class TeacherRegularizedPPO(PPO):
     sigma^2)``, so this is a cloning term toward the teacher, kept out of PPO's clipped objective so that PPO's
     own statistics (its ratio, its clip fraction) stay what they are. The teacher is a copy of the policy when
     :meth:`set_teacher` is called (after ``--init-from``: the distilled student), so fine-tuning starts at the
-    teacher and may leave it as the term fades. Saved and loaded as a plain PPO model (the teacher is not saved).
+    teacher and may leave it as the term fades; ``agents.train`` then freezes the observation statistics
+    (:class:`FrozenRunningMeanStd`), which student and teacher share. Saved and loaded as a plain PPO model (the
+    teacher is not saved).
     """
 
     teacher: Any = None

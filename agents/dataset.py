@@ -10,7 +10,9 @@ round's the student's), ``rewards``, ``terminations``, ``truncations``, and ``in
 label of each observation (``T + 1`` rows, the last NaN: the state after the final step is not labelled). An
 episode a round cut short (its robot ran out of steps) ends one step early, truncated, so that every transition
 has its next observation. The reference scores are the feed-forward's mean return (minimum) and ADRC+MPC's (maximum)
-on the run's evaluation episodes, so ``minari.get_normalized_score`` is the benchmark's normalized score.
+on the run's evaluation episodes (seeds 10000 on): ``minari.get_normalized_score`` of a mean return is then 0 at
+the feed-forward's level and 1 at ADRC+MPC's on those episodes (the benchmark's normalized score is per episode,
+on its own held-out ones).
 """
 
 from __future__ import annotations

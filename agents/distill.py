@@ -127,9 +127,10 @@ class DistillConfig:
         self.expert = check_choice("[distill] expert", self.expert, list(BASELINES))
         if not isinstance(self.expert_kwargs, dict):
             raise ValueError(f"[distill] expert_kwargs must be a table, got {self.expert_kwargs!r}")
-        self.rounds = check_whole("[distill] rounds", self.rounds, low=0, high=100)
+        # The bounds keep every robot's collection seed its own (COLLECTION_SEED's strides of 1000 and 10000).
+        self.rounds = check_whole("[distill] rounds", self.rounds, low=0, high=9)
         for name in ("first_round_envs", "round_envs"):
-            setattr(self, name, check_whole(f"[distill] {name}", getattr(self, name), low=1, high=4096))
+            setattr(self, name, check_whole(f"[distill] {name}", getattr(self, name), low=1, high=1000))
         self.round_steps = check_whole("[distill] round_steps", self.round_steps, low=1, high=1_000_000)
         for name in ("wide_start_share", "expert_share"):
             setattr(self, name, check_nonnegative(f"[distill] {name}", getattr(self, name), high=1.0))
@@ -383,7 +384,7 @@ def observation_statistics(obs: np.ndarray) -> RunningMeanStd:
     return rms
 
 
-def loss_weights(obs: np.ndarray, size: int, kind: str, scale: float) -> np.ndarray:
+def loss_weights(obs: np.ndarray, kind: str, scale: float) -> np.ndarray:
     """Per-state weights of the loss, mean 1 (see the module docstring)."""
     if kind == "uniform":
         return np.ones(len(obs), dtype=np.float32)
@@ -559,7 +560,7 @@ def train_distilled(config: dict[str, Any], out: str | Path, progress: bool = Tr
             vecnormalize.obs_rms = observation_statistics(inputs)
         x = vecnormalize.normalize_obs(inputs).astype(np.float32)
         y = space.from_env(inputs, labels)
-        w = loss_weights(np.concatenate([r.obs for r in data]), layout.size, cfg.loss_weight, cfg.loss_weight_scale)
+        w = loss_weights(np.concatenate([r.obs for r in data]), cfg.loss_weight, cfg.loss_weight_scale)
         t0 = time.perf_counter()
         loss, updates = fit(policy, x, y, w, cfg.first_epochs if k == 0 else cfg.round_epochs, cfg.batch_size,
                             cfg.learning_rate, rng, writer, step0=1000 * k, progress=progress)

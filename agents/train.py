@@ -38,7 +38,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Check
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecNormalize
 
-from agents.algos import TeacherRegularizedPPO, algo_class, make_model, zero_init_actor
+from agents.algos import FrozenRunningMeanStd, TeacherRegularizedPPO, algo_class, make_model, zero_init_actor
 from agents.config import ALGOS, DISTILL_ALGOS, MODES, VEC_ENVS, json_default, load_config
 from agents.envs import EVAL_SEEDS, evaluation_configs, make_eval_env, make_native_env, make_vec_env, normalize
 from baselines.policies import BASELINES
@@ -111,11 +111,22 @@ class CriticWarmupCallback(BaseCallback):
         return True
 
 
+#: Flags that ``--algo bc`` and ``--algo dagger`` cannot honour.
+_DISTILL_IGNORES = ("n_envs", "timesteps", "vec_env", "eval_freq", "residual_penalty", "init_from")
+
+
 def resolve_config(args: argparse.Namespace) -> dict[str, Any]:
     """The shipped (or ``--config``) configuration with the command line's overrides applied.
 
     :raises ValueError: a bad override.
     """
+    if args.algo in DISTILL_ALGOS:
+        # A distillation's sizes are its [distill] table's (robots and steps a round, evaluation episodes); these
+        # flags would be ignored, so they are refused.
+        given = [f"--{name.replace('_', '-')}" for name in _DISTILL_IGNORES if getattr(args, name) is not None]
+        if given:
+            raise ValueError(f"--algo {args.algo} takes its sizes from the config's [distill] table; "
+                             f"{', '.join(given)} do not apply (edit [distill] in a --config file)")
     config = load_config(args.algo, args.mode, args.config)
     env = config["env"]
     overrides = {key: getattr(args, key) for key in ("base", "residual_scale", "residual_gate", "residual_penalty",
@@ -198,8 +209,15 @@ def build_model(config: dict[str, Any], out: Path, resume: bool) -> tuple[BaseAl
                            config["device"], str(out / "tb"), cls=TeacherRegularizedPPO if teacher > 0 else None)
         if config.get("init_from"):
             _initialize_from(model, env, config["init_from"])
+            log_std = config["policy_kwargs"].get("log_std_init")
+            if log_std is not None and hasattr(model.policy, "log_std"):
+                # The exploration noise is this run's: a student distilled to a few thousandths of the teacher's
+                # action is drowned by the noise it was built with.
+                with torch.no_grad():
+                    model.policy.log_std.fill_(float(log_std))
             if teacher > 0:
                 model.set_teacher(teacher, run.teacher_decay_steps)
+                env.obs_rms = FrozenRunningMeanStd.of(env.obs_rms)
         elif config["mode"] == "residual" and run.zero_init:
             zero_init_actor(model)
         return model, env
