@@ -17,9 +17,11 @@ run: $(STAMP)
 	$(VENV)/bin/wmr-benchmark --out results/agents
 	$(VENV)/bin/python -m agents.report --models results/agents --readme ''
 
-# Lint and type check first, then the tests (.pre-commit-config.yaml runs the same checks on a commit).
+# Lint and type check first, then the tests (.pre-commit-config.yaml runs the same checks on a commit). Every extra
+# is installed here, so WMRTRACK_REQUIRE_EXTRAS=1 fails a test of an extra (the strict docs build, the Minari
+# export) that would otherwise skip for want of it.
 test: $(STAMP) lint
-	$(VENV)/bin/python -m pytest -n 2
+	WMRTRACK_REQUIRE_EXTRAS=1 $(VENV)/bin/python -m pytest -n 2
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

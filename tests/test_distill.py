@@ -238,7 +238,8 @@ def test_agent_policy_runs_the_numpy_actor_and_matches_sb3(dagger_run: Path) -> 
 
 
 def test_the_minari_export_reads_back(dagger_run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    minari = pytest.importorskip("minari", reason="the Minari export needs the optional 'dataset' extra")
+    from conftest import require_or_skip
+    minari = require_or_skip("minari", "the Minari export needs the optional 'dataset' extra")
     from agents.dataset import episodes, export_minari
 
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import require_or_skip
 
 ROOT = Path(__file__).resolve().parent.parent
 README = ROOT / "README.md"
@@ -30,11 +31,11 @@ def _header_and_widths(text: str) -> tuple[str, set[int]]:
 
 # --- the site and the README -----------------------------------------------------------------------------------
 
-@pytest.mark.skipif(importlib.util.find_spec("mkdocs") is None or importlib.util.find_spec("material") is None
-                    or importlib.util.find_spec("mkdocstrings") is None,
-                    reason="the docs extra is not installed (pip install -e '.[docs]'); make test installs it")
 def test_site_builds_strictly(tmp_path):
-    """`mkdocs build --strict`: a broken link, a missing page or include, or a drifted environment table fails."""
+    """`mkdocs build --strict`: a broken link, a missing page or include, or a drifted environment table fails.
+    Skipped where the docs extra is missing, except under `make test` (WMRTRACK_REQUIRE_EXTRAS=1), where it fails."""
+    for module in ("mkdocs", "material", "mkdocstrings"):
+        require_or_skip(module, "the docs extra is not installed (pip install -e '.[docs]'); make test installs it")
     env = {**os.environ, "NO_MKDOCS_2_WARNING": "1", "MPLBACKEND": "Agg"}
     result = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path)],
                             cwd=ROOT, capture_output=True, text=True, timeout=600, env=env)
