@@ -43,7 +43,7 @@ BASELINE = "adrc-mpc"
 PAPER_GROUP = "paper"
 #: Headline table's header, which :func:`headline_markdown` writes and the tests check.
 HEADLINE_HEADER = ("| policy | seeds | held-out cost / ADRC+MPC's, IQM [95 % CI] | P(better than ADRC+MPC) [95 % CI] "
-                   "| worst episode's cost ratio | compute per step [ms] |")
+                   "| worst episode's cost ratio | compute per step [ms] | normalized score, IQM |")
 INCLUDE = re.compile(r"(<!-- include: (?P<path>[^ ]+?) -->\n)(?P<body>.*?)(<!-- end include -->)", re.S)
 
 
@@ -131,7 +131,7 @@ def headline_rows(statistics: Sequence[dict[str, Any]], episodes: Sequence[dict[
         worst = max((float(e["cost_ratio"]) for e in episodes if e["family"] == family and e["scenario"] in labels),
                     default=math.nan)
         rows.append({"policy": family, "seeds": int(s["runs"]), "episodes": int(s["episodes"]),
-                     "cost_ratio": intervals[family], "worst": worst,
+                     "cost_ratio": intervals[family], "worst": worst, "score": s["iqm"],
                      "p_better": (s["p_improvement"], s["p_improvement_low"], s["p_improvement_high"]),
                      "compute_ms": float(np.median(compute[family])) if compute[family] else math.nan})
     return rows
@@ -146,18 +146,22 @@ def _interval(values: tuple[float, float, float], fmt: str) -> str:
 
 def headline_markdown(rows: Sequence[dict[str, Any]]) -> str:
     """The headline table: every policy's held-out cost ratio to ADRC+MPC, P(better) and compute per step."""
-    lines = [HEADLINE_HEADER, "|---|---|---|---|---|---|"]
+    lines = [HEADLINE_HEADER, "|---|---|---|---|---|---|---|"]
     for r in rows:
         reference = r["policy"] == BASELINE
         ratio = "1 (the reference)" if reference else _interval(r["cost_ratio"], ".4f")
         better = "-" if reference else _interval(r["p_better"], ".2f")
         worst = "-" if reference else f"{r['worst']:.4f}"
-        lines.append(f"| `{r['policy']}` | {r['seeds']} | {ratio} | {better} | {worst} | {r['compute_ms']:.2f} |")
+        score = f"{r['score']:.4f}" if isinstance(r["score"], float) and math.isfinite(r["score"]) else \
+            "n/a: feed-forward not worse"
+        lines.append(f"| `{r['policy']}` | {r['seeds']} | {ratio} | {better} | {worst} | {r['compute_ms']:.2f} | "
+                     f"{score} |")
     n = rows[0]["episodes"] if rows else 0
     lines += ["", f"Held-out: {n} random references with random disturbances (seeds never used in training or model "
               "selection), at the paper's h = 0.01 s; the interval is over seeds x episodes, and a deterministic "
               "baseline is one run. Compute: the median over the policy's episodes of each episode's median wall "
-              "time per control step, the whole controller (a residual's base included)."]
+              "time per control step, the whole controller (a residual's base included). Normalized score: 0 = the "
+              "feed-forward, 1 = ADRC+MPC on the same episode."]
     return "\n".join(lines) + "\n"
 
 
@@ -165,7 +169,12 @@ def model_card_scores(family: str, statistics: Sequence[dict[str, Any]],
                       episodes: Sequence[dict[str, Any]]) -> str:
     """A family's held-out scores for its model card: per scenario group, the normalized score's IQM [CI],
     P(better) [CI], the share of seed x episode pairs above ADRC+MPC, the IQM cost ratio and the worst episode's
-    cost ratio."""
+    cost ratio (over the episodes that have one). As in the benchmark's statistics table
+    (:func:`agents.statistics.statistics_markdown`), a group without a scored episode says
+    :data:`agents.statistics.NO_SCORE` instead of a number, a statistic that does not exist says why, and the
+    episodes without a score are counted beside the ones with."""
+    from agents.statistics import NO_SCORE, _number, has_score
+
     lines = ["| group | seeds x episodes | normalized score, IQM [95 % CI] | P(better than ADRC+MPC) [95 % CI] | "
              "above 1 | IQM cost ratio | worst episode's cost ratio |", "|---|---|---|---|---|---|---|"]
     for s in statistics:
@@ -173,12 +182,20 @@ def model_card_scores(family: str, statistics: Sequence[dict[str, Any]],
             continue
         labels = ({s["group"]} if s["group"] != PAPER_GROUP else
                   {e["scenario"] for e in episodes if e["family"] == BASELINE} - {g["group"] for g in statistics})
-        worst = max((float(e["cost_ratio"]) for e in episodes if e["family"] == family and e["scenario"] in labels),
-                    default=math.nan)
-        lines.append(f"| {s['group']} | {s['runs']} x {s['episodes']} | "
-                     f"{_interval((s['iqm'], s['ci_low'], s['ci_high']), '.6f')} | "
-                     f"{_interval((s['p_improvement'], s['p_improvement_low'], s['p_improvement_high']), '.2f')} | "
-                     f"{100 * s['share_better']:.0f} % | {s['cost_ratio_iqm']:.4f} | {worst:.4f} |")
+        own = [e for e in episodes if e["family"] == family and e["scenario"] in labels]
+        ratios = [float(e["cost_ratio"]) for e in own if has_score(e["cost_ratio"])]
+        worst = (f"{max(ratios):.4f}" if ratios else
+                 "n/a: adrc-mpc's cost is 0 on every episode" if own else "n/a: no episode")
+        unscored = int(s.get("unscored_episodes") or 0)
+        size = f"{s['runs']} x {s['episodes']}" + (f" (+{unscored} without a score)" if unscored else "")
+        if not has_score(s["iqm"]):
+            cells = [NO_SCORE] * 3 + [_number(s["cost_ratio_iqm"], ".4f", "n/a: no episode with a score")]
+        else:
+            cells = [_interval((s["iqm"], s["ci_low"], s["ci_high"]), ".6f"),
+                     _interval((s["p_improvement"], s["p_improvement_low"], s["p_improvement_high"]), ".2f"),
+                     f"{100 * s['share_better']:.0f} %" + (" of those with a score" if unscored else ""),
+                     _number(s["cost_ratio_iqm"], ".4f", "n/a: adrc-mpc's cost is 0 on an episode")]
+        lines.append(f"| {s['group']} | {size} | " + " | ".join(cells) + f" | {worst} |")
     return "\n".join(lines) + "\n"
 
 
