@@ -565,6 +565,39 @@ def test_a_group_without_a_scored_episode_says_why_in_every_cell() -> None:
     assert "nan" not in text.lower() and text.count(NO_SCORE) == 3 * 5 + 3
 
 
+def test_a_model_card_of_a_group_without_a_score_says_why() -> None:
+    """The model card's scores (agents.report) in the benchmark tables' wording: no score, no cost ratio, both read
+    back from a CSV file as NaN, and never a bare nan."""
+    from agents.report import model_card_scores
+    from agents.statistics import NO_SCORE, add_scores, group_statistics
+
+    # The feed-forward is never worse than ADRC+MPC: no episode has a score; the cost ratios exist (3/2, 0.5/1).
+    rows = _rows({"adrc-mpc": [2.0, 1.0], "feedforward": [1.0, 1.0], "agent": [3.0, 0.5]})
+    add_scores(rows)
+    table, _ = group_statistics(rows, {"random": ["random"]}, reps=50)
+    text = model_card_scores("agent", table, rows)
+    assert "| random | 1 x 0 (+2 without a score) | " + " | ".join([NO_SCORE] * 3) + \
+        " | n/a: no episode with a score | 1.5000 |" in text, text
+    # As agents.report reads statistics.csv and benchmark-episodes.csv back: NaN for every missing number.
+    nan = float("nan")
+    statistics = [{"group": "random", "policy": "agent", "runs": 1, "episodes": 0, "iqm": nan, "ci_low": nan,
+                   "ci_high": nan, "p_improvement": nan, "p_improvement_low": nan, "p_improvement_high": nan,
+                   "share_better": nan, "cost_ratio_iqm": nan}]
+    episodes = [{"family": "agent", "scenario": "random", "cost_ratio": nan}]
+    text = model_card_scores("agent", statistics, episodes)
+    assert "| random | 1 x 0 | " + " | ".join([NO_SCORE] * 3) + " | n/a: no episode with a score | " \
+        "n/a: adrc-mpc's cost is 0 on every episode |" in text, text
+    assert "n/a: no episode |" in model_card_scores("agent", statistics, [])
+    # A score, but ADRC+MPC's cost is 0 on the episode: no cost ratio.
+    statistics[0].update(episodes=1, iqm=0.5, ci_low=0.5, ci_high=0.5, p_improvement=1.0, p_improvement_low=1.0,
+                         p_improvement_high=1.0, share_better=0.0)
+    text = model_card_scores("agent", statistics, episodes)
+    assert "| random | 1 x 1 | 0.500000 | 1.00 | 0 % | n/a: adrc-mpc's cost is 0 on an episode | " \
+        "n/a: adrc-mpc's cost is 0 on every episode |" in text, text
+    for case in (statistics, table):
+        assert "nan" not in model_card_scores("agent", case, episodes + rows).lower()
+
+
 def test_the_benchmark_on_a_cut_episode_prints_no_bare_nan(tmp_path, capsys) -> None:
     """``wmr-benchmark --duration 0.5``: on the circle the feed-forward is not worse than ADRC+MPC over half a
     second, so that episode has no score; every table says so instead of printing nan."""
