@@ -43,7 +43,7 @@ BASELINE = "adrc-mpc"
 PAPER_GROUP = "paper"
 #: Headline table's header, which :func:`headline_markdown` writes and the tests check.
 HEADLINE_HEADER = ("| policy | seeds | held-out cost / ADRC+MPC's, IQM [95 % CI] | P(better than ADRC+MPC) [95 % CI] "
-                   "| worst episode's cost ratio | compute per step [ms] |")
+                   "| worst episode's cost ratio | compute per step [ms] | normalized score, IQM |")
 INCLUDE = re.compile(r"(<!-- include: (?P<path>[^ ]+?) -->\n)(?P<body>.*?)(<!-- end include -->)", re.S)
 
 
@@ -131,7 +131,7 @@ def headline_rows(statistics: Sequence[dict[str, Any]], episodes: Sequence[dict[
         worst = max((float(e["cost_ratio"]) for e in episodes if e["family"] == family and e["scenario"] in labels),
                     default=math.nan)
         rows.append({"policy": family, "seeds": int(s["runs"]), "episodes": int(s["episodes"]),
-                     "cost_ratio": intervals[family], "worst": worst,
+                     "cost_ratio": intervals[family], "worst": worst, "score": s["iqm"],
                      "p_better": (s["p_improvement"], s["p_improvement_low"], s["p_improvement_high"]),
                      "compute_ms": float(np.median(compute[family])) if compute[family] else math.nan})
     return rows
@@ -146,18 +146,22 @@ def _interval(values: tuple[float, float, float], fmt: str) -> str:
 
 def headline_markdown(rows: Sequence[dict[str, Any]]) -> str:
     """The headline table: every policy's held-out cost ratio to ADRC+MPC, P(better) and compute per step."""
-    lines = [HEADLINE_HEADER, "|---|---|---|---|---|---|"]
+    lines = [HEADLINE_HEADER, "|---|---|---|---|---|---|---|"]
     for r in rows:
         reference = r["policy"] == BASELINE
         ratio = "1 (the reference)" if reference else _interval(r["cost_ratio"], ".4f")
         better = "-" if reference else _interval(r["p_better"], ".2f")
         worst = "-" if reference else f"{r['worst']:.4f}"
-        lines.append(f"| `{r['policy']}` | {r['seeds']} | {ratio} | {better} | {worst} | {r['compute_ms']:.2f} |")
+        score = f"{r['score']:.4f}" if isinstance(r["score"], float) and math.isfinite(r["score"]) else \
+            "n/a: feed-forward not worse"
+        lines.append(f"| `{r['policy']}` | {r['seeds']} | {ratio} | {better} | {worst} | {r['compute_ms']:.2f} | "
+                     f"{score} |")
     n = rows[0]["episodes"] if rows else 0
     lines += ["", f"Held-out: {n} random references with random disturbances (seeds never used in training or model "
               "selection), at the paper's h = 0.01 s; the interval is over seeds x episodes, and a deterministic "
               "baseline is one run. Compute: the median over the policy's episodes of each episode's median wall "
-              "time per control step, the whole controller (a residual's base included)."]
+              "time per control step, the whole controller (a residual's base included). Normalized score: 0 = the "
+              "feed-forward, 1 = ADRC+MPC on the same episode."]
     return "\n".join(lines) + "\n"
 
 
