@@ -141,7 +141,7 @@ class RunConfig:
 
 #: Defaults of ``[run]`` for settings a file leaves out.
 RUN_DEFAULTS: dict[str, Any] = dataclasses.asdict(RunConfig())
-#: What a saved ``config.json`` without the field ran with, where that is not today's default: a run saved before
+#: What a saved ``config.json`` without the field ran with, where that is not the current default: a run saved before
 #: ``vec_env`` existed trained on SB3's DummyVecEnv.
 SAVED_DEFAULTS: dict[str, Any] = {"vec_env": "dummy"}
 
