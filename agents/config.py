@@ -5,7 +5,9 @@ A file has ``algo``, ``mode`` and the tables ``[run]`` (wrapper, normalization a
 :class:`RunConfig`), ``[env]`` (the training env's ``gym.make`` kwargs), ``[hyperparams]`` (the SB3 algorithm's
 constructor arguments) and ``[policy_kwargs]``. Every table is checked: an unknown key anywhere (``n_env = 4`` in
 ``[run]``, a misspelt env kwarg, a hyperparameter the algorithm does not take) is a ``ValueError`` naming the key
-and the valid ones, and every ``[run]`` value is checked by :mod:`wmr_gym.validation`.
+and the valid ones; every ``[run]`` value is checked by :mod:`wmr_gym.validation`, and every ``[hyperparams]``
+and ``[policy_kwargs]`` value against the algorithm's constructor and its ``MlpPolicy`` (:func:`check_hyperparams`,
+:func:`check_policy_kwargs`), before anything is built.
 
 :func:`load_config` returns the configuration as a dict of its tables, ``"run"`` the :class:`RunConfig` itself (read
 its fields as attributes; change them with ``dataclasses.replace``, which checks them again). A run's
@@ -297,16 +299,65 @@ def _describe_type(annotation: Any) -> str:
     return f"a Python {getattr(annotation, '__name__', annotation)} object (not in a config file)"
 
 
-def check_policy_kwargs(algo: str, table: dict[str, Any]) -> dict[str, Any]:
-    """:raises ValueError: a key the algorithm's ``MlpPolicy`` does not take, naming the valid ones."""
-    from agents.algos import algo_class
+#: The networks a ``net_arch`` table of ``[policy_kwargs]`` sizes: PPO's actor and value function (a distilled
+#: student is PPO's policy), the off-policy algorithms' actor and Q-functions.
+NET_ARCH_KEYS = {"ppo": ("pi", "vf"), "bc": ("pi", "vf"), "dagger": ("pi", "vf"), "sac": ("pi", "qf"),
+                 "td3": ("pi", "qf"), "tqc": ("pi", "qf")}
 
-    policy = algo_class(algo).policy_aliases["MlpPolicy"]
-    valid = sorted(set(inspect.signature(policy.__init__).parameters)
-                   - {"self", "observation_space", "action_space", "lr_schedule"})
+
+def _layer_sizes(value: Any) -> bool:
+    """Whether ``value`` is a list of hidden-layer sizes (whole numbers >= 1)."""
+    return isinstance(value, list) and all(isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in value)
+
+
+def _net_arch_ok(algo: str, value: Any) -> bool:
+    """Whether ``value`` is a ``net_arch`` SB3 builds for ``algo``: a list of layer sizes, or a table of one per
+    network (PPO: ``pi`` and ``vf``, either left out for none; off-policy: both ``pi`` and ``qf``)."""
+    if not isinstance(value, dict):
+        return _layer_sizes(value)
+    keys = NET_ARCH_KEYS[algo]
+    needed = set(keys) if keys[1] == "qf" else set()  # SB3's off-policy policies assert both; PPO's default each
+    return needed <= set(value) <= set(keys) and all(_layer_sizes(v) for v in value.values())
+
+
+def check_policy_kwargs(algo: str, table: dict[str, Any]) -> dict[str, Any]:
+    """Check ``[policy_kwargs]`` against the algorithm's ``MlpPolicy``: its keys, and each value (so a bad value is
+    refused before anything is built, not deep inside SB3): ``net_arch`` a list of layer sizes or a table of one per
+    network (:data:`NET_ARCH_KEYS`), ``activation_fn`` a name of :data:`agents.algos._ACTIVATIONS`, a number finite,
+    a count (``n_critics``, ``n_quantiles``) at least 1, and every other value of the type the policy's signature
+    annotates (``ortho_init`` true or false, ``optimizer_kwargs`` a table, a class not at all: not in a config file).
+
+    :raises ValueError: a key the policy does not take, naming the valid ones; a bad value, naming the key and what
+        it takes.
+    """
+    import math
+
+    from agents.algos import _ACTIVATIONS, algo_class
+
+    name = f"{algo_class(algo).__name__}'s MlpPolicy"
+    parameters = inspect.signature(algo_class(algo).policy_aliases["MlpPolicy"].__init__).parameters
+    valid = sorted(set(parameters) - {"self", "observation_space", "action_space", "lr_schedule"})
     unknown = sorted(set(table) - set(valid))
     if unknown:
         raise ValueError(f"[policy_kwargs] has unknown key(s) {unknown} for {algo}'s MlpPolicy; valid keys: {valid}")
+    for key, value in table.items():
+        annotation = parameters[key].annotation
+        if key == "net_arch":
+            pi, other = NET_ARCH_KEYS[algo]
+            ok, takes = _net_arch_ok(algo, value), (
+                f"a list of layer sizes (whole numbers >= 1, e.g. [64, 64]) or a table {{{pi} = [...], "
+                f"{other} = [...]}}")
+        elif key == "activation_fn":
+            ok, takes = isinstance(value, str) and value in _ACTIVATIONS, f"one of {list(_ACTIVATIONS)}"
+        elif annotation is float:
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            takes = "a finite number"
+        elif annotation is int:
+            ok, takes = isinstance(value, int) and not isinstance(value, bool) and value >= 1, "a whole number >= 1"
+        else:
+            ok, takes = _accepts(annotation, value) is not False, _describe_type(annotation)
+        if not ok:
+            raise ValueError(f"[policy_kwargs] {key} = {value!r} is not valid for {name}: it takes {takes}")
     return copy.deepcopy(table)
 
 
@@ -328,7 +379,7 @@ def resolve_tables(algo: str, mode: str, raw: dict[str, Any], where: str = "conf
     unknown = sorted(set(raw) - set(TOP_LEVEL_KEYS))
     if unknown:
         raise ValueError(f"{where} has unknown top-level key(s) {unknown}; valid: algo, mode, [run], [env], "
-                         "[hyperparams], [policy_kwargs]")
+                         f"[hyperparams], [policy_kwargs], [distill] (--algo {' or '.join(DISTILL_ALGOS)})")
     for key in ("run", "env", "hyperparams", "policy_kwargs"):
         if not isinstance(raw.get(key, {}), dict):
             raise ValueError(f"{where}: [{key}] must be a table, got {raw[key]!r}")
@@ -361,19 +412,21 @@ def load_config(algo: str, mode: str, path: str | Path | None = None) -> dict[st
         a bad value in any table.
     """
     file = Path(path) if path is not None else config_path(algo, mode)
+    where = f"config file {str(file)!r}"
     if not file.is_file():
-        raise ValueError(f"config file {str(file)!r} does not exist; pass --config with a TOML file or use one of "
+        raise ValueError(f"{where} does not exist; pass --config with a TOML file or use one of "
                          f"{sorted(p.name for p in CONFIG_DIR.glob('*.toml'))}")
     try:
         raw = tomllib.loads(file.read_text())
     except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"config file {str(file)!r} is not valid TOML: {exc}") from exc
+        raise ValueError(f"{where} is not valid TOML: {exc}") from exc
     for key, want in (("algo", algo), ("mode", mode)):
         if raw.get(key, want) != want:
-            raise ValueError(f"config file {str(file)!r} is for {key}={raw[key]!r}, not {want!r}")
+            raise ValueError(f"{where} is for {key}={raw[key]!r}, not {want!r}")
     try:
-        config = resolve_tables(algo, mode, raw, f"config file {str(file)!r}")
-    except ValueError as exc:
-        raise ValueError(f"config file {str(file)!r}: {exc}") from exc
+        config = resolve_tables(algo, mode, raw, where)
+    except ValueError as exc:  # the file named once: some of resolve_tables' messages start with it
+        message = str(exc)
+        raise ValueError(message if message.startswith(where) else f"{where}: {message}") from exc
     config["config_file"] = str(file)
     return config

@@ -407,14 +407,17 @@ def test_robot_randomization_may_not_draw_outside_the_parameters_range() -> None
 # --- configs and saved agents, through the command line ---------------------------------------------------------
 
 
-def _config_with(tmp_path: Path, algo: str, lines: dict[str, str]) -> Path:
-    """The shipped ``<algo>-command.toml`` with ``[hyperparams]`` entries replaced or added."""
+def _config_with(tmp_path: Path, algo: str, lines: dict[str, str], table: str = "hyperparams") -> Path:
+    """The shipped ``<algo>-command.toml`` with entries of ``[table]`` replaced or added."""
     from agents.config import config_path
 
     text = config_path(algo, "command").read_text().splitlines()
-    start = text.index("[hyperparams]")
+    if f"[{table}]" not in text:
+        text += ["", f"[{table}]"]
+    start = text.index(f"[{table}]")
+    end = next((i for i, line in enumerate(text) if i > start and line.startswith("[")), len(text))
     for key, value in lines.items():
-        found = [i for i, line in enumerate(text) if i > start and line.split("=")[0].strip() == key]
+        found = [i for i, line in enumerate(text) if start < i < end and line.split("=")[0].strip() == key]
         if found:
             text[found[0]] = f"{key} = {value}"
         else:
@@ -467,6 +470,62 @@ def test_a_value_sb3_refuses_is_one_error_line_with_status_2(tmp_path, capsys) -
     assert "Traceback" not in err
     assert "error: PPO refused the run's [hyperparams] or [policy_kwargs]: `batch_size` must be greater than 1" \
         in err.strip().splitlines()[-1]
+
+
+def _train_error(tmp_path: Path, capsys: pytest.CaptureFixture, algo: str, config: Path) -> str:
+    """wmr-train's last line of error on ``config``, after checking it exits with status 2, without a traceback
+    and before anything is built."""
+    from agents.train import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["--algo", algo, "--mode", "command", "--config", str(config), "--out", str(tmp_path / "run"),
+              "--timesteps", "64", "--no-progress", "--no-final-eval"])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and not (tmp_path / "run").exists()
+    line = err.strip().splitlines()[-1]
+    assert line.startswith("wmr-train: error: ") and line.count(str(config)) == 1, line  # the file named once
+    return line
+
+
+@pytest.mark.parametrize("algo, key, value, takes", [
+    ("ppo", "net_arch", "3", r"a list of layer sizes \(whole numbers >= 1, e.g. \[64, 64\]\) or a table "
+                             r"\{pi = \[...\], vf = \[...\]\}"),
+    ("ppo", "net_arch", "[64, 0]", "a list of layer sizes"),
+    ("ppo", "net_arch", "{ pi = [64], qf = [64] }",
+     r"a list of layer sizes .* or a table \{pi = \[...\], vf = \[...\]\}"),
+    ("sac", "net_arch", "{ pi = [64] }", r"a list of layer sizes .* or a table \{pi = \[...\], qf = \[...\]\}"),
+    ("ppo", "log_std_init", "nan", "a finite number"),
+    ("ppo", "log_std_init", '"big"', "a finite number"),
+    ("ppo", "ortho_init", "1", "true or false"),
+    ("ppo", "activation_fn", '"swish"', r"one of \['tanh', 'relu', 'elu', 'leaky_relu'\]"),
+    ("sac", "n_critics", "0", "a whole number >= 1"),
+    ("ppo", "optimizer_kwargs", "3", "a table"),
+    ("ppo", "optimizer_class", '"Adam"', r"a Python class \(not in a config file\)"),
+])
+def test_a_policy_kwarg_of_the_wrong_kind_is_one_error_line_with_status_2(tmp_path, capsys, algo, key, value,
+                                                                          takes) -> None:
+    pytest.importorskip("stable_baselines3")
+    import re
+
+    line = _train_error(tmp_path, capsys, algo, _config_with(tmp_path, algo, {key: value}, "policy_kwargs"))
+    assert re.fullmatch(rf"wmr-train: error: config file '[^']*': \[policy_kwargs\] {key} = .* is not valid for "
+                        rf"{algo.upper()}'s MlpPolicy: it takes {takes}.*", line), line
+
+
+def test_the_config_file_is_named_once_and_the_top_level_keys_include_distill(tmp_path, capsys) -> None:
+    pytest.importorskip("stable_baselines3")
+    file = tmp_path / "bad.toml"
+    file.write_text('algo = "ppo"\nmode = "command"\n[distil]\nrounds = 2\n')
+    line = _train_error(tmp_path, capsys, "ppo", file)
+    assert line == (f"wmr-train: error: config file {str(file)!r} has unknown top-level key(s) ['distil']; valid: "
+                    "algo, mode, [run], [env], [hyperparams], [policy_kwargs], [distill] (--algo bc or dagger)")
+    file.write_text('algo = "ppo"\nmode = "command"\npolicy_kwargs = 3\n')
+    assert _train_error(tmp_path, capsys, "ppo", file) == \
+        f"wmr-train: error: config file {str(file)!r}: [policy_kwargs] must be a table, got 3"
+    file.write_text('algo = "ppo"\nmode = "command"\n[run]\nn_env = 4\n')
+    assert _train_error(tmp_path, capsys, "ppo", file).startswith(
+        f"wmr-train: error: config file {str(file)!r}: [run] has unknown key(s) ['n_env']; valid keys: ")
 
 
 def test_train_freq_as_a_toml_list_reaches_sb3_as_its_tuple() -> None:
