@@ -255,7 +255,7 @@ def test_num_envs_beyond_the_memory_ceiling_is_refused_at_once(num_envs, kwargs)
     import wmr_gym  # noqa: F401
 
     start = time.perf_counter()
-    with pytest.raises(ValueError, match=rf"^num_envs={num_envs} .*GB.* above the limit of 1.07 GB"):
+    with pytest.raises(ValueError, match=rf"^num_envs={num_envs} .* [\d.]+ GiB .*above the limit of 1 GiB; "):
         gym.make_vec("WMRTrack-v0", num_envs=num_envs, vectorization_mode="vector_entry_point",
                      **{"scenario": "circle", **kwargs})
     assert time.perf_counter() - start < 1.0
@@ -265,7 +265,7 @@ def test_num_envs_beyond_the_memory_ceiling_is_refused_at_once(num_envs, kwargs)
                                     {"preview_steps": 300, "action_delay": 4}])
 def test_the_ceiling_says_how_many_lanes_fit_and_that_many_do(kwargs) -> None:
     """The message's largest num_envs passes the check and one more does not (the check alone: the arithmetic,
-    not 1 GB of arrays)."""
+    not 1 GiB of arrays)."""
     import re
 
     from wmr_gym import rules

@@ -121,7 +121,7 @@ def test_sizes_and_rates_have_ceilings_named_in_the_error(kwargs, name, limit):
 
 
 def test_vector_env_refuses_reference_tables_beyond_a_gigabyte():
-    with pytest.raises(ValueError, match=r"num_envs=512 .* GB of reference tables, above the limit"):
+    with pytest.raises(ValueError, match=r"num_envs=512 .* GiB of reference tables, above the limit of 1 GiB; "):
         WMRTrackVectorEnv(num_envs=512, scenario="random", duration=900.0)
     # Lanes of a deterministic scenario share one table, so many lanes of a long one fit.
     WMRTrackVectorEnv(num_envs=512, scenario="double_lane_change", duration=900.0)

@@ -64,11 +64,11 @@ ACTION_MODES = ("normalized", "velocity")
 VELOCITY_BOUND = 10.0
 
 # Ceilings on the size and rate arguments, so that no argument makes ``gym.make`` or ``reset`` of one robot
-# allocate more than about 1 GB or take more than about a second (tabulating a reference costs 4-7 us a row
+# allocate more than about 1 GiB or take more than about a second (tabulating a reference costs 4-7 us a row
 # here). A vector env of a random scenario tabulates one reference per lane, so its reset takes num_envs times
 # as long (about 10 ms a lane at the default 20 s).
 #: Rows of one reference table (control steps of the episode plus its preview): 100,000 rows are 1,000 s at
-#: the paper's ``h = 0.01`` (10,000 s at 0.1) and take about 0.5 s and 0.15 GB to tabulate here.
+#: the paper's ``h = 0.01`` (10,000 s at 0.1) and take about 0.5 s and 0.14 GiB to tabulate.
 MAX_REFERENCE_ROWS = 100_000
 #: Preview points of the observation.
 MAX_PREVIEW_STEPS = 1_000
@@ -77,7 +77,7 @@ MAX_SUBSTEPS = 1_000
 #: Bytes the reference tables of one env may take (the vector env holds one table per distinct reference).
 MAX_TABLE_BYTES = 1 << 30
 #: Bytes a vector env may allocate in all (its lanes' state, reference and observation arrays; see
-#: :func:`vector_env_bytes`), the same 1 GB as the reference tables alone.
+#: :func:`vector_env_bytes`), the same 1 GiB as the reference tables alone.
 MAX_VECTOR_BYTES = 1 << 30
 #: Largest ``max_tracking_error`` [m] and start noise [m]: far beyond any robot's workspace, and small enough
 #: that the early-end penalty ``max(P) e_max^2`` per second stays a finite float.
@@ -309,7 +309,7 @@ def make_settings(render_modes: Sequence[str], config: EnvConfig | None = None, 
     preview_reach = preview_steps * preview_stride
     check_ceiling("duration" if ratio > preview_reach else "preview_dt", ratio + preview_reach, MAX_REFERENCE_ROWS,
                   f"reference table rows at control_dt={control_dt:g} (with the preview)",
-                  f"about {5e-6 * ratio:.3g} s and {ratio * (80 + 8 * preview_steps) / 1e9:.3g} GB to tabulate at "
+                  f"about {5e-6 * ratio:.3g} s and {ratio * (80 + 8 * preview_steps) / 2**30:.3g} GiB to tabulate at "
                   "each reset; a longer control_dt tabulates fewer rows")
     steps = round(ratio)
     if steps < 1 or abs(ratio - steps) > 2e-7 * max(1.0, ratio):
@@ -423,8 +423,8 @@ def check_table_memory(settings: EnvSettings, tables: int, name: str = "num_envs
     if total > MAX_TABLE_BYTES:
         raise ValueError(f"{name}={tables} with duration={settings.duration:g} s, control_dt={settings.control_dt:g} "
                          f"and preview_steps={settings.observation_layout.preview_steps} would hold "
-                         f"{total / 1e9:.3g} GB of reference tables, above the limit of "
-                         f"{MAX_TABLE_BYTES / 1e9:.3g} GB; "
+                         f"{total / 2**30:.3g} GiB of reference tables, above the limit of "
+                         f"{MAX_TABLE_BYTES / 2**30:g} GiB; "
                          "use fewer envs, a shorter duration or a coarser control_dt")
 
 
@@ -477,8 +477,8 @@ def check_vector_memory(settings: EnvSettings, num_envs: int, shared_table: bool
     total = vector_env_bytes(settings, num_envs, shared_table)
     if total > MAX_VECTOR_BYTES:
         fits = max_num_envs(settings, shared_table)
-        raise ValueError(f"num_envs={num_envs} would allocate about {total / 1e9:.3g} GB of state, reference and "
-                         f"observation arrays, above the limit of {MAX_VECTOR_BYTES / 1e9:.3g} GB; with these "
+        raise ValueError(f"num_envs={num_envs} would allocate about {total / 2**30:.3g} GiB of state, reference and "
+                         f"observation arrays, above the limit of {MAX_VECTOR_BYTES / 2**30:g} GiB; with these "
                          f"arguments at most num_envs={fits:,} fit")
 
 

@@ -224,7 +224,7 @@ def check_ceiling(name: str, count: float, limit: int, what: str, cost: str) -> 
     """Refuse a size or rate argument that would make ``count`` exceed ``limit``.
 
     :param what: what is counted (``"reference table rows"``).
-    :param cost: the memory or time it would have taken, as a user reads it (``"12 GB"``).
+    :param cost: the memory or time it would have taken, as a user reads it (``"12 GiB"``).
     :raises ValueError: naming ``name``, the limit and the cost.
     """
     if count > limit:
