@@ -149,7 +149,9 @@ def test_distill_config_refuses_bad_values() -> None:
     with pytest.raises(ValueError, match="bc is round 0 alone"):
         DistillConfig.from_table({"rounds": 2}, "bc")
     with pytest.raises(ValueError, match="max_labels"):
-        DistillConfig.from_table({"round_steps": 100_000, "rounds": 10, "round_envs": 100}, "dagger")
+        DistillConfig.from_table({"round_steps": 100_000, "rounds": 9, "round_envs": 100}, "dagger")
+    with pytest.raises(ValueError, match="rounds"):
+        DistillConfig.from_table({"rounds": 10}, "dagger")
     with pytest.raises(ValueError, match="expert"):
         DistillConfig.from_table({"expert": "mpc"}, "dagger")
     with pytest.raises(ValueError, match="wide_start"):
@@ -159,9 +161,9 @@ def test_distill_config_refuses_bad_values() -> None:
 def test_the_error_weight_is_heavier_near_the_reference() -> None:
     obs = np.zeros((3, 10), np.float32)
     obs[:, 0] = [0.0, 0.5, 3.0]
-    w = loss_weights(obs, 10, "error", 0.2)
+    w = loss_weights(obs, "error", 0.2)
     assert w.mean() == pytest.approx(1.0) and w[0] > w[1] > w[2]
-    assert np.all(loss_weights(obs, 10, "uniform", 0.2) == 1)
+    assert np.all(loss_weights(obs, "uniform", 0.2) == 1)
 
 
 def test_fine_tuning_starts_exactly_at_the_distilled_policy(dagger_run: Path, tmp_path: Path) -> None:
@@ -182,6 +184,11 @@ def test_fine_tuning_starts_exactly_at_the_distilled_policy(dagger_run: Path, tm
                                   student.model.predict(x, deterministic=True)[0])
     model.num_timesteps = config["run"].teacher_decay_steps // 2
     assert model.current_teacher_coef() == pytest.approx(0.5)
+    # The run's exploration noise, and the student's observation statistics, frozen (its teacher shares them).
+    assert float(model.policy.log_std[0]) == pytest.approx(config["policy_kwargs"]["log_std_init"])
+    mean = env.obs_rms.mean.copy()
+    env.obs_rms.update(obs.astype(np.float64) * 5 + 3)
+    np.testing.assert_array_equal(env.obs_rms.mean, mean)
     env.close()
 
 
@@ -297,6 +304,83 @@ def test_the_taught_table_is_what_its_command_writes(tmp_path: Path) -> None:
     families = {e["family"] for e in read_csv(find_file(MODELS_DIR, "episodes"))} - set(BASELINE_FAMILIES)
     rows = [line for line in text.splitlines() if line.startswith("| `")]
     assert {r.split("`")[1] for r in rows} == families
-    assert all(r.count("|") == 13 for r in rows)
-    assert write_taught(MODELS_DIR, tmp_path / "again" if (tmp_path / "again").mkdir() is None else None,
-                        reps=200).read_text().splitlines()[2] == text.splitlines()[2]
+    assert all(r.count("|") == 14 for r in rows)
+    (tmp_path / "again").mkdir()
+    again = write_taught(MODELS_DIR, tmp_path / "again", reps=200).read_text().splitlines()
+    assert again[:3] == text.splitlines()[:3] and len(again) == len(text.splitlines())
+
+
+class _StubExpert:
+    """A teacher whose warm answer is fixed and whose cold answer (one observation, episode_start=True) is
+    another: the cold re-solve of a suspect label must replace it where the two differ."""
+
+    def __init__(self, warm: float, cold: float) -> None:
+        self.warm, self.cold, self.cold_calls = warm, cold, 0
+        self.restarts: list[np.ndarray] = []
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        obs = np.asarray(obs)
+        if obs.ndim == 1:
+            self.cold_calls += 1
+            return np.full(2, self.cold, np.float32), state
+        self.restarts.append(np.asarray(episode_start, dtype=bool).copy())
+        return np.full((len(obs), 2), self.warm, np.float32), state
+
+
+class _StubStudent:
+    def __init__(self, value: float) -> None:
+        self.value = value
+
+    def act(self, obs):
+        return np.full((len(obs), 2), self.value, np.float32)
+
+
+@pytest.mark.parametrize("cold, relabelled", [(0.5, True), (0.02, False)])
+def test_a_suspect_label_is_solved_cold_and_replaced_where_the_solutions_differ(tmp_path: Path, cold: float,
+                                                                                 relabelled: bool) -> None:
+    from agents.envs import make_native_env
+
+    config = {**load_config("dagger", "residual", tiny_config(tmp_path)), "mode": "command"}
+    venv = make_native_env(config, 2, 5, training=False, monitor=False)
+    expert = _StubExpert(warm=0.0, cold=cold)
+    space = StudentSpace(False, 1.0, _vector_env(venv).observation_layout.size)
+    # The student's action (0.3) differs from the warm label (0) by more than the threshold: every state is checked.
+    data = collect(venv, expert, 4, space, np.random.default_rng(0), student=_StubStudent(0.3), cold_expert=expert,
+                   relabel_threshold=0.1)
+    assert data.checked == 8 == expert.cold_calls
+    assert data.relabelled == (8 if relabelled else 0)
+    np.testing.assert_allclose(data.label, cold if relabelled else 0.0)
+    np.testing.assert_allclose(data.action, 0.3)  # the student drives
+    # A replaced label restarts that robot's teacher cold at the next step.
+    assert all(r.all() for r in expert.restarts[1:]) == relabelled
+    venv.close()
+
+
+def test_the_teacher_term_pulls_the_actor_back_toward_the_teacher() -> None:
+    import torch
+
+    from agents.algos import TeacherRegularizedPPO, mean_action
+    from agents.envs import make_native_env, normalize
+
+    config = load_config("ppo", "command")
+    config["env"]["duration"] = 0.5
+    gaps = {}
+    for coef in (0.0, 5.0):
+        venv = normalize(make_native_env(config, 2, 0, training=True, monitor=False), config, training=True)
+        model = TeacherRegularizedPPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=10,
+                                      learning_rate=0.02, seed=0, policy_kwargs={"net_arch": [16, 16]})
+        model.set_teacher(coef)
+        with torch.no_grad():  # move the actor away from its teacher
+            model.policy.action_net.bias.add_(0.5)
+        model.learn(64)
+        obs = torch.as_tensor(model.rollout_buffer.observations.reshape(-1, venv.observation_space.shape[0]))
+        with torch.no_grad():
+            gaps[coef] = (mean_action(model.policy, obs) - mean_action(model.teacher, obs)).abs().mean().item()
+        venv.close()
+    assert gaps[5.0] < 0.5 * gaps[0.0], gaps
+
+
+def test_distillation_refuses_the_flags_it_cannot_honour() -> None:
+    for flags in (["--timesteps", "1000"], ["--n-envs", "4"], ["--init-from", "x"]):
+        result = train_cli("--algo", "dagger", *flags, "--out", "/tmp/never-written")
+        assert result.returncode == 2 and flags[0] in result.stderr and "[distill]" in result.stderr
