@@ -69,7 +69,8 @@ def make_model(algo: str, env: VecEnv, hyperparams: dict[str, Any], policy_kwarg
         return cls("MlpPolicy", env, policy_kwargs=_policy_kwargs(policy_kwargs), seed=seed, device=device,
                    tensorboard_log=tensorboard_log, verbose=0, **params)
     except TypeError as exc:
-        raise ValueError(f"a [hyperparams] entry is not an argument of {cls.__name__}: {exc}") from exc
+        raise ValueError(f"a [hyperparams] or [policy_kwargs] entry is not an argument of {cls.__name__} or its "
+                         f"MlpPolicy: {exc}") from exc
     except (AssertionError, ValueError) as exc:
         # SB3 checks some values by assert (PPO's batch_size > 1) or on use (SAC's ent_coef "auto_<number>"):
         # still a config error of one line, not a traceback.

@@ -151,7 +151,7 @@ def headline_markdown(rows: Sequence[dict[str, Any]]) -> str:
         reference = r["policy"] == BASELINE
         ratio = "1 (the reference)" if reference else _interval(r["cost_ratio"], ".4f")
         better = "-" if reference else _interval(r["p_better"], ".2f")
-        worst = "-" if reference else f"{r['worst']:.4f}"
+        worst = "-" if reference else (f"{r['worst']:.4f}" if math.isfinite(r["worst"]) else "n/a: no cost ratio")
         score = f"{r['score']:.4f}" if isinstance(r["score"], float) and math.isfinite(r["score"]) else \
             "n/a: feed-forward not worse"
         lines.append(f"| `{r['policy']}` | {r['seeds']} | {ratio} | {better} | {worst} | {r['compute_ms']:.2f} | "
