@@ -45,9 +45,16 @@ def _policy_kwargs(raw: dict[str, Any]) -> dict[str, Any]:
     return kwargs
 
 
-def make_model(algo: str, env: VecEnv, hyperparams: dict[str, Any], policy_kwargs: dict[str, Any], seed: int,
-               device: str = "cpu", tensorboard_log: str | None = None,
-               cls: type[BaseAlgorithm] | None = None) -> BaseAlgorithm:
+def make_model(
+    algo: str,
+    env: VecEnv,
+    hyperparams: dict[str, Any],
+    policy_kwargs: dict[str, Any],
+    seed: int,
+    device: str = "cpu",
+    tensorboard_log: str | None = None,
+    cls: type[BaseAlgorithm] | None = None,
+) -> BaseAlgorithm:
     """A fresh SB3 model with an ``MlpPolicy``.
 
     :param algo: ``ppo``, ``sac``, ``td3`` or ``tqc``.
@@ -66,16 +73,27 @@ def make_model(algo: str, env: VecEnv, hyperparams: dict[str, Any], policy_kwarg
         params["action_noise"] = NormalActionNoise(np.zeros(dim), float(sigma) * np.ones(dim))
     cls = cls or algo_class(algo)
     try:
-        return cls("MlpPolicy", env, policy_kwargs=_policy_kwargs(policy_kwargs), seed=seed, device=device,
-                   tensorboard_log=tensorboard_log, verbose=0, **params)
+        return cls(
+            "MlpPolicy",
+            env,
+            policy_kwargs=_policy_kwargs(policy_kwargs),
+            seed=seed,
+            device=device,
+            tensorboard_log=tensorboard_log,
+            verbose=0,
+            **params,
+        )
     except TypeError as exc:
-        raise ValueError(f"a [hyperparams] or [policy_kwargs] entry is not an argument of {cls.__name__} or its "
-                         f"MlpPolicy: {exc}") from exc
+        raise ValueError(
+            f"a [hyperparams] or [policy_kwargs] entry is not an argument of {cls.__name__} or its MlpPolicy: {exc}"
+        ) from exc
     except (AssertionError, ValueError) as exc:
         # SB3 checks some values by assert (PPO's batch_size > 1) or on use (SAC's ent_coef "auto_<number>"):
         # still a config error of one line, not a traceback.
-        raise ValueError(f"{cls.__name__} refused the run's [hyperparams] or [policy_kwargs]: "
-                         f"{' '.join(str(exc).split()) or type(exc).__name__}") from None
+        raise ValueError(
+            f"{cls.__name__} refused the run's [hyperparams] or [policy_kwargs]: "
+            f"{' '.join(str(exc).split()) or type(exc).__name__}"
+        ) from None
 
 
 def _last_linear(module: nn.Module) -> nn.Linear:
@@ -123,8 +141,11 @@ def mean_action(policy: Any, obs: torch.Tensor) -> torch.Tensor:
 
 def actor_parameters(policy: Any) -> list[nn.Parameter]:
     """The parameters of an ``ActorCriticPolicy``'s deterministic action: the actor's MLP and its output layer."""
-    return [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters(),
-            *policy.pi_features_extractor.parameters()]
+    return [
+        *policy.mlp_extractor.policy_net.parameters(),
+        *policy.action_net.parameters(),
+        *policy.pi_features_extractor.parameters(),
+    ]
 
 
 class FrozenRunningMeanStd(RunningMeanStd):
@@ -184,8 +205,9 @@ class TeacherRegularizedPPO(PPO):
         self.logger.record("train/teacher_coef", coef)
         if coef <= 0.0:
             return
-        obs = torch.as_tensor(self.rollout_buffer.observations.reshape(-1, *self.observation_space.shape),
-                              device=self.device).float()
+        obs = torch.as_tensor(
+            self.rollout_buffer.observations.reshape(-1, *self.observation_space.shape), device=self.device
+        ).float()
         with torch.no_grad():
             target = mean_action(self.teacher, obs)
         self.policy.set_training_mode(True)
@@ -193,7 +215,7 @@ class TeacherRegularizedPPO(PPO):
         for _ in range(self.n_epochs):
             order = torch.randperm(len(obs), device=self.device)
             for start in range(0, len(obs), self.batch_size):
-                idx = order[start:start + self.batch_size]
+                idx = order[start : start + self.batch_size]
                 err = mean_action(self.policy, obs[idx]) - target[idx]
                 loss = coef * (err * err).sum(dim=1).mean()
                 self.policy.optimizer.zero_grad()

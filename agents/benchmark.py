@@ -58,8 +58,9 @@ SUITES = ("default", "paper", "random", "tiny", "robustness")
 MODELS_DIR = Path(__file__).parent / "models"
 
 
-def default_suite(duration: float | None = None, random_seeds: Sequence[int] = HELD_OUT_SEEDS,
-                  paper: bool = True, random: bool = True) -> list[SuiteItem]:
+def default_suite(
+    duration: float | None = None, random_seeds: Sequence[int] = HELD_OUT_SEEDS, paper: bool = True, random: bool = True
+) -> list[SuiteItem]:
     """The paper scenarios and the held-out random references.
 
     :param duration: cut every episode to this many seconds (smoke runs); None: each scenario's own.
@@ -90,8 +91,10 @@ def named_suite(name: str, duration: float | None = None, seeds: Sequence[int] |
         return default_suite(duration, random_seeds, paper=False)
     if name == "tiny":
         d = 1.0 if duration is None else duration
-        return [SuiteItem("circle", "circle", "paper", (0,), {"duration": d}),
-                SuiteItem("random (held out)", "random", "random", random_seeds[:2], {"duration": d})]
+        return [
+            SuiteItem("circle", "circle", "paper", (0,), {"duration": d}),
+            SuiteItem("random (held out)", "random", "random", random_seeds[:2], {"duration": d}),
+        ]
     raise ValueError(f"suite={name!r} is not known; valid choices: {list(SUITES)}")
 
 
@@ -111,8 +114,9 @@ def evaluate(spec: PolicySpec, item: SuiteItem) -> tuple[list[dict[str, Any]], l
     return rows, trajectories
 
 
-def evaluate_job(source: str, item: SuiteItem, family: str | None = None, run: str | None = None,
-                 keep: str = "first") -> tuple[list[dict[str, Any]], list[Trajectory]]:
+def evaluate_job(
+    source: str, item: SuiteItem, family: str | None = None, run: str | None = None, keep: str = "first"
+) -> tuple[list[dict[str, Any]], list[Trajectory]]:
     """:func:`evaluate` as a picklable job for :func:`agents.parallel.run_tasks`: the policy is rebuilt from its
     source in the worker, and only the first seed's trajectory (for the figures; ``keep="all"``: every one)
     travels back."""
@@ -127,8 +131,9 @@ def expand_policies(policies: Sequence[str | Path | PolicySpec]) -> list[PolicyS
     """Specs of every policy: a directory of seed directories (``<family>/seed<k>/config.json``) becomes one spec
     per seed, of family ``<family>``; ``adrc-mpc`` and ``feedforward`` are added when missing (the normalized
     score needs them)."""
-    specs = [p if isinstance(p, PolicySpec) else PolicySpec(p, family, run)
-             for p, family, run in expand_sources(policies)]
+    specs = [
+        p if isinstance(p, PolicySpec) else PolicySpec(p, family, run) for p, family, run in expand_sources(policies)
+    ]
     names = {s.name for s in specs}
     for required in (TRIVIAL, BASELINE):
         if required not in names:
@@ -138,13 +143,22 @@ def expand_policies(policies: Sequence[str | Path | PolicySpec]) -> list[PolicyS
 
 #: The table's columns: (metric, header, format).
 TABLE_COLUMNS = (
-    ("score", "normalized score", ".6f"), ("return", "return", ".5g"),
+    ("score", "normalized score", ".6f"),
+    ("return", "return", ".5g"),
     ("mean_cost_ratio", "mean cost / adrc-mpc's", ".3f"),
-    ("sse_x_e", "SSE x_e", ".4g"), ("sse_y_e", "SSE y_e", ".4g"), ("sse_theta_e", "SSE θ_e", ".4g"),
-    ("rmse_x_e", "RMSE x_e", ".4f"), ("rmse_y_e", "RMSE y_e", ".4f"), ("rmse_theta_e", "RMSE θ_e", ".4f"),
-    ("max_position_error_after", "max ‖ξ_e‖ after 10 s", ".4f"), ("max_constraint_value", "max |v|/a+|ω|/b", ".3f"),
-    ("fallbacks", "fallbacks", ".1f"), ("clips", "clips", ".1f"), ("terminations", "terminated", ".1f"),
-    ("compute_ms_median", "ms/step (median)", ".3f"), ("compute_ms_p95", "ms/step (p95)", ".3f"),
+    ("sse_x_e", "SSE x_e", ".4g"),
+    ("sse_y_e", "SSE y_e", ".4g"),
+    ("sse_theta_e", "SSE θ_e", ".4g"),
+    ("rmse_x_e", "RMSE x_e", ".4f"),
+    ("rmse_y_e", "RMSE y_e", ".4f"),
+    ("rmse_theta_e", "RMSE θ_e", ".4f"),
+    ("max_position_error_after", "max ‖ξ_e‖ after 10 s", ".4f"),
+    ("max_constraint_value", "max |v|/a+|ω|/b", ".3f"),
+    ("fallbacks", "fallbacks", ".1f"),
+    ("clips", "clips", ".1f"),
+    ("terminations", "terminated", ".1f"),
+    ("compute_ms_median", "ms/step (median)", ".3f"),
+    ("compute_ms_p95", "ms/step (p95)", ".3f"),
 )
 
 
@@ -180,15 +194,22 @@ def markdown_table(summary: list[dict[str, Any]]) -> str:
             if not has_score(mean):
                 # Never a bare nan: no score where the feed-forward is not worse, no figure after the settling
                 # time in an episode that ends before it.
-                cells.append(NO_SCORE if key == "score" else
-                             "n/a: ends before 10 s" if key == "max_position_error_after" else "n/a")
+                cells.append(
+                    NO_SCORE
+                    if key == "score"
+                    else "n/a: ends before 10 s"
+                    if key == "max_position_error_after"
+                    else "n/a"
+                )
                 continue
-            cell = (f"{mean:{fmt}}" if s["episodes"] == 1 or not math.isfinite(std) else
-                    f"{mean:{fmt}} ± {std:{fmt}}")
+            cell = f"{mean:{fmt}}" if s["episodes"] == 1 or not math.isfinite(std) else f"{mean:{fmt}} ± {std:{fmt}}"
             scored = s.get("score_episodes", s["episodes"]) if key == "score" else s["episodes"]
             # The mean is over the episodes that have a score: say so where some have none.
-            cells.append(cell if scored in ("", None) or int(scored) == int(s["episodes"]) else
-                         f"{cell} ({scored} of {s['episodes']} with a score)")
+            cells.append(
+                cell
+                if scored in ("", None) or int(scored) == int(s["episodes"])
+                else f"{cell} ({scored} of {s['episodes']} with a score)"
+            )
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -232,8 +253,10 @@ def plot_learning_curves(specs: Sequence[PolicySpec], path: Path) -> Path | None
         if BASELINE in levels:
             ax.axhline(levels[BASELINE], color="tab:red", ls="--", lw=1.2, label=f"{BASELINE} (same episodes)")
             low = min(levels[BASELINE], min(float(np.min(c[1][1])) for c in curves))
-            ax.set_ylim(low - 0.1 * abs(low), max(0.0, levels[BASELINE] * 0.5 if levels[BASELINE] < 0 else 0.0)
-                        + 0.05 * abs(low))
+            ax.set_ylim(
+                low - 0.1 * abs(low),
+                max(0.0, levels[BASELINE] * 0.5 if levels[BASELINE] < 0 else 0.0) + 0.05 * abs(low),
+            )
         ax.set(xlabel="training env steps", ylabel="mean return, training's evaluation episodes", title=family)
         ax.legend(fontsize=7)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -242,11 +265,19 @@ def plot_learning_curves(specs: Sequence[PolicySpec], path: Path) -> Path | None
     return path
 
 
-def run_benchmark(policies: Sequence[str | Path | PolicySpec], suite: Sequence[SuiteItem] | None = None,
-                  out_dir: str | Path = "results/agents", figures: bool = True,
-                  verbose: bool = False, backend: str = "local", workers: int | None = None,
-                  address: str | None = None, video: bool = False, reps: int = 2000,
-                  cache: str | Path | None = None) -> list[dict[str, Any]]:
+def run_benchmark(
+    policies: Sequence[str | Path | PolicySpec],
+    suite: Sequence[SuiteItem] | None = None,
+    out_dir: str | Path = "results/agents",
+    figures: bool = True,
+    verbose: bool = False,
+    backend: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
+    video: bool = False,
+    reps: int = 2000,
+    cache: str | Path | None = None,
+) -> list[dict[str, Any]]:
     """Benchmark ``policies`` on ``suite`` and write the tables (and figures) to ``out_dir``.
 
     Every (policy, scenario) pair is one job of :func:`agents.parallel.run_tasks`; the rows come back in the
@@ -278,8 +309,11 @@ def run_benchmark(policies: Sequence[str | Path | PolicySpec], suite: Sequence[S
     suite = default_suite() if suite is None else list(suite)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [(spec.source, item, *((spec.family, spec.run) if spec.grouped else (None, None)))
-            for item in suite for spec in specs]
+    jobs = [
+        (spec.source, item, *((spec.family, spec.run) if spec.grouped else (None, None)))
+        for item in suite
+        for spec in specs
+    ]
     if verbose:
         print(f"{len(jobs)} jobs ({len(specs)} policies x {len(suite)} scenarios) on backend={backend!r}", flush=True)
     results = iter(cached_tasks(jobs, cache, backend=backend, workers=workers, address=address))
@@ -315,8 +349,11 @@ def run_benchmark(policies: Sequence[str | Path | PolicySpec], suite: Sequence[S
         from agents.statistics import plot_performance_profiles
 
         for group, group_matrices in matrices.items():
-            plot_performance_profiles(group_matrices, out / "figures" / f"profile-{group.split(' ')[0]}.png",
-                                      title=f"performance profiles: {group}")
+            plot_performance_profiles(
+                group_matrices,
+                out / "figures" / f"profile-{group.split(' ')[0]}.png",
+                title=f"performance profiles: {group}",
+            )
         plot_learning_curves(specs, out / "figures" / "learning_curves.png")
     if video:
         from agents.video import render_videos
@@ -331,8 +368,21 @@ def _job_key(job: tuple) -> str:
     source, item, family, run = job
     path = Path(source)
     if not path.exists():  # a baseline, known by its name
-        return hashlib.sha256(repr((source, family, run, "", item.label, item.scenario, item.disturbance, item.seeds,
-                                    sorted(item.env_kwargs.items()))).encode()).hexdigest()[:24]
+        return hashlib.sha256(
+            repr(
+                (
+                    source,
+                    family,
+                    run,
+                    "",
+                    item.label,
+                    item.scenario,
+                    item.disturbance,
+                    item.seeds,
+                    sorted(item.env_kwargs.items()),
+                )
+            ).encode()
+        ).hexdigest()[:24]
     # An agent is known by its name and the bytes of the model it loads (a run's best model and its shipped copy
     # are the same job) and of its normalization statistics.
     from agents.saved import _model_files
@@ -415,8 +465,10 @@ def scores_markdown(cells: Sequence[dict[str, Any]], scenarios: Sequence[str]) -
 
 def training_costs(specs: Sequence[PolicySpec]) -> str:
     """A markdown table of the agents' training: algorithm, mode, base, env steps and each run's wall time."""
-    lines = ["| agent | algo | mode | base | residual scale | train control_dt [s] | env steps | wall time [s] |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| agent | algo | mode | base | residual scale | train control_dt [s] | env steps | wall time [s] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for spec in specs:
         if spec.agent is None:
             continue
@@ -426,8 +478,10 @@ def training_costs(specs: Sequence[PolicySpec]) -> str:
         scale = run.residual_scale if c["mode"] == "residual" else "-"
         steps = training.get("total_timesteps", training.get("timesteps", "?"))
         wall = training.get("total_wall_time_s", training.get("wall_time_s", "?"))
-        lines.append(f"| {spec.name} | {c['algo']} | {c['mode']} | {base} | {scale} | "
-                     f"{c['env'].get('control_dt', 0.01)} | {steps} | {wall} |")
+        lines.append(
+            f"| {spec.name} | {c['algo']} | {c['mode']} | {base} | {scale} | "
+            f"{c['env'].get('control_dt', 0.01)} | {steps} | {wall} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -441,21 +495,34 @@ def shipped_models() -> list[Path]:
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="wmr-benchmark", description=__doc__.split("\n\n")[0])
-    p.add_argument("--policy", action="append", metavar="NAME_OR_PATH",
-                   help=f"a baseline ({', '.join(BASELINES)}) or a saved agent's directory; repeat for several "
-                        "(default: both baselines and every agent under agents/models)")
+    p.add_argument(
+        "--policy",
+        action="append",
+        metavar="NAME_OR_PATH",
+        help=f"a baseline ({', '.join(BASELINES)}) or a saved agent's directory; repeat for several "
+        "(default: both baselines and every agent under agents/models)",
+    )
     p.add_argument("--suite", choices=SUITES, default="default", help="the scenario set (default: default)")
     p.add_argument("--seeds", type=int, nargs="+", help="seeds of the random references (default: held-out set)")
     p.add_argument("--duration", type=float, help="cut every episode to this many seconds")
-    p.add_argument("--out", default="results/agents",
-                   help="output directory (default: results/agents; results/robustness for --suite robustness)")
+    p.add_argument(
+        "--out",
+        default="results/agents",
+        help="output directory (default: results/agents; results/robustness for --suite robustness)",
+    )
     p.add_argument("--no-figures", action="store_true", help="tables only")
     p.add_argument("--cache", metavar="DIR", help="reuse (and store) finished policy x scenario jobs in DIR")
-    p.add_argument("--video", action="store_true",
-                   help="also render videos/<scenario>.mp4: the baselines and the best agent side by side on each "
-                        "paper scenario")
-    p.add_argument("--backend", choices=BACKENDS, default="local",
-                   help="where episodes run: local process pool (default), ray, or serial")
+    p.add_argument(
+        "--video",
+        action="store_true",
+        help="also render videos/<scenario>.mp4: the baselines and the best agent side by side on each paper scenario",
+    )
+    p.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="local",
+        help="where episodes run: local process pool (default), ray, or serial",
+    )
     p.add_argument("--workers", type=int, help="parallel jobs (default: the CPUs)")
     p.add_argument("--address", help="Ray cluster address for --backend ray (default: start a local instance)")
     return p
@@ -474,8 +541,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     except ValueError as exc:
         p.error(f"argument --policy: {exc}")
     if args.seeds and args.suite == "paper":
-        p.error("argument --seeds: the paper suite is deterministic (one episode per scenario); --seeds sets the "
-                "random references of --suite default, random or tiny")
+        p.error(
+            "argument --seeds: the paper suite is deterministic (one episode per scenario); --seeds sets the "
+            "random references of --suite default, random or tiny"
+        )
     if args.address is not None and args.backend != "ray":
         p.error("argument --address: only with --backend ray")
     if args.workers is not None and args.workers < 1:
@@ -491,13 +560,24 @@ def main(argv: Sequence[str] | None = None) -> None:
         from agents.robustness import run_robustness
 
         out = args.out if args.out != "results/agents" else "results/robustness"
-        run_robustness(policies, out, backend=args.backend, workers=args.workers, address=args.address,
-                       figures=not args.no_figures)
+        run_robustness(
+            policies, out, backend=args.backend, workers=args.workers, address=args.address, figures=not args.no_figures
+        )
         print((Path(out) / "robustness.md").read_text())
         return
     suite = named_suite(args.suite, args.duration, args.seeds)
-    run_benchmark(specs, suite, args.out, figures=not args.no_figures, verbose=True, backend=args.backend,
-                  workers=args.workers, address=args.address, video=args.video, cache=args.cache)
+    run_benchmark(
+        specs,
+        suite,
+        args.out,
+        figures=not args.no_figures,
+        verbose=True,
+        backend=args.backend,
+        workers=args.workers,
+        address=args.address,
+        video=args.video,
+        cache=args.cache,
+    )
     print((Path(args.out) / "summary.md").read_text())
     print((Path(args.out) / "statistics.md").read_text())
     print("normalized score per scenario (0 = feed-forward u_c = u_r, 1 = adrc-mpc on the same episode):")

@@ -22,9 +22,12 @@ def require_agents(prog: str, modules: Sequence[str] = AGENT_MODULES) -> None:
     """Exit with a clear message (status 2) if the ``agents`` extra is not installed."""
     missing = missing_modules(modules)
     if missing:
-        print(f"{prog}: needs the 'agents' extra ({', '.join(missing)} not installed). Install it with:\n"
-              f"    {INSTALL}\n"
-              "The core (wmr_gym, baselines, wmr-bench) runs without it.", file=sys.stderr)
+        print(
+            f"{prog}: needs the 'agents' extra ({', '.join(missing)} not installed). Install it with:\n"
+            f"    {INSTALL}\n"
+            "The core (wmr_gym, baselines, wmr-bench) runs without it.",
+            file=sys.stderr,
+        )
         raise SystemExit(2)
 
 

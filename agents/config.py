@@ -101,8 +101,10 @@ class RunConfig:
             from agents.residual import saved_agent_dir
 
             if not isinstance(self.base, str) or saved_agent_dir(self.base) is None:
-                raise ValueError(f"[run] base={self.base!r} is not known; valid choices: {list(BASELINES)}, or a "
-                                 "saved agent's directory (with its config.json)")
+                raise ValueError(
+                    f"[run] base={self.base!r} is not known; valid choices: {list(BASELINES)}, or a "
+                    "saved agent's directory (with its config.json)"
+                )
         if not isinstance(self.base_kwargs, dict):
             raise ValueError(f"[run] base_kwargs must be a table, got {self.base_kwargs!r}")
         self.residual_scale = check_positive("[run] residual_scale", self.residual_scale, high=2.0)
@@ -118,13 +120,17 @@ class RunConfig:
         self.teacher_decay_steps = check_whole("[run] teacher_decay_steps", self.teacher_decay_steps, low=0)
         self.vec_env = check_choice("[run] vec_env", self.vec_env, VEC_ENVS)
         if not isinstance(self.eval_conditions, list) or not all(isinstance(c, dict) for c in self.eval_conditions):
-            raise ValueError("[run] eval_conditions must be a list of tables of robustness conditions (e.g. [{}, "
-                             f"{{torque_limit = 8.0}}]), got {self.eval_conditions!r}")
+            raise ValueError(
+                "[run] eval_conditions must be a list of tables of robustness conditions (e.g. [{}, "
+                f"{{torque_limit = 8.0}}]), got {self.eval_conditions!r}"
+            )
         for i, condition in enumerate(self.eval_conditions):
             unknown = sorted(set(condition) - set(ROBUSTNESS_FIELDS))
             if unknown:
-                raise ValueError(f"[run] eval_conditions[{i}] has unknown key(s) {unknown}; valid keys (the env's "
-                                 f"robustness conditions): {list(ROBUSTNESS_FIELDS)}")
+                raise ValueError(
+                    f"[run] eval_conditions[{i}] has unknown key(s) {unknown}; valid keys (the env's "
+                    f"robustness conditions): {list(ROBUSTNESS_FIELDS)}"
+                )
             try:  # the values, as the env checks them (with the env's other defaults)
                 make_settings([], **condition)
             except (TypeError, ValueError) as exc:
@@ -163,6 +169,8 @@ def json_default(value: Any) -> Any:
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return dataclasses.asdict(value)
     return str(value)
+
+
 #: The training env, unless the file says otherwise: randomized references and disturbances.
 ENV_DEFAULTS: dict[str, Any] = {"scenario": "random", "disturbance": "random"}
 
@@ -185,8 +193,17 @@ def check_env_table(table: dict[str, Any], where: str = "[env]") -> dict[str, An
 
 
 #: Constructor arguments ``agents.algos.make_model`` sets itself, and the extras it understands.
-_SET_BY_MAKE_MODEL = {"self", "policy", "env", "policy_kwargs", "seed", "device", "tensorboard_log", "verbose",
-                      "_init_setup_model"}
+_SET_BY_MAKE_MODEL = {
+    "self",
+    "policy",
+    "env",
+    "policy_kwargs",
+    "seed",
+    "device",
+    "tensorboard_log",
+    "verbose",
+    "_init_setup_model",
+}
 _EXTRA_HYPERPARAMS = {"td3": {"action_noise_sigma"}, "sac": {"action_noise_sigma"}, "tqc": {"action_noise_sigma"}}
 
 
@@ -212,8 +229,10 @@ def check_hyperparams(algo: str, table: dict[str, Any]) -> dict[str, Any]:
             continue
         annotation = parameters[key].annotation
         if _accepts(annotation, value) is False:
-            raise ValueError(f"[hyperparams] {key} = {value!r} is not valid for {cls.__name__}: it takes "
-                             f"{_describe_type(annotation)}")
+            raise ValueError(
+                f"[hyperparams] {key} = {value!r} is not valid for {cls.__name__}: it takes "
+                f"{_describe_type(annotation)}"
+            )
         if isinstance(value, list) and _accepts(annotation, tuple(value)) and not _accepts(annotation, []):
             # TOML has lists only; SB3 tells a tuple (train_freq = [1, "episode"]) from a list.
             checked[key] = tuple(checked[key])
@@ -282,8 +301,7 @@ def _describe_type(annotation: Any) -> str:
     origin, args = _type_arguments(annotation)
     if origin is typing.Union:
         return " or ".join(dict.fromkeys(_describe_type(a) for a in args if a is not type(None)))
-    names = {bool: "true or false", int: "a whole number", float: "a number", str: "a string",
-             dict: "a table"}
+    names = {bool: "true or false", int: "a whole number", float: "a number", str: "a string", dict: "a table"}
     if annotation in names:
         return names[annotation]
     if origin is collections.abc.Callable or annotation is collections.abc.Callable:
@@ -301,8 +319,14 @@ def _describe_type(annotation: Any) -> str:
 
 #: The networks a ``net_arch`` table of ``[policy_kwargs]`` sizes: PPO's actor and value function (a distilled
 #: student is PPO's policy), the off-policy algorithms' actor and Q-functions.
-NET_ARCH_KEYS = {"ppo": ("pi", "vf"), "bc": ("pi", "vf"), "dagger": ("pi", "vf"), "sac": ("pi", "qf"),
-                 "td3": ("pi", "qf"), "tqc": ("pi", "qf")}
+NET_ARCH_KEYS = {
+    "ppo": ("pi", "vf"),
+    "bc": ("pi", "vf"),
+    "dagger": ("pi", "vf"),
+    "sac": ("pi", "qf"),
+    "td3": ("pi", "qf"),
+    "tqc": ("pi", "qf"),
+}
 
 
 def _layer_sizes(value: Any) -> bool:
@@ -344,9 +368,13 @@ def check_policy_kwargs(algo: str, table: dict[str, Any]) -> dict[str, Any]:
         annotation = parameters[key].annotation
         if key == "net_arch":
             pi, other = NET_ARCH_KEYS[algo]
-            ok, takes = _net_arch_ok(algo, value), (
-                f"a list of layer sizes (whole numbers >= 1, e.g. [64, 64]) or a table {{{pi} = [...], "
-                f"{other} = [...]}}")
+            ok, takes = (
+                _net_arch_ok(algo, value),
+                (
+                    f"a list of layer sizes (whole numbers >= 1, e.g. [64, 64]) or a table {{{pi} = [...], "
+                    f"{other} = [...]}}"
+                ),
+            )
         elif key == "activation_fn":
             ok, takes = isinstance(value, str) and value in _ACTIVATIONS, f"one of {list(_ACTIVATIONS)}"
         elif annotation is float:
@@ -378,14 +406,17 @@ def resolve_tables(algo: str, mode: str, raw: dict[str, Any], where: str = "conf
     """
     unknown = sorted(set(raw) - set(TOP_LEVEL_KEYS))
     if unknown:
-        raise ValueError(f"{where} has unknown top-level key(s) {unknown}; valid: algo, mode, [run], [env], "
-                         f"[hyperparams], [policy_kwargs], [distill] (--algo {' or '.join(DISTILL_ALGOS)})")
+        raise ValueError(
+            f"{where} has unknown top-level key(s) {unknown}; valid: algo, mode, [run], [env], "
+            f"[hyperparams], [policy_kwargs], [distill] (--algo {' or '.join(DISTILL_ALGOS)})"
+        )
     for key in ("run", "env", "hyperparams", "policy_kwargs"):
         if not isinstance(raw.get(key, {}), dict):
             raise ValueError(f"{where}: [{key}] must be a table, got {raw[key]!r}")
     run = RunConfig.from_table(raw.get("run", {}))
     config = {
-        "algo": algo, "mode": mode,
+        "algo": algo,
+        "mode": mode,
         "run": run,
         "env": check_env_table({**ENV_DEFAULTS, **raw.get("env", {})}),
         "hyperparams": check_hyperparams(algo, raw.get("hyperparams", {})),
@@ -414,8 +445,10 @@ def load_config(algo: str, mode: str, path: str | Path | None = None) -> dict[st
     file = Path(path) if path is not None else config_path(algo, mode)
     where = f"config file {str(file)!r}"
     if not file.is_file():
-        raise ValueError(f"{where} does not exist; pass --config with a TOML file or use one of "
-                         f"{sorted(p.name for p in CONFIG_DIR.glob('*.toml'))}")
+        raise ValueError(
+            f"{where} does not exist; pass --config with a TOML file or use one of "
+            f"{sorted(p.name for p in CONFIG_DIR.glob('*.toml'))}"
+        )
     try:
         raw = tomllib.loads(file.read_text())
     except tomllib.TOMLDecodeError as exc:

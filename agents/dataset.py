@@ -37,7 +37,7 @@ def episodes(rollouts: Rollouts) -> Iterator[dict[str, np.ndarray]]:
         rows = np.flatnonzero(rollouts.robot == robot)
         start = 0
         for end in list(np.flatnonzero(done[rows])) + [len(rows) - 1]:
-            segment = rows[start:end + 1]
+            segment = rows[start : end + 1]
             start = end + 1
             if not len(segment):
                 continue
@@ -65,8 +65,9 @@ def episodes(rollouts: Rollouts) -> Iterator[dict[str, np.ndarray]]:
                 break
 
 
-def export_minari(run_dir: str | Path, dataset_id: str, rounds: Sequence[int] | None = None,
-                  description: str | None = None) -> Any:
+def export_minari(
+    run_dir: str | Path, dataset_id: str, rounds: Sequence[int] | None = None, description: str | None = None
+) -> Any:
     """Write the rollouts of ``run_dir`` (``data/round<k>.npz``) as the local Minari dataset ``dataset_id``.
 
     :param run_dir: a ``wmr-train --algo bc|dagger`` run directory.
@@ -87,8 +88,10 @@ def export_minari(run_dir: str | Path, dataset_id: str, rounds: Sequence[int] | 
     run = Path(run_dir)
     files = sorted((run / "data").glob("round*.npz"), key=lambda p: int(p.stem[5:]))
     if not files:
-        raise ValueError(f"{str(run)!r} has no data/round<k>.npz; pass a run of wmr-train --algo bc or dagger "
-                         "trained with [distill] save_data = true")
+        raise ValueError(
+            f"{str(run)!r} has no data/round<k>.npz; pass a run of wmr-train --algo bc or dagger "
+            "trained with [distill] save_data = true"
+        )
     available = [int(p.stem[5:]) for p in files]
     wanted = available if rounds is None else list(rounds)
     missing = sorted(set(wanted) - set(available))
@@ -106,10 +109,18 @@ def export_minari(run_dir: str | Path, dataset_id: str, rounds: Sequence[int] | 
     text = description or (
         f"{expert} on WMRTrack-v0 ({config['env']}): rounds {wanted} of a {config['algo']} run (round 0: {expert} "
         f"drives with DART noise of sigma {config['distill']['dart_sigma']}; later rounds: the student drives). "
-        f"infos['expert_action'] is {expert}'s label of each observation.")
+        f"infos['expert_action'] is {expert}'s label of each observation."
+    )
     return minari.create_dataset_from_buffers(
-        dataset_id, buffers, env=env, eval_env=env, algorithm_name=f"{expert} ({config['algo']} collection)",
-        ref_min_score=float(levels["feedforward"]), ref_max_score=float(levels[expert]), description=text)
+        dataset_id,
+        buffers,
+        env=env,
+        eval_env=env,
+        algorithm_name=f"{expert} ({config['algo']} collection)",
+        ref_min_score=float(levels["feedforward"]),
+        ref_max_score=float(levels[expert]),
+        description=text,
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -135,10 +135,12 @@ class DistillConfig:
         for name in ("wide_start_share", "expert_share"):
             setattr(self, name, check_nonnegative(f"[distill] {name}", getattr(self, name), high=1.0))
         if not isinstance(self.wide_start, (list, tuple)) or len(self.wide_start) != 3:
-            raise ValueError(f"[distill] wide_start must be 3 half-widths (x [m], y [m], theta [rad]), got "
-                             f"{self.wide_start!r}")
-        self.wide_start = [check_nonnegative(f"[distill] wide_start[{i}]", v, high=100.0)
-                           for i, v in enumerate(self.wide_start)]
+            raise ValueError(
+                f"[distill] wide_start must be 3 half-widths (x [m], y [m], theta [rad]), got {self.wide_start!r}"
+            )
+        self.wide_start = [
+            check_nonnegative(f"[distill] wide_start[{i}]", v, high=100.0) for i, v in enumerate(self.wide_start)
+        ]
         for name in ("dart_sigma", "student_noise", "relabel_threshold"):
             setattr(self, name, check_nonnegative(f"[distill] {name}", getattr(self, name), high=2.0))
         for name in ("first_epochs", "round_epochs"):
@@ -146,14 +148,17 @@ class DistillConfig:
         self.batch_size = check_whole("[distill] batch_size", self.batch_size, low=1, high=1 << 20)
         self.learning_rate = check_positive("[distill] learning_rate", self.learning_rate, high=1.0)
         self.loss_weight = check_choice("[distill] loss_weight", self.loss_weight, LOSS_WEIGHTS)
-        self.loss_weight_scale = check_positive("[distill] loss_weight_scale", self.loss_weight_scale, high=100.0,
-                                                unit="m")
+        self.loss_weight_scale = check_positive(
+            "[distill] loss_weight_scale", self.loss_weight_scale, high=100.0, unit="m"
+        )
         self.eval_episodes = check_whole("[distill] eval_episodes", self.eval_episodes, low=1, high=1000)
         self.max_labels = check_whole("[distill] max_labels", self.max_labels, low=1)
         self.save_data = _check_bool("[distill] save_data", self.save_data)
         if self.labels > self.max_labels:
-            raise ValueError(f"[distill] would label {self.labels:,} states (first_round_envs x round_steps + rounds "
-                             f"x round_envs x round_steps), more than max_labels={self.max_labels:,}")
+            raise ValueError(
+                f"[distill] would label {self.labels:,} states (first_round_envs x round_steps + rounds "
+                f"x round_envs x round_steps), more than max_labels={self.max_labels:,}"
+            )
 
     @property
     def labels(self) -> int:
@@ -170,8 +175,9 @@ class DistillConfig:
         values = dict(table)
         if algo == "bc":
             if values.get("rounds", 0) != 0:
-                raise ValueError(f"[distill] rounds={values['rounds']!r}: bc is round 0 alone; use --algo dagger "
-                                 "for DAgger rounds")
+                raise ValueError(
+                    f"[distill] rounds={values['rounds']!r}: bc is round 0 alone; use --algo dagger for DAgger rounds"
+                )
             values["rounds"] = 0
         return cls(**values)
 
@@ -189,28 +195,30 @@ class StudentSpace:
     size: int  # the env's observation size (the residual's observation appends the base action)
 
     def env_obs(self, obs: np.ndarray) -> np.ndarray:
-        return obs[:, :self.size]
+        return obs[:, : self.size]
 
     def to_env(self, obs: np.ndarray, output: np.ndarray) -> np.ndarray:
         out = np.clip(output, -1.0, 1.0)
         if not self.residual:
             return out.astype(np.float32)
-        return np.clip(obs[:, self.size:self.size + 2] + self.scale * out, -1.0, 1.0).astype(np.float32)
+        return np.clip(obs[:, self.size : self.size + 2] + self.scale * out, -1.0, 1.0).astype(np.float32)
 
     def from_env(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
         """The student output that gives the env ``action`` (the label's target)."""
         a = np.asarray(action, dtype=np.float64)
         if not self.residual:
             return a.astype(np.float32)
-        return np.clip((a - obs[:, self.size:self.size + 2]) / self.scale, -1.0, 1.0).astype(np.float32)
+        return np.clip((a - obs[:, self.size : self.size + 2]) / self.scale, -1.0, 1.0).astype(np.float32)
 
 
 def student_space(config: dict[str, Any], layout_size: int) -> StudentSpace:
     """:raises ValueError: residual mode with a gate (its target is not defined where the gate closes)."""
     run = config["run"]
     if config["mode"] == "residual" and run.residual_gate > 0:
-        raise ValueError(f"a distilled student in residual mode needs [run] residual_gate = 0, got "
-                         f"{run.residual_gate}: where the gate closes no output reaches the teacher's action")
+        raise ValueError(
+            f"a distilled student in residual mode needs [run] residual_gate = 0, got "
+            f"{run.residual_gate}: where the gate closes no output reaches the teacher's action"
+        )
     return StudentSpace(config["mode"] == "residual", run.residual_scale, layout_size)
 
 
@@ -248,8 +256,7 @@ class Rollouts:
 
     def save(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(path, **{f.name: np.asarray(getattr(self, f.name))
-                                     for f in dataclasses.fields(self)})
+        np.savez_compressed(path, **{f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)})
 
 
 def load_rollouts(path: str | Path) -> Rollouts:
@@ -267,8 +274,9 @@ def load_rollouts(path: str | Path) -> Rollouts:
     return Rollouts(**values)
 
 
-def collection_env(config: dict[str, Any], n_envs: int, seed: int, wide_share: float,
-                   wide_start: Sequence[float]) -> VecEnv:
+def collection_env(
+    config: dict[str, Any], n_envs: int, seed: int, wide_share: float, wide_start: Sequence[float]
+) -> VecEnv:
     """``n_envs`` robots of the student's env (no penalty), a share started ``wide_start`` farther off."""
     wide = int(round(n_envs * wide_share))
     parts = []
@@ -277,8 +285,9 @@ def collection_env(config: dict[str, Any], n_envs: int, seed: int, wide_share: f
     if wide:
         noise = config["env"].get("initial_pose_noise", 0.0)
         wide_env = {**config["env"], "initial_pose_noise": list(np.maximum(noise, np.asarray(wide_start, float)))}
-        parts.append(make_native_env({**config, "env": wide_env}, wide, seed + n_envs - wide, training=False,
-                                     monitor=False))
+        parts.append(
+            make_native_env({**config, "env": wide_env}, wide, seed + n_envs - wide, training=False, monitor=False)
+        )
     return parts[0] if len(parts) == 1 else ConcatVecEnv(parts)
 
 
@@ -305,9 +314,19 @@ class Student:
         return self.space.to_env(obs, self.output(obs))
 
 
-def collect(venv: VecEnv, expert: Any, steps: int, space: StudentSpace, rng: np.random.Generator,
-            student: Student | None = None, noise: float = 0.0, expert_share: float = 0.0,
-            cold_expert: Any = None, relabel_threshold: float = 0.0, progress: Any = None) -> Rollouts:
+def collect(
+    venv: VecEnv,
+    expert: Any,
+    steps: int,
+    space: StudentSpace,
+    rng: np.random.Generator,
+    student: Student | None = None,
+    noise: float = 0.0,
+    expert_share: float = 0.0,
+    cold_expert: Any = None,
+    relabel_threshold: float = 0.0,
+    progress: Any = None,
+) -> Rollouts:
     """Run every robot of ``venv`` for ``steps`` control steps and label every state with ``expert``.
 
     :param venv: the student's env (:func:`collection_env`), already seeded.
@@ -326,8 +345,9 @@ def collect(venv: VecEnv, expert: Any, steps: int, space: StudentSpace, rng: np.
     obs = venv.reset()
     starts = np.ones(n, dtype=bool)
     teacher_drives = np.ones(n, dtype=bool) if student is None else rng.random(n) < expert_share
-    columns: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "student_obs", "label", "action", "reward",
-                                                            "terminated", "truncated", "robot")}
+    columns: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("obs", "student_obs", "label", "action", "reward", "terminated", "truncated", "robot")
+    }
     finals: list[np.ndarray] = []
     relabelled = checked = 0
     robots = np.arange(n)
@@ -393,9 +413,19 @@ def loss_weights(obs: np.ndarray, kind: str, scale: float) -> np.ndarray:
     return (w / w.mean()).astype(np.float32)
 
 
-def fit(policy: Any, inputs: np.ndarray, targets: np.ndarray, weights: np.ndarray, epochs: int, batch_size: int,
-        learning_rate: float, rng: np.random.Generator, writer: Any = None, step0: int = 0,
-        progress: bool = True) -> tuple[float, int]:
+def fit(
+    policy: Any,
+    inputs: np.ndarray,
+    targets: np.ndarray,
+    weights: np.ndarray,
+    epochs: int,
+    batch_size: int,
+    learning_rate: float,
+    rng: np.random.Generator,
+    writer: Any = None,
+    step0: int = 0,
+    progress: bool = True,
+) -> tuple[float, int]:
     """Fit the policy's mean action to ``targets`` on normalized ``inputs`` (weighted mean squared error, Adam,
     cosine-annealed to a tenth of ``learning_rate``).
 
@@ -420,7 +450,7 @@ def fit(policy: Any, inputs: np.ndarray, targets: np.ndarray, weights: np.ndarra
         order = torch.as_tensor(rng.permutation(n))
         running = 0.0
         for k in range(per_epoch):
-            idx = order[k * batch_size:(k + 1) * batch_size]
+            idx = order[k * batch_size : (k + 1) * batch_size]
             err = mean_action(policy, x_all[idx]) - y_all[idx]
             loss = (w_all[idx] * (err * err).sum(dim=1)).mean()
             optimizer.zero_grad()
@@ -468,8 +498,9 @@ def evaluate_student(config: dict[str, Any], student: Student, seeds: Sequence[i
     """The student's return on each seed (one robot per seed, the training env without penalty)."""
     venv = make_native_env(config, len(seeds), seeds[0], training=False, monitor=False)
     try:
-        return episode_returns(venv, lambda obs, starts: student.output(obs) if student.space.residual
-                               else student.act(obs))
+        return episode_returns(
+            venv, lambda obs, starts: student.output(obs) if student.space.residual else student.act(obs)
+        )
     finally:
         venv.close()
 
@@ -518,8 +549,9 @@ def train_distilled(config: dict[str, Any], out: str | Path, progress: bool = Tr
     layout = _vector_env(probe).observation_layout
     space = student_space(config, layout.size)
     vecnormalize = normalize(probe, config, training=False)
-    model = make_model("ppo", vecnormalize, config["hyperparams"], config["policy_kwargs"], seed, config["device"],
-                       None)
+    model = make_model(
+        "ppo", vecnormalize, config["hyperparams"], config["policy_kwargs"], seed, config["device"], None
+    )
     policy = model.policy
     student = Student(policy, vecnormalize, space)
     writer = SummaryWriter(str(out / "tb" / f"{config['algo']}_1"))
@@ -530,25 +562,41 @@ def train_distilled(config: dict[str, Any], out: str | Path, progress: bool = Tr
     (out / "eval").mkdir(parents=True, exist_ok=True)
     expert_returns = evaluate_expert(config, cfg.expert, cfg.expert_kwargs, seeds)
     feedforward_returns = evaluate_expert(config, "feedforward", {}, seeds)
-    _write_json(out / "eval" / "baselines.json", {"seeds": seeds, "mean_return": {
-        cfg.expert: float(expert_returns.mean()), "feedforward": float(feedforward_returns.mean())}})
+    _write_json(
+        out / "eval" / "baselines.json",
+        {
+            "seeds": seeds,
+            "mean_return": {cfg.expert: float(expert_returns.mean()), "feedforward": float(feedforward_returns.mean())},
+        },
+    )
 
     data: list[Rollouts] = []
     records: list[dict[str, Any]] = []
     steps, results, best = [], [], (math.inf, -1)
     for k in range(cfg.rounds + 1):
         n_envs = cfg.first_round_envs if k == 0 else cfg.round_envs
-        venv = collection_env(config, n_envs, COLLECTION_SEED + 10_000 * seed + 1_000 * k, cfg.wide_start_share,
-                              cfg.wide_start)
+        venv = collection_env(
+            config, n_envs, COLLECTION_SEED + 10_000 * seed + 1_000 * k, cfg.wide_start_share, cfg.wide_start
+        )
         expert = make_baseline(cfg.expert, _vector_env(venv), **cfg.expert_kwargs)
         cold_expert = make_baseline(cfg.expert, _vector_env(venv), **cfg.expert_kwargs) if k else None
         t0 = time.perf_counter()
-        with tqdm(total=n_envs * cfg.round_steps, unit="state", dynamic_ncols=True, disable=not progress,
-                  desc=f"round {k}") as bar:
-            rollouts = collect(venv, expert, cfg.round_steps, space, rng, student=student if k else None,
-                               noise=cfg.dart_sigma if k == 0 else cfg.student_noise,
-                               expert_share=cfg.expert_share, cold_expert=cold_expert,
-                               relabel_threshold=cfg.relabel_threshold, progress=bar)
+        with tqdm(
+            total=n_envs * cfg.round_steps, unit="state", dynamic_ncols=True, disable=not progress, desc=f"round {k}"
+        ) as bar:
+            rollouts = collect(
+                venv,
+                expert,
+                cfg.round_steps,
+                space,
+                rng,
+                student=student if k else None,
+                noise=cfg.dart_sigma if k == 0 else cfg.student_noise,
+                expert_share=cfg.expert_share,
+                cold_expert=cold_expert,
+                relabel_threshold=cfg.relabel_threshold,
+                progress=bar,
+            )
         venv.close()
         collect_s = time.perf_counter() - t0
         if cfg.save_data:
@@ -562,30 +610,56 @@ def train_distilled(config: dict[str, Any], out: str | Path, progress: bool = Tr
         y = space.from_env(inputs, labels)
         w = loss_weights(np.concatenate([r.obs for r in data]), cfg.loss_weight, cfg.loss_weight_scale)
         t0 = time.perf_counter()
-        loss, updates = fit(policy, x, y, w, cfg.first_epochs if k == 0 else cfg.round_epochs, cfg.batch_size,
-                            cfg.learning_rate, rng, writer, step0=1000 * k, progress=progress)
+        loss, updates = fit(
+            policy,
+            x,
+            y,
+            w,
+            cfg.first_epochs if k == 0 else cfg.round_epochs,
+            cfg.batch_size,
+            cfg.learning_rate,
+            rng,
+            writer,
+            step0=1000 * k,
+            progress=progress,
+        )
         fit_s = time.perf_counter() - t0
         returns = evaluate_student(config, student, seeds)
         ratio = (-returns) / (-expert_returns)
         labelled = int(sum(len(r.label) for r in data))
-        record = {"round": k, "labelled_states": labelled, "states": len(rollouts.label),
-                  "relabelled": rollouts.relabelled, "checked": rollouts.checked, "loss": loss, "updates": updates,
-                  "collect_s": round(collect_s, 1), "fit_s": round(fit_s, 1),
-                  "eval_mean_return": float(returns.mean()), "eval_mean_cost_ratio": float(ratio.mean()),
-                  "eval_max_cost_ratio": float(ratio.max()),
-                  "driver_mean_return": float(rollouts.reward.sum() / max(1, n_envs))}
+        record = {
+            "round": k,
+            "labelled_states": labelled,
+            "states": len(rollouts.label),
+            "relabelled": rollouts.relabelled,
+            "checked": rollouts.checked,
+            "loss": loss,
+            "updates": updates,
+            "collect_s": round(collect_s, 1),
+            "fit_s": round(fit_s, 1),
+            "eval_mean_return": float(returns.mean()),
+            "eval_mean_cost_ratio": float(ratio.mean()),
+            "eval_max_cost_ratio": float(ratio.max()),
+            "driver_mean_return": float(rollouts.reward.sum() / max(1, n_envs)),
+        }
         records.append(record)
         for key in ("eval_mean_cost_ratio", "eval_max_cost_ratio", "relabelled", "loss"):
             writer.add_scalar(f"distill/{key}", record[key], labelled)
         writer.add_scalar("eval/mean_reward", record["eval_mean_return"], labelled)
         writer.flush()
-        print(f"{config['algo']} seed {seed} round {k}: {labelled:,} states, loss {loss:.3g}, evaluation cost ratio "
-              f"mean {ratio.mean():.4f} max {ratio.max():.4f}, relabelled {rollouts.relabelled}/{rollouts.checked}",
-              flush=True)
+        print(
+            f"{config['algo']} seed {seed} round {k}: {labelled:,} states, loss {loss:.3g}, evaluation cost ratio "
+            f"mean {ratio.mean():.4f} max {ratio.max():.4f}, relabelled {rollouts.relabelled}/{rollouts.checked}",
+            flush=True,
+        )
         steps.append(labelled)
         results.append(returns)
-        np.savez(out / "eval" / "evaluations.npz", timesteps=np.array(steps), results=np.array(results),
-                 ep_lengths=np.zeros_like(np.array(results)))
+        np.savez(
+            out / "eval" / "evaluations.npz",
+            timesteps=np.array(steps),
+            results=np.array(results),
+            ep_lengths=np.zeros_like(np.array(results)),
+        )
         model.save(out / "model.zip")
         vecnormalize.save(str(out / "vecnormalize.pkl"))
         if ratio.mean() < best[0]:
@@ -597,9 +671,14 @@ def train_distilled(config: dict[str, Any], out: str | Path, progress: bool = Tr
     config["distill"] = dataclasses.asdict(cfg)
     config["distill"]["rounds_record"] = records
     config["distill"]["best_round"] = best[1]
-    config["training"] = {"timesteps": int(steps[-1]), "labelled_states": int(steps[-1]),
-                          "wall_time_s": round(wall, 1), "steps_per_s": round(steps[-1] / max(wall, 1e-9), 1),
-                          "resumed": False, "last_eval_mean_return": float(results[-1].mean()),
-                          "best_eval_mean_return": float(results[best[1]].mean())}
+    config["training"] = {
+        "timesteps": int(steps[-1]),
+        "labelled_states": int(steps[-1]),
+        "wall_time_s": round(wall, 1),
+        "steps_per_s": round(steps[-1] / max(wall, 1e-9), 1),
+        "resumed": False,
+        "last_eval_mean_return": float(results[-1].mean()),
+        "best_eval_mean_return": float(results[best[1]].mean()),
+    }
     _write_json(out / "config.json", config)
     return out

@@ -53,12 +53,21 @@ class CycleSeeds(gym.Wrapper):
 
 def residual_kwargs(run: RunConfig, training: bool = True) -> dict[str, Any]:
     """The residual wrapper's settings of a ``[run]`` table (no penalty outside training)."""
-    return {"residual_scale": run.residual_scale, "residual_gate": run.residual_gate,
-            "residual_penalty": run.residual_penalty if training else 0.0}
+    return {
+        "residual_scale": run.residual_scale,
+        "residual_gate": run.residual_gate,
+        "residual_penalty": run.residual_penalty if training else 0.0,
+    }
 
 
-def make_env(mode: str, env_kwargs: dict[str, Any], base: str = "adrc-mpc", residual_scale: float = 0.25,
-             residual_gate: float = 0.0, residual_penalty: float = 0.0) -> gym.Env:
+def make_env(
+    mode: str,
+    env_kwargs: dict[str, Any],
+    base: str = "adrc-mpc",
+    residual_scale: float = 0.25,
+    residual_gate: float = 0.0,
+    residual_penalty: float = 0.0,
+) -> gym.Env:
     """One env for an agent in ``mode``.
 
     :param mode: ``command`` (the env as it is) or ``residual`` (wrapped by :class:`ResidualWrapper`).
@@ -73,13 +82,19 @@ def make_env(mode: str, env_kwargs: dict[str, Any], base: str = "adrc-mpc", resi
         raise ValueError(f"mode={mode!r} is not known; valid choices: {list(MODES)}")
     env = gym.make("WMRTrack-v0", **env_kwargs)
     if mode == "residual":
-        env = ResidualWrapper(env, base=base, residual_scale=residual_scale, residual_gate=residual_gate,
-                              residual_penalty=residual_penalty)
+        env = ResidualWrapper(
+            env,
+            base=base,
+            residual_scale=residual_scale,
+            residual_gate=residual_gate,
+            residual_penalty=residual_penalty,
+        )
     return env
 
 
-def make_native_env(config: dict[str, Any], n_envs: int, seed: int, training: bool = True,
-                    monitor: bool = True) -> VecEnv:
+def make_native_env(
+    config: dict[str, Any], n_envs: int, seed: int, training: bool = True, monitor: bool = True
+) -> VecEnv:
     """``n_envs`` robots of a run configuration in the native vector env (SB3 ``VecEnv``), wrapped in
     :class:`VecResidualWrapper` in residual mode and in ``VecMonitor``; seeded ``seed + i``.
 
@@ -89,8 +104,7 @@ def make_native_env(config: dict[str, Any], n_envs: int, seed: int, training: bo
     run = config["run"]
     venv: VecEnv = make_native_vec_env(n_envs, **config["env"])
     if config["mode"] == "residual":
-        venv = VecResidualWrapper(venv, base=run.base, base_kwargs=run.base_kwargs,
-                                  **residual_kwargs(run, training))
+        venv = VecResidualWrapper(venv, base=run.base, base_kwargs=run.base_kwargs, **residual_kwargs(run, training))
     if monitor:
         venv = VecMonitor(venv)
     venv.seed(seed)
@@ -120,8 +134,10 @@ class ConcatVecEnv(VecEnvWrapper):
             for name in ("observation_space", "action_space"):
                 a, b = getattr(part, name), getattr(first, name)
                 if a.shape != b.shape or a.dtype != b.dtype:
-                    raise ValueError(f"ConcatVecEnv's parts must have {name}s of the same shape and dtype, got "
-                                     f"{a.shape} {a.dtype} beside {b.shape} {b.dtype}")
+                    raise ValueError(
+                        f"ConcatVecEnv's parts must have {name}s of the same shape and dtype, got "
+                        f"{a.shape} {a.dtype} beside {b.shape} {b.dtype}"
+                    )
         self.parts = parts
         self._bounds = np.cumsum([0] + [p.num_envs for p in parts])
         self.venv = first
@@ -167,19 +183,23 @@ class ConcatVecEnv(VecEnvWrapper):
 
     def step_async(self, actions: np.ndarray) -> None:
         for k, part in enumerate(self.parts):
-            part.step_async(actions[self._bounds[k]:self._bounds[k + 1]])
+            part.step_async(actions[self._bounds[k] : self._bounds[k + 1]])
 
     def step_wait(self) -> Any:
         results = [p.step_wait() for p in self.parts]
         obs, rewards, dones, infos = zip(*results)
         self.reset_infos = [info for p in self.parts for info in p.reset_infos]
-        return (np.concatenate(obs), np.concatenate(rewards), np.concatenate(dones),
-                [info for part in infos for info in part])
+        return (
+            np.concatenate(obs),
+            np.concatenate(rewards),
+            np.concatenate(dones),
+            [info for part in infos for info in part],
+        )
 
     def set_options(self, options: list[dict] | dict | None = None) -> None:
         # A dict is every env's; a list is per env, sliced by part.
         for k, part in enumerate(self.parts):
-            part.set_options(options[self._bounds[k]:self._bounds[k + 1]] if isinstance(options, list) else options)
+            part.set_options(options[self._bounds[k] : self._bounds[k + 1]] if isinstance(options, list) else options)
 
     render = VecEnv.render  # tiles get_images() of every part
 
@@ -208,15 +228,21 @@ class ConcatVecEnv(VecEnvWrapper):
             part.set_attr(attr_name, value, local)
 
     def env_method(self, method_name: str, *method_args: Any, indices: Any = None, **method_kwargs: Any) -> list[Any]:
-        return self._gather(indices, lambda part, local: part.env_method(method_name, *method_args, indices=local,
-                                                                         **method_kwargs))
+        return self._gather(
+            indices, lambda part, local: part.env_method(method_name, *method_args, indices=local, **method_kwargs)
+        )
 
     def env_is_wrapped(self, wrapper_class: Any, indices: Any = None) -> list[bool]:
         return self._gather(indices, lambda part, local: part.env_is_wrapped(wrapper_class, local))
 
 
-def make_vec_env(config: dict[str, Any], n_envs: int, seed: int, eval_seeds: Iterable[int] | None = None,
-                 monitor_dir: str | None = None) -> VecEnv:
+def make_vec_env(
+    config: dict[str, Any],
+    n_envs: int,
+    seed: int,
+    eval_seeds: Iterable[int] | None = None,
+    monitor_dir: str | None = None,
+) -> VecEnv:
     """``n_envs`` monitored single envs of a run configuration in a ``DummyVecEnv`` (``[run] vec_env = "dummy"``;
     the default is :func:`make_native_env`).
 
@@ -235,6 +261,7 @@ def make_vec_env(config: dict[str, Any], n_envs: int, seed: int, eval_seeds: Ite
             if eval_seeds is not None:
                 env = CycleSeeds(env, eval_seeds)
             return Monitor(env, filename=None if monitor_dir is None else f"{monitor_dir}/{i}")
+
         return make
 
     venv = DummyVecEnv([factory(i) for i in range(n_envs)])
@@ -262,8 +289,9 @@ def make_eval_env(config: dict[str, Any], seeds: Iterable[int]) -> VecEnv:
     """
     seeds = list(seeds)
     if config["run"].vec_env == "native":
-        parts = [make_native_env(c, len(seeds), seeds[0], training=False, monitor=False)
-                 for c in evaluation_configs(config)]
+        parts = [
+            make_native_env(c, len(seeds), seeds[0], training=False, monitor=False) for c in evaluation_configs(config)
+        ]
         venv: VecEnv = VecMonitor(parts[0] if len(parts) == 1 else ConcatVecEnv(parts))
     else:  # each part's envs are Monitor-wrapped already
         parts = [make_vec_env(c, 1, seeds[0], eval_seeds=seeds) for c in evaluation_configs(config)]
@@ -275,6 +303,10 @@ def make_eval_env(config: dict[str, Any], seeds: Iterable[int]) -> VecEnv:
 def normalize(venv: VecEnv, config: dict[str, Any], training: bool) -> VecNormalize:
     """Wrap ``venv`` in ``VecNormalize`` as the configuration says; evaluation envs never normalize rewards."""
     run = config["run"]
-    return VecNormalize(venv, training=training, norm_obs=run.normalize_obs,
-                        norm_reward=run.normalize_reward and training, gamma=config["hyperparams"].get(
-                            "gamma", 0.99))
+    return VecNormalize(
+        venv,
+        training=training,
+        norm_obs=run.normalize_obs,
+        norm_reward=run.normalize_reward and training,
+        gamma=config["hyperparams"].get("gamma", 0.99),
+    )

@@ -53,15 +53,23 @@ class NumpyActor:
         activation of its own).
     """
 
-    def __init__(self, layers: list[tuple], mean: np.ndarray | None = None, std: np.ndarray | None = None,
-                 clip_obs: float = 10.0, squash: str = "none") -> None:
+    def __init__(
+        self,
+        layers: list[tuple],
+        mean: np.ndarray | None = None,
+        std: np.ndarray | None = None,
+        clip_obs: float = 10.0,
+        squash: str = "none",
+    ) -> None:
         if squash not in ("none", "tanh"):
             raise ValueError(f"squash={squash!r} is not known; valid choices: ['none', 'tanh']")
         for layer in layers:
             if layer[0] == "act" and layer[1] not in ACTIVATIONS:
                 raise ValueError(f"activation {layer[1]!r} is not known; valid choices: {list(ACTIVATIONS)}")
-        self.layers = [(kind, *(np.ascontiguousarray(a, dtype=np.float32) for a in rest)) if kind == "linear"
-                       else (kind, *rest) for kind, *rest in layers]
+        self.layers = [
+            (kind, *(np.ascontiguousarray(a, dtype=np.float32) for a in rest)) if kind == "linear" else (kind, *rest)
+            for kind, *rest in layers
+        ]
         self.mean = None if mean is None else np.asarray(mean, dtype=np.float64)
         self.inv_std = None if std is None else 1.0 / np.asarray(std, dtype=np.float64)
         self.clip_obs = float(clip_obs)
@@ -72,8 +80,9 @@ class NumpyActor:
         """The action(s) for one observation ``(dim,)`` or a batch ``(n, dim)``, float32 in ``[-1, 1]``."""
         x = np.asarray(observation)
         if x.shape[-1:] != (self.input_size,):
-            raise ValueError(f"observation has shape {x.shape}; this actor takes {self.input_size} entries on the "
-                             "last axis")
+            raise ValueError(
+                f"observation has shape {x.shape}; this actor takes {self.input_size} entries on the last axis"
+            )
         if self.mean is not None:
             # Normalized in float64 and cast, as SB3's VecNormalize.normalize_obs and AgentPolicy do.
             x = np.clip((x - self.mean) * self.inv_std, -self.clip_obs, self.clip_obs)
@@ -131,8 +140,10 @@ def load_actor(path: str | Path) -> NumpyActor:
     try:
         with np.load(path) as data:
             meta = json.loads(str(data["meta"]))
-            layers = [("linear", data[f"W{i}"], data[f"b{i}"]) if kind == "linear" else ("act", i)
-                      for kind, i in meta["layers"]]
+            layers = [
+                ("linear", data[f"W{i}"], data[f"b{i}"]) if kind == "linear" else ("act", i)
+                for kind, i in meta["layers"]
+            ]
             mean = data["mean"] if "mean" in data else None
             std = data["std"] if "std" in data else None
     except (OSError, KeyError, ValueError, json.JSONDecodeError) as exc:
@@ -145,7 +156,7 @@ def _sequential_layers(module: Any) -> list[tuple]:
 
     names = {nn.Tanh: "tanh", nn.ReLU: "relu", nn.ELU: "elu", nn.LeakyReLU: "leaky_relu"}
     out: list[tuple] = []
-    for m in (module if isinstance(module, nn.Sequential) else [module]):
+    for m in module if isinstance(module, nn.Sequential) else [module]:
         if isinstance(m, nn.Linear):
             bias = m.bias.detach().numpy() if m.bias is not None else np.zeros(m.out_features, np.float32)
             out.append(("linear", m.weight.detach().numpy().T, bias))
@@ -158,8 +169,9 @@ def _sequential_layers(module: Any) -> list[tuple]:
         elif isinstance(m, nn.Sequential):
             out += _sequential_layers(m)
         else:
-            raise ValueError(f"cannot export a {type(m).__name__} layer; only Linear layers and "
-                             f"{sorted(names.values())} activations")
+            raise ValueError(
+                f"cannot export a {type(m).__name__} layer; only Linear layers and {sorted(names.values())} activations"
+            )
     return out
 
 

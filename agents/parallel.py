@@ -33,8 +33,12 @@ def _ray_call(fn: Callable[..., Any], args: tuple) -> Any:
 
 
 def run_tasks(
-    fn: Callable[..., Any], jobs: Iterable[Sequence[Any]], backend: str = "local", workers: int | None = None,
-    address: str | None = None, num_cpus_per_task: float = 1.0,
+    fn: Callable[..., Any],
+    jobs: Iterable[Sequence[Any]],
+    backend: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
+    num_cpus_per_task: float = 1.0,
 ) -> list[Any]:
     """Run ``fn(*job)`` for every job and return the results in the jobs' order.
 
@@ -64,8 +68,12 @@ def run_tasks(
         raise ImportError("backend='ray' needs Ray: pip install 'wmrtrack[ray]'") from exc
     started_here = not ray.is_initialized()
     if started_here:
-        init: dict[str, Any] = {"address": address, "ignore_reinit_error": True, "log_to_driver": False,
-                                "include_dashboard": False}
+        init: dict[str, Any] = {
+            "address": address,
+            "ignore_reinit_error": True,
+            "log_to_driver": False,
+            "include_dashboard": False,
+        }
         if address is None and workers is not None:
             init["num_cpus"] = workers
         ray.init(**init)

@@ -37,17 +37,23 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 MODELS_DIR = Path(__file__).resolve().parent / "models"
 #: What ``wmr-benchmark`` calls each file, and what its shipped copy in ``agents/models`` is called.
-FILES = {"episodes": ("episodes.csv", "benchmark-episodes.csv"), "summary": ("summary.csv", "benchmark.csv"),
-         "statistics": ("statistics.csv", "statistics.csv")}
+FILES = {
+    "episodes": ("episodes.csv", "benchmark-episodes.csv"),
+    "summary": ("summary.csv", "benchmark.csv"),
+    "statistics": ("statistics.csv", "statistics.csv"),
+}
 BASELINE = "adrc-mpc"
 PAPER_GROUP = "paper"
 #: Headline table's header, which :func:`headline_markdown` writes and the tests check.
-HEADLINE_HEADER = ("| policy | seeds | held-out cost / ADRC+MPC's, IQM [95 % CI] | P(better than ADRC+MPC) [95 % CI] "
-                   "| worst episode's cost ratio | compute per step [ms] | normalized score, IQM |")
+HEADLINE_HEADER = (
+    "| policy | seeds | held-out cost / ADRC+MPC's, IQM [95 % CI] | P(better than ADRC+MPC) [95 % CI] "
+    "| worst episode's cost ratio | compute per step [ms] | normalized score, IQM |"
+)
 INCLUDE = re.compile(r"(<!-- include: (?P<path>[^ ]+?) -->\n)(?P<body>.*?)(<!-- end include -->)", re.S)
 
 
 # --- reading ---------------------------------------------------------------------------------------------------
+
 
 def _value(text: str) -> Any:
     if text in ("True", "False"):
@@ -89,8 +95,10 @@ def held_out_group(statistics: Sequence[dict[str, Any]]) -> str:
 
 # --- tables ----------------------------------------------------------------------------------------------------
 
-def cost_ratio_intervals(episodes: Sequence[dict[str, Any]], group_labels: Iterable[str], reps: int = 2000,
-                         seed: int = 0) -> dict[str, tuple[float, float, float]]:
+
+def cost_ratio_intervals(
+    episodes: Sequence[dict[str, Any]], group_labels: Iterable[str], reps: int = 2000, seed: int = 0
+) -> dict[str, tuple[float, float, float]]:
     """Per family, the IQM of the per-episode cost ratio to ADRC+MPC over runs x episodes of the scenarios
     ``group_labels``, with its 95 % stratified-bootstrap interval (:func:`agents.statistics.iqm_interval`; a family
     of one run is its own interval)."""
@@ -102,8 +110,7 @@ def cost_ratio_intervals(episodes: Sequence[dict[str, Any]], group_labels: Itera
     ratio: dict[str, dict[Any, dict[tuple[str, int], float]]] = defaultdict(lambda: defaultdict(dict))
     for e in rows:
         ratio[e["family"]][e["run"]][(e["scenario"], e["seed"])] = float(e["cost_ratio"])
-    matrices = {f: np.array([[runs[r][t] for t in tasks] for r in sorted(runs, key=str)])
-                for f, runs in ratio.items()}
+    matrices = {f: np.array([[runs[r][t] for t in tasks] for r in sorted(runs, key=str)]) for f, runs in ratio.items()}
     sampled = {f: m for f, m in matrices.items() if m.shape[0] > 1 and np.all(np.isfinite(m))}
     out = iqm_interval(sampled, reps, seed) if sampled else {}
     for f, m in matrices.items():
@@ -113,8 +120,9 @@ def cost_ratio_intervals(episodes: Sequence[dict[str, Any]], group_labels: Itera
     return out
 
 
-def headline_rows(statistics: Sequence[dict[str, Any]], episodes: Sequence[dict[str, Any]],
-                  reps: int = 2000) -> list[dict[str, Any]]:
+def headline_rows(
+    statistics: Sequence[dict[str, Any]], episodes: Sequence[dict[str, Any]], reps: int = 2000
+) -> list[dict[str, Any]]:
     """One row per policy family of the held-out group, in the statistics' order: seeds, cost ratio [CI],
     P(better) [CI] and the median over its episodes (every scenario) of each episode's median compute per step."""
     group = held_out_group(statistics)
@@ -128,12 +136,22 @@ def headline_rows(statistics: Sequence[dict[str, Any]], episodes: Sequence[dict[
         if s["group"] != group:
             continue
         family = s["policy"]
-        worst = max((float(e["cost_ratio"]) for e in episodes if e["family"] == family and e["scenario"] in labels),
-                    default=math.nan)
-        rows.append({"policy": family, "seeds": int(s["runs"]), "episodes": int(s["episodes"]),
-                     "cost_ratio": intervals[family], "worst": worst, "score": s["iqm"],
-                     "p_better": (s["p_improvement"], s["p_improvement_low"], s["p_improvement_high"]),
-                     "compute_ms": float(np.median(compute[family])) if compute[family] else math.nan})
+        worst = max(
+            (float(e["cost_ratio"]) for e in episodes if e["family"] == family and e["scenario"] in labels),
+            default=math.nan,
+        )
+        rows.append(
+            {
+                "policy": family,
+                "seeds": int(s["runs"]),
+                "episodes": int(s["episodes"]),
+                "cost_ratio": intervals[family],
+                "worst": worst,
+                "score": s["iqm"],
+                "p_better": (s["p_improvement"], s["p_improvement_low"], s["p_improvement_high"]),
+                "compute_ms": float(np.median(compute[family])) if compute[family] else math.nan,
+            }
+        )
     return rows
 
 
@@ -152,21 +170,27 @@ def headline_markdown(rows: Sequence[dict[str, Any]]) -> str:
         ratio = "1 (the reference)" if reference else _interval(r["cost_ratio"], ".4f")
         better = "-" if reference else _interval(r["p_better"], ".2f")
         worst = "-" if reference else (f"{r['worst']:.4f}" if math.isfinite(r["worst"]) else "n/a: no cost ratio")
-        score = f"{r['score']:.4f}" if isinstance(r["score"], float) and math.isfinite(r["score"]) else \
-            "n/a: feed-forward not worse"
-        lines.append(f"| `{r['policy']}` | {r['seeds']} | {ratio} | {better} | {worst} | {r['compute_ms']:.2f} | "
-                     f"{score} |")
+        score = (
+            f"{r['score']:.4f}"
+            if isinstance(r["score"], float) and math.isfinite(r["score"])
+            else "n/a: feed-forward not worse"
+        )
+        lines.append(
+            f"| `{r['policy']}` | {r['seeds']} | {ratio} | {better} | {worst} | {r['compute_ms']:.2f} | {score} |"
+        )
     n = rows[0]["episodes"] if rows else 0
-    lines += ["", f"Held-out: {n} random references with random disturbances (seeds never used in training or model "
-              "selection), at the paper's h = 0.01 s; the interval is over seeds x episodes, and a deterministic "
-              "baseline is one run. Compute: the median over the policy's episodes of each episode's median wall "
-              "time per control step, the whole controller (a residual's base included). Normalized score: 0 = the "
-              "feed-forward, 1 = ADRC+MPC on the same episode."]
+    lines += [
+        "",
+        f"Held-out: {n} random references with random disturbances (seeds never used in training or model "
+        "selection), at the paper's h = 0.01 s; the interval is over seeds x episodes, and a deterministic "
+        "baseline is one run. Compute: the median over the policy's episodes of each episode's median wall "
+        "time per control step, the whole controller (a residual's base included). Normalized score: 0 = the "
+        "feed-forward, 1 = ADRC+MPC on the same episode.",
+    ]
     return "\n".join(lines) + "\n"
 
 
-def model_card_scores(family: str, statistics: Sequence[dict[str, Any]],
-                      episodes: Sequence[dict[str, Any]]) -> str:
+def model_card_scores(family: str, statistics: Sequence[dict[str, Any]], episodes: Sequence[dict[str, Any]]) -> str:
     """A family's held-out scores for its model card: per scenario group, the normalized score's IQM [CI],
     P(better) [CI], the share of seed x episode pairs above ADRC+MPC, the IQM cost ratio and the worst episode's
     cost ratio (over the episodes that have one). As in the benchmark's statistics table
@@ -175,26 +199,39 @@ def model_card_scores(family: str, statistics: Sequence[dict[str, Any]],
     episodes without a score are counted beside the ones with."""
     from agents.statistics import NO_SCORE, _number, has_score
 
-    lines = ["| group | seeds x episodes | normalized score, IQM [95 % CI] | P(better than ADRC+MPC) [95 % CI] | "
-             "above 1 | IQM cost ratio | worst episode's cost ratio |", "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| group | seeds x episodes | normalized score, IQM [95 % CI] | P(better than ADRC+MPC) [95 % CI] | "
+        "above 1 | IQM cost ratio | worst episode's cost ratio |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for s in statistics:
         if s["policy"] != family:
             continue
-        labels = ({s["group"]} if s["group"] != PAPER_GROUP else
-                  {e["scenario"] for e in episodes if e["family"] == BASELINE} - {g["group"] for g in statistics})
+        labels = (
+            {s["group"]}
+            if s["group"] != PAPER_GROUP
+            else {e["scenario"] for e in episodes if e["family"] == BASELINE} - {g["group"] for g in statistics}
+        )
         own = [e for e in episodes if e["family"] == family and e["scenario"] in labels]
         ratios = [float(e["cost_ratio"]) for e in own if has_score(e["cost_ratio"])]
-        worst = (f"{max(ratios):.4f}" if ratios else
-                 "n/a: adrc-mpc's cost is 0 on every episode" if own else "n/a: no episode")
+        worst = (
+            f"{max(ratios):.4f}"
+            if ratios
+            else "n/a: adrc-mpc's cost is 0 on every episode"
+            if own
+            else "n/a: no episode"
+        )
         unscored = int(s.get("unscored_episodes") or 0)
         size = f"{s['runs']} x {s['episodes']}" + (f" (+{unscored} without a score)" if unscored else "")
         if not has_score(s["iqm"]):
             cells = [NO_SCORE] * 3 + [_number(s["cost_ratio_iqm"], ".4f", "n/a: no episode with a score")]
         else:
-            cells = [_interval((s["iqm"], s["ci_low"], s["ci_high"]), ".6f"),
-                     _interval((s["p_improvement"], s["p_improvement_low"], s["p_improvement_high"]), ".2f"),
-                     f"{100 * s['share_better']:.0f} %" + (" of those with a score" if unscored else ""),
-                     _number(s["cost_ratio_iqm"], ".4f", "n/a: adrc-mpc's cost is 0 on an episode")]
+            cells = [
+                _interval((s["iqm"], s["ci_low"], s["ci_high"]), ".6f"),
+                _interval((s["p_improvement"], s["p_improvement_low"], s["p_improvement_high"]), ".2f"),
+                f"{100 * s['share_better']:.0f} %" + (" of those with a score" if unscored else ""),
+                _number(s["cost_ratio_iqm"], ".4f", "n/a: adrc-mpc's cost is 0 on an episode"),
+            ]
         lines.append(f"| {s['group']} | {size} | " + " | ".join(cells) + f" | {worst} |")
     return "\n".join(lines) + "\n"
 
@@ -202,18 +239,22 @@ def model_card_scores(family: str, statistics: Sequence[dict[str, Any]],
 def training_markdown(models_dir: Path, families: Sequence[str]) -> str:
     """The families' training, from each seed's ``config.json`` (under ``models_dir``, else under
     ``agents/models``): algorithm, mode, base, residual scale, training period, env steps and wall time."""
-    lines = ["| agent | algo | mode | base | residual scale | train control_dt [s] | env steps | wall time [s] |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| agent | algo | mode | base | residual scale | train control_dt [s] | env steps | wall time [s] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for family in families:
         found = [d for d in (Path(models_dir, family), MODELS_DIR / family) if any(d.glob("*/config.json"))]
         for config_file in sorted(found[0].glob("*/config.json")) if found else []:
             c = json.loads(config_file.read_text())
             run, training = c.get("run", {}), c.get("training", {})
             residual = c.get("mode") == "residual"
-            lines.append(f"| {family}/{config_file.parent.name} | {c.get('algo')} | {c.get('mode')} | "
-                         f"{run.get('base') if residual else '-'} | {run.get('residual_scale') if residual else '-'} | "
-                         f"{c.get('env', {}).get('control_dt', 0.01)} | {training.get('timesteps', '?')} | "
-                         f"{training.get('wall_time_s', '?')} |")
+            lines.append(
+                f"| {family}/{config_file.parent.name} | {c.get('algo')} | {c.get('mode')} | "
+                f"{run.get('base') if residual else '-'} | {run.get('residual_scale') if residual else '-'} | "
+                f"{c.get('env', {}).get('control_dt', 0.01)} | {training.get('timesteps', '?')} | "
+                f"{training.get('wall_time_s', '?')} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -224,10 +265,12 @@ def suite_description(episodes: Sequence[dict[str, Any]], statistics: Sequence[d
     paper = list(dict.fromkeys(e["scenario"] for e in base if e["scenario"] != group))
     seeds = sorted({int(e["seed"]) for e in base if e["scenario"] == group})
     span = f"{seeds[0]}-{seeds[-1]}" if seeds else "none"
-    return (f"Scenarios: {', '.join(paper) or 'none'} (paper disturbance, one episode each) and {len(seeds)} "
-            f"held-out random references (`{group}`, random disturbance, seeds {span}), all at h = 0.01 s. "
-            "Normalized score: 0 = the feed-forward u_c = u_r, 1 = ADRC+MPC on the same episode "
-            "(`agents/statistics.py`).")
+    return (
+        f"Scenarios: {', '.join(paper) or 'none'} (paper disturbance, one episode each) and {len(seeds)} "
+        f"held-out random references (`{group}`, random disturbance, seeds {span}), all at h = 0.01 s. "
+        "Normalized score: 0 = the feed-forward u_c = u_r, 1 = ADRC+MPC on the same episode "
+        "(`agents/statistics.py`)."
+    )
 
 
 def write_report(directory: str | Path = MODELS_DIR, reps: int = 2000) -> list[Path]:
@@ -251,20 +294,39 @@ def write_report(directory: str | Path = MODELS_DIR, reps: int = 2000) -> list[P
     from agents.taught import write_taught
 
     taught = write_taught(out, models_dir=out)
-    figures = [f for f in ("figures/profile-random.png", "figures/profile-paper.png",
-                           "figures/learning_curves.png") if (out / f).is_file()]
-    parts = ["# Shipped agents against ADRC+MPC", "",
-             "Written by `python -m agents.report` from the files of `wmr-benchmark` (`make run` runs it into "
-             "`results/agents`; `python -m agents.report --from results/agents` publishes them here). "
-             + suite_description(episodes, statistics), "",
-             "## Headline", "", files["headline.md"],
-             "## Normalized score per scenario (IQM over seeds x episodes; min)", "", files["scores.md"],
-             "## Statistics per scenario group (rliable: IQM, 95 % stratified-bootstrap CI, probability of "
-             "improvement over ADRC+MPC)", "", files["statistics.md"]]
+    figures = [
+        f
+        for f in ("figures/profile-random.png", "figures/profile-paper.png", "figures/learning_curves.png")
+        if (out / f).is_file()
+    ]
+    parts = [
+        "# Shipped agents against ADRC+MPC",
+        "",
+        "Written by `python -m agents.report` from the files of `wmr-benchmark` (`make run` runs it into "
+        "`results/agents`; `python -m agents.report --from results/agents` publishes them here). "
+        + suite_description(episodes, statistics),
+        "",
+        "## Headline",
+        "",
+        files["headline.md"],
+        "## Normalized score per scenario (IQM over seeds x episodes; min)",
+        "",
+        files["scores.md"],
+        "## Statistics per scenario group (rliable: IQM, 95 % stratified-bootstrap CI, probability of "
+        "improvement over ADRC+MPC)",
+        "",
+        files["statistics.md"],
+    ]
     if figures:
         parts += [" ".join(f"![{Path(f).stem}]({f})" for f in figures), ""]
-    parts += ["## Training", "", files["training.md"],
-              "## Raw metrics (mean ± std over seeds and episodes)", "", markdown_table(summary)]
+    parts += [
+        "## Training",
+        "",
+        files["training.md"],
+        "## Raw metrics (mean ± std over seeds and episodes)",
+        "",
+        markdown_table(summary),
+    ]
     files["BENCHMARK.md"] = "\n".join(parts)
     written = [taught]
     for name, text in files.items():
@@ -274,6 +336,7 @@ def write_report(directory: str | Path = MODELS_DIR, reps: int = 2000) -> list[P
 
 
 # --- blocks in other files -------------------------------------------------------------------------------------
+
 
 def include_text(path: str | Path, root: str | Path = ROOT) -> str:
     """A file's text as a block includes it: without a leading ``# title`` line, every heading one level deeper,
@@ -339,11 +402,15 @@ def merge_rows(kind: str, shipped: list[dict[str, Any]], new: list[dict[str, Any
     :raises ValueError: the two runs' ADRC+MPC episodes differ (not the same suite).
     """
     if kind == "episodes":
+
         def key(r: dict[str, Any]) -> tuple:
             return r["scenario"], r["seed"], r["return"]
-        if ({key(r) for r in new if r["family"] == BASELINE} != {key(r) for r in shipped if r["family"] == BASELINE}):
-            raise ValueError("the run to merge and the shipped benchmark differ in ADRC+MPC's episodes: not the same "
-                             "suite; run wmr-benchmark's default suite, or publish the whole run without --merge")
+
+        if {key(r) for r in new if r["family"] == BASELINE} != {key(r) for r in shipped if r["family"] == BASELINE}:
+            raise ValueError(
+                "the run to merge and the shipped benchmark differ in ADRC+MPC's episodes: not the same "
+                "suite; run wmr-benchmark's default suite, or publish the whole run without --merge"
+            )
     families = {_family(kind, r) for r in new} - set(ALWAYS_RUN)
 
     def slot(r: dict[str, Any]) -> tuple[str, Any]:  # a family's rows of one scenario (or statistics group)
@@ -398,14 +465,22 @@ def publish(source: str | Path, models_dir: str | Path = MODELS_DIR, merge: bool
 
 def main(argv: Sequence[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="python -m agents.report", description=__doc__.split("\n\n")[0])
-    p.add_argument("--from", dest="source", metavar="DIR",
-                   help="a wmr-benchmark output directory to publish into agents/models first (e.g. results/agents)")
-    p.add_argument("--merge", action="store_true",
-                   help="with --from: replace only that run's families in the shipped files (a wmr-benchmark run of "
-                        "some families on the default suite), keeping the others")
+    p.add_argument(
+        "--from",
+        dest="source",
+        metavar="DIR",
+        help="a wmr-benchmark output directory to publish into agents/models first (e.g. results/agents)",
+    )
+    p.add_argument(
+        "--merge",
+        action="store_true",
+        help="with --from: replace only that run's families in the shipped files (a wmr-benchmark run of "
+        "some families on the default suite), keeping the others",
+    )
     p.add_argument("--models", default=str(MODELS_DIR), help="the shipped benchmark's directory (agents/models)")
-    p.add_argument("--readme", default=str(ROOT / "README.md"),
-                   help="the README whose include blocks are filled in ('' for none)")
+    p.add_argument(
+        "--readme", default=str(ROOT / "README.md"), help="the README whose include blocks are filled in ('' for none)"
+    )
     p.add_argument("--reps", type=int, default=2000, help="bootstrap repetitions of the cost ratio's interval")
     args = p.parse_args(argv)
     if args.merge and not args.source:

@@ -61,8 +61,10 @@ def make_base(name: str, env: Any, **kwargs: Any) -> Any:
         return make_baseline(name, env, **kwargs)
     directory = saved_agent_dir(name)
     if directory is None:
-        raise ValueError(f"base={name!r} is not known; valid choices: {list(BASELINES)}, or a saved agent's "
-                         "directory (with its config.json)")
+        raise ValueError(
+            f"base={name!r} is not known; valid choices: {list(BASELINES)}, or a saved agent's "
+            "directory (with its config.json)"
+        )
     from agents.saved import load_agent
 
     return load_agent(directory).build(env, **kwargs)
@@ -124,8 +126,11 @@ def augment_observation(observation: Any, base_action: Any) -> np.ndarray:
 
 def augmented_space(inner: spaces.Box) -> spaces.Box:
     """The residual agent's observation space: the env's, plus the base action in ``[-1, 1]^2``."""
-    return spaces.Box(np.concatenate([inner.low, -np.ones(2, np.float32)]).astype(np.float32),
-                      np.concatenate([inner.high, np.ones(2, np.float32)]).astype(np.float32), dtype=np.float32)
+    return spaces.Box(
+        np.concatenate([inner.low, -np.ones(2, np.float32)]).astype(np.float32),
+        np.concatenate([inner.high, np.ones(2, np.float32)]).astype(np.float32),
+        dtype=np.float32,
+    )
 
 
 class ResidualWrapper(gym.Wrapper):
@@ -146,12 +151,20 @@ class ResidualWrapper(gym.Wrapper):
     :raises ValueError: wrong action mode, or a bad scale, gate, penalty or base name.
     """
 
-    def __init__(self, env: gym.Env, base: Any = "adrc-mpc", residual_scale: float = 0.25,
-                 residual_gate: float = 0.0, residual_penalty: float = 0.0) -> None:
+    def __init__(
+        self,
+        env: gym.Env,
+        base: Any = "adrc-mpc",
+        residual_scale: float = 0.25,
+        residual_gate: float = 0.0,
+        residual_penalty: float = 0.0,
+    ) -> None:
         super().__init__(env)
         if getattr(env.unwrapped, "action_mode", "normalized") != "normalized":
-            raise ValueError("ResidualWrapper needs the env's action_mode='normalized' (the residual is added in the "
-                             "normalized square); make the env without action_mode='velocity'")
+            raise ValueError(
+                "ResidualWrapper needs the env's action_mode='normalized' (the residual is added in the "
+                "normalized square); make the env without action_mode='velocity'"
+            )
         self.base = make_base(base, env) if isinstance(base, str) else base
         if not hasattr(self.base, "predict"):
             raise ValueError(f"base must be a policy with SB3's predict or one of {list(BASELINES)}, got {base!r}")
@@ -222,12 +235,21 @@ class VecResidualWrapper(_VecEnvWrapper):  # type: ignore[misc,valid-type]
     :raises ValueError: wrong action mode, or a bad scale, gate, penalty or base name.
     """
 
-    def __init__(self, venv: Any, base: Any = "adrc-mpc", residual_scale: float = 0.25, residual_gate: float = 0.0,
-                 residual_penalty: float = 0.0, base_kwargs: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        venv: Any,
+        base: Any = "adrc-mpc",
+        residual_scale: float = 0.25,
+        residual_gate: float = 0.0,
+        residual_penalty: float = 0.0,
+        base_kwargs: dict[str, Any] | None = None,
+    ) -> None:
         env = getattr(venv, "vector_env", None)
         if env is None:
-            raise ValueError("VecResidualWrapper wraps agents.vec_adapter.GymnasiumVecEnvAdapter (the native vector "
-                             f"env behind SB3's VecEnv), got {type(venv).__name__}")
+            raise ValueError(
+                "VecResidualWrapper wraps agents.vec_adapter.GymnasiumVecEnvAdapter (the native vector "
+                f"env behind SB3's VecEnv), got {type(venv).__name__}"
+            )
         if getattr(env, "action_mode", "normalized") != "normalized":
             raise ValueError("VecResidualWrapper needs the env's action_mode='normalized'")
         self.residual_scale = check_residual_scale(residual_scale)
@@ -244,8 +266,11 @@ class VecResidualWrapper(_VecEnvWrapper):  # type: ignore[misc,valid-type]
             self.base, self._final_base, self.base_name = base, base, type(base).__name__
         self.layout = env.observation_layout
         self.control_dt = float(env.control_dt)
-        super().__init__(venv, observation_space=augmented_space(venv.observation_space),
-                         action_space=spaces.Box(-1.0, 1.0, (2,), np.float32))
+        super().__init__(
+            venv,
+            observation_space=augmented_space(venv.observation_space),
+            action_space=spaces.Box(-1.0, 1.0, (2,), np.float32),
+        )
         n = self.num_envs
         self._base_action = np.zeros((n, 2), np.float32)
         self._gate = np.ones(n)
@@ -273,7 +298,7 @@ class VecResidualWrapper(_VecEnvWrapper):  # type: ignore[misc,valid-type]
     def step_wait(self) -> Any:
         obs, rewards, dones, infos = self.venv.step_wait()
         if self.residual_penalty:
-            penalty = self.residual_penalty * self.control_dt * np.sum(self._increment ** 2, axis=1)
+            penalty = self.residual_penalty * self.control_dt * np.sum(self._increment**2, axis=1)
             rewards = (rewards - penalty).astype(np.float32)
         for i in np.flatnonzero(dones):
             final = infos[i]["terminal_observation"]

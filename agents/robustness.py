@@ -145,28 +145,76 @@ def make_conditions(
     """
     conditions = []
     if mass:
-        conditions.append(Condition("mass", "Model mismatch: heavier robot", "true m and I0 over nominal", tuple(
-            Level(_percent(p), 100 * p, {} if p == 0 else
-                  {"plant_robot": RobotParams(m=NOMINAL.m * (1 + p), I0=NOMINAL.I0 * (1 + p))}) for p in mass)))
+        conditions.append(
+            Condition(
+                "mass",
+                "Model mismatch: heavier robot",
+                "true m and I0 over nominal",
+                tuple(
+                    Level(
+                        _percent(p),
+                        100 * p,
+                        {} if p == 0 else {"plant_robot": RobotParams(m=NOMINAL.m * (1 + p), I0=NOMINAL.I0 * (1 + p))},
+                    )
+                    for p in mass
+                ),
+            )
+        )
     if pose_noise:
-        conditions.append(Condition("pose_noise", "Pose measurement noise", "pose noise std [cm, 0.01 rad]", tuple(
-            Level(f"{100 * s:g} cm", 100 * s, {} if s == 0 else {"observation_noise": (s, s, s, 0.0, 0.0)})
-            for s in pose_noise)))
+        conditions.append(
+            Condition(
+                "pose_noise",
+                "Pose measurement noise",
+                "pose noise std [cm, 0.01 rad]",
+                tuple(
+                    Level(f"{100 * s:g} cm", 100 * s, {} if s == 0 else {"observation_noise": (s, s, s, 0.0, 0.0)})
+                    for s in pose_noise
+                ),
+            )
+        )
     if delay:
-        conditions.append(Condition("delay", "Command latency", "action delay [control steps of 10 ms]", tuple(
-            Level(f"{k} steps", k, {} if k == 0 else {"action_delay": int(k)}) for k in delay)))
+        conditions.append(
+            Condition(
+                "delay",
+                "Command latency",
+                "action delay [control steps of 10 ms]",
+                tuple(Level(f"{k} steps", k, {} if k == 0 else {"action_delay": int(k)}) for k in delay),
+            )
+        )
     if torque_limit:
-        conditions.append(Condition("torque_limit", "Wheel torque limit", "torque limit [N m]", tuple(
-            Level("none" if lim is None else f"{lim:g} N m", math.inf if lim is None else lim,
-                  {} if lim is None else {"torque_limit": float(lim)}) for lim in torque_limit)))
+        conditions.append(
+            Condition(
+                "torque_limit",
+                "Wheel torque limit",
+                "torque limit [N m]",
+                tuple(
+                    Level(
+                        "none" if lim is None else f"{lim:g} N m",
+                        math.inf if lim is None else lim,
+                        {} if lim is None else {"torque_limit": float(lim)},
+                    )
+                    for lim in torque_limit
+                ),
+            )
+        )
     if realistic:
-        conditions.append(Condition("realistic", "Combined realistic setting", "every option at once", (
-            Level("none", 0.0), Level("realistic", 1.0, dict(REALISTIC)))))
+        conditions.append(
+            Condition(
+                "realistic",
+                "Combined realistic setting",
+                "every option at once",
+                (Level("none", 0.0), Level("realistic", 1.0, dict(REALISTIC))),
+            )
+        )
     return conditions
 
 
-def make_suite(random_seeds: Sequence[int] = RANDOM_SEEDS, lane_change_duration: float | None = LANE_CHANGE_DURATION,
-               duration: float | None = None, paper_seeds: Sequence[int] = (0,)) -> list[ScenarioItem]:
+def make_suite(
+    random_seeds: Sequence[int] = RANDOM_SEEDS,
+    lane_change_duration: float | None = LANE_CHANGE_DURATION,
+    duration: float | None = None,
+    paper_seeds: Sequence[int] = (0,),
+) -> list[ScenarioItem]:
     """The paper's four scenarios (paper disturbance) and the held-out random references (random disturbance).
 
     :param lane_change_duration: the lane change's duration [s] (None: its full 100 s).
@@ -260,14 +308,24 @@ def run_job(variant: PolicyVariant, item: ScenarioItem, env_kwargs: Mapping[str,
     rows = []
     for seed, traj, wall in rollouts(policy, counter, item.seeds, variant.label):
         m = episode_metrics(traj)
-        rows.append({
-            "policy": variant.label, "scenario": item.label, "seed": seed, "cost": -m["return"],
-            "terminated": bool(m["terminated"]), "steps": m["steps"],
-            "rmse_x_e": m["rmse_x_e"], "rmse_y_e": m["rmse_y_e"], "rmse_theta_e": m["rmse_theta_e"],
-            "max_constraint_value": m["max_constraint_value"], "fallbacks": m["fallbacks"],
-            "peak_wheel_torque": float(np.max(np.abs(traj.wheel_torques))) if traj.wheel_torques.size else math.nan,
-            "saturated_steps": counter.saturated, "wall_s": wall,
-        })
+        rows.append(
+            {
+                "policy": variant.label,
+                "scenario": item.label,
+                "seed": seed,
+                "cost": -m["return"],
+                "terminated": bool(m["terminated"]),
+                "steps": m["steps"],
+                "rmse_x_e": m["rmse_x_e"],
+                "rmse_y_e": m["rmse_y_e"],
+                "rmse_theta_e": m["rmse_theta_e"],
+                "max_constraint_value": m["max_constraint_value"],
+                "fallbacks": m["fallbacks"],
+                "peak_wheel_torque": float(np.max(np.abs(traj.wheel_torques))) if traj.wheel_torques.size else math.nan,
+                "saturated_steps": counter.saturated,
+                "wall_s": wall,
+            }
+        )
     env.close()
     return rows
 
@@ -279,8 +337,9 @@ def _key(kwargs: Mapping[str, Any]) -> str:
     return repr(sorted(kwargs.items()))
 
 
-def plan_jobs(variants: Sequence[PolicyVariant], conditions: Sequence[Condition], suite: Sequence[ScenarioItem]
-              ) -> tuple[list[tuple[PolicyVariant, ScenarioItem, dict[str, Any]]], dict[tuple, int]]:
+def plan_jobs(
+    variants: Sequence[PolicyVariant], conditions: Sequence[Condition], suite: Sequence[ScenarioItem]
+) -> tuple[list[tuple[PolicyVariant, ScenarioItem, dict[str, Any]]], dict[tuple, int]]:
     """The distinct jobs, and for each (condition, level index, variant label, scenario label) the index of the
     job that measures it: a setting shared by several conditions (every condition's "none") runs once."""
     jobs: list[tuple[PolicyVariant, ScenarioItem, dict[str, Any]]] = []
@@ -365,8 +424,9 @@ def run_robustness(
     for (condition, li, _, _), job in where.items():
         level = next(c for c in conditions if c.name == condition).levels[li]
         for row in by_job[job]:
-            episodes.append({"condition": condition, "level": level.label, "level_index": li,
-                             "level_value": level.value, **row})
+            episodes.append(
+                {"condition": condition, "level": level.label, "level_index": li, "level_value": level.value, **row}
+            )
     rows = aggregate(episodes, conditions, labels, [item.label for item in suite])
     write_outputs(out_dir, episodes, rows, conditions, labels, [item.label for item in suite], figures=figures)
     if scores:
@@ -386,14 +446,24 @@ def _score_rows(episodes: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
             continue
         seen.add(key)
         family, run = family_of(str(e["policy"]))
-        rows.append({"policy": e["policy"], "family": family, "run": run, "setting": setting,
-                     "condition": "none" if none else e["condition"], "scenario": f"{setting}: {e['scenario']}",
-                     "seed": e["seed"], "return": -float(e["cost"])})
+        rows.append(
+            {
+                "policy": e["policy"],
+                "family": family,
+                "run": run,
+                "setting": setting,
+                "condition": "none" if none else e["condition"],
+                "scenario": f"{setting}: {e['scenario']}",
+                "seed": e["seed"],
+                "return": -float(e["cost"]),
+            }
+        )
     return rows
 
 
-def robustness_statistics(episodes: Sequence[Mapping[str, Any]], conditions: Sequence[Condition],
-                          reps: int = 500, seed: int = 0) -> list[dict[str, Any]]:
+def robustness_statistics(
+    episodes: Sequence[Mapping[str, Any]], conditions: Sequence[Condition], reps: int = 500, seed: int = 0
+) -> list[dict[str, Any]]:
     """The normalized score's statistics (:func:`agents.statistics.group_statistics`: IQM and its 95 %
     stratified-bootstrap interval over runs x episodes, probability of improvement over ADRC+MPC) per group:
     ``"robustness suite"`` (every level but the nominal one, of every condition: the episodes are the tasks),
@@ -415,8 +485,9 @@ def robustness_statistics(episodes: Sequence[Mapping[str, Any]], conditions: Seq
     # change, which starts on the reference, under enough pose noise. group_statistics leaves such episodes out of
     # every group (a group of none of the others says so in its row); they are named here.
     unscaled = sorted({(r["scenario"], r["seed"]) for r in rows if r["policy"] == BASELINE and math.isnan(r["score"])})
-    groups: dict[str, list[str]] = {"robustness suite": sorted({r["scenario"] for r in rows
-                                                                if r["condition"] != "none"})}
+    groups: dict[str, list[str]] = {
+        "robustness suite": sorted({r["scenario"] for r in rows if r["condition"] != "none"})
+    }
     for condition in conditions:
         labels = sorted({r["scenario"] for r in rows if r["condition"] == condition.name})
         if labels:
@@ -431,8 +502,11 @@ def robustness_statistics(episodes: Sequence[Mapping[str, Any]], conditions: Seq
         covered = {}
         for r in here:
             covered.setdefault(r["policy"], set()).add((r["scenario"], r["seed"]))
-        complete = {f for f in {r["family"] for r in here}
-                    if all(covered[p] >= tasks for p in {r["policy"] for r in here if r["family"] == f})}
+        complete = {
+            f
+            for f in {r["family"] for r in here}
+            if all(covered[p] >= tasks for p in {r["policy"] for r in here if r["family"] == f})
+        }
         part, _ = group_statistics([r for r in here if r["family"] in complete], {group: labels}, reps, seed)
         table += part
     for row in table:
@@ -446,20 +520,27 @@ def write_statistics(out_dir: str | Path, table: Sequence[Mapping[str, Any]]) ->
 
     out = Path(out_dir)
     write_csv(out / "robustness-statistics.csv", table)
-    text = ("# Normalized score under the robustness conditions\n\n0 = the feed-forward u_c = u_r, 1 = ADRC+MPC on "
-            "the same episode under the same setting; the IQM and its 95 % stratified-bootstrap interval are over "
-            "runs (seeds) x episodes (every level but the nominal one, of every condition, and each scenario), "
-            "with rliable.\n\n" + statistics_markdown(table))
+    text = (
+        "# Normalized score under the robustness conditions\n\n0 = the feed-forward u_c = u_r, 1 = ADRC+MPC on "
+        "the same episode under the same setting; the IQM and its 95 % stratified-bootstrap interval are over "
+        "runs (seeds) x episodes (every level but the nominal one, of every condition, and each scenario), "
+        "with rliable.\n\n" + statistics_markdown(table)
+    )
     unscaled = table[0].get("unscaled_episodes") if table else ""
     if unscaled:
-        text += (f"\nLeft out (the feed-forward is not worse than ADRC+MPC there, so the score has no scale): "
-                 f"{unscaled}.\n")
+        text += (
+            f"\nLeft out (the feed-forward is not worse than ADRC+MPC there, so the score has no scale): {unscaled}.\n"
+        )
     (out / "robustness-statistics.md").write_text(text)
     return [out / "robustness-statistics.csv", out / "robustness-statistics.md"]
 
 
-def aggregate(episodes: Sequence[Mapping[str, Any]], conditions: Sequence[Condition], policies: Sequence[str],
-              scenarios: Sequence[str]) -> list[dict[str, Any]]:
+def aggregate(
+    episodes: Sequence[Mapping[str, Any]],
+    conditions: Sequence[Condition],
+    policies: Sequence[str],
+    scenarios: Sequence[str],
+) -> list[dict[str, Any]]:
     """Per condition, level, policy and scenario (and ``all`` scenarios): mean cost, its ratio to ADRC+MPC's on
     the same episodes, mean RMSE of each error, failures (terminations), max constraint value, fallbacks."""
     out = []
@@ -475,24 +556,34 @@ def aggregate(episodes: Sequence[Mapping[str, Any]], conditions: Sequence[Condit
                     group = mine if scenario == "all" else [e for e in mine if e["scenario"] == scenario]
                     if not group:
                         continue
-                    paired = [(e["cost"], base[(e["scenario"], e["seed"])]) for e in group
-                              if (e["scenario"], e["seed"]) in base]
+                    paired = [
+                        (e["cost"], base[(e["scenario"], e["seed"])])
+                        for e in group
+                        if (e["scenario"], e["seed"]) in base
+                    ]
                     base_sum = sum(b for _, b in paired)
                     ratio = sum(c for c, _ in paired) / base_sum if paired and base_sum > 0 else math.nan
-                    out.append({
-                        "condition": condition.name, "level": level.label, "level_index": li,
-                        "level_value": level.value, "policy": policy, "scenario": scenario, "episodes": len(group),
-                        "cost_mean": float(np.mean([e["cost"] for e in group])),
-                        "cost_ratio": ratio,
-                        "rmse_x_e": float(np.mean([e["rmse_x_e"] for e in group])),
-                        "rmse_y_e": float(np.mean([e["rmse_y_e"] for e in group])),
-                        "rmse_theta_e": float(np.mean([e["rmse_theta_e"] for e in group])),
-                        "failures": int(sum(bool(e["terminated"]) for e in group)),
-                        "max_constraint_value": float(np.max([e["max_constraint_value"] for e in group])),
-                        "fallbacks": int(sum(int(e["fallbacks"]) for e in group)),
-                        "peak_wheel_torque": float(np.max([e["peak_wheel_torque"] for e in group])),
-                        "saturated_steps": int(sum(int(e["saturated_steps"]) for e in group)),
-                    })
+                    out.append(
+                        {
+                            "condition": condition.name,
+                            "level": level.label,
+                            "level_index": li,
+                            "level_value": level.value,
+                            "policy": policy,
+                            "scenario": scenario,
+                            "episodes": len(group),
+                            "cost_mean": float(np.mean([e["cost"] for e in group])),
+                            "cost_ratio": ratio,
+                            "rmse_x_e": float(np.mean([e["rmse_x_e"] for e in group])),
+                            "rmse_y_e": float(np.mean([e["rmse_y_e"] for e in group])),
+                            "rmse_theta_e": float(np.mean([e["rmse_theta_e"] for e in group])),
+                            "failures": int(sum(bool(e["terminated"]) for e in group)),
+                            "max_constraint_value": float(np.max([e["max_constraint_value"] for e in group])),
+                            "fallbacks": int(sum(int(e["fallbacks"]) for e in group)),
+                            "peak_wheel_torque": float(np.max([e["peak_wheel_torque"] for e in group])),
+                            "saturated_steps": int(sum(int(e["saturated_steps"]) for e in group)),
+                        }
+                    )
     return out
 
 
@@ -509,23 +600,31 @@ def _fmt(x: float) -> str:
 
 def markdown(rows: Sequence[Mapping[str, Any]], conditions: Sequence[Condition]) -> str:
     """The ``all``-scenario rows as one markdown table per condition."""
-    lines = ["# Robustness", "",
-             "Cost: minus the return (the paper's cost (26) over the episode, plus the early-end penalty of a "
-             "terminated one), mean over the episodes. Ratio: the policy's summed cost over ADRC+MPC's on the same "
-             "episodes at the same level. RMSE: mean over episodes. Failures: terminated episodes. Max constraint: "
-             "largest `|v_c|/a + |w_c|/b`. Fallbacks: MPC solves that fell back to law (28).", ""]
+    lines = [
+        "# Robustness",
+        "",
+        "Cost: minus the return (the paper's cost (26) over the episode, plus the early-end penalty of a "
+        "terminated one), mean over the episodes. Ratio: the policy's summed cost over ADRC+MPC's on the same "
+        "episodes at the same level. RMSE: mean over episodes. Failures: terminated episodes. Max constraint: "
+        "largest `|v_c|/a + |w_c|/b`. Fallbacks: MPC solves that fell back to law (28).",
+        "",
+    ]
     for condition in conditions:
-        lines += [f"## {condition.title} (`{condition.name}`)", "",
-                  "| level | policy | mean cost | ratio to ADRC+MPC | RMSE `x_e` [m] | RMSE `y_e` [m] | "
-                  "RMSE `theta_e` [rad] | failures | max constraint | fallbacks |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+        lines += [
+            f"## {condition.title} (`{condition.name}`)",
+            "",
+            "| level | policy | mean cost | ratio to ADRC+MPC | RMSE `x_e` [m] | RMSE `y_e` [m] | "
+            "RMSE `theta_e` [rad] | failures | max constraint | fallbacks |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
         for row in rows:
             if row["condition"] != condition.name or row["scenario"] != "all":
                 continue
             lines.append(
                 f"| {row['level']} | {row['policy']} | {_fmt(row['cost_mean'])} | {_fmt(row['cost_ratio'])} | "
                 f"{_fmt(row['rmse_x_e'])} | {_fmt(row['rmse_y_e'])} | {_fmt(row['rmse_theta_e'])} | "
-                f"{row['failures']}/{row['episodes']} | {row['max_constraint_value']:.3f} | {row['fallbacks']} |")
+                f"{row['failures']}/{row['episodes']} | {row['max_constraint_value']:.3f} | {row['fallbacks']} |"
+            )
         lines.append("")
     return "\n".join(lines)
 
@@ -542,8 +641,13 @@ def _pyplot() -> Any:
     return plt
 
 
-def plot_condition(rows: Sequence[Mapping[str, Any]], condition: Condition, policies: Sequence[str],
-                   scenarios: Sequence[str], path: str | Path) -> Path:
+def plot_condition(
+    rows: Sequence[Mapping[str, Any]],
+    condition: Condition,
+    policies: Sequence[str],
+    scenarios: Sequence[str],
+    path: str | Path,
+) -> Path:
     """Cost against level, one line per policy, one panel for all episodes and one per scenario."""
     plt = _pyplot()
     panels = ["all", *scenarios]
@@ -553,8 +657,11 @@ def plot_condition(rows: Sequence[Mapping[str, Any]], condition: Condition, poli
     labels = [level.label for level in condition.levels]
     for ax, panel in zip(axes.flat, panels):
         for policy in policies:
-            pts = sorted((r["level_index"], r["cost_mean"]) for r in rows
-                         if r["condition"] == condition.name and r["policy"] == policy and r["scenario"] == panel)
+            pts = sorted(
+                (r["level_index"], r["cost_mean"])
+                for r in rows
+                if r["condition"] == condition.name and r["policy"] == policy and r["scenario"] == panel
+            )
             if pts:
                 ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=policy)
         ax.set_yscale("log")
@@ -562,7 +669,7 @@ def plot_condition(rows: Sequence[Mapping[str, Any]], condition: Condition, poli
         ax.set_title("all episodes (mean)" if panel == "all" else panel, fontsize=10)
         ax.set_ylabel("cost (minus return)", fontsize=8)
         ax.grid(True, alpha=0.3)
-    for ax in list(axes.flat)[len(panels):]:
+    for ax in list(axes.flat)[len(panels) :]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=8)
     fig.suptitle(f"{condition.title}: {condition.axis}")
@@ -573,9 +680,15 @@ def plot_condition(rows: Sequence[Mapping[str, Any]], condition: Condition, poli
     return path
 
 
-def write_outputs(out_dir: str | Path, episodes: Sequence[Mapping[str, Any]], rows: Sequence[Mapping[str, Any]],
-                  conditions: Sequence[Condition], policies: Sequence[str], scenarios: Sequence[str],
-                  figures: bool = True) -> list[Path]:
+def write_outputs(
+    out_dir: str | Path,
+    episodes: Sequence[Mapping[str, Any]],
+    rows: Sequence[Mapping[str, Any]],
+    conditions: Sequence[Condition],
+    policies: Sequence[str],
+    scenarios: Sequence[str],
+    figures: bool = True,
+) -> list[Path]:
     """``robustness.csv``, ``robustness-episodes.csv``, ``robustness.md`` and one ``<condition>.png`` each."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -627,8 +740,9 @@ def redraw(out_dir: str | Path, conditions: Sequence[Condition] | None = None) -
     policies = list(dict.fromkeys(r["policy"] for r in rows))
     scenarios = list(dict.fromkeys(r["scenario"] for r in rows if r["scenario"] != "all"))
     (out / "robustness.md").write_text(markdown(rows, conditions))
-    return [out / "robustness.md"] + [plot_condition(rows, c, policies, scenarios, out / f"{c.name}.png")
-                                      for c in conditions]
+    return [out / "robustness.md"] + [
+        plot_condition(rows, c, policies, scenarios, out / f"{c.name}.png") for c in conditions
+    ]
 
 
 # --- command line ---------------------------------------------------------------------------------------------
@@ -636,28 +750,48 @@ def redraw(out_dir: str | Path, conditions: Sequence[Condition] | None = None) -
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m agents.robustness", description=__doc__.splitlines()[0])
-    p.add_argument("--policy", action="append", default=None,
-                   help="a baseline's name, a saved agent's directory or a family's (its seeds); repeat "
-                        "(default: adrc-mpc, terminal)")
+    p.add_argument(
+        "--policy",
+        action="append",
+        default=None,
+        help="a baseline's name, a saved agent's directory or a family's (its seeds); repeat "
+        "(default: adrc-mpc, terminal)",
+    )
     p.add_argument("--out", default="results/robustness", help="output directory")
-    p.add_argument("--conditions", nargs="+", default=None,
-                   help="only these conditions (mass, pose_noise, delay, torque_limit, realistic)")
-    p.add_argument("--random-seeds", type=int, nargs="*", default=list(RANDOM_SEEDS),
-                   help="held-out random references' seeds")
-    p.add_argument("--lane-change-duration", type=float, default=LANE_CHANGE_DURATION,
-                   help="the lane change's duration [s] (100 for the full one)")
+    p.add_argument(
+        "--conditions",
+        nargs="+",
+        default=None,
+        help="only these conditions (mass, pose_noise, delay, torque_limit, realistic)",
+    )
+    p.add_argument(
+        "--random-seeds", type=int, nargs="*", default=list(RANDOM_SEEDS), help="held-out random references' seeds"
+    )
+    p.add_argument(
+        "--lane-change-duration",
+        type=float,
+        default=LANE_CHANGE_DURATION,
+        help="the lane change's duration [s] (100 for the full one)",
+    )
     p.add_argument("--duration", type=float, default=None, help="cut every episode to this many seconds (smoke)")
     p.add_argument("--no-pi-servo", action="store_true", help="leave out the MPC over the PI servo")
-    p.add_argument("--no-scores", action="store_true",
-                   help="leave out the feed-forward policy and the normalized score's statistics")
+    p.add_argument(
+        "--no-scores",
+        action="store_true",
+        help="leave out the feed-forward policy and the normalized score's statistics",
+    )
     p.add_argument("--reps", type=int, default=500, help="bootstrap replications of the statistics")
-    p.add_argument("--statistics-only", action="store_true",
-                   help="only recompute the statistics from --out's robustness-episodes.csv")
+    p.add_argument(
+        "--statistics-only",
+        action="store_true",
+        help="only recompute the statistics from --out's robustness-episodes.csv",
+    )
     p.add_argument("--backend", choices=BACKENDS, default="local")
     p.add_argument("--workers", type=int, default=None)
     p.add_argument("--address", default=None, help="Ray cluster address ('auto')")
-    p.add_argument("--redraw", action="store_true",
-                   help="only rewrite robustness.md and the figures from --out's robustness.csv")
+    p.add_argument(
+        "--redraw", action="store_true", help="only rewrite robustness.md and the figures from --out's robustness.csv"
+    )
     return p.parse_args(argv)
 
 
@@ -684,15 +818,26 @@ def main(argv: Sequence[str] | None = None) -> None:
         conditions = [c for c in conditions if c.name in args.conditions]
     suite = make_suite(args.random_seeds, args.lane_change_duration, args.duration)
     start = time.perf_counter()
-    rows = run_robustness(args.policy or [BASELINE, "terminal"], args.out, conditions, suite,
-                          pi_servo=not args.no_pi_servo, backend=args.backend, workers=args.workers,
-                          address=args.address, scores=not args.no_scores, reps=args.reps)
+    rows = run_robustness(
+        args.policy or [BASELINE, "terminal"],
+        args.out,
+        conditions,
+        suite,
+        pi_servo=not args.no_pi_servo,
+        backend=args.backend,
+        workers=args.workers,
+        address=args.address,
+        scores=not args.no_scores,
+        reps=args.reps,
+    )
     print(markdown(rows, conditions))
     statistics = Path(args.out) / "robustness-statistics.md"
     if not args.no_scores and statistics.is_file():
         print(statistics.read_text())
-    print(f"wrote {args.out}/robustness.md, robustness.csv, robustness-episodes.csv and "
-          f"{len(conditions)} figures in {time.perf_counter() - start:.0f} s")
+    print(
+        f"wrote {args.out}/robustness.md, robustness.csv, robustness-episodes.csv and "
+        f"{len(conditions)} figures in {time.perf_counter() - start:.0f} s"
+    )
 
 
 if __name__ == "__main__":

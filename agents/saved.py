@@ -68,8 +68,10 @@ def _model_files(directory: Path, which: str) -> tuple[Path, Path]:
     for model, stats in order:
         if (directory / model).is_file():
             return directory / model, directory / stats
-    raise ValueError(f"{str(directory)!r} has no model.zip or best_model.zip; pass a run directory written by "
-                     "wmr-train or a model directory under agents/models/")
+    raise ValueError(
+        f"{str(directory)!r} has no model.zip or best_model.zip; pass a run directory written by "
+        "wmr-train or a model directory under agents/models/"
+    )
 
 
 def load_agent(path: str | Path, which: str = "best", device: str = "cpu") -> SavedAgent:
@@ -94,26 +96,34 @@ def load_agent(path: str | Path, which: str = "best", device: str = "cpu") -> Sa
         raise ValueError(f"agent path {str(path)!r} does not exist; give a run or model directory, or a model .zip")
     config_file = directory / "config.json"
     if not config_file.is_file():
-        raise ValueError(f"{str(directory)!r} has no config.json; it is needed to rebuild the agent's env "
-                         "(mode, base, residual scale, env kwargs)")
+        raise ValueError(
+            f"{str(directory)!r} has no config.json; it is needed to rebuild the agent's env "
+            "(mode, base, residual scale, env kwargs)"
+        )
     config = read_run_config(config_file)
     cls = algo_class(config["algo"])
     try:
         model = cls.load(model_file, device=device)
     except Exception as exc:  # noqa: BLE001  (a damaged zip fails in zipfile, torch or pickle alike: name the file)
-        raise ValueError(f"{str(model_file)!r} cannot be loaded as a {cls.__name__} model "
-                         f"({type(exc).__name__}: {_one_line(exc)}); copy it again from the run") from None
+        raise ValueError(
+            f"{str(model_file)!r} cannot be loaded as a {cls.__name__} model "
+            f"({type(exc).__name__}: {_one_line(exc)}); copy it again from the run"
+        ) from None
     vecnormalize = None
     if config["run"].normalize_obs:
         if not stats.is_file():
-            raise ValueError(f"{str(directory)!r} trained with normalized observations but has no {stats.name}; "
-                             "copy the VecNormalize statistics saved beside the model")
+            raise ValueError(
+                f"{str(directory)!r} trained with normalized observations but has no {stats.name}; "
+                "copy the VecNormalize statistics saved beside the model"
+            )
         try:
             with open(stats, "rb") as f:
                 vecnormalize = pickle.load(f)
         except Exception as exc:  # noqa: BLE001  (truncated or foreign pickles raise anything)
-            raise ValueError(f"{str(stats)!r} is not readable VecNormalize statistics ({type(exc).__name__}: "
-                             f"{_one_line(exc)}); copy them again from the run") from None
+            raise ValueError(
+                f"{str(stats)!r} is not readable VecNormalize statistics ({type(exc).__name__}: "
+                f"{_one_line(exc)}); copy them again from the run"
+            ) from None
         if not isinstance(vecnormalize, VecNormalize):
             raise ValueError(f"{str(stats)!r} holds a {type(vecnormalize).__name__}, not VecNormalize statistics")
         vecnormalize.training = False
@@ -133,15 +143,20 @@ def read_run_config(config_file: Path) -> dict[str, Any]:
     try:
         config = json.loads(config_file.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{str(config_file)!r} is not a readable run configuration ({type(exc).__name__}: "
-                         f"{_one_line(exc)}); it is the config.json wmr-train wrote beside the model") from None
+        raise ValueError(
+            f"{str(config_file)!r} is not a readable run configuration ({type(exc).__name__}: "
+            f"{_one_line(exc)}); it is the config.json wmr-train wrote beside the model"
+        ) from None
     if not isinstance(config, dict):
-        raise ValueError(f"{str(config_file)!r} holds a JSON {type(config).__name__}, not a run configuration "
-                         "(an object with algo, mode and run)")
+        raise ValueError(
+            f"{str(config_file)!r} holds a JSON {type(config).__name__}, not a run configuration "
+            "(an object with algo, mode and run)"
+        )
     missing = [key for key in ("algo", "mode", "run") if key not in config]
     if missing:
-        raise ValueError(f"{str(config_file)!r} lacks {', '.join(missing)}: not a run configuration written by "
-                         "wmr-train")
+        raise ValueError(
+            f"{str(config_file)!r} lacks {', '.join(missing)}: not a run configuration written by wmr-train"
+        )
     if not isinstance(config["run"], dict):
         raise ValueError(f"{str(config_file)!r}: run must be an object, got {config['run']!r}")
     try:
@@ -208,16 +223,16 @@ class AgentPolicy:
             return self.actor(obs), state
         return self.agent.model.predict(self._normalize(obs), state, episode_start, deterministic)
 
-    def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
-                deterministic: bool = True) -> tuple[np.ndarray, Any]:
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[np.ndarray, Any]:
         """SB3-style ``predict`` on the plain env's observation(s); returns the env's normalized action(s)."""
         obs = np.asarray(observation, dtype=np.float32)
         if not self.residual:
             action, state = self._model_action(obs, state, episode_start, deterministic)
             return np.clip(action, -1.0, 1.0).astype(np.float32), state
         base_action, _ = self.base.predict(obs, episode_start=episode_start, deterministic=True)
-        residual, state = self._model_action(augment_observation(obs, base_action), state, episode_start,
-                                             deterministic)
+        residual, state = self._model_action(augment_observation(obs, base_action), state, episode_start, deterministic)
         gate = residual_gate(obs, self.layout, self.residual_gate)
         action, clipped = combine_actions(base_action, residual, self.residual_scale, gate)
         self.clips += int(np.sum(clipped))

@@ -70,9 +70,16 @@ def tensorboard_summary(tb_dir: Path, points: int = 20) -> dict[str, Any]:
                 continue
             values = [e.value for e in series]
             stride = max(1, len(series) // points)
-            out[tag] = {"n": len(series), "first": values[0], "last": values[-1], "min": min(values),
-                        "max": max(values), "first_step": series[0].step, "last_step": series[-1].step,
-                        "points": [[e.step, e.value] for e in series[::stride]]}
+            out[tag] = {
+                "n": len(series),
+                "first": values[0],
+                "last": values[-1],
+                "min": min(values),
+                "max": max(values),
+                "first_step": series[0].step,
+                "last_step": series[-1].step,
+                "points": [[e.step, e.value] for e in series[::stride]],
+            }
     return out
 
 
@@ -152,8 +159,10 @@ def ship_run(run_dir: str | Path, name: str, which: str = "best", models_dir: st
     (dest / "eval").mkdir(parents=True, exist_ok=True)
     config = json.loads((run / "config.json").read_text())
     if "training" not in config:
-        raise ValueError(f"{str(run)!r} has not finished (its config.json has no training record yet); ship it "
-                         "when wmr-train has ended")
+        raise ValueError(
+            f"{str(run)!r} has not finished (its config.json has no training record yet); ship it "
+            "when wmr-train has ended"
+        )
     save_without_optimizer_state(model, dest / "model.zip", config["algo"])
     if stats.is_file():
         shutil.copy2(stats, dest / "vecnormalize.pkl")
@@ -179,8 +188,10 @@ def untrained_and_best_later(run: Path) -> tuple[float, float]:
     with np.load(path) as data:
         timesteps, returns = data["timesteps"], data["results"].mean(axis=1)
     if len(timesteps) == 0 or timesteps[0] != 0:
-        raise ValueError(f"{str(path)!r} does not start with an evaluation at step 0, so it cannot tell whether the "
-                         "training beat the untrained agent; ship it without --skip-untrained")
+        raise ValueError(
+            f"{str(path)!r} does not start with an evaluation at step 0, so it cannot tell whether the "
+            "training beat the untrained agent; ship it without --skip-untrained"
+        )
     return float(returns[0]), float(returns[1:].max()) if len(returns) > 1 else float("-inf")
 
 
@@ -193,8 +204,9 @@ def beat_untrained(run: Path) -> bool:
     return best_later > untrained
 
 
-def choose_runs(runs_dir: str | Path, seeds: int | None = None,
-                skip_untrained: bool = False) -> tuple[list[Path], list[Path]]:
+def choose_runs(
+    runs_dir: str | Path, seeds: int | None = None, skip_untrained: bool = False
+) -> tuple[list[Path], list[Path]]:
     """The seed runs of ``runs_dir`` to ship, in seed order, and the ones skipped because they never beat the
     untrained agent (see :func:`beat_untrained`; only with ``skip_untrained``).
 
@@ -209,8 +221,10 @@ def choose_runs(runs_dir: str | Path, seeds: int | None = None,
     configs = {d: json.loads((d / "config.json").read_text()) for d in runs}
     unfinished = [d.name for d in runs if "training" not in configs[d]]
     if unfinished:
-        raise ValueError(f"{str(runs_dir)!r} has runs that have not finished (no training record in config.json): "
-                         f"{unfinished}; ship the family when wmr-train has ended for each")
+        raise ValueError(
+            f"{str(runs_dir)!r} has runs that have not finished (no training record in config.json): "
+            f"{unfinished}; ship the family when wmr-train has ended for each"
+        )
     runs.sort(key=lambda d: (configs[d].get("seed", 0), d.name))
     chosen, skipped = [], []
     for run in runs:
@@ -218,8 +232,10 @@ def choose_runs(runs_dir: str | Path, seeds: int | None = None,
             break
         (chosen if not skip_untrained or beat_untrained(run) else skipped).append(run)
     if seeds is not None and len(chosen) < seeds:
-        raise ValueError(f"{str(runs_dir)!r} has {len(chosen)} runs to ship, fewer than seeds={seeds} "
-                         f"(skipped, never beat the untrained agent: {[d.name for d in skipped]}); train more seeds")
+        raise ValueError(
+            f"{str(runs_dir)!r} has {len(chosen)} runs to ship, fewer than seeds={seeds} "
+            f"(skipped, never beat the untrained agent: {[d.name for d in skipped]}); train more seeds"
+        )
     return chosen, skipped
 
 
@@ -233,36 +249,75 @@ def _config_rows(config: dict[str, Any]) -> list[tuple[str, str]]:
     run, env, hyper = config.get("run", {}), config.get("env", {}), config.get("hyperparams", {})
     rows = [("algorithm, mode", f"{config.get('algo', '?')}, {config.get('mode', '?')}")]
     if config.get("mode") == "residual":
-        rows.append(("base; residual scale, gate [m], penalty",
-                     f"{run.get('base')}; {run.get('residual_scale')}, {run.get('residual_gate')}, "
-                     f"{run.get('residual_penalty')}"))
+        rows.append(
+            (
+                "base; residual scale, gate [m], penalty",
+                f"{run.get('base')}; {run.get('residual_scale')}, {run.get('residual_gate')}, "
+                f"{run.get('residual_penalty')}",
+            )
+        )
     rows.append(("training env", ", ".join(f"{k}={json.dumps(v)}" for k, v in sorted(env.items())) or "defaults"))
     if run.get("eval_conditions"):
-        rows.append(("best model chosen on", f"the mean over {len(run['eval_conditions'])} evaluation conditions "
-                     f"({json.dumps(run['eval_conditions'])})"))
+        rows.append(
+            (
+                "best model chosen on",
+                f"the mean over {len(run['eval_conditions'])} evaluation conditions "
+                f"({json.dumps(run['eval_conditions'])})",
+            )
+        )
     distill = config.get("distill")
     if distill:  # agents.distill: the teacher's labels, not env steps of RL
-        rows.append(("teacher; rounds", f"{distill.get('expert')}; round 0 (behaviour cloning, DART sigma "
-                     f"{distill.get('dart_sigma')}) + {distill.get('rounds')} DAgger rounds"))
-        rows.append(("robots x steps a round", f"{distill.get('first_round_envs')} x {distill.get('round_steps')} "
-                     f"(round 0), {distill.get('round_envs')} x {distill.get('round_steps')} (DAgger rounds); "
-                     f"{distill.get('wide_start_share')} of them started up to {distill.get('wide_start')} farther "
-                     "off"))
-        rows.append(("fit", f"{distill.get('first_epochs')} passes after round 0, {distill.get('round_epochs')} after "
-                     f"each DAgger round; batch {distill.get('batch_size')}, Adam {distill.get('learning_rate')}; "
-                     f"loss weight {distill.get('loss_weight')} (e_0 {distill.get('loss_weight_scale')} m)"))
-        rows.append(("evaluation", f"after each round on {distill.get('eval_episodes')} episodes (seeds 10000 on, "
-                     "never the benchmark's); the round of the lowest mean cost ratio to the teacher is shipped"))
+        rows.append(
+            (
+                "teacher; rounds",
+                f"{distill.get('expert')}; round 0 (behaviour cloning, DART sigma "
+                f"{distill.get('dart_sigma')}) + {distill.get('rounds')} DAgger rounds",
+            )
+        )
+        rows.append(
+            (
+                "robots x steps a round",
+                f"{distill.get('first_round_envs')} x {distill.get('round_steps')} "
+                f"(round 0), {distill.get('round_envs')} x {distill.get('round_steps')} (DAgger rounds); "
+                f"{distill.get('wide_start_share')} of them started up to {distill.get('wide_start')} farther "
+                "off",
+            )
+        )
+        rows.append(
+            (
+                "fit",
+                f"{distill.get('first_epochs')} passes after round 0, {distill.get('round_epochs')} after "
+                f"each DAgger round; batch {distill.get('batch_size')}, Adam {distill.get('learning_rate')}; "
+                f"loss weight {distill.get('loss_weight')} (e_0 {distill.get('loss_weight_scale')} m)",
+            )
+        )
+        rows.append(
+            (
+                "evaluation",
+                f"after each round on {distill.get('eval_episodes')} episodes (seeds 10000 on, "
+                "never the benchmark's); the round of the lowest mean cost ratio to the teacher is shipped",
+            )
+        )
         if config.get("policy_kwargs"):
             rows.append(("policy", ", ".join(f"{k}={v}" for k, v in sorted(config["policy_kwargs"].items()))))
         return rows
     if config.get("init_from"):
-        rows.append(("initialised from", f"`{config['init_from']}` (its weights and observation statistics); "
-                     f"teacher term {run.get('teacher_coef', 0.0)}, fading over {run.get('teacher_decay_steps', 0)} "
-                     f"steps; actor held for {run.get('critic_warmup_steps', 0)} steps"))
+        rows.append(
+            (
+                "initialised from",
+                f"`{config['init_from']}` (its weights and observation statistics); "
+                f"teacher term {run.get('teacher_coef', 0.0)}, fading over {run.get('teacher_decay_steps', 0)} "
+                f"steps; actor held for {run.get('critic_warmup_steps', 0)} steps",
+            )
+        )
     rows.append(("env steps a seed; robots", f"{run.get('timesteps')}; {run.get('n_envs')}"))
-    rows.append(("evaluation", f"every {run.get('eval_freq')} steps on {run.get('eval_episodes')} episodes "
-                 "(seeds 10000 on, never the benchmark's)"))
+    rows.append(
+        (
+            "evaluation",
+            f"every {run.get('eval_freq')} steps on {run.get('eval_episodes')} episodes "
+            "(seeds 10000 on, never the benchmark's)",
+        )
+    )
     if hyper:
         rows.append(("hyperparameters", ", ".join(f"{k}={v}" for k, v in sorted(hyper.items()))))
     if config.get("policy_kwargs"):
@@ -280,8 +335,13 @@ def previous_history(card: Path) -> str:
     return text.split(HISTORY_HEADING, 1)[1].split("\n## ", 1)[0].strip("\n") + "\n"
 
 
-def family_readme(dest: Path, skipped: Sequence[Path] = (), command: str | None = None, history: str = "",
-                  scores: str = SCORES_PLACEHOLDER) -> str:
+def family_readme(
+    dest: Path,
+    skipped: Sequence[Path] = (),
+    command: str | None = None,
+    history: str = "",
+    scores: str = SCORES_PLACEHOLDER,
+) -> str:
     """A family's model card: its config, how it was trained and shipped (a table of its seeds: env steps, wall
     time, steps/s, evaluation returns; the seed runs left out because they never beat the untrained agent, and the
     command that shipped them), its held-out scores (a block ``agents.report`` fills) and its version history."""
@@ -291,61 +351,123 @@ def family_readme(dest: Path, skipped: Sequence[Path] = (), command: str | None 
     source = str(first.get("config_file", "?"))
     if "agents/configs/" in source:  # the repository's path, not the training machine's
         source = "agents/configs/" + source.split("agents/configs/", 1)[1]
-    lines = [f"# {dest.name}", "", f"Model card of a shipped family: {len(runs)} seeds, "
-             f"each `{dest.name}/<seed>/` a saved agent that `wmr-benchmark`, the robustness suite and "
-             "`agents.saved.load_agent` load.", "", "## Config", "",
-             f"`{source}`, resolved in each seed's `config.json`:", "", "| setting | value |", "|---|---|"]
+    lines = [
+        f"# {dest.name}",
+        "",
+        f"Model card of a shipped family: {len(runs)} seeds, "
+        f"each `{dest.name}/<seed>/` a saved agent that `wmr-benchmark`, the robustness suite and "
+        "`agents.saved.load_agent` load.",
+        "",
+        "## Config",
+        "",
+        f"`{source}`, resolved in each seed's `config.json`:",
+        "",
+        "| setting | value |",
+        "|---|---|",
+    ]
     lines += [f"| {k} | {v} |" for k, v in _config_rows(first)]
-    lines += ["", "## Training", "", "| run | seed | env steps | wall time [s] | steps/s | best eval return | "
-              "adrc-mpc on the same episodes | config |", "|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "## Training",
+        "",
+        "| run | seed | env steps | wall time [s] | steps/s | best eval return | "
+        "adrc-mpc on the same episodes | config |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for run in runs:
         c = configs[run]
         t = c.get("training", {})
         levels = {}
         if (run / "eval" / "baselines.json").is_file():
             levels = json.loads((run / "eval" / "baselines.json").read_text())["mean_return"]
-        lines.append(f"| {run.name} | {c.get('seed')} | {t.get('timesteps')} | {t.get('wall_time_s')} | "
-                     f"{t.get('steps_per_s')} | {t.get('best_eval_mean_return', float('nan')):.4f} | "
-                     f"{levels.get('adrc-mpc', float('nan')):.4f} | {Path(c.get('config_file', '?')).name} |")
+        lines.append(
+            f"| {run.name} | {c.get('seed')} | {t.get('timesteps')} | {t.get('wall_time_s')} | "
+            f"{t.get('steps_per_s')} | {t.get('best_eval_mean_return', float('nan')):.4f} | "
+            f"{levels.get('adrc-mpc', float('nan')):.4f} | {Path(c.get('config_file', '?')).name} |"
+        )
     if first.get("distill"):
-        lines += ["", "Env steps are the labelled states. Each seed's rounds (the training's evaluation episodes; the "
-                  "mean and the largest per-episode cost ratio to the teacher, `relabelled` the labels replaced by a "
-                  "cold solve of the `checked` ones):", "",
-                  "| run | round | labelled states | relabelled / checked | loss | mean cost ratio | max cost ratio | "
-                  "shipped |", "|---|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "Env steps are the labelled states. Each seed's rounds (the training's evaluation episodes; the "
+            "mean and the largest per-episode cost ratio to the teacher, `relabelled` the labels replaced by a "
+            "cold solve of the `checked` ones):",
+            "",
+            "| run | round | labelled states | relabelled / checked | loss | mean cost ratio | max cost ratio | "
+            "shipped |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
         for run in runs:
             d = configs[run]["distill"]
             for r in d.get("rounds_record", []):
-                lines.append(f"| {run.name} | {r['round']} | {r['labelled_states']:,} | {r['relabelled']} / "
-                             f"{r['checked']} | {r['loss']:.3g} | {r['eval_mean_cost_ratio']:.4f} | "
-                             f"{r['eval_max_cost_ratio']:.4f} | {'yes' if r['round'] == d.get('best_round') else ''} |")
-        lines += ["", "Round 0 is behaviour cloning (the teacher drives, with DART noise); the model shipped is each "
-                  "seed's round of the lowest mean cost ratio on the training's evaluation episodes."]
+                lines.append(
+                    f"| {run.name} | {r['round']} | {r['labelled_states']:,} | {r['relabelled']} / "
+                    f"{r['checked']} | {r['loss']:.3g} | {r['eval_mean_cost_ratio']:.4f} | "
+                    f"{r['eval_max_cost_ratio']:.4f} | {'yes' if r['round'] == d.get('best_round') else ''} |"
+                )
+        lines += [
+            "",
+            "Round 0 is behaviour cloning (the teacher drives, with DART noise); the model shipped is each "
+            "seed's round of the lowest mean cost ratio on the training's evaluation episodes.",
+        ]
     else:
-        lines += ["", "Each seed trains with the config above and its seed; the model shipped is its best model on "
-                  "the training's evaluation episodes (the untrained agent, evaluated at step 0, included)."]
+        lines += [
+            "",
+            "Each seed trains with the config above and its seed; the model shipped is its best model on "
+            "the training's evaluation episodes (the untrained agent, evaluated at step 0, included).",
+        ]
     if command:
-        lines += ["", f"Shipped with `{command}`" + (
-            ": the first seeds, in seed order, whose training evaluations beat the untrained agent's (the "
-            "evaluation at step 0); the rule reads the training's own evaluation episodes only." if
-            "--skip-untrained" in command else ".")]
+        lines += [
+            "",
+            f"Shipped with `{command}`"
+            + (
+                ": the first seeds, in seed order, whose training evaluations beat the untrained agent's (the "
+                "evaluation at step 0); the rule reads the training's own evaluation episodes only."
+                if "--skip-untrained" in command
+                else "."
+            ),
+        ]
     if skipped:
-        lines += ["", "Trained and not shipped (`--skip-untrained`: no training evaluation beat the untrained agent's, "
-                  "the evaluation at step 0):", "", "| run | seed | step-0 eval return | best later eval return |",
-                  "|---|---|---|---|"]
+        lines += [
+            "",
+            "Trained and not shipped (`--skip-untrained`: no training evaluation beat the untrained agent's, "
+            "the evaluation at step 0):",
+            "",
+            "| run | seed | step-0 eval return | best later eval return |",
+            "|---|---|---|---|",
+        ]
         for run in skipped:
             untrained, best_later = untrained_and_best_later(run)
             seed = json.loads((run / "config.json").read_text()).get("seed")
             lines.append(f"| {run.name} | {seed} | {untrained:.4f} | {best_later:.4f} |")
-    lines += ["", "## Held-out scores", "", "The benchmark's held-out random references and the paper scenarios "
-              "(`wmr-benchmark`; normalized score 0 = feed-forward, 1 = ADRC+MPC on the same episode), written "
-              "by `python -m agents.report`:", "", "<!-- scores:start -->", scores.rstrip("\n"), "<!-- scores:end -->",
-              "", HISTORY_HEADING, "", history.strip("\n") or "- v1: the seeds above.", ""]
+    lines += [
+        "",
+        "## Held-out scores",
+        "",
+        "The benchmark's held-out random references and the paper scenarios "
+        "(`wmr-benchmark`; normalized score 0 = feed-forward, 1 = ADRC+MPC on the same episode), written "
+        "by `python -m agents.report`:",
+        "",
+        "<!-- scores:start -->",
+        scores.rstrip("\n"),
+        "<!-- scores:end -->",
+        "",
+        HISTORY_HEADING,
+        "",
+        history.strip("\n") or "- v1: the seeds above.",
+        "",
+    ]
     return "\n".join(lines)
 
 
-def ship_family(runs_dir: str | Path, name: str, which: str = "best", models_dir: str | Path = MODELS_DIR,
-                seeds: int | None = None, skip_untrained: bool = False, note: str | None = None) -> Path:
+def ship_family(
+    runs_dir: str | Path,
+    name: str,
+    which: str = "best",
+    models_dir: str | Path = MODELS_DIR,
+    seeds: int | None = None,
+    skip_untrained: bool = False,
+    note: str | None = None,
+) -> Path:
     """Ship the seed runs (subdirectories with ``config.json``) of ``runs_dir`` that :func:`choose_runs` picks as
     ``models_dir/name/<seed dir>``, replacing what was there, with the family's model card (``README.md``): the
     previous card's version history is kept and a new entry added (``note``: why this version).
@@ -359,14 +481,18 @@ def ship_family(runs_dir: str | Path, name: str, which: str = "best", models_dir
         shutil.rmtree(dest)
     for run in runs:
         ship_run(run, f"{name}/{run.name}", which, models_dir)
-    command = (f"python -m agents.ship <runs> {name}" + (f" --which {which}" if which != "best" else "")
-               + (f" --seeds {seeds}" if seeds is not None else "") + (" --skip-untrained" if skip_untrained else ""))
+    command = (
+        f"python -m agents.ship <runs> {name}"
+        + (f" --which {which}" if which != "best" else "")
+        + (f" --seeds {seeds}" if seeds is not None else "")
+        + (" --skip-untrained" if skip_untrained else "")
+    )
     version = sum(line.startswith("- v") for line in history.splitlines()) + 1
     seeds_shipped = ", ".join(str(json.loads((r / "config.json").read_text()).get("seed")) for r in runs)
-    entry = (f"- v{version}: seeds {seeds_shipped}"
-             f" shipped with `{command}`" + (f"; {note}" if note else "") + ".")
-    (dest / "README.md").write_text(family_readme(dest, skipped, command, history.rstrip("\n") + "\n" + entry
-                                                  if history else entry))
+    entry = f"- v{version}: seeds {seeds_shipped} shipped with `{command}`" + (f"; {note}" if note else "") + "."
+    (dest / "README.md").write_text(
+        family_readme(dest, skipped, command, history.rstrip("\n") + "\n" + entry if history else entry)
+    )
     return dest
 
 
@@ -375,23 +501,33 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("run_dir", help="a run directory written by wmr-train, or a directory of seed runs")
     p.add_argument("name", help="the model's (or family's) directory name under agents/models")
     p.add_argument("--which", choices=WHICH, default="best", help="best (EvalCallback's) or final model")
-    p.add_argument("--seeds", type=int, help="for a directory of seed runs: ship the first N (in seed order) "
-                   "that qualify; default all")
-    p.add_argument("--skip-untrained", action="store_true",
-                   help="for a directory of seed runs: leave out a seed whose training evaluations never beat the "
-                        "untrained agent's (step 0)")
+    p.add_argument(
+        "--seeds",
+        type=int,
+        help="for a directory of seed runs: ship the first N (in seed order) that qualify; default all",
+    )
+    p.add_argument(
+        "--skip-untrained",
+        action="store_true",
+        help="for a directory of seed runs: leave out a seed whose training evaluations never beat the "
+        "untrained agent's (step 0)",
+    )
     p.add_argument("--note", help="for a family: the model card's version-history entry, why this version ships")
     args = p.parse_args(argv)
     try:
         run = Path(args.run_dir)
         if (run / "config.json").is_file():
             if args.seeds is not None or args.skip_untrained:
-                p.error("--seeds and --skip-untrained choose among the seed runs of a directory; "
-                        f"{str(run)!r} is one run")
+                p.error(
+                    f"--seeds and --skip-untrained choose among the seed runs of a directory; {str(run)!r} is one run"
+                )
             print(ship_run(run, args.name, args.which))
         else:
-            print(ship_family(run, args.name, args.which, seeds=args.seeds, skip_untrained=args.skip_untrained,
-                              note=args.note))
+            print(
+                ship_family(
+                    run, args.name, args.which, seeds=args.seeds, skip_untrained=args.skip_untrained, note=args.note
+                )
+            )
     except ValueError as exc:
         p.error(str(exc))
 

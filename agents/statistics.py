@@ -94,8 +94,9 @@ def add_scores(rows: list[dict[str, Any]], baseline: str = BASELINE, trivial: st
         row["cost_ratio"] = c / c1 if c1 > 0 else math.nan
 
 
-def summarize_scores(summary: list[dict[str, Any]], rows: Iterable[dict[str, Any]],
-                     by: tuple[str, ...] = ("policy", "scenario")) -> None:
+def summarize_scores(
+    summary: list[dict[str, Any]], rows: Iterable[dict[str, Any]], by: tuple[str, ...] = ("policy", "scenario")
+) -> None:
     """Set each summary row's ``score_mean`` and ``score_std`` (:func:`baselines.metrics.summarize`'s, which a
     single missing score makes NaN) over its episodes that have a score, and ``score_episodes`` to their count;
     NaN where none has.
@@ -162,8 +163,9 @@ def _quiet(fn: Any, *args: Any, seed: int = 0, **kwargs: Any) -> Any:
         np.random.set_state(saved)
 
 
-def iqm_interval(matrices: Mapping[str, np.ndarray], reps: int = DEFAULT_REPS, seed: int = 0,
-                 confidence: float = 0.95) -> dict[str, tuple[float, float, float]]:
+def iqm_interval(
+    matrices: Mapping[str, np.ndarray], reps: int = DEFAULT_REPS, seed: int = 0, confidence: float = 0.95
+) -> dict[str, tuple[float, float, float]]:
     """IQM and its stratified-bootstrap confidence interval per matrix (``rliable.library.get_interval_estimates``,
     runs resampled within each task).
 
@@ -174,13 +176,25 @@ def iqm_interval(matrices: Mapping[str, np.ndarray], reps: int = DEFAULT_REPS, s
     def aggregate(x: np.ndarray) -> np.ndarray:
         return np.array([metrics.aggregate_iqm(x)])
 
-    points, intervals = _quiet(rly.get_interval_estimates, dict(matrices), aggregate, seed=seed, reps=reps,
-                               confidence_interval_size=confidence, random_state=_random_state(seed))
+    points, intervals = _quiet(
+        rly.get_interval_estimates,
+        dict(matrices),
+        aggregate,
+        seed=seed,
+        reps=reps,
+        confidence_interval_size=confidence,
+        random_state=_random_state(seed),
+    )
     return {k: (float(points[k][0]), float(intervals[k][0, 0]), float(intervals[k][1, 0])) for k in matrices}
 
 
-def probability_of_improvement(matrices: Mapping[str, np.ndarray], reference: np.ndarray, reps: int = DEFAULT_REPS,
-                               seed: int = 0, confidence: float = 0.95) -> dict[str, tuple[float, float, float]]:
+def probability_of_improvement(
+    matrices: Mapping[str, np.ndarray],
+    reference: np.ndarray,
+    reps: int = DEFAULT_REPS,
+    seed: int = 0,
+    confidence: float = 0.95,
+) -> dict[str, tuple[float, float, float]]:
     """``P(X > Y)`` of each matrix ``X`` over ``reference`` ``Y`` (ADRC+MPC's scores, all 1): per task the
     Mann-Whitney statistic over runs, averaged over tasks (``rliable.metrics.probability_of_improvement``), with its
     stratified-bootstrap interval. A deterministic reference has one run; it is repeated to each matrix's runs.
@@ -189,10 +203,19 @@ def probability_of_improvement(matrices: Mapping[str, np.ndarray], reference: np
     """
     from rliable import library as rly, metrics
 
-    pairs = {k: (np.asarray(x, float), np.broadcast_to(np.asarray(reference, float)[:1], np.shape(x)).copy())
-             for k, x in matrices.items()}
-    points, intervals = _quiet(rly.get_interval_estimates, pairs, metrics.probability_of_improvement, seed=seed,
-                               reps=reps, confidence_interval_size=confidence, random_state=_random_state(seed))
+    pairs = {
+        k: (np.asarray(x, float), np.broadcast_to(np.asarray(reference, float)[:1], np.shape(x)).copy())
+        for k, x in matrices.items()
+    }
+    points, intervals = _quiet(
+        rly.get_interval_estimates,
+        pairs,
+        metrics.probability_of_improvement,
+        seed=seed,
+        reps=reps,
+        confidence_interval_size=confidence,
+        random_state=_random_state(seed),
+    )
     return {k: (float(points[k]), float(intervals[k][0, 0]), float(intervals[k][1, 0])) for k in matrices}
 
 
@@ -200,12 +223,16 @@ def _single_run_improvement(matrix: np.ndarray, reference: np.ndarray) -> float:
     """``P(X > Y)`` of a one-run matrix over the reference's first run (rliable's statistic, no bootstrap)."""
     from rliable import metrics
 
-    return float(_quiet(metrics.probability_of_improvement, np.asarray(matrix, float),
-                        np.asarray(reference, float)[:1]))
+    return float(
+        _quiet(metrics.probability_of_improvement, np.asarray(matrix, float), np.asarray(reference, float)[:1])
+    )
 
 
 def performance_profiles(
-    matrices: Mapping[str, np.ndarray], taus: np.ndarray = DEFAULT_TAUS, reps: int = DEFAULT_REPS, seed: int = 0,
+    matrices: Mapping[str, np.ndarray],
+    taus: np.ndarray = DEFAULT_TAUS,
+    reps: int = DEFAULT_REPS,
+    seed: int = 0,
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Score-distribution performance profiles (fraction of runs x tasks with score > tau) and their intervals
     (``rliable.library.create_performance_profile``)."""
@@ -214,8 +241,13 @@ def performance_profiles(
     return _quiet(rly.create_performance_profile, dict(matrices), taus, seed=seed, reps=reps)
 
 
-def group_statistics(rows: list[dict[str, Any]], groups: Mapping[str, Sequence[str]], reps: int = DEFAULT_REPS,
-                     seed: int = 0, baseline: str = BASELINE) -> tuple[list[dict[str, Any]], dict[str, dict]]:
+def group_statistics(
+    rows: list[dict[str, Any]],
+    groups: Mapping[str, Sequence[str]],
+    reps: int = DEFAULT_REPS,
+    seed: int = 0,
+    baseline: str = BASELINE,
+) -> tuple[list[dict[str, Any]], dict[str, dict]]:
     """Per scenario group and policy family: IQM and CI of the normalized score, probability of improvement over
     the baseline, median and mean score, the share of episodes above the baseline, and the IQM of the cost ratio.
 
@@ -242,13 +274,27 @@ def group_statistics(rows: list[dict[str, Any]], groups: Mapping[str, Sequence[s
         if not tasks:
             for family in families:
                 n_runs = len({r["run"] for r in grouped if r["family"] == family})
-                table.append({
-                    "group": group, "policy": family, "runs": n_runs, "episodes": 0, "unscored_episodes": unscored,
-                    "iqm": math.nan, "ci_low": math.nan, "ci_high": math.nan, "median": math.nan, "mean": math.nan,
-                    "min": math.nan, "p_improvement": math.nan, "p_improvement_low": math.nan,
-                    "p_improvement_high": math.nan, "share_better": math.nan, "cost_ratio_iqm": math.nan,
-                    "note": NO_SCORE,
-                })
+                table.append(
+                    {
+                        "group": group,
+                        "policy": family,
+                        "runs": n_runs,
+                        "episodes": 0,
+                        "unscored_episodes": unscored,
+                        "iqm": math.nan,
+                        "ci_low": math.nan,
+                        "ci_high": math.nan,
+                        "median": math.nan,
+                        "mean": math.nan,
+                        "min": math.nan,
+                        "p_improvement": math.nan,
+                        "p_improvement_low": math.nan,
+                        "p_improvement_high": math.nan,
+                        "share_better": math.nan,
+                        "cost_ratio_iqm": math.nan,
+                        "note": NO_SCORE,
+                    }
+                )
             continue
         grouped = [r for r in grouped if (r["scenario"], r["seed"]) in scored]
         matrices = {f: score_matrix(grouped, f, tasks) for f in families}
@@ -269,16 +315,27 @@ def group_statistics(rows: list[dict[str, Any]], groups: Mapping[str, Sequence[s
             ratios = np.array([[ratio_of[(run, *t)] for t in tasks] for run in runs], dtype=float)
             point, low, high = intervals[family]
             p, p_low, p_high = improvement[family]
-            table.append({
-                "group": group, "policy": family, "runs": matrix.shape[0], "episodes": matrix.shape[1],
-                "unscored_episodes": unscored,
-                "iqm": point, "ci_low": low, "ci_high": high, "median": float(np.median(matrix)),
-                "mean": float(np.mean(matrix)), "min": float(np.min(matrix)),
-                "p_improvement": p, "p_improvement_low": p_low, "p_improvement_high": p_high,
-                "share_better": float(np.mean(matrix > 1.0)),
-                "cost_ratio_iqm": iqm(ratios) if np.all(np.isfinite(ratios)) else math.nan,
-                "note": "",
-            })
+            table.append(
+                {
+                    "group": group,
+                    "policy": family,
+                    "runs": matrix.shape[0],
+                    "episodes": matrix.shape[1],
+                    "unscored_episodes": unscored,
+                    "iqm": point,
+                    "ci_low": low,
+                    "ci_high": high,
+                    "median": float(np.median(matrix)),
+                    "mean": float(np.mean(matrix)),
+                    "min": float(np.min(matrix)),
+                    "p_improvement": p,
+                    "p_improvement_low": p_low,
+                    "p_improvement_high": p_high,
+                    "share_better": float(np.mean(matrix > 1.0)),
+                    "cost_ratio_iqm": iqm(ratios) if np.all(np.isfinite(ratios)) else math.nan,
+                    "note": "",
+                }
+            )
     return table, all_matrices
 
 
@@ -290,19 +347,25 @@ def _number(value: Any, fmt: str, why: str) -> str:
 def statistics_markdown(table: Sequence[dict[str, Any]]) -> str:
     """The group statistics as a markdown table; a group without a scored episode says :data:`NO_SCORE` in its
     cells, and the episodes without a score are counted beside the ones with."""
-    lines = ["| group | policy | runs x episodes | IQM score [95 % CI] | median | min | P(better than adrc-mpc) "
-             "[95 % CI] | episodes above 1 | IQM cost ratio |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| group | policy | runs x episodes | IQM score [95 % CI] | median | min | P(better than adrc-mpc) "
+        "[95 % CI] | episodes above 1 | IQM cost ratio |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for s in table:
         unscored = int(s.get("unscored_episodes") or 0)
         size = f"{s['runs']} x {s['episodes']}" + (f" (+{unscored} without a score)" if unscored else "")
         if not has_score(s["iqm"]):
             cells = [NO_SCORE] * 5 + [_number(s["cost_ratio_iqm"], ".4f", "n/a: no episode with a score")]
         else:
-            cells = [f"{s['iqm']:.6f} [{s['ci_low']:.6f}, {s['ci_high']:.6f}]", f"{s['median']:.6f}",
-                     f"{s['min']:.6f}",
-                     f"{s['p_improvement']:.2f} [{s['p_improvement_low']:.2f}, {s['p_improvement_high']:.2f}]",
-                     f"{100 * s['share_better']:.0f} %" + (" of those with a score" if unscored else ""),
-                     _number(s["cost_ratio_iqm"], ".4f", "n/a: adrc-mpc's cost is 0 on an episode")]
+            cells = [
+                f"{s['iqm']:.6f} [{s['ci_low']:.6f}, {s['ci_high']:.6f}]",
+                f"{s['median']:.6f}",
+                f"{s['min']:.6f}",
+                f"{s['p_improvement']:.2f} [{s['p_improvement_low']:.2f}, {s['p_improvement_high']:.2f}]",
+                f"{100 * s['share_better']:.0f} %" + (" of those with a score" if unscored else ""),
+                _number(s["cost_ratio_iqm"], ".4f", "n/a: adrc-mpc's cost is 0 on an episode"),
+            ]
         lines.append(f"| {s['group']} | {s['policy']} | {size} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -319,13 +382,23 @@ def per_scenario_scores(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
             cells[key].append(float(r["score"]))
         else:
             unscored[key] += 1
-    return [{"scenario": s, "policy": f, "n": len(v), "unscored": unscored[(s, f)],
-             "iqm": iqm(np.array(v)) if v else math.nan, "min": float(np.min(v)) if v else math.nan,
-             "max": float(np.max(v)) if v else math.nan} for (s, f), v in cells.items()]
+    return [
+        {
+            "scenario": s,
+            "policy": f,
+            "n": len(v),
+            "unscored": unscored[(s, f)],
+            "iqm": iqm(np.array(v)) if v else math.nan,
+            "min": float(np.min(v)) if v else math.nan,
+            "max": float(np.max(v)) if v else math.nan,
+        }
+        for (s, f), v in cells.items()
+    ]
 
 
-def plot_performance_profiles(matrices: Mapping[str, np.ndarray], path: str | Path, title: str = "",
-                              taus: np.ndarray = DEFAULT_TAUS) -> Path:
+def plot_performance_profiles(
+    matrices: Mapping[str, np.ndarray], path: str | Path, title: str = "", taus: np.ndarray = DEFAULT_TAUS
+) -> Path:
     """Draw the performance profiles of ``matrices`` to ``path`` (rliable's plot)."""
     from rliable import plot_utils
 
@@ -334,11 +407,15 @@ def plot_performance_profiles(matrices: Mapping[str, np.ndarray], path: str | Pa
     plt = _pyplot()
     profiles, cis = performance_profiles(matrices, taus)
     fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
-    plot_utils.plot_performance_profiles(profiles, taus, performance_profile_cis=cis, ax=ax,
-                                         colors=dict(zip(matrices, plt.rcParams["axes.prop_cycle"].by_key()["color"]
-                                                         * 3)),
-                                         xlabel="normalized score (0 = feed-forward, 1 = ADRC+MPC)",
-                                         ylabel="fraction of runs x episodes with score > tau")
+    plot_utils.plot_performance_profiles(
+        profiles,
+        taus,
+        performance_profile_cis=cis,
+        ax=ax,
+        colors=dict(zip(matrices, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 3)),
+        xlabel="normalized score (0 = feed-forward, 1 = ADRC+MPC)",
+        ylabel="fraction of runs x episodes with score > tau",
+    )
     ax.axvline(1.0, color="k", lw=0.8, ls=":")
     ax.legend(list(matrices), fontsize=8, loc="lower left")
     ax.set_title(title)

@@ -24,8 +24,9 @@ from agents.config import ALGOS, MODES, load_config
 from agents.parallel import BACKENDS, run_tasks
 
 
-def train_job(algo: str, mode: str, seed: int, timesteps: int | None, out: str,
-              overrides: dict[str, dict[str, Any]]) -> str:
+def train_job(
+    algo: str, mode: str, seed: int, timesteps: int | None, out: str, overrides: dict[str, dict[str, Any]]
+) -> str:
     """One training run (a picklable job): the shipped config of ``algo``-``mode`` with ``overrides`` applied
     table by table (``{"run": {...}, "hyperparams": {...}, "env": {...}}``). Imports the trainer in the worker,
     so the driver stays light."""
@@ -34,8 +35,9 @@ def train_job(algo: str, mode: str, seed: int, timesteps: int | None, out: str,
     config = load_config(algo, mode)
     for table, entries in overrides.items():
         if table not in ("run", "env", "hyperparams", "policy_kwargs"):
-            raise ValueError(f"overrides table {table!r} is not known; valid choices: "
-                             "['run', 'env', 'hyperparams', 'policy_kwargs']")
+            raise ValueError(
+                f"overrides table {table!r} is not known; valid choices: ['run', 'env', 'hyperparams', 'policy_kwargs']"
+            )
         if table == "run":
             config["run"] = dataclasses.replace(config["run"], **entries)
         else:
@@ -47,9 +49,17 @@ def train_job(algo: str, mode: str, seed: int, timesteps: int | None, out: str,
 
 
 def sweep(
-    algos: Sequence[str], modes: Sequence[str], seeds: Sequence[int], out_dir: str | Path,
-    timesteps: int | None = None, backend: str = "local", workers: int | None = None, address: str | None = None,
-    suite: str = "default", duration: float | None = None, overrides: dict[str, dict[str, Any]] | None = None,
+    algos: Sequence[str],
+    modes: Sequence[str],
+    seeds: Sequence[int],
+    out_dir: str | Path,
+    timesteps: int | None = None,
+    backend: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
+    suite: str = "default",
+    duration: float | None = None,
+    overrides: dict[str, dict[str, Any]] | None = None,
 ) -> list[dict[str, Any]]:
     """Train every (algo, mode, seed), then benchmark the runs and the baselines; return the benchmark's rows.
 
@@ -71,11 +81,19 @@ def sweep(
     # Checked before any training: a typo in the suite would otherwise surface after hours of it.
     suite_items = named_suite(suite, duration)
     out = Path(out_dir)
-    jobs = [(algo, mode, seed, timesteps, str(out / f"{algo}-{mode}-s{seed}"), dict(overrides or {}))
-            for algo, mode, seed in itertools.product(algos, modes, seeds)]
+    jobs = [
+        (algo, mode, seed, timesteps, str(out / f"{algo}-{mode}-s{seed}"), dict(overrides or {}))
+        for algo, mode, seed in itertools.product(algos, modes, seeds)
+    ]
     runs = run_tasks(train_job, jobs, backend=backend, workers=workers, address=address)
-    return run_benchmark(["adrc-mpc", "terminal", *runs], suite_items, out / "benchmark",
-                         backend=backend, workers=workers, address=address)
+    return run_benchmark(
+        ["adrc-mpc", "terminal", *runs],
+        suite_items,
+        out / "benchmark",
+        backend=backend,
+        workers=workers,
+        address=address,
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -97,8 +115,18 @@ def main(argv: Sequence[str] | None = None) -> None:
         p.error("argument --address: only with --backend ray")
     if args.duration is not None and not args.duration > 0:
         p.error(f"argument --duration: must be a positive number of seconds, got {args.duration}")
-    sweep(args.algos, args.modes, args.seeds, args.out, args.timesteps, args.backend, args.workers, args.address,
-          args.suite, args.duration)
+    sweep(
+        args.algos,
+        args.modes,
+        args.seeds,
+        args.out,
+        args.timesteps,
+        args.backend,
+        args.workers,
+        args.address,
+        args.suite,
+        args.duration,
+    )
     print((Path(args.out) / "benchmark" / "summary.md").read_text())
 
 

@@ -58,8 +58,9 @@ def family_training(family: str, models_dir: Path) -> dict[str, Any]:
     return {"states": max(states, default=None), "minutes": max(walls, default=None), "taught": taught}
 
 
-def taught_rows(episodes: Sequence[dict[str, Any]], models_dir: Path = MODELS_DIR,
-                reps: int = 2000) -> list[dict[str, Any]]:
+def taught_rows(
+    episodes: Sequence[dict[str, Any]], models_dir: Path = MODELS_DIR, reps: int = 2000
+) -> list[dict[str, Any]]:
     """One row per learned family of the episodes (baselines left out, ADRC+MPC's own compute as the reference)."""
     paper = set(OTHER_SCENARIOS) | {LANE_CHANGE}
     held_out = {e["scenario"] for e in episodes} - paper  # the held-out random references' label
@@ -76,14 +77,21 @@ def taught_rows(episodes: Sequence[dict[str, Any]], models_dir: Path = MODELS_DI
         lane = scenarios.get(LANE_CHANGE, [])
         sse = tuple(max((float(e[f"sse_{c}"]) for e in lane), default=math.nan) for c in ("x_e", "y_e", "theta_e"))
         training = family_training(family, models_dir)
-        rows.append({
-            "family": family, "seeds": len({e["run"] for e in every}),
-            "random": intervals.get(family, (math.nan,) * 3),
-            "worst": max((float(e["cost_ratio"]) for s in held_out for e in scenarios.get(s, [])), default=math.nan),
-            "scenarios": {s: _iqm([float(e["cost_ratio"]) for e in scenarios.get(s, [])]) for s in OTHER_SCENARIOS},
-            "lane_sse": sse, "terminations": int(sum(int(e["terminations"]) for e in every)),
-            "compute": float(np.median([e["compute_ms_median"] for e in every])) / base_compute,
-            **training})
+        rows.append(
+            {
+                "family": family,
+                "seeds": len({e["run"] for e in every}),
+                "random": intervals.get(family, (math.nan,) * 3),
+                "worst": max(
+                    (float(e["cost_ratio"]) for s in held_out for e in scenarios.get(s, [])), default=math.nan
+                ),
+                "scenarios": {s: _iqm([float(e["cost_ratio"]) for e in scenarios.get(s, [])]) for s in OTHER_SCENARIOS},
+                "lane_sse": sse,
+                "terminations": int(sum(int(e["terminations"]) for e in every)),
+                "compute": float(np.median([e["compute_ms_median"] for e in every])) / base_compute,
+                **training,
+            }
+        )
     return rows
 
 
@@ -95,15 +103,20 @@ def _value(value: float, fmt: str, goal: bool | None = None, missing: str = "n/a
 
 def taught_markdown(rows: Sequence[dict[str, Any]]) -> str:
     """The table of :func:`taught_rows`, each measured value beside whether it meets its goal."""
-    head = ("| family | seeds | held-out random: IQM cost ratio [95 % CI] | below ADRC+MPC (interval under 1) | "
-            "worst episode | circle | parking | regulation | lane change SSE x_e, y_e, theta_e (max over seeds) | "
-            "terminations | compute / ADRC+MPC's | labelled states (taught) or env steps per seed | "
-            "core-minutes per seed |")
+    head = (
+        "| family | seeds | held-out random: IQM cost ratio [95 % CI] | below ADRC+MPC (interval under 1) | "
+        "worst episode | circle | parking | regulation | lane change SSE x_e, y_e, theta_e (max over seeds) | "
+        "terminations | compute / ADRC+MPC's | labelled states (taught) or env steps per seed | "
+        "core-minutes per seed |"
+    )
     lines = [head, "|" + "---|" * 13]
     for r in rows:
         point, low, high = r["random"]
-        random = (f"{point:.4f} [{low:.4f}, {high:.4f}] ({_mark(high <= GOALS['random'])})"
-                  if math.isfinite(point) else "n/a: no such episode")
+        random = (
+            f"{point:.4f} [{low:.4f}, {high:.4f}] ({_mark(high <= GOALS['random'])})"
+            if math.isfinite(point)
+            else "n/a: no such episode"
+        )
         below = _mark(high < 1.0) if math.isfinite(high) else "n/a: no such episode"
         scenario = [_value(r["scenarios"][s], ".4f", r["scenarios"][s] <= GOALS["scenario"]) for s in OTHER_SCENARIOS]
         if all(math.isfinite(v) for v in r["lane_sse"]):
@@ -118,34 +131,49 @@ def taught_markdown(rows: Sequence[dict[str, Any]]) -> str:
             minutes = f"{r['minutes']:.0f} ({_mark(r['minutes'] <= GOALS['core_minutes'])})"
         else:
             states, minutes = f"{r['states']:,}", f"{r['minutes']:.0f}"
-        lines.append(f"| `{r['family']}` | {r['seeds']} | {random} | {below} | {_value(r['worst'], '.4f')} | "
-                     f"{' | '.join(scenario)} | {sse} | {r['terminations']} ({_mark(r['terminations'] == 0)}) | "
-                     f"{r['compute']:.3f} ({_mark(r['compute'] <= GOALS['compute'])}) | {states} | {minutes} |")
-    lines += ["", f"Goals of a policy taught by ADRC+MPC: the random references' interval at or below "
-              f"{GOALS['random']} (its upper end), each of the circle, parking and regulation at or below "
-              f"{GOALS['scenario']} (IQM over seeds), every lane-change SSE below the paper's ADRC+MPC "
-              f"{PAPER_LANE_CHANGE_SSE}, no termination, at most {GOALS['compute']:g} of ADRC+MPC's compute per "
-              f"step measured in the same run, at most {GOALS['states']:,} labelled states and "
-              f"{GOALS['core_minutes']:.0f} core-minutes (30 minutes of 2 cores) per seed. RL from a taught policy "
-              "aims to beat ADRC+MPC: the interval wholly under 1. The benchmark's episodes are held out: never used "
-              "in training, model selection or tuning."]
+        lines.append(
+            f"| `{r['family']}` | {r['seeds']} | {random} | {below} | {_value(r['worst'], '.4f')} | "
+            f"{' | '.join(scenario)} | {sse} | {r['terminations']} ({_mark(r['terminations'] == 0)}) | "
+            f"{r['compute']:.3f} ({_mark(r['compute'] <= GOALS['compute'])}) | {states} | {minutes} |"
+        )
+    lines += [
+        "",
+        f"Goals of a policy taught by ADRC+MPC: the random references' interval at or below "
+        f"{GOALS['random']} (its upper end), each of the circle, parking and regulation at or below "
+        f"{GOALS['scenario']} (IQM over seeds), every lane-change SSE below the paper's ADRC+MPC "
+        f"{PAPER_LANE_CHANGE_SSE}, no termination, at most {GOALS['compute']:g} of ADRC+MPC's compute per "
+        f"step measured in the same run, at most {GOALS['states']:,} labelled states and "
+        f"{GOALS['core_minutes']:.0f} core-minutes (30 minutes of 2 cores) per seed. RL from a taught policy "
+        "aims to beat ADRC+MPC: the interval wholly under 1. The benchmark's episodes are held out: never used "
+        "in training, model selection or tuning.",
+    ]
     return "\n".join(lines) + "\n"
 
 
-def write_taught(source: str | Path = MODELS_DIR, out: str | Path | None = None,
-                 models_dir: str | Path = MODELS_DIR, reps: int = 2000) -> Path:
+def write_taught(
+    source: str | Path = MODELS_DIR,
+    out: str | Path | None = None,
+    models_dir: str | Path = MODELS_DIR,
+    reps: int = 2000,
+) -> Path:
     """Write ``taught.md`` from the benchmark files of ``source`` into ``out`` (default: ``source``)."""
     episodes = read_csv(find_file(source, "episodes"))
     path = Path(out or source) / "taught.md"
-    path.write_text("# Learned policies against the goals of a taught policy\n\n"
-                    + taught_markdown(taught_rows(episodes, Path(models_dir), reps)))
+    path.write_text(
+        "# Learned policies against the goals of a taught policy\n\n"
+        + taught_markdown(taught_rows(episodes, Path(models_dir), reps))
+    )
     return path
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="python -m agents.taught", description=__doc__.split("\n\n")[0])
-    p.add_argument("--from", dest="source", default=str(MODELS_DIR),
-                   help="a wmr-benchmark output directory or agents/models (default)")
+    p.add_argument(
+        "--from",
+        dest="source",
+        default=str(MODELS_DIR),
+        help="a wmr-benchmark output directory or agents/models (default)",
+    )
     p.add_argument("--out", help="where taught.md goes (default: the --from directory)")
     args = p.parse_args(argv)
     try:

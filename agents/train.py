@@ -97,8 +97,11 @@ class CriticWarmupCallback(BaseCallback):
         self._initial: dict[str, torch.Tensor] | None = None
 
     def _actor_parameters(self) -> dict[str, torch.Tensor]:
-        return {k: v for k, v in self.model.policy.state_dict().items()
-                if k.startswith(("action_net", "log_std", "mlp_extractor.policy_net", "actor.", "actor_target."))}
+        return {
+            k: v
+            for k, v in self.model.policy.state_dict().items()
+            if k.startswith(("action_net", "log_std", "mlp_extractor.policy_net", "actor.", "actor_target."))
+        }
 
     def _on_training_start(self) -> None:
         self._initial = {k: v.clone() for k, v in self._actor_parameters().items()}
@@ -125,12 +128,25 @@ def resolve_config(args: argparse.Namespace) -> dict[str, Any]:
         # flags would be ignored, so they are refused.
         given = [f"--{name.replace('_', '-')}" for name in _DISTILL_IGNORES if getattr(args, name) is not None]
         if given:
-            raise ValueError(f"--algo {args.algo} takes its sizes from the config's [distill] table; "
-                             f"{', '.join(given)} do not apply (edit [distill] in a --config file)")
+            raise ValueError(
+                f"--algo {args.algo} takes its sizes from the config's [distill] table; "
+                f"{', '.join(given)} do not apply (edit [distill] in a --config file)"
+            )
     config = load_config(args.algo, args.mode, args.config)
     env = config["env"]
-    overrides = {key: getattr(args, key) for key in ("base", "residual_scale", "residual_gate", "residual_penalty",
-                                                     "n_envs", "timesteps", "vec_env", "eval_freq")}
+    overrides = {
+        key: getattr(args, key)
+        for key in (
+            "base",
+            "residual_scale",
+            "residual_gate",
+            "residual_penalty",
+            "n_envs",
+            "timesteps",
+            "vec_env",
+            "eval_freq",
+        )
+    }
     for key in ("scenario", "disturbance"):
         value = getattr(args, key)
         if value is not None:
@@ -149,8 +165,13 @@ def _versions() -> dict[str, str]:
     import gymnasium
     import stable_baselines3
 
-    return {"python": platform.python_version(), "torch": torch.__version__, "gymnasium": gymnasium.__version__,
-            "stable_baselines3": stable_baselines3.__version__, "numpy": np.__version__}
+    return {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "gymnasium": gymnasium.__version__,
+        "stable_baselines3": stable_baselines3.__version__,
+        "numpy": np.__version__,
+    }
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
@@ -175,12 +196,16 @@ def _initialize_from(model: BaseAlgorithm, env: VecNormalize, source: str | Path
 
     agent = load_agent(source)
     if not isinstance(model, algo_class(agent.config["algo"])):
-        raise ValueError(f"--init-from {str(source)!r} is a {agent.config['algo']} agent; this run trains "
-                         f"{type(model).__name__.lower()}")
+        raise ValueError(
+            f"--init-from {str(source)!r} is a {agent.config['algo']} agent; this run trains "
+            f"{type(model).__name__.lower()}"
+        )
     if agent.model.observation_space.shape != env.observation_space.shape:
-        raise ValueError(f"--init-from {str(source)!r}: its observation has shape "
-                         f"{agent.model.observation_space.shape}, this run's {env.observation_space.shape}; "
-                         "initialise from an agent of the same mode")
+        raise ValueError(
+            f"--init-from {str(source)!r}: its observation has shape "
+            f"{agent.model.observation_space.shape}, this run's {env.observation_space.shape}; "
+            "initialise from an agent of the same mode"
+        )
     model.set_parameters(str(agent.path), exact_match=False, device=model.device)
     if agent.vecnormalize is not None:
         env.obs_rms = agent.vecnormalize.obs_rms.copy()
@@ -201,12 +226,22 @@ def build_model(config: dict[str, Any], out: Path, resume: bool) -> tuple[BaseAl
         venv = make_vec_env(config, run.n_envs, seed + steps, monitor_dir=str(out / "monitor"))
     teacher = run.teacher_coef
     if teacher > 0 and (config["algo"] != "ppo" or not config.get("init_from") or resume):
-        raise ValueError(f"[run] teacher_coef={teacher} pulls PPO toward the policy it starts from: it needs --algo "
-                         "ppo and --init-from AGENT_DIR, and a run that does not --resume")
+        raise ValueError(
+            f"[run] teacher_coef={teacher} pulls PPO toward the policy it starts from: it needs --algo "
+            "ppo and --init-from AGENT_DIR, and a run that does not --resume"
+        )
     if not resume:
         env = normalize(venv, config, training=True)
-        model = make_model(config["algo"], env, config["hyperparams"], config["policy_kwargs"], seed,
-                           config["device"], str(out / "tb"), cls=TeacherRegularizedPPO if teacher > 0 else None)
+        model = make_model(
+            config["algo"],
+            env,
+            config["hyperparams"],
+            config["policy_kwargs"],
+            seed,
+            config["device"],
+            str(out / "tb"),
+            cls=TeacherRegularizedPPO if teacher > 0 else None,
+        )
         if config.get("init_from"):
             _initialize_from(model, env, config["init_from"])
             log_std = config["policy_kwargs"].get("log_std_init")
@@ -224,8 +259,9 @@ def build_model(config: dict[str, Any], out: Path, resume: bool) -> tuple[BaseAl
     stats = out / "checkpoints" / f"rl_model_vecnormalize_{steps}_steps.pkl"
     env = VecNormalize.load(str(stats), venv) if stats.is_file() else normalize(venv, config, training=True)
     env.training = True
-    model = algo_class(config["algo"]).load(checkpoint, env=env, device=config["device"],
-                                            tensorboard_log=str(out / "tb"))
+    model = algo_class(config["algo"]).load(
+        checkpoint, env=env, device=config["device"], tensorboard_log=str(out / "tb")
+    )
     buffer = out / "checkpoints" / f"rl_model_replay_buffer_{steps}_steps.pkl"
     if isinstance(model, OffPolicyAlgorithm) and buffer.is_file():
         model.load_replay_buffer(buffer)
@@ -301,16 +337,24 @@ def callbacks(config: dict[str, Any], out: Path, total: int, resume: bool = Fals
     n_envs = run.n_envs
     eval_env = normalize(make_eval_env(config, eval_seeds(config)), config, training=False)
     evaluation = SeededEvalCallback(
-        eval_env, n_eval_episodes=run.eval_episodes * len(evaluation_configs(config)),
+        eval_env,
+        n_eval_episodes=run.eval_episodes * len(evaluation_configs(config)),
         eval_freq=max(1, run.eval_freq // n_envs),
-        best_model_save_path=str(out), log_path=str(out / "eval"), deterministic=True, verbose=0,
-        callback_on_new_best=SaveVecNormalizeCallback(out / "best_vecnormalize.pkl"))
+        best_model_save_path=str(out),
+        log_path=str(out / "eval"),
+        deterministic=True,
+        verbose=0,
+        callback_on_new_best=SaveVecNormalizeCallback(out / "best_vecnormalize.pkl"),
+    )
     if resume:
         evaluation.initial = False
         _continue_evaluations(evaluation, out / "eval" / "evaluations.npz")
     checkpoint = CheckpointCallback(
-        save_freq=max(1, run.checkpoint_freq // n_envs), save_path=str(out / "checkpoints"),
-        save_vecnormalize=True, save_replay_buffer=config["algo"] != "ppo")
+        save_freq=max(1, run.checkpoint_freq // n_envs),
+        save_path=str(out / "checkpoints"),
+        save_vecnormalize=True,
+        save_replay_buffer=config["algo"] != "ppo",
+    )
     extra: list[BaseCallback] = []
     warmup = run.critic_warmup_steps
     if warmup > 0:
@@ -318,8 +362,15 @@ def callbacks(config: dict[str, Any], out: Path, total: int, resume: bool = Fals
     return CallbackList([TqdmCallback(total), evaluation, checkpoint, *extra])
 
 
-def train(config: dict[str, Any], out: str | Path, resume: bool = False, final_eval: bool = True,
-          progress: bool = True, final_suite: Sequence[Any] | None = None, summary: bool = True) -> Path:
+def train(
+    config: dict[str, Any],
+    out: str | Path,
+    resume: bool = False,
+    final_eval: bool = True,
+    progress: bool = True,
+    final_suite: Sequence[Any] | None = None,
+    summary: bool = True,
+) -> Path:
     """Train one agent and save everything in ``out``.
 
     :param config: a resolved configuration (:func:`resolve_config`, or :func:`agents.config.load_config` plus
@@ -349,14 +400,19 @@ def train(config: dict[str, Any], out: str | Path, resume: bool = False, final_e
     _write_json(out / "config.json", config)
     (out / "eval").mkdir(parents=True, exist_ok=True)
     if not (out / "eval" / "baselines.json").is_file():
-        _write_json(out / "eval" / "baselines.json", {"seeds": list(eval_seeds(config)),
-                                                      "mean_return": baseline_levels(config)})
+        _write_json(
+            out / "eval" / "baselines.json", {"seeds": list(eval_seeds(config)), "mean_return": baseline_levels(config)}
+        )
     cbs = callbacks(config, out, total, resume)
     if not progress:
         cbs.callbacks.pop(0)
     start, steps0 = time.perf_counter(), model.num_timesteps
-    model.learn(total_timesteps=max(0, total - model.num_timesteps), callback=cbs, reset_num_timesteps=not resume,
-                tb_log_name=f"{config['algo']}-{config['mode']}")
+    model.learn(
+        total_timesteps=max(0, total - model.num_timesteps),
+        callback=cbs,
+        reset_num_timesteps=not resume,
+        tb_log_name=f"{config['algo']}-{config['mode']}",
+    )
     wall = time.perf_counter() - start
     model.save(out / "model.zip")
     env.save(str(out / "vecnormalize.pkl"))
@@ -375,14 +431,16 @@ def train(config: dict[str, Any], out: str | Path, resume: bool = False, final_e
     return _finish(config, out, final_eval, final_suite, summary)
 
 
-def _finish(config: dict[str, Any], out: Path, final_eval: bool, final_suite: Sequence[Any] | None,
-            summary: bool) -> Path:
+def _finish(
+    config: dict[str, Any], out: Path, final_eval: bool, final_suite: Sequence[Any] | None, summary: bool
+) -> Path:
     """The final benchmark and the summary of a finished run."""
     if final_eval:
         from agents.benchmark import default_suite, run_benchmark
 
-        run_benchmark([str(out)], final_suite if final_suite is not None else default_suite(), out / "final_eval",
-                      figures=False)
+        run_benchmark(
+            [str(out)], final_suite if final_suite is not None else default_suite(), out / "final_eval", figures=False
+        )
     if summary:
         print(training_summary(config, out, final_eval), flush=True)
     return out
@@ -392,10 +450,12 @@ def training_summary(config: dict[str, Any], out: Path, final_eval: bool) -> str
     """What ``wmr-train`` prints at the end: steps, wall time, steps/s, the evaluation, the baselines' level on
     the same episodes, and where everything is."""
     t = config["training"]
-    lines = [f"wmr-train: {config['algo']} {config['mode']}"
-             + (f" over {config['run'].base}" if config["mode"] == "residual" else "")
-             + f", seed {config.get('seed')}: {t['timesteps']} env steps in {t['wall_time_s']:.1f} s "
-             f"({t['steps_per_s']:,.0f} steps/s)"]
+    lines = [
+        f"wmr-train: {config['algo']} {config['mode']}"
+        + (f" over {config['run'].base}" if config["mode"] == "residual" else "")
+        + f", seed {config.get('seed')}: {t['timesteps']} env steps in {t['wall_time_s']:.1f} s "
+        f"({t['steps_per_s']:,.0f} steps/s)"
+    ]
     if "last_eval_mean_return" in t:
         levels = ""
         file = out / "eval" / "baselines.json"
@@ -405,9 +465,11 @@ def training_summary(config: dict[str, Any], out: Path, final_eval: bool) -> str
         conditions = len(config["run"].eval_conditions)
         under = f" under each of {conditions} conditions" if conditions else ""
         episodes = config["distill"]["eval_episodes"] if "distill" in config else config["run"].eval_episodes
-        lines.append(f"  evaluation on {episodes} evaluation seeds{under} (from {EVAL_SEEDS[0]}, "
-                     f"not the benchmark's held-out ones): last mean return {t['last_eval_mean_return']:.4g}, best "
-                     f"{t['best_eval_mean_return']:.4g}{levels}")
+        lines.append(
+            f"  evaluation on {episodes} evaluation seeds{under} (from {EVAL_SEEDS[0]}, "
+            f"not the benchmark's held-out ones): last mean return {t['last_eval_mean_return']:.4g}, best "
+            f"{t['best_eval_mean_return']:.4g}{levels}"
+        )
     lines.append(f"  model: {out / 'model.zip'} (best: {out / 'best_model.zip'}), config: {out / 'config.json'}")
     if final_eval:
         lines.append(f"  final benchmark: {out / 'final_eval' / 'summary.md'}")
@@ -416,19 +478,32 @@ def training_summary(config: dict[str, Any], out: Path, final_eval: bool) -> str
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="wmr-train", description=__doc__.split("\n\n")[0],
-                                epilog="See agents/train.py's docstring for the run directory and --resume.")
+    p = argparse.ArgumentParser(
+        prog="wmr-train",
+        description=__doc__.split("\n\n")[0],
+        epilog="See agents/train.py's docstring for the run directory and --resume.",
+    )
     p.add_argument("--algo", choices=ALGOS, default="ppo", help="the SB3 algorithm (default: ppo)")
     p.add_argument("--mode", choices=MODES, default="residual", help="command or residual (default: residual)")
-    p.add_argument("--base", help=f"residual mode's base policy: one of {list(BASELINES)} or a saved agent's directory "
-                   "(default: the config's)")
+    p.add_argument(
+        "--base",
+        help=f"residual mode's base policy: one of {list(BASELINES)} or a saved agent's directory "
+        "(default: the config's)",
+    )
     p.add_argument("--residual-scale", type=float, help="factor on the agent's residual, in (0, 2]")
-    p.add_argument("--residual-gate", type=float,
-                   help="residual mode: the residual is scaled by min(1, (e/GATE)^2), e the position error [m]; 0: off")
-    p.add_argument("--residual-penalty", type=float,
-                   help="residual mode: weight of |residual|^2 in the training reward")
-    p.add_argument("--vec-env", choices=VEC_ENVS,
-                   help="native (the native vector env, default) or dummy (SB3's DummyVecEnv of single envs)")
+    p.add_argument(
+        "--residual-gate",
+        type=float,
+        help="residual mode: the residual is scaled by min(1, (e/GATE)^2), e the position error [m]; 0: off",
+    )
+    p.add_argument(
+        "--residual-penalty", type=float, help="residual mode: weight of |residual|^2 in the training reward"
+    )
+    p.add_argument(
+        "--vec-env",
+        choices=VEC_ENVS,
+        help="native (the native vector env, default) or dummy (SB3's DummyVecEnv of single envs)",
+    )
     p.add_argument("--scenario", help="training scenario (default: the config's, 'random')")
     p.add_argument("--disturbance", choices=DISTURBANCE_CHOICES, help="training disturbance (default: 'random')")
     p.add_argument("--control-dt", type=float, help="the training env's control period [s]")
@@ -439,9 +514,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="a TOML config file instead of agents/configs/<algo>-<mode>.toml")
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
     p.add_argument("--out", help="the run directory (default: runs/<algo>-<mode>)")
-    p.add_argument("--init-from", metavar="AGENT_DIR",
-                   help="fine-tune: start from a saved agent's weights and observation statistics (same mode and "
-                        "network), with this run's hyperparameters")
+    p.add_argument(
+        "--init-from",
+        metavar="AGENT_DIR",
+        help="fine-tune: start from a saved agent's weights and observation statistics (same mode and "
+        "network), with this run's hyperparameters",
+    )
     p.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from its latest checkpoint")
     p.add_argument("--no-final-eval", action="store_true", help="skip the final benchmark of the agent")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -449,10 +527,24 @@ def parser() -> argparse.ArgumentParser:
 
 
 #: Flags a resumed run cannot honour, with their defaults.
-_RESUME_IGNORES = {"algo": "ppo", "mode": "residual", "base": None, "residual_scale": None, "residual_gate": None,
-                   "residual_penalty": None, "vec_env": None, "scenario": None,
-                   "disturbance": None, "control_dt": None, "n_envs": None, "eval_freq": None, "seed": 0,
-                   "config": None, "out": None, "init_from": None}
+_RESUME_IGNORES = {
+    "algo": "ppo",
+    "mode": "residual",
+    "base": None,
+    "residual_scale": None,
+    "residual_gate": None,
+    "residual_penalty": None,
+    "vec_env": None,
+    "scenario": None,
+    "disturbance": None,
+    "control_dt": None,
+    "n_envs": None,
+    "eval_freq": None,
+    "seed": 0,
+    "config": None,
+    "out": None,
+    "init_from": None,
+}
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -465,17 +557,23 @@ def main(argv: Sequence[str] | None = None) -> None:
                 p.error(f"argument --resume: {str(out)!r} is not a run directory (no config.json)")
             # The run's config.json fixes everything but the total steps; a flag that would change it is an error,
             # not something to drop silently.
-            ignored = [f"--{name.replace('_', '-')}" for name, default in _RESUME_IGNORES.items()
-                       if getattr(args, name) != default]
+            ignored = [
+                f"--{name.replace('_', '-')}"
+                for name, default in _RESUME_IGNORES.items()
+                if getattr(args, name) != default
+            ]
             if ignored:
-                p.error(f"argument --resume: takes only --timesteps (and --no-progress, --no-final-eval, --device); "
-                        f"the run's config.json fixes {', '.join(ignored)}")
+                p.error(
+                    f"argument --resume: takes only --timesteps (and --no-progress, --no-final-eval, --device); "
+                    f"the run's config.json fixes {', '.join(ignored)}"
+                )
             from agents.saved import read_run_config
 
             config = read_run_config(out / "config.json")
             if config.get("algo") in DISTILL_ALGOS:
-                p.error(f"argument --resume: {str(out)!r} is a {config['algo']} run, which does not resume; train "
-                        "it again")
+                p.error(
+                    f"argument --resume: {str(out)!r} is a {config['algo']} run, which does not resume; train it again"
+                )
         else:
             config = resolve_config(args)
             out = Path(args.out or f"runs/{args.algo}-{args.mode}")
@@ -488,8 +586,7 @@ def main(argv: Sequence[str] | None = None) -> None:
 
             if args.scenario not in SCENARIOS:
                 p.error(f"argument --scenario: invalid choice {args.scenario!r} (choose from {list(SCENARIOS)})")
-        train(config, out, resume=bool(args.resume), final_eval=not args.no_final_eval,
-              progress=not args.no_progress)
+        train(config, out, resume=bool(args.resume), final_eval=not args.no_final_eval, progress=not args.no_progress)
     except ValueError as exc:
         p.error(str(exc))
 

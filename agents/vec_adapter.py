@@ -38,8 +38,10 @@ class GymnasiumVecEnvAdapter(VecEnv):
     def __init__(self, vector_env: gym.vector.VectorEnv, info_keys: Iterable[str] = DEFAULT_INFO_KEYS) -> None:
         mode = vector_env.metadata.get("autoreset_mode")
         if mode != AutoresetMode.SAME_STEP:
-            raise ValueError(f"vector_env must use autoreset_mode=SAME_STEP (SB3 resets within step), got {mode!r}; "
-                             "build it with agents.vec_adapter.make_native_vec_env")
+            raise ValueError(
+                f"vector_env must use autoreset_mode=SAME_STEP (SB3 resets within step), got {mode!r}; "
+                "build it with agents.vec_adapter.make_native_vec_env"
+            )
         self.vector_env = vector_env
         self.info_keys = tuple(info_keys)
         super().__init__(vector_env.num_envs, vector_env.single_observation_space, vector_env.single_action_space)
@@ -49,8 +51,10 @@ class GymnasiumVecEnvAdapter(VecEnv):
         options = self._options
         if all(o == options[0] for o in options[1:]):
             return dict(options[0]) or None
-        raise ValueError("set_options: the native vector env resets all its envs with one options dict; got "
-                         f"different dicts per env ({options!r:.200})")
+        raise ValueError(
+            "set_options: the native vector env resets all its envs with one options dict; got "
+            f"different dicts per env ({options!r:.200})"
+        )
 
     def _per_env_info(self, info: dict[str, Any], i: int) -> dict[str, Any]:
         out = {}
@@ -102,8 +106,10 @@ class GymnasiumVecEnvAdapter(VecEnv):
         return [value for _ in self._get_indices(indices)]
 
     def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
-        raise AttributeError(f"the native vector env steps its {self.num_envs} envs as one; attributes are shared "
-                             f"and read-only here (tried to set {attr_name!r})")
+        raise AttributeError(
+            f"the native vector env steps its {self.num_envs} envs as one; attributes are shared "
+            f"and read-only here (tried to set {attr_name!r})"
+        )
 
     def env_method(self, method_name: str, *method_args: Any, indices: Any = None, **method_kwargs: Any) -> list[Any]:
         result = getattr(self.vector_env, method_name)(*method_args, **method_kwargs)
@@ -126,6 +132,11 @@ def make_native_vec_env(num_envs: int, info_keys: Iterable[str] = DEFAULT_INFO_K
     """
     import wmr_gym  # noqa: F401  (registers WMRTrack-v0)
 
-    vector_env = gym.make_vec("WMRTrack-v0", num_envs=num_envs, vectorization_mode="vector_entry_point",
-                              autoreset_mode=AutoresetMode.SAME_STEP, **env_kwargs)
+    vector_env = gym.make_vec(
+        "WMRTrack-v0",
+        num_envs=num_envs,
+        vectorization_mode="vector_entry_point",
+        autoreset_mode=AutoresetMode.SAME_STEP,
+        **env_kwargs,
+    )
     return GymnasiumVecEnvAdapter(vector_env, info_keys)

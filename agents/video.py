@@ -28,8 +28,15 @@ def _robot_outline(x: float, y: float, theta: float, size: float) -> np.ndarray:
     return pts @ np.array([[c, s], [-s, c]]) + (x, y)
 
 
-def write_video(trajectories: Sequence[Trajectory], labels: Sequence[str], path: str | Path, title: str = "",
-                speed: float = DEFAULT_SPEED, fps: int = DEFAULT_FPS, dpi: int = 80) -> Path:
+def write_video(
+    trajectories: Sequence[Trajectory],
+    labels: Sequence[str],
+    path: str | Path,
+    title: str = "",
+    speed: float = DEFAULT_SPEED,
+    fps: int = DEFAULT_FPS,
+    dpi: int = 80,
+) -> Path:
     """An mp4 of ``trajectories`` (same episode, one panel each) at ``speed`` x real time.
 
     :return: the file written.
@@ -55,10 +62,9 @@ def write_video(trajectories: Sequence[Trajectory], labels: Sequence[str], path:
         ax.set(xlim=(low[0] - pad, high[0] + pad), ylim=(low[1] - pad, high[1] + pad), aspect="equal")
         ax.set_title(label, fontsize=9)
         ax.tick_params(labelsize=7)
-        trail, = ax.plot([], [], color="tab:blue", lw=1.2, animated=True)
-        ref, = ax.plot([], [], "o", color="tab:red", ms=4, animated=True)
-        robot = matplotlib.patches.Polygon(_robot_outline(0, 0, 0, size), closed=True, color="tab:blue",
-                                           animated=True)
+        (trail,) = ax.plot([], [], color="tab:blue", lw=1.2, animated=True)
+        (ref,) = ax.plot([], [], "o", color="tab:red", ms=4, animated=True)
+        robot = matplotlib.patches.Polygon(_robot_outline(0, 0, 0, size), closed=True, color="tab:blue", animated=True)
         ax.add_patch(robot)
         clock = ax.text(0.02, 0.97, "", transform=ax.transAxes, va="top", fontsize=8, animated=True)
         moving.append((ax, traj, trail, ref, robot, clock))
@@ -71,8 +77,9 @@ def write_video(trajectories: Sequence[Trajectory], labels: Sequence[str], path:
     times = np.arange(0.0, duration + 1e-9, speed / fps)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    writer = imageio_ffmpeg.write_frames(str(path), (width, height), fps=fps, quality=6, macro_block_size=1,
-                                         output_params=["-loglevel", "error"])
+    writer = imageio_ffmpeg.write_frames(
+        str(path), (width, height), fps=fps, quality=6, macro_block_size=1, output_params=["-loglevel", "error"]
+    )
     writer.send(None)
     try:
         for frame_index, now in enumerate(times):
@@ -117,8 +124,14 @@ def video_job(sources: Sequence[tuple[str, str | None, str | None]], item: Any, 
     return str(write_video(trajectories, labels, path, title=f"{item.label} (x{DEFAULT_SPEED:g} real time)"))
 
 
-def render_videos(specs: Sequence[Any], suite: Sequence[Any], stats: Sequence[dict[str, Any]], out_dir: str | Path,
-                  backend: str = "local", workers: int | None = None) -> list[Path]:
+def render_videos(
+    specs: Sequence[Any],
+    suite: Sequence[Any],
+    stats: Sequence[dict[str, Any]],
+    out_dir: str | Path,
+    backend: str = "local",
+    workers: int | None = None,
+) -> list[Path]:
     """``out_dir/<scenario>.mp4`` for every paper scenario of ``suite``: ADRC+MPC, the terminal controller (when
     benchmarked) and the first run of the best agent family (:func:`best_family`), side by side."""
     from agents.parallel import run_tasks

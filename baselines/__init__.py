@@ -11,6 +11,16 @@ from baselines.rollout import Trajectory, rollout
 from baselines.terminal_controller import TerminalControllerPolicy, terminal_control
 
 __all__ = [
-    "ADRCMPCPolicy", "BASELINES", "MPCConfig", "PAPER_LANE_CHANGE_SSE", "TerminalControllerPolicy", "Trajectory",
-    "episode_metrics", "make_baseline", "rollout", "summarize", "sum_squared_error", "terminal_control",
+    "ADRCMPCPolicy",
+    "BASELINES",
+    "MPCConfig",
+    "PAPER_LANE_CHANGE_SSE",
+    "TerminalControllerPolicy",
+    "Trajectory",
+    "episode_metrics",
+    "make_baseline",
+    "rollout",
+    "summarize",
+    "sum_squared_error",
+    "terminal_control",
 ]

@@ -25,16 +25,19 @@ def _reference_velocity(obs: np.ndarray, layout: ObservationLayout, times: np.nd
     preview's end); shape ``(n, len(times), 2)``."""
     n = len(obs)
     grid = np.arange(layout.preview_steps + 1) * layout.preview_dt
-    values = np.concatenate([obs[:, layout.reference_velocity][:, None, :],
-                             obs[:, layout.preview].reshape(n, layout.preview_steps, 2)], axis=1)
+    values = np.concatenate(
+        [obs[:, layout.reference_velocity][:, None, :], obs[:, layout.preview].reshape(n, layout.preview_steps, 2)],
+        axis=1,
+    )
     out = np.empty((n, len(times), 2))
     for j in range(2):
         out[:, :, j] = np.stack([np.interp(times, grid, values[i, :, j]) for i in range(n)])
     return out
 
 
-def predict_observation(observation: Any, commands: Any, robot: RobotParams, layout: ObservationLayout,
-                        control_dt: float) -> np.ndarray:
+def predict_observation(
+    observation: Any, commands: Any, robot: RobotParams, layout: ObservationLayout, control_dt: float
+) -> np.ndarray:
     """The observation ``k = len(commands)`` control steps ahead, if the robot follows ``commands`` exactly.
 
     The robot starts at the origin of its own frame and the reference at the observed error ``(x_e, y_e,
@@ -93,8 +96,7 @@ class DelayCompensatedMPCPolicy:
     :param control_dt: the control period ``h`` [s].
     """
 
-    def __init__(self, mpc: Any, delay: int, robot: RobotParams, layout: ObservationLayout,
-                 control_dt: float) -> None:
+    def __init__(self, mpc: Any, delay: int, robot: RobotParams, layout: ObservationLayout, control_dt: float) -> None:
         if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or delay < 0:
             raise ValueError(f"delay must be a whole number of control steps >= 0, got {delay!r}")
         self.mpc, self.delay = mpc, int(delay)
@@ -110,8 +112,9 @@ class DelayCompensatedMPCPolicy:
 
         base = check_normalized_actions(env, "DelayCompensatedMPCPolicy")
         delay = int(getattr(getattr(base, "settings", None), "action_delay", 0) or 0)
-        return cls(ADRCMPCPolicy.from_env(env, **mpc_kwargs), delay, base.robot, base.observation_layout,
-                   base.control_dt)
+        return cls(
+            ADRCMPCPolicy.from_env(env, **mpc_kwargs), delay, base.robot, base.observation_layout, base.control_dt
+        )
 
     @property
     def last_stats(self) -> Any:
@@ -123,8 +126,9 @@ class DelayCompensatedMPCPolicy:
         count = len(self.commands_in_flight) if n_envs is None else n_envs
         self.commands_in_flight = np.zeros((count, self.delay, 2))
 
-    def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
-                deterministic: bool = True) -> tuple[np.ndarray, Any]:
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[np.ndarray, Any]:
         """SB3-style ``predict``, one observation or a batch: the MPC's command for the predicted observation."""
         if self.delay == 0:
             plain: tuple[np.ndarray, Any] = self.mpc.predict(observation, state, episode_start, deterministic)
@@ -141,5 +145,6 @@ class DelayCompensatedMPCPolicy:
         ahead = predict_observation(batch, self.commands_in_flight, self.robot, self.layout, self.control_dt)
         action, state = self.mpc.predict(ahead[0] if single else ahead, state, episode_start, deterministic)
         self.commands_in_flight = np.concatenate(
-            [self.commands_in_flight[:, 1:], np.asarray(action, dtype=np.float64).reshape(n, 1, 2)], axis=1)
+            [self.commands_in_flight[:, 1:], np.asarray(action, dtype=np.float64).reshape(n, 1, 2)], axis=1
+        )
         return action, state

@@ -38,10 +38,25 @@ HPIPM_MODES = ("speed_abs", "speed", "balance", "robust")
 
 #: The ``d_ocp_qp_ipm_arg`` fields that may be set (as CasADi's plugin sets them: the field itself), and their type.
 ARG_FIELDS: dict[str, type] = {
-    "mu0": float, "alpha_min": float, "res_g_max": float, "res_b_max": float, "res_d_max": float,
-    "res_m_max": float, "reg_prim": float, "lam_min": float, "t_min": float, "iter_max": int, "stat_max": int,
-    "pred_corr": int, "cond_pred_corr": int, "itref_pred_max": int, "itref_corr_max": int, "lq_fact": int,
-    "abs_form": int, "comp_dual_sol_eq": int, "comp_res_exit": int,
+    "mu0": float,
+    "alpha_min": float,
+    "res_g_max": float,
+    "res_b_max": float,
+    "res_d_max": float,
+    "res_m_max": float,
+    "reg_prim": float,
+    "lam_min": float,
+    "t_min": float,
+    "iter_max": int,
+    "stat_max": int,
+    "pred_corr": int,
+    "cond_pred_corr": int,
+    "itref_pred_max": int,
+    "itref_corr_max": int,
+    "lq_fact": int,
+    "abs_form": int,
+    "comp_dual_sol_eq": int,
+    "comp_res_exit": int,
 }
 
 #: CasADi's plugin's default replacement of infinite bounds.
@@ -72,8 +87,9 @@ class StageMaps:
         nv = int(nx.sum() + nu.sum())
         na = int(nx[1:].sum() + ng.sum())
         if hessian.shape != (nv, nv) or jacobian.shape != (na, nv):
-            raise ValueError(f"H {hessian.shape} and A {jacobian.shape} must be ({nv}, {nv}) and ({na}, {nv}) for "
-                             "this structure")
+            raise ValueError(
+                f"H {hessian.shape} and A {jacobian.shape} must be ({nv}, {nv}) and ({na}, {nv}) for this structure"
+            )
         self.nv, self.na = nv, na
         # Variables: stage k is [x_k, u_k]; (stage, is_u, index) of each.
         var_stage, var_u, var_i = [], [], []
@@ -167,8 +183,14 @@ def _c_double(value: float) -> str:
     return repr(float(value)) if np.isfinite(value) else ("INFINITY" if value > 0 else "-INFINITY")
 
 
-def qp_source(name: str, maps: StageMaps, hessian: ca.Sparsity, jacobian: ca.Sparsity,
-              options: Mapping[str, Any], inf: float = DEFAULT_INF) -> str:
+def qp_source(
+    name: str,
+    maps: StageMaps,
+    hessian: ca.Sparsity,
+    jacobian: ca.Sparsity,
+    options: Mapping[str, Any],
+    inf: float = DEFAULT_INF,
+) -> str:
     """The C source of the external Function ``name``.
 
     :param options: HPIPM's options as CasADi's plugin takes them (its ``"hpipm"`` dict): ``mode`` (one of
@@ -184,31 +206,57 @@ def qp_source(name: str, maps: StageMaps, hessian: ca.Sparsity, jacobian: ca.Spa
         if key == "mode":
             continue
         if key not in ARG_FIELDS:
-            raise ValueError(f"hpipm option {key!r} is not supported by the direct QP; valid options: "
-                             f"{['mode', *ARG_FIELDS]}")
+            raise ValueError(
+                f"hpipm option {key!r} is not supported by the direct QP; valid options: {['mode', *ARG_FIELDS]}"
+            )
         literal = _c_double(value) if ARG_FIELDS[key] is float else str(int(value))
         fields.append(f"  m->arg.{key} = {literal};")
     nb_max = int((maps.nx + maps.nu).max())
     arrays = [
-        _c_array("NX", maps.nx), _c_array("NU", maps.nu), _c_array("NG", maps.ng),
+        _c_array("NX", maps.nx),
+        _c_array("NU", maps.nu),
+        _c_array("NG", maps.ng),
         _c_array("ZEROS", np.zeros(maps.n + 1)),
-        _c_array("Q_OFF", maps.q_off), _c_array("S_OFF", maps.s_off), _c_array("R_OFF", maps.r_off),
-        _c_array("A_OFF", maps.a_off), _c_array("B_OFF", maps.b_off), _c_array("C_OFF", maps.c_off),
-        _c_array("D_OFF", maps.d_off), _c_array("I_OFF", maps.i_off),
-        _c_array("H_DST", maps.h_dst), _c_array("A_DST", maps.a_dst),
-        _c_array("X_SRC", maps.x_src), _c_array("U_SRC", maps.u_src),
-        _c_array("B_SRC", maps.b_src), _c_array("G_SRC", maps.g_src),
-        _c_array("SP_H", hessian.compress(), "casadi_int"), _c_array("SP_A", jacobian.compress(), "casadi_int"),
+        _c_array("Q_OFF", maps.q_off),
+        _c_array("S_OFF", maps.s_off),
+        _c_array("R_OFF", maps.r_off),
+        _c_array("A_OFF", maps.a_off),
+        _c_array("B_OFF", maps.b_off),
+        _c_array("C_OFF", maps.c_off),
+        _c_array("D_OFF", maps.d_off),
+        _c_array("I_OFF", maps.i_off),
+        _c_array("H_DST", maps.h_dst),
+        _c_array("A_DST", maps.a_dst),
+        _c_array("X_SRC", maps.x_src),
+        _c_array("U_SRC", maps.u_src),
+        _c_array("B_SRC", maps.b_src),
+        _c_array("G_SRC", maps.g_src),
+        _c_array("SP_H", hessian.compress(), "casadi_int"),
+        _c_array("SP_A", jacobian.compress(), "casadi_int"),
         _c_array("SP_NV", ca.Sparsity.dense(maps.nv, 1).compress(), "casadi_int"),
         _c_array("SP_NA", ca.Sparsity.dense(maps.na, 1).compress(), "casadi_int"),
         _c_array("SP_STATS", ca.Sparsity.dense(2, 1).compress(), "casadi_int"),
     ]
     return string.Template(_TEMPLATE).substitute(
-        name=name, n=maps.n, nv=maps.nv, na=maps.na, nnz_h=hessian.nnz(), nnz_a=jacobian.nnz(),
-        nx_total=int(maps.nx.sum()), nu_total=int(maps.nu.sum()), nb_total=len(maps.b_src),
-        ng_total=len(maps.g_src), h_size=maps.h_size, a_size=maps.a_size, nb_max=nb_max,
-        ng_max=int(maps.ng.max()), mode=mode.upper(), inf=_c_double(inf), arrays="\n".join(arrays),
-        fields="\n".join(fields))
+        name=name,
+        n=maps.n,
+        nv=maps.nv,
+        na=maps.na,
+        nnz_h=hessian.nnz(),
+        nnz_a=jacobian.nnz(),
+        nx_total=int(maps.nx.sum()),
+        nu_total=int(maps.nu.sum()),
+        nb_total=len(maps.b_src),
+        ng_total=len(maps.g_src),
+        h_size=maps.h_size,
+        a_size=maps.a_size,
+        nb_max=nb_max,
+        ng_max=int(maps.ng.max()),
+        mode=mode.upper(),
+        inf=_c_double(inf),
+        arrays="\n".join(arrays),
+        fields="\n".join(fields),
+    )
 
 
 def hpipm_paths() -> tuple[str, str]:
@@ -218,15 +266,25 @@ def hpipm_paths() -> tuple[str, str]:
     """
     root = os.path.dirname(ca.__file__)
     include = os.path.join(root, "include")
-    for path in (os.path.join(include, "hpipm_d_ocp_qp_ipm.h"), os.path.join(include, "blasfeo_d_aux_ext_dep.h"),
-                 os.path.join(root, "libhpipm.so"), os.path.join(root, "libblasfeo.so")):
+    for path in (
+        os.path.join(include, "hpipm_d_ocp_qp_ipm.h"),
+        os.path.join(include, "blasfeo_d_aux_ext_dep.h"),
+        os.path.join(root, "libhpipm.so"),
+        os.path.join(root, "libblasfeo.so"),
+    ):
         if not os.path.exists(path):
             raise FileNotFoundError(f"the CasADi package has no {os.path.basename(path)} ({path})")
     return root, include
 
 
-def direct_qp(name: str, structure: Mapping[str, Any], hessian: ca.Sparsity, jacobian: ca.Sparsity,
-              options: Mapping[str, Any], inf: float = DEFAULT_INF) -> ca.Function:
+def direct_qp(
+    name: str,
+    structure: Mapping[str, Any],
+    hessian: ca.Sparsity,
+    jacobian: ca.Sparsity,
+    options: Mapping[str, Any],
+    inf: float = DEFAULT_INF,
+) -> ca.Function:
     """The compiled external Function ``(h, g, a, lba, uba, lbx, ubx) -> (x, lam_a, lam_x, stats)`` (loaded from the
     cache of :mod:`baselines.mpc_codegen` when present and intact, else rebuilt).
 
@@ -244,12 +302,19 @@ def direct_qp(name: str, structure: Mapping[str, Any], hessian: ca.Sparsity, jac
         raise RuntimeError(f"the direct HPIPM QP cannot be built: {error}") from error
     source = qp_source(name, StageMaps(structure, hessian, jacobian), hessian, jacobian, options, inf)
     try:
-        (function,) = load_external([name], source, name, cc, flags=(f"-I{include}",),
-                                    libs=(f"-L{root}", f"-Wl,-rpath,{root}", "-lhpipm", "-lblasfeo", "-lpthread"))
+        (function,) = load_external(
+            [name],
+            source,
+            name,
+            cc,
+            flags=(f"-I{include}",),
+            libs=(f"-L{root}", f"-Wl,-rpath,{root}", "-lhpipm", "-lblasfeo", "-lpthread"),
+        )
     except (OSError, subprocess.SubprocessError) as error:
         detail = getattr(error, "stderr", b"") or b""
-        raise RuntimeError(f"compiling the direct HPIPM QP failed: {error} {detail.decode(errors='replace')[:500]}"
-                           ) from error
+        raise RuntimeError(
+            f"compiling the direct HPIPM QP failed: {error} {detail.decode(errors='replace')[:500]}"
+        ) from error
     return function
 
 
@@ -258,8 +323,12 @@ def warn_conic(reason: str) -> None:
     global _warned_conic
     if not _warned_conic:
         _warned_conic = True
-        warnings.warn(f"{reason}: the MPC's real-time iteration solves its QP through CasADi's conic HPIPM "
-                      "interface instead of the direct one (same plans, slower)", RuntimeWarning, stacklevel=3)
+        warnings.warn(
+            f"{reason}: the MPC's real-time iteration solves its QP through CasADi's conic HPIPM "
+            "interface instead of the direct one (same plans, slower)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
 
 _TEMPLATE = r"""/* Generated by baselines/hpipm_qp.py: HPIPM with a kept workspace, as a CasADi external Function. */

@@ -73,27 +73,35 @@ def episode_metrics(traj: Trajectory, settling_time: float = 10.0) -> dict[str, 
     sse, rmse, iae = sum_squared_error(traj), root_mean_squared_error(traj), integral_absolute_error(traj)
     max_pos, max_head = max_error_after(traj, settling_time)
     times = compute_time_percentiles(traj)
-    row: dict[str, Any] = {"policy": traj.policy, "scenario": traj.scenario, "seed": traj.seed,
-                           "return": traj.episode_return, "steps": traj.steps, "terminated": traj.terminated}
+    row: dict[str, Any] = {
+        "policy": traj.policy,
+        "scenario": traj.scenario,
+        "seed": traj.seed,
+        "return": traj.episode_return,
+        "steps": traj.steps,
+        "terminated": traj.terminated,
+    }
     for i, name in enumerate(ERROR_NAMES):
         row[f"sse_{name}"] = float(sse[i])
     for i, name in enumerate(ERROR_NAMES):
         row[f"rmse_{name}"] = float(rmse[i])
     for i, name in enumerate(ERROR_NAMES):
         row[f"iae_{name}"] = float(iae[i])
-    row.update({
-        "settling_time": settling_time,
-        "max_position_error_after": max_pos,
-        "max_heading_error_after": max_head,
-        "final_position_error": float(np.hypot(*traj.tracking_error[-1, :2])),
-        "control_effort": control_effort(traj),
-        "max_constraint_value": float(np.max(traj.constraint_value)) if traj.steps else math.nan,
-        "fallbacks": int(np.sum(traj.fallback)),
-        "compute_ms_median": times["median"],
-        "compute_ms_p95": times["p95"],
-        "compute_ms_p99": times["p99"],
-        "compute_ms_max": times["max"],
-    })
+    row.update(
+        {
+            "settling_time": settling_time,
+            "max_position_error_after": max_pos,
+            "max_heading_error_after": max_head,
+            "final_position_error": float(np.hypot(*traj.tracking_error[-1, :2])),
+            "control_effort": control_effort(traj),
+            "max_constraint_value": float(np.max(traj.constraint_value)) if traj.steps else math.nan,
+            "fallbacks": int(np.sum(traj.fallback)),
+            "compute_ms_median": times["median"],
+            "compute_ms_p95": times["p95"],
+            "compute_ms_p99": times["p99"],
+            "compute_ms_max": times["max"],
+        }
+    )
     return row
 
 

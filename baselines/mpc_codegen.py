@@ -63,13 +63,19 @@ def _warn_vm(reason: str) -> None:
     global _warned_no_compiler
     if not _warned_no_compiler:
         _warned_no_compiler = True
-        warnings.warn(f"{reason}: the MPC's real-time iteration runs its linearization in the CasADi virtual machine "
-                      "instead of compiled C (same plans, a few times slower). Install a C compiler (gcc) or set CC "
-                      "to use compiled code", RuntimeWarning, stacklevel=3)
+        warnings.warn(
+            f"{reason}: the MPC's real-time iteration runs its linearization in the CasADi virtual machine "
+            "instead of compiled C (same plans, a few times slower). Install a C compiler (gcc) or set CC "
+            "to use compiled code",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
 
 def compile_functions(
-    functions: Sequence[ca.Function], prefix: str, mode: str = "auto",
+    functions: Sequence[ca.Function],
+    prefix: str,
+    mode: str = "auto",
 ) -> tuple[list[ca.Function], bool]:
     """The Functions compiled to C (loaded from the cache when present), or the Functions themselves.
 
@@ -142,8 +148,9 @@ def compile_library(source: str, prefix: str, cc: str, flags: Sequence[str] = ()
     return library
 
 
-def load_external(names: Sequence[str], source: str, prefix: str, cc: str, flags: Sequence[str] = (),
-                  libs: Sequence[str] = ()) -> list[ca.Function]:
+def load_external(
+    names: Sequence[str], source: str, prefix: str, cc: str, flags: Sequence[str] = (), libs: Sequence[str] = ()
+) -> list[ca.Function]:
     """``casadi.external`` of each of ``names`` in the library of ``source`` (:func:`compile_library`); a checked
     library that still fails to load is removed and rebuilt once, with one warning.
 
@@ -201,8 +208,11 @@ def _check_library(library: Path) -> str | None:
 
 
 def _warn_rebuild(library: Path, problem: str) -> None:
-    warnings.warn(f"the compiled-code cache's {library.name} (in {library.parent}) {problem}: removed it and "
-                  "rebuilt it", RuntimeWarning, stacklevel=4)
+    warnings.warn(
+        f"the compiled-code cache's {library.name} (in {library.parent}) {problem}: removed it and rebuilt it",
+        RuntimeWarning,
+        stacklevel=4,
+    )
 
 
 def _remove(path: Path) -> None:
@@ -244,8 +254,12 @@ def _compile(source: str, library: Path, cc: str, flags: Sequence[str], libs: Se
         c_file = Path(tmp) / "gen.c"
         c_file.write_text(source)
         out = Path(tmp) / library.name
-        subprocess.run([cc, *CFLAGS, *flags, str(c_file), "-o", str(out), *libs, "-lm"], check=True,
-                       capture_output=True, timeout=600)
+        subprocess.run(
+            [cc, *CFLAGS, *flags, str(c_file), "-o", str(out), *libs, "-lm"],
+            check=True,
+            capture_output=True,
+            timeout=600,
+        )
         digest, size = _file_digest(out)
         record_tmp = Path(tmp) / record.name
         record_tmp.write_text(json.dumps({"sha256": digest, "size": size}) + "\n")

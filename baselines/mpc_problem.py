@@ -98,9 +98,19 @@ def stage_function(robot: RobotParams, weights: CostWeights, dt: float) -> ca.Fu
     return symbolic.error_step(dt, robot, weights, command="normalized", residuals=True)
 
 
-def build_problem(robot: RobotParams, weights: CostWeights, n: int, dt: float, rho: float, epsilon: float,
-                  terminal_constraint: str, slack_weight: float, k1: float, k2: float,
-                  slack_bound_every_node: bool) -> Problem:
+def build_problem(
+    robot: RobotParams,
+    weights: CostWeights,
+    n: int,
+    dt: float,
+    rho: float,
+    epsilon: float,
+    terminal_constraint: str,
+    slack_weight: float,
+    k1: float,
+    k2: float,
+    slack_bound_every_node: bool,
+) -> Problem:
     """Transcribe (26)-(33) on ``n`` stages of ``dt``.
 
     :param rho: ``rho`` of (32) [m].
@@ -124,7 +134,7 @@ def build_problem(robot: RobotParams, weights: CostWeights, n: int, dt: float, r
     g, res = [], []
     for k in range(n):
         x_k, s_k, x_k1 = w[lay.x[k]], w[lay.u[k]], w[lay.x[k + 1]]
-        x_pred, q_k, r_k = stage(x_k[:3], s_k, ur[2 * k:2 * k + 2], ur[2 * k + 2:2 * k + 4])
+        x_pred, q_k, r_k = stage(x_k[:3], s_k, ur[2 * k : 2 * k + 2], ur[2 * k + 2 : 2 * k + 4])
         cost += q_k
         res.append(r_k)
         # Stage k's rows: the gap to X_{k+1}, then (32) at node k (none at node 0, the measurement).
@@ -155,15 +165,27 @@ def build_problem(robot: RobotParams, weights: CostWeights, n: int, dt: float, r
     x_cur = x0
     guess = [x_cur, ca.DM(0.0)]
     for k in range(n):
-        ur_k = ur[2 * k:2 * k + 2]
+        ur_k = ur[2 * k : 2 * k + 2]
         v_l, w_l = terminal_control(x_cur[0], x_cur[1], x_cur[2], ur_k[0], ur_k[1], robot.d, k1, k2, ca)
         s_l = ca.vertcat(*velocity_to_diamond(v_l, w_l, robot))
         s_l = s_l / ca.fmax(1.0, ca.mmax(ca.fabs(s_l)))
-        x_cur, _, _ = stage(x_cur, s_l, ur_k, ur[2 * k + 2:2 * k + 4])
+        x_cur, _, _ = stage(x_cur, s_l, ur_k, ur[2 * k + 2 : 2 * k + 4])
         guess += [s_l, x_cur, ca.DM(0.0)]
     cold_guess = ca.Function("cold_guess", [x0, ur], [ca.vertcat(*guess)]).expand()
-    return Problem(layout=lay, w=w, p=ca.vertcat(x0, ur), f=cost, g=ca.vertcat(*g), residuals=ca.vertcat(*res),
-                   exact_quadratic=quadratic, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, cold_guess=cold_guess)
+    return Problem(
+        layout=lay,
+        w=w,
+        p=ca.vertcat(x0, ur),
+        f=cost,
+        g=ca.vertcat(*g),
+        residuals=ca.vertcat(*res),
+        exact_quadratic=quadratic,
+        lbx=lbx,
+        ubx=ubx,
+        lbg=lbg,
+        ubg=ubg,
+        cold_guess=cold_guess,
+    )
 
 
 def interpolation_matrix(src_times: np.ndarray, dst_times: np.ndarray) -> np.ndarray:
@@ -218,21 +240,22 @@ class HorizonExpressions:
     cold_guess: ca.MX
 
 
-def build_horizon(robot: RobotParams, weights: CostWeights, n: int, dt: float, slack_weight: float, k1: float,
-                  k2: float) -> HorizonExpressions:
+def build_horizon(
+    robot: RobotParams, weights: CostWeights, n: int, dt: float, slack_weight: float, k1: float, k2: float
+) -> HorizonExpressions:
     """The expressions of :func:`build_problem` (its ``f``, ``g``, residuals and cold guess, equal to them) with the
     stages as one mapped call."""
     lay = PlanLayout(n)
     stage = stage_function(robot, weights, dt)
     w, ur, x0 = ca.MX.sym("w", lay.nw), ca.MX.sym("ur", 2 * (n + 1)), ca.MX.sym("x0", 3)
-    blocks = ca.reshape(w[:6 * n], 6, n)  # column k: (X_k, s_k)
-    x_end = w[6 * n:]
+    blocks = ca.reshape(w[: 6 * n], 6, n)  # column k: (X_k, s_k)
+    x_end = w[6 * n :]
     urs = ca.reshape(ur, 2, n + 1)
     x_next, q, r = stage.map(n, "serial")(blocks[:3, :], blocks[4:6, :], urs[:, :n], urs[:, 1:])
     nodes = ca.horzcat(blocks[:4, 1:], x_end)  # X_1 .. X_N
     gaps = ca.vertcat(x_next, blocks[3, :]) - nodes
     rows = ca.sum1(nodes[:2, :] ** 2) - nodes[3, :]  # r_1 .. r_N
-    g = ca.vertcat(gaps[:, 0], ca.vec(ca.vertcat(gaps[:, 1:], rows[:, :n - 1])), rows[:, n - 1])
+    g = ca.vertcat(gaps[:, 0], ca.vec(ca.vertcat(gaps[:, 1:], rows[:, : n - 1])), rows[:, n - 1])
     sigma = x_end[3]
     quadratic = weights.terminal * ca.sumsqr(x_end[:2]) + slack_weight * sigma + sigma**2
     f = ca.sum2(q) + quadratic
@@ -247,5 +270,6 @@ def build_horizon(robot: RobotParams, weights: CostWeights, n: int, dt: float, s
     states, commands = law_stage.mapaccum("law_rollout", n)(x0, urs[:, :n], urs[:, 1:])
     all_states = ca.horzcat(x0, states)  # 3 x (N + 1)
     guess = ca.vertcat(ca.vec(ca.vertcat(all_states[:, :n], ca.MX.zeros(1, n), commands)), all_states[:, n], 0)
-    return HorizonExpressions(w=w, ur=ur, x0=x0, f=f, g=g, residuals=ca.vec(r), exact_quadratic=quadratic,
-                              cold_guess=guess)
+    return HorizonExpressions(
+        w=w, ur=ur, x0=x0, f=f, g=g, residuals=ca.vec(r), exact_quadratic=quadratic, cold_guess=guess
+    )

@@ -97,8 +97,12 @@ def plot_comparison(trajectories: Sequence[Trajectory], path: str | Path, title:
     for traj in trajectories:
         label = traj.policy
         axes[0].plot(traj.pose[:, 0], traj.pose[:, 1], lw=1.2, label=label)
-        axes[1].semilogy(traj.t, np.maximum(np.hypot(traj.tracking_error[:, 0], traj.tracking_error[:, 1]), 1e-6),
-                         lw=1.0, label=label)
+        axes[1].semilogy(
+            traj.t,
+            np.maximum(np.hypot(traj.tracking_error[:, 0], traj.tracking_error[:, 1]), 1e-6),
+            lw=1.0,
+            label=label,
+        )
         axes[2].semilogy(traj.t, np.maximum(np.abs(traj.tracking_error[:, 2]), 1e-6), lw=1.0, label=label)
     axes[0].set(xlabel="x [m]", ylabel="y [m]", title="trajectories")
     _equal_aspect_if_compact(axes[0], np.vstack([t.pose[:, :2] for t in trajectories]))

@@ -26,8 +26,11 @@ def _adrc_mpc_delay(env: Any, **kwargs: Any) -> Any:
 #: ``name -> (factory(env, **kwargs), one-line description)``; kwargs go to the policy's ``from_env``.
 BASELINES: dict[str, tuple[Callable[..., Any], str]] = {
     "adrc-mpc": (_adrc_mpc, "the paper's MPC (26)-(33) over the env's ADRC servo"),
-    "adrc-mpc-delay": (_adrc_mpc_delay, "ADRC+MPC planning from the state its command acts in, predicted through "
-                       "the commands in flight (the env's action_delay); the plain MPC without delay"),
+    "adrc-mpc-delay": (
+        _adrc_mpc_delay,
+        "ADRC+MPC planning from the state its command acts in, predicted through "
+        "the commands in flight (the env's action_delay); the plain MPC without delay",
+    ),
     "terminal": (TerminalControllerPolicy.from_env, "the terminal controller (28) alone, projected onto the diamond"),
     "feedforward": (FeedForwardPolicy.from_env, "the reference's feed-forward u_c = u_r, no feedback (score 0)"),
 }

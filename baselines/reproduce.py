@@ -26,8 +26,14 @@ from wmr_gym.env import WMRTrackEnv
 from wmr_gym.references import PAPER_SCENARIOS, SCENARIOS
 
 #: Where each scenario's transient is over, for the "max error after" columns [s].
-SETTLING_TIMES = {"circle": 10.0, "double_lane_change": 5.0, "parallel_parking": 10.0, "regulation": 10.0,
-                  "figure_eight": 5.0, "random": 10.0}
+SETTLING_TIMES = {
+    "circle": 10.0,
+    "double_lane_change": 5.0,
+    "parallel_parking": 10.0,
+    "regulation": 10.0,
+    "figure_eight": 5.0,
+    "random": 10.0,
+}
 
 
 def make_policy(name: str, env: gym.Env, grid: str = "default", solver: str | None = None) -> Any:
@@ -51,9 +57,14 @@ def env_kwargs(scenario: str, grid: str = "default") -> dict[str, Any]:
 
 
 def run(
-    scenarios: Sequence[str] = PAPER_SCENARIOS, policies: Sequence[str] = ("adrc-mpc", "terminal"),
-    out_dir: str | Path = "results", seed: int = 0, grid: str = "default", solver: str | None = None,
-    progress: bool = True, figures: bool = True,
+    scenarios: Sequence[str] = PAPER_SCENARIOS,
+    policies: Sequence[str] = ("adrc-mpc", "terminal"),
+    out_dir: str | Path = "results",
+    seed: int = 0,
+    grid: str = "default",
+    solver: str | None = None,
+    progress: bool = True,
+    figures: bool = True,
 ) -> tuple[list[dict[str, Any]], dict[tuple[str, str], Trajectory]]:
     """Run every policy on every scenario once, write figures and tables, return the metric rows.
 
@@ -94,8 +105,11 @@ def run(
             if figures:
                 from baselines.plots import plot_episode
 
-                plot_episode(traj, out / "figures" / f"{scenario}-{policy_name}.png",
-                             title=f"{policy_name} on {scenario} (section 5, paper disturbance, ADRC servo)")
+                plot_episode(
+                    traj,
+                    out / "figures" / f"{scenario}-{policy_name}.png",
+                    title=f"{policy_name} on {scenario} (section 5, paper disturbance, ADRC servo)",
+                )
     bar.close()
     write_tables(rows, out)
     return rows, trajectories
@@ -118,14 +132,21 @@ def _progress(total: int, enabled: bool) -> Any:
 
 
 TABLE_COLUMNS = [
-    ("policy", "policy", "{}"), ("scenario", "scenario", "{}"), ("return", "return", "{:.5g}"),
-    ("sse_x_e", "SSE x_e", "{:.3g}"), ("sse_y_e", "SSE y_e", "{:.3g}"), ("sse_theta_e", "SSE theta_e", "{:.3g}"),
+    ("policy", "policy", "{}"),
+    ("scenario", "scenario", "{}"),
+    ("return", "return", "{:.5g}"),
+    ("sse_x_e", "SSE x_e", "{:.3g}"),
+    ("sse_y_e", "SSE y_e", "{:.3g}"),
+    ("sse_theta_e", "SSE theta_e", "{:.3g}"),
     # No bare "|" in a header: markdown tables would split the cell there.
     ("max_position_error_after", "max ‖xi_e‖ after t_s [m]", "{:.2e}"),
     ("max_heading_error_after", "max abs(theta_e) after t_s [rad]", "{:.2e}"),
-    ("settling_time", "t_s [s]", "{:g}"), ("max_constraint_value", "max constraint", "{:.6f}"),
-    ("fallbacks", "fallbacks", "{}"), ("compute_ms_median", "compute median [ms]", "{:.2f}"),
-    ("compute_ms_p99", "compute p99 [ms]", "{:.2f}"), ("real_time_factor", "x real time", "{:.0f}"),
+    ("settling_time", "t_s [s]", "{:g}"),
+    ("max_constraint_value", "max constraint", "{:.6f}"),
+    ("fallbacks", "fallbacks", "{}"),
+    ("compute_ms_median", "compute median [ms]", "{:.2f}"),
+    ("compute_ms_p99", "compute p99 [ms]", "{:.2f}"),
+    ("real_time_factor", "x real time", "{:.0f}"),
 ]
 
 
@@ -141,17 +162,22 @@ def write_tables(rows: list[dict[str, Any]], out: Path) -> None:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    lines = ["| " + " | ".join(h for _, h, _ in TABLE_COLUMNS) + " |",
-             "|" + "---|" * len(TABLE_COLUMNS)]
+    lines = ["| " + " | ".join(h for _, h, _ in TABLE_COLUMNS) + " |", "|" + "---|" * len(TABLE_COLUMNS)]
     for row in rows:
         lines.append("| " + " | ".join(_format(row.get(k, math.nan), f) for k, _, f in TABLE_COLUMNS) + " |")
     lane = [r for r in rows if r["scenario"] == "double_lane_change"]
     if lane:
-        lines += ["", "Double lane change, SSE of each component of q_e (sum over control steps):", "",
-                  "| source | " + " | ".join(ERROR_NAMES) + " |", "|---|---|---|---|",
-                  "| paper (ADRC+MPC) | " + " | ".join(f"{v:.3g}" for v in PAPER_LANE_CHANGE_SSE) + " |",
-                  "| paper's predecessor (Yang et al.) | "
-                  + " | ".join(f"{v:.3g}" for v in PREDECESSOR_LANE_CHANGE_SSE) + " |"]
+        lines += [
+            "",
+            "Double lane change, SSE of each component of q_e (sum over control steps):",
+            "",
+            "| source | " + " | ".join(ERROR_NAMES) + " |",
+            "|---|---|---|---|",
+            "| paper (ADRC+MPC) | " + " | ".join(f"{v:.3g}" for v in PAPER_LANE_CHANGE_SSE) + " |",
+            "| paper's predecessor (Yang et al.) | "
+            + " | ".join(f"{v:.3g}" for v in PREDECESSOR_LANE_CHANGE_SSE)
+            + " |",
+        ]
         for r in lane:
             ours = [r[f"sse_{n}"] for n in ERROR_NAMES]
             lines.append(f"| ours: {r['policy']} | " + " | ".join(f"{v:.3g}" for v in ours) + " |")
@@ -163,17 +189,33 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--out", default="results", help="results folder (default: results)")
     parser.add_argument("--scenarios", nargs="+", default=list(PAPER_SCENARIOS), choices=list(SCENARIOS))
     parser.add_argument("--policies", nargs="+", default=["adrc-mpc", "terminal"], choices=list(BASELINES))
-    parser.add_argument("--grid", default="default", choices=["default", "paper"],
-                        help="MPC prediction grid: 30 x 0.1 s (default) or the paper's 300 x 0.01 s")
-    parser.add_argument("--solver", default=None, choices=list(SOLVERS),
-                        help="MPC solver (default: the MPC's, the real-time iteration 'rti')")
+    parser.add_argument(
+        "--grid",
+        default="default",
+        choices=["default", "paper"],
+        help="MPC prediction grid: 30 x 0.1 s (default) or the paper's 300 x 0.01 s",
+    )
+    parser.add_argument(
+        "--solver",
+        default=None,
+        choices=list(SOLVERS),
+        help="MPC solver (default: the MPC's, the real-time iteration 'rti')",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--no-figures", action="store_true", help="tables only")
     args = parser.parse_args(argv)
     os.environ.setdefault("MPLBACKEND", "Agg")
-    rows, _ = run(args.scenarios, args.policies, args.out, args.seed, args.grid, args.solver,
-                  progress=not args.no_progress, figures=not args.no_figures)
+    rows, _ = run(
+        args.scenarios,
+        args.policies,
+        args.out,
+        args.seed,
+        args.grid,
+        args.solver,
+        progress=not args.no_progress,
+        figures=not args.no_figures,
+    )
     print((Path(args.out) / "metrics.md").read_text())
     print(f"figures and tables in {Path(args.out).resolve()}")
 

@@ -18,8 +18,9 @@ import numpy as np
 class Policy(Protocol):
     """SB3's ``predict`` signature; ``baselines`` policies and SB3 models both have it."""
 
-    def predict(self, observation: np.ndarray, state: Any = None, episode_start: Any = None,
-                deterministic: bool = True) -> tuple[np.ndarray, Any]: ...
+    def predict(
+        self, observation: np.ndarray, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[np.ndarray, Any]: ...
 
 
 @dataclass
@@ -95,8 +96,13 @@ def _step_stats(policy: Any, with_prediction: bool) -> tuple[bool, int, Any]:
 
 
 def rollout(
-    policy: Policy, env: gym.Env, seed: int | None = None, deterministic: bool = True,
-    record_predictions: bool = False, policy_name: str | None = None, max_steps: int | None = None,
+    policy: Policy,
+    env: gym.Env,
+    seed: int | None = None,
+    deterministic: bool = True,
+    record_predictions: bool = False,
+    policy_name: str | None = None,
+    max_steps: int | None = None,
     on_step: Callable[[], Any] | None = None,
 ) -> Trajectory:
     """Run ``policy`` on ``env`` for one episode from ``env.reset(seed=seed)``.
@@ -112,8 +118,10 @@ def rollout(
     :return: the recorded :class:`Trajectory`.
     """
     if not hasattr(policy, "predict"):
-        raise ValueError(f"policy must have SB3's predict(observation, state, episode_start, deterministic); "
-                         f"got {type(policy).__name__}")
+        raise ValueError(
+            f"policy must have SB3's predict(observation, state, episode_start, deterministic); "
+            f"got {type(policy).__name__}"
+        )
     if getattr(env, "num_envs", 1) != 1 or isinstance(env, gym.vector.VectorEnv):
         raise ValueError("rollout takes one env, not a vector env; loop over seeds or use evaluate_policy")
     if hasattr(policy, "reset") and callable(policy.reset):
@@ -122,15 +130,17 @@ def rollout(
     states = {k: [info[k]] for k in _STATE_KEYS}
     t = [info["t"]]
     estimate = [info.get("disturbance_estimate", np.full(2, np.nan))]
-    steps: dict[str, list[Any]] = {k: [] for k in ("command", "constraint_value", "reward", "compute_time", "fallback",
-                                              "solver_iterations")}
+    steps: dict[str, list[Any]] = {
+        k: [] for k in ("command", "constraint_value", "reward", "compute_time", "fallback", "solver_iterations")
+    }
     predictions: list[Any] = []
     policy_state, episode_start = None, np.ones(1, dtype=bool)
     terminated = truncated = False
     while not (terminated or truncated):
         start = time.perf_counter()
-        action, policy_state = policy.predict(obs, state=policy_state, episode_start=episode_start,
-                                              deterministic=deterministic)
+        action, policy_state = policy.predict(
+            obs, state=policy_state, episode_start=episode_start, deterministic=deterministic
+        )
         steps["compute_time"].append(time.perf_counter() - start)
         episode_start = np.zeros(1, dtype=bool)
         fallback, iterations, prediction = _step_stats(policy, record_predictions)
@@ -152,7 +162,8 @@ def rollout(
             break
     base = env.unwrapped
     return Trajectory(
-        t=np.asarray(t), **{k: np.asarray(v) for k, v in states.items()},
+        t=np.asarray(t),
+        **{k: np.asarray(v) for k, v in states.items()},
         disturbance_estimate=np.asarray(estimate),
         command=np.asarray(steps["command"]).reshape(-1, 2),
         constraint_value=np.asarray(steps["constraint_value"], dtype=float),

@@ -21,7 +21,14 @@ PAPER_GAINS: tuple[float, float] = (1.5, 1.5)
 
 
 def terminal_control(
-    x_e: Any, y_e: Any, theta_e: Any, v_r: Any, w_r: Any, d: float, k1: float = 1.5, k2: float = 1.5,
+    x_e: Any,
+    y_e: Any,
+    theta_e: Any,
+    v_r: Any,
+    w_r: Any,
+    d: float,
+    k1: float = 1.5,
+    k2: float = 1.5,
     ops: Any = np,
 ) -> tuple[Any, Any]:
     """Terminal controller (28) of Lemma 1 (floats, numpy arrays or CasADi symbols, by ``ops``):
@@ -54,7 +61,14 @@ def terminal_control(
 
 
 def terminal_action(
-    x_e: Any, y_e: Any, theta_e: Any, v_r: Any, w_r: Any, robot: RobotParams, k1: float = 1.5, k2: float = 1.5,
+    x_e: Any,
+    y_e: Any,
+    theta_e: Any,
+    v_r: Any,
+    w_r: Any,
+    robot: RobotParams,
+    k1: float = 1.5,
+    k2: float = 1.5,
 ) -> np.ndarray:
     """Law (28) projected onto the diamond (25) (Euclidean, in ``(v, w)`` units) and mapped to the env's
     normalized action ``s = (v/a + w/b, v/a - w/b)``.
@@ -79,9 +93,11 @@ def check_normalized_actions(env: Any, policy: str) -> Any:
     base = getattr(env, "unwrapped", env)
     mode = getattr(base, "action_mode", "normalized")
     if mode != "normalized":
-        raise ValueError(f"{policy} returns the env's normalized action; the env has action_mode={mode!r}. Make it "
-                         "with action_mode='normalized' (the default), or map the action with "
-                         "wmr_gym.diamond_to_velocity yourself")
+        raise ValueError(
+            f"{policy} returns the env's normalized action; the env has action_mode={mode!r}. Make it "
+            "with action_mode='normalized' (the default), or map the action with "
+            "wmr_gym.diamond_to_velocity yourself"
+        )
     return base
 
 
@@ -95,8 +111,10 @@ def check_observation(observation: Any, layout: ObservationLayout) -> tuple[np.n
     raw = observation if isinstance(observation, np.ndarray) else None
     if raw is None:
         if isinstance(observation, (str, bytes, dict)) or not hasattr(observation, "__len__"):
-            raise ValueError(f"observation must be an array of real numbers of shape ({layout.size},) or "
-                             f"(n_envs, {layout.size}), got {type(observation).__name__}")
+            raise ValueError(
+                f"observation must be an array of real numbers of shape ({layout.size},) or "
+                f"(n_envs, {layout.size}), got {type(observation).__name__}"
+            )
         try:
             raw = np.asarray(observation)
         except (ValueError, TypeError) as exc:
@@ -110,10 +128,12 @@ def check_observation(observation: Any, layout: ObservationLayout) -> tuple[np.n
     if obs.ndim != 2 or obs.shape[1] != layout.size:
         raise ValueError(
             f"observation must have shape ({layout.size},) or (n_envs, {layout.size}) for this policy's layout "
-            f"(8 + 2 x preview_steps={layout.preview_steps}); got shape {np.shape(observation)}")
+            f"(8 + 2 x preview_steps={layout.preview_steps}); got shape {np.shape(observation)}"
+        )
     if not np.all(np.isfinite(obs)):
         raise ValueError("observation has non-finite entries")
     return obs, single
+
 
 def check_episode_start(episode_start: Any, n_envs: int) -> np.ndarray | None:
     """``predict``'s ``episode_start`` as a bool array of one entry per observation (None stays None).
@@ -127,8 +147,9 @@ def check_episode_start(episode_start: Any, n_envs: int) -> np.ndarray | None:
     try:
         arr = np.asarray(episode_start)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"episode_start must be bools (or 0/1), one per observation, got {episode_start!r:.80}") \
-            from exc
+        raise ValueError(
+            f"episode_start must be bools (or 0/1), one per observation, got {episode_start!r:.80}"
+        ) from exc
     if arr.dtype.kind == "b":
         starts = arr.reshape(-1)
     elif arr.dtype.kind in "iuf" and np.all((arr == 0) | (arr == 1)):
@@ -168,7 +189,11 @@ class TerminalControllerPolicy:
         return cls(base.robot, base.observation_layout, k1, k2)
 
     def predict(
-        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True,
+        self,
+        observation: Any,
+        state: Any = None,
+        episode_start: Any = None,
+        deterministic: bool = True,
     ) -> tuple[np.ndarray, Any]:
         """SB3-style ``predict``: ``(dim,)`` gives ``(2,)``, ``(n, dim)`` gives ``(n, 2)``, float32, in the env's
         normalized action space. ``state``, ``episode_start`` and ``deterministic`` are accepted for SB3
@@ -210,7 +235,11 @@ class FeedForwardPolicy:
         return cls(base.robot, base.observation_layout)
 
     def predict(
-        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True,
+        self,
+        observation: Any,
+        state: Any = None,
+        episode_start: Any = None,
+        deterministic: bool = True,
     ) -> tuple[np.ndarray, Any]:
         """SB3-style ``predict`` (one observation or a batch): the normalized action of ``(v_r, w_r)``."""
         obs, single = check_observation(observation, self.layout)

@@ -27,8 +27,9 @@ def old_package(base: str, where: Path) -> Path:
     """``wmr_gym`` of revision ``base`` as the package ``wmr_gym_old`` under ``where``; returns ``where``."""
     repo = Path(__file__).resolve().parents[1]
     tree = where / "tree"
-    subprocess.run(["git", "-C", str(repo), "worktree", "add", "--detach", "-f", str(tree), base], check=True,
-                   capture_output=True)
+    subprocess.run(
+        ["git", "-C", str(repo), "worktree", "add", "--detach", "-f", str(tree), base], check=True, capture_output=True
+    )
     try:
         target = where / "wmr_gym_old"
         shutil.copytree(tree / "wmr_gym", target, ignore=shutil.ignore_patterns("__pycache__"))
@@ -70,8 +71,10 @@ def main() -> None:
         def vector(env_id: str):
             return gym.make_vec(env_id, num_envs=args.num_envs, vectorization_mode="vector_entry_point").unwrapped
 
-        envs = {"single": (wmr_gym.WMRTrackEnv(), wmr_gym_old.WMRTrackEnv(), single_actions, True),
-                "vector": (vector("WMRTrack-v0"), vector("WMRTrackOld-v0"), vector_actions, False)}
+        envs = {
+            "single": (wmr_gym.WMRTrackEnv(), wmr_gym_old.WMRTrackEnv(), single_actions, True),
+            "vector": (vector("WMRTrack-v0"), vector("WMRTrackOld-v0"), vector_actions, False),
+        }
         ratios: dict[str, list[float]] = {name: [] for name in envs}
         for new, old, actions, single in envs.values():  # warm-up (and numba's compilation)
             timed(new, actions[:50], single), timed(old, actions[:50], single)
@@ -80,8 +83,10 @@ def main() -> None:
                 ratios[name].append(timed(old, actions, single) / timed(new, actions, single))
         for name, values in ratios.items():
             q1, median, q3 = np.percentile(values, [25, 50, 75])
-            print(f"{name:7s} new speed / speed at {args.base[:10]}: median {median:.3f} (quartiles {q1:.3f}-{q3:.3f}) "
-                  f"over {args.rounds} rounds")
+            print(
+                f"{name:7s} new speed / speed at {args.base[:10]}: median {median:.3f} (quartiles {q1:.3f}-{q3:.3f}) "
+                f"over {args.rounds} rounds"
+            )
 
 
 if __name__ == "__main__":

@@ -51,8 +51,9 @@ def interleaved_medians(envs: dict[str, Any], steps: int, repeats: int, seed: in
     """Median env-steps/s of each env over ``repeats`` rounds, the envs taking turns within each round (so a
     drift in the shared machine's speed falls on all of them alike), after one warm-up round."""
     rng = np.random.default_rng(seed)
-    actions = {name: rng.uniform(-0.3, 0.3, (steps,) + env.action_space.shape).astype(np.float32)
-               for name, env in envs.items()}
+    actions = {
+        name: rng.uniform(-0.3, 0.3, (steps,) + env.action_space.shape).astype(np.float32) for name, env in envs.items()
+    }
     rates: dict[str, list[float]] = {name: [] for name in envs}
     for round_ in range(repeats + 1):
         for name, env in envs.items():
@@ -87,8 +88,10 @@ def main() -> None:
         rate = interleaved_medians({"vector": env}, args.vector_steps, args.repeats)["vector"]
         backend = getattr(env, "physics_backend", "numpy")
         name = f"WMRTrack-v0 native vector env, {n} robots, {backend} (total)"
-        print(f"{name:55s} {rate:10,.0f} steps/s  ({1e6 * n / rate:6.1f} us/vector step, "
-              f"{rate / single:4.1f}x unwrapped single env)")
+        print(
+            f"{name:55s} {rate:10,.0f} steps/s  ({1e6 * n / rate:6.1f} us/vector step, "
+            f"{rate / single:4.1f}x unwrapped single env)"
+        )
     if not args.no_options:
         options_on_and_off(kwargs, args)
 
@@ -106,8 +109,16 @@ def options_on_and_off(kwargs: dict[str, Any], args: argparse.Namespace) -> None
         print(f"{label:55s} {rate:10,.0f} steps/s  ({1e6 / rate:6.1f} us/step)")
     print(f"{'  on / off':55s} {figures['on'] / figures['off']:10.2f}")
     for n in args.num_envs:
-        envs = {state: gym.make_vec("WMRTrack-v0", num_envs=n, vectorization_mode="vector_entry_point", **kwargs,
-                                    **(ALL_OPTIONS if state == "on" else {})) for state in ("off", "on")}
+        envs = {
+            state: gym.make_vec(
+                "WMRTrack-v0",
+                num_envs=n,
+                vectorization_mode="vector_entry_point",
+                **kwargs,
+                **(ALL_OPTIONS if state == "on" else {}),
+            )
+            for state in ("off", "on")
+        }
         rates = interleaved_medians(envs, args.vector_steps, args.repeats)
         for state, rate in rates.items():
             backend = getattr(envs[state], "physics_backend", "numpy")

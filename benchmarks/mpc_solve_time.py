@@ -105,20 +105,32 @@ def run(name: str, scenario: str = "circle") -> dict:
     ms, solve_ms = np.asarray(predicts[1:]) * 1e3, np.asarray(solves[1:]) * 1e3  # without the cold first solve
     env.close()
     return {
-        "setting": name, "stages": config.horizon_steps, "solver": config.resolved_solver, "build_s": build,
-        "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
-        "solve_median_ms": float(np.median(solve_ms)), "first_ms": predicts[0] * 1e3,
+        "setting": name,
+        "stages": config.horizon_steps,
+        "solver": config.resolved_solver,
+        "build_s": build,
+        "median_ms": float(np.median(ms)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "max_ms": float(ms.max()),
+        "solve_median_ms": float(np.median(solve_ms)),
+        "first_ms": predicts[0] * 1e3,
         # CPU time of this thread in predict: what other processes on a loaded machine inflate least.
-        "cpu_median_ms": float(np.median(cpus[1:]) * 1e3), "cpu_p99_ms": float(np.percentile(cpus[1:], 99) * 1e3),
-        "fallbacks": policy.fallbacks, "solves": policy.solves, "max_constraint": constraint, "cost": cost,
-        "rtf": len(predicts) * env.unwrapped.control_dt / episode_wall, "compiled": policy.compiled,
+        "cpu_median_ms": float(np.median(cpus[1:]) * 1e3),
+        "cpu_p99_ms": float(np.percentile(cpus[1:], 99) * 1e3),
+        "fallbacks": policy.fallbacks,
+        "solves": policy.solves,
+        "max_constraint": constraint,
+        "cost": cost,
+        "rtf": len(predicts) * env.unwrapped.control_dt / episode_wall,
+        "compiled": policy.compiled,
     }
 
 
 def _batch_env_and_policy(n_envs: int, batch: str) -> tuple:
     """The batch table's native vector env of ``n_envs`` random references and its ADRC+MPC (default setting)."""
-    vec = gym.make_vec("WMRTrack-v0", num_envs=n_envs, vectorization_mode="vector_entry_point", scenario="random",
-                       disturbance="random")
+    vec = gym.make_vec(
+        "WMRTrack-v0", num_envs=n_envs, vectorization_mode="vector_entry_point", scenario="random", disturbance="random"
+    )
     return vec, ADRCMPCPolicy.from_env(vec, batch=batch)
 
 
@@ -137,8 +149,13 @@ def run_batch(n_envs: int, batch: str, steps: int = 100) -> dict:
     vec.close()
     # CPU time (all threads of this process) is what a loaded machine inflates least: env-steps per CPU-second times
     # the cores is what the same work gives where the cores are free.
-    return {"n_envs": n_envs, "batch": batch, "steps_per_s": n_envs * steps / wall,
-            "steps_per_cpu_s": n_envs * steps / cpu, "fallbacks": policy.fallbacks}
+    return {
+        "n_envs": n_envs,
+        "batch": batch,
+        "steps_per_s": n_envs * steps / wall,
+        "steps_per_cpu_s": n_envs * steps / cpu,
+        "fallbacks": policy.fallbacks,
+    }
 
 
 def _batch_worker(conn, n_envs: int, seed: int) -> None:
@@ -232,8 +249,9 @@ def breakdown(name: str, repeat: int) -> dict:
         "step Function (one CasADi call)": lambda i: step(records[i][0], records[i][1]),
         "preparation (compiled)": lambda i: prepare(lin[i][0], records[i][1][3:]),
         "QP (interface and HPIPM)": lambda i: qp(*lin[i][1]),
-        "evaluation (compiled)": lambda i: evaluate(records[i][2], records[i][1][:3], records[i][1][3:], row_ub,
-                                                    sigma_ub),
+        "evaluation (compiled)": lambda i: evaluate(
+            records[i][2], records[i][1][:3], records[i][1][3:], row_ub, sigma_ub
+        ),
     }
     times: dict[str, list[float]] = {"predict": [], **{part: [] for part in calls}}
     replay = ADRCMPCPolicy.from_env(gym.make("WMRTrack-v0", scenario="circle", **env_kwargs), config)
@@ -256,15 +274,18 @@ def breakdown(name: str, repeat: int) -> dict:
     parts = {part: float(np.median(t) * 1e6) for part, t in times.items()}
     parts["Python around the step"] = parts["predict"] - parts["step Function (one CasADi call)"]
     parts["rest of the step (MX graph, QP residuals)"] = parts["step Function (one CasADi call)"] - sum(
-        parts[k] for k in ("preparation (compiled)", "QP (interface and HPIPM)", "evaluation (compiled)"))
+        parts[k] for k in ("preparation (compiled)", "QP (interface and HPIPM)", "evaluation (compiled)")
+    )
     return parts
 
 
 def breakdown_table(names: list[str], repeat: int) -> str:
     """Print the per-part table of one warm ``predict``; return it as markdown (:func:`breakdown_markdown`)."""
     results = {name: breakdown(name, repeat) for name in names}
-    print(f"\n{'part of one warm predict (us, medians; whole circle replayed without the env)':<58}" +
-          "".join(f"{name:>14}" for name in names))
+    print(
+        f"\n{'part of one warm predict (us, medians; whole circle replayed without the env)':<58}"
+        + "".join(f"{name:>14}" for name in names)
+    )
     for part in results[names[0]]:
         print(f"{part:<58}" + "".join(f"{results[name][part]:>14.1f}" for name in names), flush=True)
     return breakdown_markdown(results)
@@ -274,11 +295,18 @@ def breakdown_markdown(results: dict[str, dict[str, float]]) -> str:
     """``setting -> part -> us`` as a markdown table, one column per setting: the time and its share of the whole
     ``predict`` (the share is what carries over to another machine)."""
     names = list(results)
-    lines = ["| part of one warm `predict` | " + " | ".join(f"`{n}` [us] | share" for n in names) + " |",
-             "|---|" + "---|---|" * len(names)]
+    lines = [
+        "| part of one warm `predict` | " + " | ".join(f"`{n}` [us] | share" for n in names) + " |",
+        "|---|" + "---|---|" * len(names),
+    ]
     for part in results[names[0]]:
-        lines.append(f"| {part} | " + " | ".join(
-            f"{results[n][part]:.1f} | {100 * results[n][part] / results[n]['predict']:.0f} %" for n in names) + " |")
+        lines.append(
+            f"| {part} | "
+            + " | ".join(
+                f"{results[n][part]:.1f} | {100 * results[n][part] / results[n]['predict']:.0f} %" for n in names
+            )
+            + " |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -291,20 +319,25 @@ def median_run(name: str, repeat: int, scenario: str = "circle") -> dict:
 
 
 def speed_table(names: list[str], repeat: int) -> None:
-    print(f"{'setting':<14} {'N':>4} {'solver':<8} {'predict':>8} {'p99':>7} {'max':>7} {'solve':>7} {'cpu':>7} "
-          f"{'cpu p99':>7} {'first':>7} {'ratio':>6} {'fallback':>9} {'max c(u)':>9} {'RTF':>6}  "
-          "(ms; whole 30 s circle, paper disturbance; cpu: this thread's CPU time in predict, median; "
-          f"ratio: median predict / sqpmethod capped at one iteration's "
-          f"({'/'.join(sorted(set(BASELINE[n] for n in names)))}) in this run)")
+    print(
+        f"{'setting':<14} {'N':>4} {'solver':<8} {'predict':>8} {'p99':>7} {'max':>7} {'solve':>7} {'cpu':>7} "
+        f"{'cpu p99':>7} {'first':>7} {'ratio':>6} {'fallback':>9} {'max c(u)':>9} {'RTF':>6}  "
+        "(ms; whole 30 s circle, paper disturbance; cpu: this thread's CPU time in predict, median; "
+        f"ratio: median predict / sqpmethod capped at one iteration's "
+        f"({'/'.join(sorted(set(BASELINE[n] for n in names)))}) in this run)"
+    )
     needed = list(dict.fromkeys([BASELINE[n] for n in names] + names))
     results = {name: median_run(name, repeat) for name in needed}
     for name in names:
         r, base = results[name], results[BASELINE[name]]
-        print(f"{name:<14} {r['stages']:>4} {r['solver']:<8} {r['median_ms']:>8.3f} {r['p99_ms']:>7.3f} "
-              f"{r['max_ms']:>7.2f} {r['solve_median_ms']:>7.3f} {r['cpu_median_ms']:>7.3f} "
-              f"{r['cpu_p99_ms']:>7.3f} {r['first_ms']:>7.2f} "
-              f"{r['median_ms'] / base['median_ms']:>6.2f} {r['fallbacks']:>4}/{r['solves']:<4} "
-              f"{r['max_constraint']:>9.6f} {r['rtf']:>6.1f}", flush=True)
+        print(
+            f"{name:<14} {r['stages']:>4} {r['solver']:<8} {r['median_ms']:>8.3f} {r['p99_ms']:>7.3f} "
+            f"{r['max_ms']:>7.2f} {r['solve_median_ms']:>7.3f} {r['cpu_median_ms']:>7.3f} "
+            f"{r['cpu_p99_ms']:>7.3f} {r['first_ms']:>7.2f} "
+            f"{r['median_ms'] / base['median_ms']:>6.2f} {r['fallbacks']:>4}/{r['solves']:<4} "
+            f"{r['max_constraint']:>9.6f} {r['rtf']:>6.1f}",
+            flush=True,
+        )
 
 
 def paired_run(name: str, twin: str) -> dict:
@@ -324,7 +357,7 @@ def paired_run(name: str, twin: str) -> dict:
     gap, done, k = 0.0, False, 0
     while not done:
         actions = {}
-        for setting in ((name, twin) if k % 2 == 0 else (twin, name)):
+        for setting in (name, twin) if k % 2 == 0 else (twin, name):
             start = time.perf_counter()
             actions[setting], _ = policies[setting].predict(obs)
             times[setting].append(time.perf_counter() - start)
@@ -344,9 +377,11 @@ def paired_run(name: str, twin: str) -> dict:
 def qp_interface_table(names: list[str], repeat: int) -> None:
     """The direct QP against the conic one on the same grid (:func:`paired_run`, ``repeat`` episodes): medians of the
     per-episode figures and their ratios."""
-    print(f"\n{'grid':<8} {'N':>4} {'predict':>8} {'conic':>7} {'ratio':>6} {'p99':>7} {'conic':>7} {'ratio':>6} "
-          f"{'cost':>12} {'max |du|':>9}   (ms, medians over {repeat} episodes of the 30 s circle, both settings' "
-          "predict on each observation in turn; ratio: direct / conic; du: the two settings' commands' difference)")
+    print(
+        f"\n{'grid':<8} {'N':>4} {'predict':>8} {'conic':>7} {'ratio':>6} {'p99':>7} {'conic':>7} {'ratio':>6} "
+        f"{'cost':>12} {'max |du|':>9}   (ms, medians over {repeat} episodes of the 30 s circle, both settings' "
+        "predict on each observation in turn; ratio: direct / conic; du: the two settings' commands' difference)"
+    )
     for name in names:
         twin = QP_TWINS[name]
         runs = [paired_run(name, twin) for _ in range(repeat)]
@@ -355,8 +390,12 @@ def qp_interface_table(names: list[str], repeat: int) -> None:
             direct = float(np.median([r[name][key] for r in runs]))
             conic = float(np.median([r[twin][key] for r in runs]))
             cells.append(f"{direct:>8.3f} {conic:>7.3f} {direct / conic:>6.2f}")
-        print(f"{name:<8} {runs[0]['stages']:>4} " + " ".join(cells) +
-              f" {runs[0]['cost']:>12.8g} {max(r['command_gap'] for r in runs):>9.1e}", flush=True)
+        print(
+            f"{name:<8} {runs[0]['stages']:>4} "
+            + " ".join(cells)
+            + f" {runs[0]['cost']:>12.8g} {max(r['command_gap'] for r in runs):>9.1e}",
+            flush=True,
+        )
 
 
 def optimality_table(names: list[str], repeat: int) -> str:
@@ -364,8 +403,11 @@ def optimality_table(names: list[str], repeat: int) -> str:
     markdown (:func:`optimality_markdown`)."""
     scenarios = ("circle", "parallel_parking", "regulation")
     table: dict[str, tuple[list[float], float]] = {}
-    print(f"\n{'setting':<12} " + " ".join(f"{s + ' cost gap':>24}" for s in scenarios) +
-          f" {'median predict (circle)':>24}   (cost gap: closed-loop cost over ipopt-1e-8's, minus 1)")
+    print(
+        f"\n{'setting':<12} "
+        + " ".join(f"{s + ' cost gap':>24}" for s in scenarios)
+        + f" {'median predict (circle)':>24}   (cost gap: closed-loop cost over ipopt-1e-8's, minus 1)"
+    )
     reference = {s: run("ipopt-1e-8", s) for s in scenarios}
     for name in ["ipopt-1e-8", *names]:
         rows = {s: (reference[s] if name == "ipopt-1e-8" else run(name, s)) for s in scenarios}
@@ -382,46 +424,81 @@ def optimality_markdown(table: dict[str, tuple[list[float], float]], reference: 
     a ratio to the default's (measured in the same run)."""
     scenarios = list(reference)
     base = table.get("default", next(iter(table.values())))[1]
-    lines = ["| setting | " + " | ".join(f"{s} cost gap" for s in scenarios) + " | median `predict` [ms] | "
-             "/ default's |", "|---|" + "---|" * (len(scenarios) + 2)]
+    lines = [
+        "| setting | " + " | ".join(f"{s} cost gap" for s in scenarios) + " | median `predict` [ms] | / default's |",
+        "|---|" + "---|" * (len(scenarios) + 2),
+    ]
     for name, (gaps, timing) in table.items():
-        lines.append(f"| `{name}` | " + " | ".join(f"{100 * g:+.3f} %" for g in gaps) + f" | {timing:.3f} | "
-                     f"{timing / base:.2f} |")
-    lines += ["", "Cost gap: the closed-loop cost (minus the return, whole episode, paper disturbance) over that of "
-              "IPOPT solved to 1e-8 every step, minus 1; its costs: "
-              + ", ".join(f"{s} {c:.6g}" for s, c in reference.items()) + ". Time: the whole 30 s circle."]
+        lines.append(
+            f"| `{name}` | " + " | ".join(f"{100 * g:+.3f} %" for g in gaps) + f" | {timing:.3f} | "
+            f"{timing / base:.2f} |"
+        )
+    lines += [
+        "",
+        "Cost gap: the closed-loop cost (minus the return, whole episode, paper disturbance) over that of "
+        "IPOPT solved to 1e-8 every step, minus 1; its costs: "
+        + ", ".join(f"{s} {c:.6g}" for s, c in reference.items())
+        + ". Time: the whole 30 s circle.",
+    ]
     return "\n".join(lines) + "\n"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--settings", nargs="*", default=["default", "sqp-rti", "ipopt", "paper", "paper-sqp-rti"],
-                        choices=list(SETTINGS))
+    parser.add_argument(
+        "--settings",
+        nargs="*",
+        default=["default", "sqp-rti", "ipopt", "paper", "paper-sqp-rti"],
+        choices=list(SETTINGS),
+    )
     parser.add_argument("--repeat", type=int, default=3, help="episodes per setting (medians are printed)")
-    parser.add_argument("--batch", nargs="*", type=int, default=[1, 8, 64],
-                        help="batch sizes of the loop-versus-map throughput table (none: skip it)")
+    parser.add_argument(
+        "--batch",
+        nargs="*",
+        type=int,
+        default=[1, 8, 64],
+        help="batch sizes of the loop-versus-map throughput table (none: skip it)",
+    )
     parser.add_argument("--batch-steps", type=int, default=100, help="timed steps per batch run")
-    parser.add_argument("--breakdown", nargs="*", choices=[n for n, (c, _) in SETTINGS.items() if c.solver == "rti"],
-                        help="also the per-part time of one predict of these settings (none given: default paper)")
-    parser.add_argument("--qp-interface", nargs="*", choices=list(QP_TWINS),
-                        help="also the direct HPIPM QP against CasADi's conic one on these grids, timed on each "
-                             "observation in turn (none given: default paper)")
-    parser.add_argument("--optimality", action="store_true",
-                        help="also the cost-gap table against IPOPT to 1e-8 (several minutes)")
-    parser.add_argument("--optimality-settings", nargs="*",
-                        default=["default", "rti-2", "rti-3", "converged", "sqp-rti", "ipopt"], choices=list(SETTINGS))
-    parser.add_argument("--markdown", metavar="DIR",
-                        help="also write the --breakdown and --optimality tables as DIR/mpc-breakdown.md and "
-                             "DIR/mpc-optimality.md (the Baseline page includes docs/tables/)")
+    parser.add_argument(
+        "--breakdown",
+        nargs="*",
+        choices=[n for n, (c, _) in SETTINGS.items() if c.solver == "rti"],
+        help="also the per-part time of one predict of these settings (none given: default paper)",
+    )
+    parser.add_argument(
+        "--qp-interface",
+        nargs="*",
+        choices=list(QP_TWINS),
+        help="also the direct HPIPM QP against CasADi's conic one on these grids, timed on each "
+        "observation in turn (none given: default paper)",
+    )
+    parser.add_argument(
+        "--optimality", action="store_true", help="also the cost-gap table against IPOPT to 1e-8 (several minutes)"
+    )
+    parser.add_argument(
+        "--optimality-settings",
+        nargs="*",
+        default=["default", "rti-2", "rti-3", "converged", "sqp-rti", "ipopt"],
+        choices=list(SETTINGS),
+    )
+    parser.add_argument(
+        "--markdown",
+        metavar="DIR",
+        help="also write the --breakdown and --optimality tables as DIR/mpc-breakdown.md and "
+        "DIR/mpc-optimality.md (the Baseline page includes docs/tables/)",
+    )
     args = parser.parse_args()
     tables: dict[str, str] = {}
     if args.settings:
         speed_table(args.settings, args.repeat)
     if args.batch:
-        print(f"\n{'envs':>5} {'loop env-steps/s':>17} {'map env-steps/s':>16} {'map/loop':>9} {'map per CPU-s':>14}"
-              f" {'procs env-steps/s':>18} {'procs/map':>10}"
-              f"   (default setting, native vector env, random references and disturbances, {args.batch_steps} steps; "
-              "map: 2 threads; per CPU-s: env-steps per second of this process's CPU time; procs: 2 processes)")
+        print(
+            f"\n{'envs':>5} {'loop env-steps/s':>17} {'map env-steps/s':>16} {'map/loop':>9} {'map per CPU-s':>14}"
+            f" {'procs env-steps/s':>18} {'procs/map':>10}"
+            f"   (default setting, native vector env, random references and disturbances, {args.batch_steps} steps; "
+            "map: 2 threads; per CPU-s: env-steps per second of this process's CPU time; procs: 2 processes)"
+        )
     for n_envs in args.batch:
         loop, mapped, procs = [], [], []
         for _ in range(args.repeat):  # interleaved, so a change of the machine's state hits all three alike
@@ -432,8 +509,11 @@ def main() -> None:
         ma = float(np.median([x["steps_per_s"] for x in mapped]))
         pr = float(np.median([x["steps_per_s"] for x in procs]))
         per_cpu = float(np.median([x["steps_per_cpu_s"] for x in mapped]))
-        print(f"{n_envs:>5} {lo:>17.0f} {ma:>16.0f} {ma / lo:>8.2f}x {per_cpu:>14.0f} {pr:>18.0f} {pr / ma:>9.2f}x"
-              f"   fallbacks {loop[0]['fallbacks']}/{mapped[0]['fallbacks']}/{procs[0]['fallbacks']}", flush=True)
+        print(
+            f"{n_envs:>5} {lo:>17.0f} {ma:>16.0f} {ma / lo:>8.2f}x {per_cpu:>14.0f} {pr:>18.0f} {pr / ma:>9.2f}x"
+            f"   fallbacks {loop[0]['fallbacks']}/{mapped[0]['fallbacks']}/{procs[0]['fallbacks']}",
+            flush=True,
+        )
     if args.breakdown is not None:
         tables["mpc-breakdown.md"] = breakdown_table(args.breakdown or ["default", "paper"], args.repeat)
     if args.qp_interface is not None:
@@ -446,8 +526,10 @@ def main() -> None:
         os.makedirs(args.markdown, exist_ok=True)
         for name, text in tables.items():
             with open(os.path.join(args.markdown, name), "w") as f:
-                f.write(f"Written by `python benchmarks/mpc_solve_time.py {' '.join(sys.argv[1:])}` on {machine()}, "
-                        f"commit `{commit()}`, {time.strftime('%Y-%m-%d', time.gmtime())}.\n\n" + text)
+                f.write(
+                    f"Written by `python benchmarks/mpc_solve_time.py {' '.join(sys.argv[1:])}` on {machine()}, "
+                    f"commit `{commit()}`, {time.strftime('%Y-%m-%d', time.gmtime())}.\n\n" + text
+                )
 
 
 if __name__ == "__main__":

@@ -32,8 +32,10 @@ def main() -> None:
         if terminated or truncated:
             env.reset()
     median = float(np.median(times)) * 1e3
-    print(f"rgb_array frame: median {median:.1f} ms ({1e3 / median:.0f} frames/s), p90 "
-          f"{np.percentile(times, 90) * 1e3:.1f} ms over {args.frames} frames")
+    print(
+        f"rgb_array frame: median {median:.1f} ms ({1e3 / median:.0f} frames/s), p90 "
+        f"{np.percentile(times, 90) * 1e3:.1f} ms over {args.frames} frames"
+    )
 
 
 if __name__ == "__main__":

@@ -64,10 +64,16 @@ def machine() -> str:
 def commit() -> str:
     """``git describe``-like: the short commit id, with ``+changes`` where the work tree differs from it."""
     try:
-        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                             check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                               capture_output=True, text=True, check=True).stdout.strip()
+        sha = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return sha + (" +changes" if dirty else "")
@@ -86,6 +92,7 @@ def _env_steps(env: gym.Env | gym.vector.VectorEnv, steps: int, seed: int = 0) -
             if lanes is None and (terminated or truncated):
                 env.reset()
         return time.perf_counter() - start
+
     return run
 
 
@@ -101,6 +108,7 @@ def _frames(frames: int) -> Callable[[], float]:
             env.step(action)
             env.render()
         return time.perf_counter() - start
+
     return run
 
 
@@ -124,6 +132,7 @@ def _predicts(calls: int, paper_grid: bool) -> Callable[[], float]:
         for o in observations[1:]:
             policy.predict(o)
         return time.perf_counter() - start
+
     return run
 
 
@@ -132,8 +141,9 @@ def _mpc_in_the_loop(n_envs: int, steps: int) -> Callable[[], float]:
     ``n_envs`` random references, ``steps`` steps after the cold solves."""
     from baselines.mpc import ADRCMPCPolicy
 
-    vec = gym.make_vec("WMRTrack-v0", num_envs=n_envs, vectorization_mode="vector_entry_point", scenario="random",
-                       disturbance="random")
+    vec = gym.make_vec(
+        "WMRTrack-v0", num_envs=n_envs, vectorization_mode="vector_entry_point", scenario="random", disturbance="random"
+    )
     policy = ADRCMPCPolicy.from_env(vec)
 
     def run() -> float:
@@ -143,6 +153,7 @@ def _mpc_in_the_loop(n_envs: int, steps: int) -> Callable[[], float]:
         for _ in range(steps):
             obs = vec.step(policy.predict(obs)[0])[0]
         return time.perf_counter() - start
+
     return run
 
 
@@ -154,22 +165,44 @@ def workloads(tiny: bool = False, num_envs: int = 256) -> list[Workload]:
     vec = dict(num_envs=lanes, vectorization_mode="vector_entry_point")
     return [
         Workload(REFERENCE, "steps/s", steps, _env_steps(gym.make("Pendulum-v1", max_episode_steps=10**9), steps)),
-        Workload("WMRTrack-v0 via gym.make, ADRC servo, paper disturbance", "steps/s", steps,
-                 _env_steps(gym.make("WMRTrack-v0", **kwargs), steps)),
-        Workload("the same, every robustness option on", "steps/s", steps,
-                 _env_steps(gym.make("WMRTrack-v0", **kwargs, **ALL_OPTIONS), steps)),
-        Workload(f"native vector env, {lanes} robots", "env-steps/s", vector_steps * lanes,
-                 _env_steps(gym.make_vec("WMRTrack-v0", **vec, **kwargs), vector_steps)),
-        Workload(f"native vector env, {lanes} robots, every robustness option on", "env-steps/s",
-                 vector_steps * lanes, _env_steps(gym.make_vec("WMRTrack-v0", **vec, **kwargs, **ALL_OPTIONS),
-                                                  vector_steps)),
+        Workload(
+            "WMRTrack-v0 via gym.make, ADRC servo, paper disturbance",
+            "steps/s",
+            steps,
+            _env_steps(gym.make("WMRTrack-v0", **kwargs), steps),
+        ),
+        Workload(
+            "the same, every robustness option on",
+            "steps/s",
+            steps,
+            _env_steps(gym.make("WMRTrack-v0", **kwargs, **ALL_OPTIONS), steps),
+        ),
+        Workload(
+            f"native vector env, {lanes} robots",
+            "env-steps/s",
+            vector_steps * lanes,
+            _env_steps(gym.make_vec("WMRTrack-v0", **vec, **kwargs), vector_steps),
+        ),
+        Workload(
+            f"native vector env, {lanes} robots, every robustness option on",
+            "env-steps/s",
+            vector_steps * lanes,
+            _env_steps(gym.make_vec("WMRTrack-v0", **vec, **kwargs, **ALL_OPTIONS), vector_steps),
+        ),
         Workload("`rgb_array` frame (with its env step)", "frames/s", frames, _frames(frames)),
         Workload("ADRC+MPC `predict`, 30 stages (default)", "predicts/s", predicts, _predicts(predicts, False)),
-        Workload("ADRC+MPC `predict`, 300 stages (the paper's grid)", "predicts/s", predicts // 5 or 1,
-                 _predicts(predicts // 5 or 1, True)),
-        Workload(f"ADRC+MPC in the loop of the native vector env, {4 if tiny else 64} robots (batched `predict`)",
-                 "env-steps/s", (4 if tiny else 64) * (2 if tiny else 50),
-                 _mpc_in_the_loop(4 if tiny else 64, 2 if tiny else 50)),
+        Workload(
+            "ADRC+MPC `predict`, 300 stages (the paper's grid)",
+            "predicts/s",
+            predicts // 5 or 1,
+            _predicts(predicts // 5 or 1, True),
+        ),
+        Workload(
+            f"ADRC+MPC in the loop of the native vector env, {4 if tiny else 64} robots (batched `predict`)",
+            "env-steps/s",
+            (4 if tiny else 64) * (2 if tiny else 50),
+            _mpc_in_the_loop(4 if tiny else 64, 2 if tiny else 50),
+        ),
     ]
 
 
@@ -188,16 +221,23 @@ def markdown(items: list[Workload], rates: dict[str, np.ndarray], command: str, 
     """The table, its header naming the machine, commit, date and command."""
     reference = float(np.median(rates[REFERENCE]))
     backend = getattr(gym.make("WMRTrack-v0").unwrapped, "physics_backend", "?")
-    lines = [f"Machine: {machine()}; Python {platform.python_version()}, physics backend `{backend}`. ",
-             f"Commit: `{commit()}`; date: {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC. ",
-             f"Command: `{command}` (medians and quartiles over {rounds} interleaved rounds).", "", HEADER,
-             "|---|---|---|---|---|"]
+    lines = [
+        f"Machine: {machine()}; Python {platform.python_version()}, physics backend `{backend}`. ",
+        f"Commit: `{commit()}`; date: {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC. ",
+        f"Command: `{command}` (medians and quartiles over {rounds} interleaved rounds).",
+        "",
+        HEADER,
+        "|---|---|---|---|---|",
+    ]
     for w in items:
         r = rates[w.name]
         q1, med, q3 = np.percentile(r, [25, 50, 75])
         lines.append(f"| {w.name} | {w.unit} | {med:,.0f} | {q1:,.0f}-{q3:,.0f} | {med / reference:.3g} |")
-    lines += ["", "Ratio: the workload's rate over Pendulum-v1's steps/s in the same rounds (a machine twice as fast "
-              "doubles both). Time per unit is 1/rate: a `predict` at 4,000 predicts/s takes 0.25 ms."]
+    lines += [
+        "",
+        "Ratio: the workload's rate over Pendulum-v1's steps/s in the same rounds (a machine twice as fast "
+        "doubles both). Time per unit is 1/rate: a `predict` at 4,000 predicts/s takes 0.25 ms.",
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -210,8 +250,9 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     items = workloads(args.tiny, args.num_envs)
     rates = measure(items, args.rounds)
-    command = "python benchmarks/speed_table.py" + ("" if argv is None and len(sys.argv) == 1 else
-                                                     " " + " ".join(sys.argv[1:] if argv is None else argv))
+    command = "python benchmarks/speed_table.py" + (
+        "" if argv is None and len(sys.argv) == 1 else " " + " ".join(sys.argv[1:] if argv is None else argv)
+    )
     text = markdown(items, rates, command, args.rounds)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(text)

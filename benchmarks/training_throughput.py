@@ -35,11 +35,13 @@ ROWS = {
 }
 
 
-def steps_per_second(algo: str, mode: str, config_file: str | None, steps: int, seed: int,
-                     vec_env: str = "native") -> float:
+def steps_per_second(
+    algo: str, mode: str, config_file: str | None, steps: int, seed: int, vec_env: str = "native"
+) -> float:
     config = load_config(algo, mode, config_file)
-    run = dataclasses.replace(config["run"], timesteps=steps, eval_freq=10**9, checkpoint_freq=10**9,
-                              critic_warmup_steps=0, vec_env=vec_env)
+    run = dataclasses.replace(
+        config["run"], timesteps=steps, eval_freq=10**9, checkpoint_freq=10**9, critic_warmup_steps=0, vec_env=vec_env
+    )
     if vec_env == "dummy":
         run = dataclasses.replace(run, n_envs=min(run.n_envs, 16))
     config["run"] = run
@@ -63,11 +65,16 @@ def main() -> None:
         rates = [steps_per_second(algo, mode, file, n, seed) for seed in range(args.repeats)]
         results[name] = float(np.median(rates))
         goal = f"target >= {target:,}: {'met' if results[name] >= target else 'NOT met'}" if target else ""
-        print(f"{name:24s} {results[name]:8,.0f} env steps/s (median of {args.repeats}, {n} steps each; "
-              f"{', '.join(f'{r:,.0f}' for r in rates)})  {goal}", flush=True)
+        print(
+            f"{name:24s} {results[name]:8,.0f} env steps/s (median of {args.repeats}, {n} steps each; "
+            f"{', '.join(f'{r:,.0f}' for r in rates)})  {goal}",
+            flush=True,
+        )
     if args.dummy:
-        rates = [steps_per_second("ppo", "command", None, max(1024, int(65_536 * args.scale)), seed, "dummy")
-                 for seed in range(args.repeats)]
+        rates = [
+            steps_per_second("ppo", "command", None, max(1024, int(65_536 * args.scale)), seed, "dummy")
+            for seed in range(args.repeats)
+        ]
         print(f"{'ppo-command (DummyVecEnv)':24s} {np.median(rates):8,.0f} env steps/s", flush=True)
 
 

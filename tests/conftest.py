@@ -26,5 +26,6 @@ def require_or_skip(module: str, reason: str) -> ModuleType:
     try:
         return importlib.import_module(module)
     except ImportError as exc:
-        pytest.fail(f"{reason}, and {REQUIRE_EXTRAS}={os.environ[REQUIRE_EXTRAS]} (make test) requires it: {exc}",
-                    pytrace=False)
+        pytest.fail(
+            f"{reason}, and {REQUIRE_EXTRAS}={os.environ[REQUIRE_EXTRAS]} (make test) requires it: {exc}", pytrace=False
+        )

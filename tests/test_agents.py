@@ -39,8 +39,15 @@ def smoke_config(algo: str, mode: str, timesteps: int = 256) -> dict:
     config = load_config(algo, mode)
     config["hyperparams"].update(SMOKE_HYPERPARAMS[algo])
     config["policy_kwargs"] = {"net_arch": [16, 16]}
-    config["run"] = dataclasses.replace(config["run"], base="terminal", n_envs=1, timesteps=timesteps,
-                                        eval_freq=128, eval_episodes=1, checkpoint_freq=128)
+    config["run"] = dataclasses.replace(
+        config["run"],
+        base="terminal",
+        n_envs=1,
+        timesteps=timesteps,
+        eval_freq=128,
+        eval_episodes=1,
+        checkpoint_freq=128,
+    )
     config["env"].update(duration=2.0)
     config.update(seed=0, device="cpu")
     return config
@@ -91,10 +98,16 @@ def test_resume_refuses_flags_the_run_fixes(tmp_path: Path, capsys: pytest.Captu
     assert "the run's config.json fixes --n-envs, --seed" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("argv, needle", [
-    (["--algo", "dqn"], "--algo"), (["--mode", "x"], "--mode"), (["--base", "pid"], "--base"),
-    (["--scenario", "moon"], "--scenario"), (["--residual-scale", "-1"], "residual_scale"),
-])
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--algo", "dqn"], "--algo"),
+        (["--mode", "x"], "--mode"),
+        (["--base", "pid"], "--base"),
+        (["--scenario", "moon"], "--scenario"),
+        (["--residual-scale", "-1"], "residual_scale"),
+    ],
+)
 def test_bad_cli_input_names_the_argument(argv: list[str], needle: str, capsys: pytest.CaptureFixture) -> None:
     with pytest.raises(SystemExit):
         train_main(argv + ["--out", "/nonexistent/never-written"])
@@ -107,8 +120,13 @@ def test_zero_residual_is_exactly_the_base_trajectory(algo: str, base: str) -> N
     config = smoke_config(algo, "residual")
     config["run"] = dataclasses.replace(config["run"], base=base)
     config["env"].update(scenario="circle", disturbance="paper", control_dt=0.01)
-    model = make_model(algo, normalize(make_vec_env(config, 1, 0), config, True), config["hyperparams"],
-                       config["policy_kwargs"], seed=0)
+    model = make_model(
+        algo,
+        normalize(make_vec_env(config, 1, 0), config, True),
+        config["hyperparams"],
+        config["policy_kwargs"],
+        seed=0,
+    )
     zero_init_actor(model)
     env_kwargs = dict(scenario="circle", disturbance="paper", duration=1.0)
     plain = gym.make("WMRTrack-v0", **env_kwargs)
@@ -137,8 +155,9 @@ def test_residual_command_never_leaves_the_diamond(base, residual, scale) -> Non
 
 
 def test_wrapper_info_and_observation() -> None:
-    env = ResidualWrapper(gym.make("WMRTrack-v0", scenario="regulation", duration=0.5), base="terminal",
-                          residual_scale=1.0)
+    env = ResidualWrapper(
+        gym.make("WMRTrack-v0", scenario="regulation", duration=0.5), base="terminal", residual_scale=1.0
+    )
     obs, info = env.reset(seed=0)
     assert obs.shape == (70,) and env.observation_space.contains(obs)
     np.testing.assert_array_equal(obs[-2:], info["base_action"])
@@ -159,8 +178,23 @@ def test_benchmark_runs_on_a_tiny_suite(tmp_path: Path) -> None:
     models = shipped_models()
     assert models, "no shipped agent under agents/models"
     video = importlib.util.find_spec("imageio_ffmpeg") is not None
-    benchmark_main(["--policy", "terminal", "--policy", str(models[0]), "--suite", "tiny", "--duration", "0.4",
-                    "--seeds", "20000", "--out", str(tmp_path)] + (["--video"] if video else []))
+    benchmark_main(
+        [
+            "--policy",
+            "terminal",
+            "--policy",
+            str(models[0]),
+            "--suite",
+            "tiny",
+            "--duration",
+            "0.4",
+            "--seeds",
+            "20000",
+            "--out",
+            str(tmp_path),
+        ]
+        + (["--video"] if video else [])
+    )
     if video:
         import imageio_ffmpeg
 
@@ -188,8 +222,9 @@ def test_shipped_models_evaluate_on_the_paper_scenarios(tmp_path: Path) -> None:
     assert {json.loads(c.read_text())["mode"] for c in configs} >= {"command", "residual"}
     # One seed of each family keeps this fast; tests/test_agents_shipped.py reloads every seed.
     first = [c.parent for c in configs]
-    rows = run_benchmark([str(m) for m in first], named_suite("paper", duration=0.5), tmp_path, figures=False,
-                         backend="serial")
+    rows = run_benchmark(
+        [str(m) for m in first], named_suite("paper", duration=0.5), tmp_path, figures=False, backend="serial"
+    )
     runs = {r["policy"] for r in rows} - {"adrc-mpc", "feedforward"}
     assert len(rows) == 4 * (len(runs) + 2) and len(runs) == len(models)
     for row in rows:
@@ -209,8 +244,13 @@ def test_critic_warmup_keeps_the_actor_at_the_base() -> None:
     from agents.train import CriticWarmupCallback
 
     config = smoke_config("ppo", "residual")
-    model = make_model("ppo", normalize(make_vec_env(config, 1, 0), config, True), config["hyperparams"],
-                       config["policy_kwargs"], seed=0)
+    model = make_model(
+        "ppo",
+        normalize(make_vec_env(config, 1, 0), config, True),
+        config["hyperparams"],
+        config["policy_kwargs"],
+        seed=0,
+    )
     zero_init_actor(model)
     critic_before = model.policy.value_net.weight.detach().clone()
     callback = CriticWarmupCallback(10**6)

@@ -28,8 +28,17 @@ def tiny(mode: str, base: str = "terminal", n_envs: int = 2, vec_env: str = "nat
     config = load_config("ppo", mode)
     config["hyperparams"].update(n_steps=16, batch_size=32, n_epochs=1)
     config["policy_kwargs"] = {"net_arch": [16, 16]}
-    config["run"] = dataclasses.replace(config["run"], base=base, n_envs=n_envs, timesteps=64, eval_freq=32,
-                                        eval_episodes=2, checkpoint_freq=10**6, critic_warmup_steps=0, vec_env=vec_env)
+    config["run"] = dataclasses.replace(
+        config["run"],
+        base=base,
+        n_envs=n_envs,
+        timesteps=64,
+        eval_freq=32,
+        eval_episodes=2,
+        checkpoint_freq=10**6,
+        critic_warmup_steps=0,
+        vec_env=vec_env,
+    )
     config["env"].update(duration=1.0)
     config.update(seed=0, device="cpu")
     return config
@@ -37,20 +46,38 @@ def tiny(mode: str, base: str = "terminal", n_envs: int = 2, vec_env: str = "nat
 
 def tiny_config_file(path: Path, mode: str) -> Path:
     """:func:`tiny`'s sizes as a config file for the command line (the rest: the config tables' defaults)."""
-    path.write_text(f'algo = "ppo"\nmode = "{mode}"\n[run]\neval_freq = 32\neval_episodes = 2\n'
-                    'checkpoint_freq = 1_000_000\ncritic_warmup_steps = 0\n[env]\nduration = 1.0\n'
-                    '[hyperparams]\nn_steps = 16\nbatch_size = 32\nn_epochs = 1\n'
-                    '[policy_kwargs]\nnet_arch = [16, 16]\n')
+    path.write_text(
+        f'algo = "ppo"\nmode = "{mode}"\n[run]\neval_freq = 32\neval_episodes = 2\n'
+        "checkpoint_freq = 1_000_000\ncritic_warmup_steps = 0\n[env]\nduration = 1.0\n"
+        "[hyperparams]\nn_steps = 16\nbatch_size = 32\nn_epochs = 1\n"
+        "[policy_kwargs]\nnet_arch = [16, 16]\n"
+    )
     return path
 
 
 @pytest.mark.parametrize("mode, base", [("command", "terminal"), ("residual", "terminal"), ("residual", "adrc-mpc")])
-def test_wmr_train_on_the_native_vector_env(tmp_path: Path, mode: str, base: str,
-                                            capsys: pytest.CaptureFixture) -> None:
+def test_wmr_train_on_the_native_vector_env(
+    tmp_path: Path, mode: str, base: str, capsys: pytest.CaptureFixture
+) -> None:
     out = tmp_path / "run"
-    argv = ["--algo", "ppo", "--mode", mode, "--config", str(tiny_config_file(tmp_path / "tiny.toml", mode)),
-            "--n-envs", "2", "--timesteps", "64", "--vec-env", "native", "--out", str(out), "--no-final-eval",
-            "--no-progress"]
+    argv = [
+        "--algo",
+        "ppo",
+        "--mode",
+        mode,
+        "--config",
+        str(tiny_config_file(tmp_path / "tiny.toml", mode)),
+        "--n-envs",
+        "2",
+        "--timesteps",
+        "64",
+        "--vec-env",
+        "native",
+        "--out",
+        str(out),
+        "--no-final-eval",
+        "--no-progress",
+    ]
     train_main(argv + (["--base", base] if mode == "residual" else []))
     saved = json.loads((out / "config.json").read_text())
     assert saved["run"]["vec_env"] == "native" and saved["training"]["timesteps"] >= 64
@@ -73,14 +100,20 @@ def test_the_dummy_vec_env_path_still_trains(tmp_path: Path) -> None:
 def test_batched_base_equals_the_per_env_base_action_for_action(base: str) -> None:
     n, scale, gate = 3, 0.5, 0.3
     native = VecResidualWrapper(make_native_vec_env(n, **SHORT), base=base, residual_scale=scale, residual_gate=gate)
-    single = DummyVecEnv([lambda: ResidualWrapper(gym.make("WMRTrack-v0", **SHORT), base=base, residual_scale=scale,
-                                                  residual_gate=gate) for _ in range(n)])
+    single = DummyVecEnv(
+        [
+            lambda: ResidualWrapper(
+                gym.make("WMRTrack-v0", **SHORT), base=base, residual_scale=scale, residual_gate=gate
+            )
+            for _ in range(n)
+        ]
+    )
     # Each env's own base instance, fed the batch's observations, gives the batch's base actions bit for bit.
     own = [make_base(base, gym.make("WMRTrack-v0", **SHORT)) for _ in range(n)]
 
     def assert_own_bases_agree(obs: np.ndarray, starts: np.ndarray) -> None:
         for k in range(n):
-            action, _ = own[k].predict(obs[k, :-2], episode_start=starts[k:k + 1], deterministic=True)
+            action, _ = own[k].predict(obs[k, :-2], episode_start=starts[k : k + 1], deterministic=True)
             assert np.array_equal(np.asarray(action, np.float32).reshape(2), obs[k, -2:]), (k, action, obs[k, -2:])
 
     native.seed(7)
@@ -105,8 +138,9 @@ def test_batched_base_equals_the_per_env_base_action_for_action(base: str) -> No
         for k in np.flatnonzero(d1):
             ended += 1
             # The final observation's env part is the same; its base action comes from a second (cold) instance.
-            np.testing.assert_allclose(i1[k]["terminal_observation"][:-2], i2[k]["terminal_observation"][:-2],
-                                       atol=1e-4)
+            np.testing.assert_allclose(
+                i1[k]["terminal_observation"][:-2], i2[k]["terminal_observation"][:-2], atol=1e-4
+            )
             assert np.all(np.abs(i1[k]["terminal_observation"][-2:]) <= 1.0)
     assert ended == 2 * n
 
@@ -142,20 +176,35 @@ def test_the_penalty_charges_the_residual_in_training_only() -> None:
     np.testing.assert_allclose(rewards[0] - rewards[1], expected, rtol=1e-5)
 
 
-@pytest.mark.parametrize("table, key", [
-    ({"run": {"n_env": 4}}, "n_env"), ({"env": {"scenaro": "random"}}, "scenaro"),
-    ({"hyperparams": {"learning_rat": 1e-3}}, "learning_rat"), ({"policy_kwargs": {"net_arc": [8]}}, "net_arc"),
-    ({"runn": {}}, "runn"),
-])
+@pytest.mark.parametrize(
+    "table, key",
+    [
+        ({"run": {"n_env": 4}}, "n_env"),
+        ({"env": {"scenaro": "random"}}, "scenaro"),
+        ({"hyperparams": {"learning_rat": 1e-3}}, "learning_rat"),
+        ({"policy_kwargs": {"net_arc": [8]}}, "net_arc"),
+        ({"runn": {}}, "runn"),
+    ],
+)
 def test_an_unknown_key_anywhere_in_a_config_is_named(table: dict, key: str) -> None:
     with pytest.raises(ValueError, match=key) as info:
         resolve_tables("ppo", "command", table)
     assert "valid" in str(info.value)
 
 
-@pytest.mark.parametrize("field, value", [("n_envs", True), ("n_envs", 2.0), ("timesteps", "100"),
-                                          ("residual_scale", 3.0), ("residual_gate", -1.0), ("zero_init", 1),
-                                          ("base", "pid"), ("vec_env", "subproc")])
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("n_envs", True),
+        ("n_envs", 2.0),
+        ("timesteps", "100"),
+        ("residual_scale", 3.0),
+        ("residual_gate", -1.0),
+        ("zero_init", 1),
+        ("base", "pid"),
+        ("vec_env", "subproc"),
+    ],
+)
 def test_run_values_are_checked(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=field):
         RunConfig(**{field: value})
@@ -170,8 +219,7 @@ def test_an_unknown_key_in_a_config_file_fails_the_cli(tmp_path: Path, capsys: p
     assert "n_env" in err and "n_envs" in err
 
 
-def test_a_core_install_names_the_agents_extra(monkeypatch: pytest.MonkeyPatch,
-                                                capsys: pytest.CaptureFixture) -> None:
+def test_a_core_install_names_the_agents_extra(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
     import importlib.util
 
     from agents import cli
@@ -220,13 +268,19 @@ def test_eval_conditions_evaluate_each_condition_on_the_same_seeds(tmp_path: Pat
         env = {**{key: v for key, v in config["env"].items() if key != "observation_noise"}, **condition}
         venv = make_native_env({**config, "mode": "command", "env": env}, 2, seeds[0], training=False)
         expected, _ = evaluate_policy(make_baseline("terminal", venv.venv.vector_env), venv, n_eval_episodes=2)
-        assert float(np.mean(curve["results"][0][2 * k:2 * k + 2])) == pytest.approx(expected, rel=1e-5)
+        assert float(np.mean(curve["results"][0][2 * k : 2 * k + 2])) == pytest.approx(expected, rel=1e-5)
     assert np.mean(curve["results"][0][:2]) != pytest.approx(np.mean(curve["results"][0][2:]), rel=1e-6)
 
 
-@pytest.mark.parametrize("conditions, match", [({"torque_limit": 2.0}, "list of tables"),
-                                               ([{"scenario": "circle"}], "scenario"), ([3], "list of tables"),
-                                               ([{}, {"torque_limit": -1.0}], r"eval_conditions\[1\]: .*torque_limit")])
+@pytest.mark.parametrize(
+    "conditions, match",
+    [
+        ({"torque_limit": 2.0}, "list of tables"),
+        ([{"scenario": "circle"}], "scenario"),
+        ([3], "list of tables"),
+        ([{}, {"torque_limit": -1.0}], r"eval_conditions\[1\]: .*torque_limit"),
+    ],
+)
 def test_eval_conditions_are_checked(conditions: object, match: str) -> None:
     with pytest.raises(ValueError, match=match) as info:
         RunConfig(eval_conditions=conditions)

@@ -49,15 +49,25 @@ def _fake_seed_run(root: Path, seed: int, curve: list[float], first_step: int = 
     (run / "eval").mkdir(parents=True)
     (run / "config.json").write_text(json.dumps({"seed": seed, "training": {"timesteps": 100 * len(curve)}}))
     steps = np.arange(len(curve)) * 100 + first_step
-    np.savez(run / "eval" / "evaluations.npz", timesteps=steps, results=np.array(curve)[:, None] + [[-0.1, 0.1]],
-             ep_lengths=np.ones((len(curve), 2)))
+    np.savez(
+        run / "eval" / "evaluations.npz",
+        timesteps=steps,
+        results=np.array(curve)[:, None] + [[-0.1, 0.1]],
+        ep_lengths=np.ones((len(curve), 2)),
+    )
     return run
 
 
 def test_skip_untrained_ships_the_first_seeds_that_beat_step_0(tmp_path: Path) -> None:
     # seed 1 only ever fell below its step-0 evaluation, seed 3 only equalled it; seed 10 sorts after seed 2.
-    curves = {0: [-1.0, -0.9], 1: [-1.0, -1.1, -1.2], 2: [-1.0, -1.0, -0.5], 3: [-1.0, -1.0], 10: [-1.0, -0.8],
-              11: [-1.0, -0.7]}
+    curves = {
+        0: [-1.0, -0.9],
+        1: [-1.0, -1.1, -1.2],
+        2: [-1.0, -1.0, -0.5],
+        3: [-1.0, -1.0],
+        10: [-1.0, -0.8],
+        11: [-1.0, -0.7],
+    }
     for seed, curve in curves.items():
         _fake_seed_run(tmp_path, seed, curve)
     chosen, skipped = choose_runs(tmp_path, seeds=3, skip_untrained=True)
@@ -100,25 +110,52 @@ def test_a_shipped_config_names_no_local_path(tmp_path: Path) -> None:
     every other key as it was."""
     run = tmp_path / "runs" / "distill" / "ppo-from-dagger" / "seed0"
     config = {
-        "algo": "ppo", "seed": 0, "training": {"timesteps": 10},
-        "command_line": ["/home/me/wmrtrack/agents/train.py", "--config", "/home/me/wmrtrack/agents/configs/x.toml",
-                         "--init-from", "/home/me/wmrtrack/runs/distill/dagger-mpc/seed0", "--seed", "0",
-                         "--out", str(run), "--base=runs/b2/ppo-residual-mpc/seed1", "--timesteps", "-1"],
+        "algo": "ppo",
+        "seed": 0,
+        "training": {"timesteps": 10},
+        "command_line": [
+            "/home/me/wmrtrack/agents/train.py",
+            "--config",
+            "/home/me/wmrtrack/agents/configs/x.toml",
+            "--init-from",
+            "/home/me/wmrtrack/runs/distill/dagger-mpc/seed0",
+            "--seed",
+            "0",
+            "--out",
+            str(run),
+            "--base=runs/b2/ppo-residual-mpc/seed1",
+            "--timesteps",
+            "-1",
+        ],
         "config_file": "/home/me/wmrtrack/agents/configs/x.toml",
         "init_from": "/home/me/wmrtrack/runs/distill/dagger-mpc/seed0",
     }
     shipped = shipped_config(config, run, "best_model.zip")
     assert shipped["shipped_from"] == {"run": "ppo-from-dagger/seed0", "model": "best_model.zip"}
-    assert shipped["command_line"] == ["agents/train.py", "--config", "agents/configs/x.toml", "--init-from",
-                                       "dagger-mpc/seed0", "--seed", "0", "--out", "ppo-from-dagger/seed0",
-                                       "--base=ppo-residual-mpc/seed1", "--timesteps", "-1"]
+    assert shipped["command_line"] == [
+        "agents/train.py",
+        "--config",
+        "agents/configs/x.toml",
+        "--init-from",
+        "dagger-mpc/seed0",
+        "--seed",
+        "0",
+        "--out",
+        "ppo-from-dagger/seed0",
+        "--base=ppo-residual-mpc/seed1",
+        "--timesteps",
+        "-1",
+    ]
     assert shipped["config_file"] == "agents/configs/x.toml" and shipped["init_from"] == "dagger-mpc/seed0"
-    assert {k: v for k, v in shipped.items() if k not in ("command_line", "config_file", "init_from",
-                                                          "shipped_from")} == {"algo": "ppo", "seed": 0,
-                                                                               "training": {"timesteps": 10}}
+    assert {
+        k: v for k, v in shipped.items() if k not in ("command_line", "config_file", "init_from", "shipped_from")
+    } == {"algo": "ppo", "seed": 0, "training": {"timesteps": 10}}
     assert config["init_from"].startswith("/home/") and "shipped_from" not in config  # the input is untouched
     # A single run under runs/, a relative path of the repository and a missing init_from.
-    shipped = shipped_config({"init_from": None, "command_line": ["--base", "agents/models/dagger-mpc/seed0"]},
-                             tmp_path / "runs" / "ppo-residual", "final_model.zip")
+    shipped = shipped_config(
+        {"init_from": None, "command_line": ["--base", "agents/models/dagger-mpc/seed0"]},
+        tmp_path / "runs" / "ppo-residual",
+        "final_model.zip",
+    )
     assert shipped["shipped_from"]["run"] == "ppo-residual" and shipped["init_from"] is None
     assert shipped["command_line"] == ["--base", "agents/models/dagger-mpc/seed0"]

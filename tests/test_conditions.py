@@ -10,8 +10,13 @@ from wmr_gym import WMRTrackEnv
 from wmr_gym.model import RobotParams
 from wmr_gym.rules import RANDOMIZED_PARAMETERS
 
-EVERY_OPTION = dict(robot_randomization=0.2, observation_noise=[0.02, 0.02, 0.01, 0.05, 0.05], servo_noise=0.02,
-                    action_delay=2, torque_limit=6.0)
+EVERY_OPTION = dict(
+    robot_randomization=0.2,
+    observation_noise=[0.02, 0.02, 0.01, 0.05, 0.05],
+    servo_noise=0.02,
+    action_delay=2,
+    torque_limit=6.0,
+)
 
 
 def _run(env, actions, seed=0):
@@ -26,8 +31,15 @@ def _run(env, actions, seed=0):
 
 
 def test_every_option_at_its_off_value_is_the_paper_plant_bit_for_bit():
-    off = dict(plant_robot=None, robot_randomization=0.0, observation_noise=0.0, servo_noise=[0.0, 0.0],
-               action_delay=0, torque_limit=None, command_history=0)
+    off = dict(
+        plant_robot=None,
+        robot_randomization=0.0,
+        observation_noise=0.0,
+        servo_noise=[0.0, 0.0],
+        action_delay=0,
+        torque_limit=None,
+        command_history=0,
+    )
     actions = np.random.default_rng(0).uniform(-1, 1, (400, 2)).astype(np.float32)
     for scenario in ("circle", "random"):
         a = _run(WMRTrackEnv(scenario=scenario, disturbance="random", **off), actions)
@@ -112,26 +124,29 @@ def test_randomized_plants_stay_in_range_differ_between_episodes_and_repeat_unde
     assert env.unwrapped.robot == RobotParams()
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"robot_randomization": -0.1}, r"robot_randomization must be a relative spread"),
-    ({"robot_randomization": 0.95}, r"robot_randomization must be a relative spread .* in \[0.0, 0.9\]"),
-    ({"robot_randomization": {"mass": 0.1}}, r"robot_randomization has unknown parameter\(s\) \['mass'\]"),
-    ({"robot_randomization": {"m": float("nan")}}, r"robot_randomization\['m'\] must be"),
-    ({"robot_randomization": {"m": 0.9, "I0": 0.9}}, r"robot_randomization=.* can draw I0 <= m d\^2"),
-    ({"robot_randomization": True}, r"robot_randomization must be"),
-    ({"plant_robot": "heavy"}, r"plant_robot must be None, a wmr_gym.RobotParams or a mapping of its fields"),
-    ({"observation_noise": -0.01}, r"observation_noise must be five finite numbers"),
-    ({"observation_noise": [0.1, 0.1]}, r"observation_noise must be five finite numbers"),
-    ({"observation_noise": float("nan")}, r"observation_noise must be five"),
-    ({"servo_noise": [0.1, 0.1, 0.1]}, r"servo_noise must be two finite numbers"),
-    ({"action_delay": 1.5}, r"action_delay must be a whole number >= 0"),
-    ({"action_delay": -1}, r"action_delay must be a whole number >= 0"),
-    ({"action_delay": True}, r"action_delay must be a whole number"),
-    ({"torque_limit": 0.0}, r"torque_limit must be None or positive"),
-    ({"torque_limit": -2.0}, r"torque_limit must be two finite numbers"),
-    ({"torque_limit": [1.0, float("nan")]}, r"torque_limit must be two finite numbers"),
-    ({"torque_limit": "5"}, r"torque_limit must be two finite numbers"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"robot_randomization": -0.1}, r"robot_randomization must be a relative spread"),
+        ({"robot_randomization": 0.95}, r"robot_randomization must be a relative spread .* in \[0.0, 0.9\]"),
+        ({"robot_randomization": {"mass": 0.1}}, r"robot_randomization has unknown parameter\(s\) \['mass'\]"),
+        ({"robot_randomization": {"m": float("nan")}}, r"robot_randomization\['m'\] must be"),
+        ({"robot_randomization": {"m": 0.9, "I0": 0.9}}, r"robot_randomization=.* can draw I0 <= m d\^2"),
+        ({"robot_randomization": True}, r"robot_randomization must be"),
+        ({"plant_robot": "heavy"}, r"plant_robot must be None, a wmr_gym.RobotParams or a mapping of its fields"),
+        ({"observation_noise": -0.01}, r"observation_noise must be five finite numbers"),
+        ({"observation_noise": [0.1, 0.1]}, r"observation_noise must be five finite numbers"),
+        ({"observation_noise": float("nan")}, r"observation_noise must be five"),
+        ({"servo_noise": [0.1, 0.1, 0.1]}, r"servo_noise must be two finite numbers"),
+        ({"action_delay": 1.5}, r"action_delay must be a whole number >= 0"),
+        ({"action_delay": -1}, r"action_delay must be a whole number >= 0"),
+        ({"action_delay": True}, r"action_delay must be a whole number"),
+        ({"torque_limit": 0.0}, r"torque_limit must be None or positive"),
+        ({"torque_limit": -2.0}, r"torque_limit must be two finite numbers"),
+        ({"torque_limit": [1.0, float("nan")]}, r"torque_limit must be two finite numbers"),
+        ({"torque_limit": "5"}, r"torque_limit must be two finite numbers"),
+    ],
+)
 def test_bad_robustness_arguments_raise_value_errors_naming_them(kwargs, match):
     with pytest.raises(ValueError, match=match):
         WMRTrackEnv(**kwargs)

@@ -70,8 +70,11 @@ def test_with_a_known_history_it_is_the_plain_mpc_from_the_propagated_state() ->
     policy.commands_in_flight[0] = history
     action, _ = policy.predict(obs)
     plain = ADRCMPCPolicy.from_env(env)
-    expected, _ = plain.predict(predict_observation(obs, history, env.unwrapped.robot,
-                                                    env.unwrapped.observation_layout, env.unwrapped.control_dt))
+    expected, _ = plain.predict(
+        predict_observation(
+            obs, history, env.unwrapped.robot, env.unwrapped.observation_layout, env.unwrapped.control_dt
+        )
+    )
     np.testing.assert_array_equal(action, expected)
     np.testing.assert_allclose(policy.commands_in_flight[0], [*history[1:], action])
     # A new episode starts with the stop command in flight.
@@ -91,8 +94,15 @@ def test_without_delay_it_is_the_plain_mpc_action_for_action() -> None:
 
 
 def test_a_batch_equals_each_env_alone() -> None:
-    venv = gym.make_vec("WMRTrack-v0", num_envs=3, vectorization_mode="vector_entry_point", scenario="random",
-                        disturbance="random", action_delay=2, duration=0.3)
+    venv = gym.make_vec(
+        "WMRTrack-v0",
+        num_envs=3,
+        vectorization_mode="vector_entry_point",
+        scenario="random",
+        disturbance="random",
+        action_delay=2,
+        duration=0.3,
+    )
     obs, _ = venv.reset(seed=10)
     batch = DelayCompensatedMPCPolicy.from_env(venv)
     singles = [DelayCompensatedMPCPolicy.from_env(venv) for _ in range(3)]

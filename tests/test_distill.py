@@ -31,8 +31,16 @@ from agents.saved import load_agent, read_run_config  # noqa: E402
 from baselines.policies import make_baseline  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = {"rounds": 1, "first_round_envs": 3, "round_envs": 2, "round_steps": 60, "first_epochs": 3, "round_epochs": 2,
-        "batch_size": 64, "eval_episodes": 2}
+TINY = {
+    "rounds": 1,
+    "first_round_envs": 3,
+    "round_envs": 2,
+    "round_steps": 60,
+    "first_epochs": 3,
+    "round_epochs": 2,
+    "batch_size": 64,
+    "eval_episodes": 2,
+}
 
 
 def tiny_config(tmp_path: Path, algo: str = "dagger", **distill: object) -> Path:
@@ -59,23 +67,43 @@ def tiny_config(tmp_path: Path, algo: str = "dagger", **distill: object) -> Path
 
 
 def train_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "agents.train", *args], capture_output=True, text=True, cwd=ROOT,
-                          timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "agents.train", *args], capture_output=True, text=True, cwd=ROOT, timeout=600
+    )
 
 
 @pytest.fixture(scope="module")
 def dagger_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     tmp = tmp_path_factory.mktemp("dagger")
     out = tmp / "run"
-    result = train_cli("--algo", "dagger", "--config", str(tiny_config(tmp)), "--out", str(out), "--no-final-eval",
-                       "--no-progress", "--seed", "3")
+    result = train_cli(
+        "--algo",
+        "dagger",
+        "--config",
+        str(tiny_config(tmp)),
+        "--out",
+        str(out),
+        "--no-final-eval",
+        "--no-progress",
+        "--seed",
+        "3",
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     return out
 
 
 def test_dagger_through_the_command_line_writes_the_agent_layout(dagger_run: Path) -> None:
-    for name in ("model.zip", "vecnormalize.pkl", "best_model.zip", "best_vecnormalize.pkl", "config.json",
-                 "eval/evaluations.npz", "eval/baselines.json", "data/round0.npz", "data/round1.npz"):
+    for name in (
+        "model.zip",
+        "vecnormalize.pkl",
+        "best_model.zip",
+        "best_vecnormalize.pkl",
+        "config.json",
+        "eval/evaluations.npz",
+        "eval/baselines.json",
+        "data/round0.npz",
+        "data/round1.npz",
+    ):
         assert (dagger_run / name).is_file(), name
     config = json.loads((dagger_run / "config.json").read_text())
     rounds = config["distill"]["rounds_record"]
@@ -97,8 +125,11 @@ def test_the_distilled_agent_reloads_and_reproduces_its_recorded_evaluation(dagg
     agent = load_agent(dagger_run)  # the best model
     assert agent.config["algo"] == "dagger" and agent.mode == "residual"
     space = StudentSpace(True, 2.0, agent.model.observation_space.shape[0] - 2)
-    returns = evaluate_student(config, Student(agent.model.policy, agent.vecnormalize, space),
-                               evaluation_seeds(config["distill"]["eval_episodes"]))
+    returns = evaluate_student(
+        config,
+        Student(agent.model.policy, agent.vecnormalize, space),
+        evaluation_seeds(config["distill"]["eval_episodes"]),
+    )
     recorded = np.load(dagger_run / "eval" / "evaluations.npz")["results"][best]
     np.testing.assert_allclose(returns, recorded, rtol=1e-5)
 
@@ -133,8 +164,16 @@ def test_the_wide_start_share_starts_farther_off(tmp_path: Path) -> None:
 
 def test_bc_through_the_command_line_and_its_config_errors(tmp_path: Path) -> None:
     out = tmp_path / "bc"
-    result = train_cli("--algo", "bc", "--config", str(tiny_config(tmp_path, "bc")), "--out", str(out),
-                       "--no-final-eval", "--no-progress")
+    result = train_cli(
+        "--algo",
+        "bc",
+        "--config",
+        str(tiny_config(tmp_path, "bc")),
+        "--out",
+        str(out),
+        "--no-final-eval",
+        "--no-progress",
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     config = json.loads((out / "config.json").read_text())
     assert [r["round"] for r in config["distill"]["rounds_record"]] == [0]
@@ -170,9 +209,20 @@ def test_fine_tuning_starts_exactly_at_the_distilled_policy(dagger_run: Path, tm
     from agents.algos import TeacherRegularizedPPO
     from agents.train import build_model, parser, resolve_config
 
-    args = parser().parse_args(["--algo", "ppo", "--mode", "residual", "--config",
-                                str(ROOT / "agents" / "configs" / "ppo-from-dagger.toml"), "--init-from",
-                                str(dagger_run), "--n-envs", "2"])
+    args = parser().parse_args(
+        [
+            "--algo",
+            "ppo",
+            "--mode",
+            "residual",
+            "--config",
+            str(ROOT / "agents" / "configs" / "ppo-from-dagger.toml"),
+            "--init-from",
+            str(dagger_run),
+            "--n-envs",
+            "2",
+        ]
+    )
     config = resolve_config(args)
     model, env = build_model(config, tmp_path / "ft", resume=False)
     assert isinstance(model, TeacherRegularizedPPO) and model.current_teacher_coef() == 1.0
@@ -180,8 +230,9 @@ def test_fine_tuning_starts_exactly_at_the_distilled_policy(dagger_run: Path, tm
     obs = np.random.default_rng(0).normal(size=(50, student.model.observation_space.shape[0])).astype(np.float32)
     np.testing.assert_array_equal(env.normalize_obs(obs), student.vecnormalize.normalize_obs(obs))
     x = student.vecnormalize.normalize_obs(obs).astype(np.float32)
-    np.testing.assert_array_equal(model.predict(x, deterministic=True)[0],
-                                  student.model.predict(x, deterministic=True)[0])
+    np.testing.assert_array_equal(
+        model.predict(x, deterministic=True)[0], student.model.predict(x, deterministic=True)[0]
+    )
     model.num_timesteps = config["run"].teacher_decay_steps // 2
     assert model.current_teacher_coef() == pytest.approx(0.5)
     # The run's exploration noise, and the student's observation statistics, frozen (its teacher shares them).
@@ -193,9 +244,18 @@ def test_fine_tuning_starts_exactly_at_the_distilled_policy(dagger_run: Path, tm
 
 
 def test_a_teacher_needs_init_from(tmp_path: Path) -> None:
-    result = train_cli("--algo", "ppo", "--mode", "residual", "--config",
-                       str(ROOT / "agents" / "configs" / "ppo-from-dagger.toml"), "--out", str(tmp_path / "ft"),
-                       "--timesteps", "10")
+    result = train_cli(
+        "--algo",
+        "ppo",
+        "--mode",
+        "residual",
+        "--config",
+        str(ROOT / "agents" / "configs" / "ppo-from-dagger.toml"),
+        "--out",
+        str(tmp_path / "ft"),
+        "--timesteps",
+        "10",
+    )
     assert result.returncode == 2 and "teacher_coef" in result.stderr and "--init-from" in result.stderr
 
 
@@ -246,6 +306,7 @@ def test_agent_policy_runs_the_numpy_actor_and_matches_sb3(dagger_run: Path) -> 
 
 def test_the_minari_export_reads_back(dagger_run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from conftest import require_or_skip
+
     minari = require_or_skip("minari", "the Minari export needs the optional 'dataset' extra")
     from agents.dataset import episodes, export_minari
 
@@ -273,8 +334,11 @@ def test_a_residual_over_the_distilled_student(dagger_run: Path) -> None:
     from agents.residual import VecResidualWrapper, make_base
     from agents.vec_adapter import make_native_vec_env
 
-    venv = VecResidualWrapper(make_native_vec_env(3, scenario="random", disturbance="random", duration=0.5),
-                              base=str(dagger_run), residual_scale=0.25)
+    venv = VecResidualWrapper(
+        make_native_vec_env(3, scenario="random", disturbance="random", duration=0.5),
+        base=str(dagger_run),
+        residual_scale=0.25,
+    )
     obs = venv.reset()
     single = load_agent(dagger_run)
     import gymnasium as gym
@@ -297,8 +361,13 @@ def test_the_taught_table_is_what_its_command_writes(tmp_path: Path) -> None:
     from agents.report import MODELS_DIR, find_file, read_csv
     from agents.taught import BASELINE_FAMILIES, write_taught
 
-    result = subprocess.run([sys.executable, "-m", "agents.taught", "--out", str(tmp_path)], capture_output=True,
-                            text=True, cwd=ROOT, timeout=300)
+    result = subprocess.run(
+        [sys.executable, "-m", "agents.taught", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stderr
     text = (tmp_path / "taught.md").read_text()
     families = {e["family"] for e in read_csv(find_file(MODELS_DIR, "episodes"))} - set(BASELINE_FAMILIES)
@@ -336,8 +405,9 @@ class _StubStudent:
 
 
 @pytest.mark.parametrize("cold, relabelled", [(0.5, True), (0.02, False)])
-def test_a_suspect_label_is_solved_cold_and_replaced_where_the_solutions_differ(tmp_path: Path, cold: float,
-                                                                                 relabelled: bool) -> None:
+def test_a_suspect_label_is_solved_cold_and_replaced_where_the_solutions_differ(
+    tmp_path: Path, cold: float, relabelled: bool
+) -> None:
     from agents.envs import make_native_env
 
     config = {**load_config("dagger", "residual", tiny_config(tmp_path)), "mode": "command"}
@@ -345,8 +415,16 @@ def test_a_suspect_label_is_solved_cold_and_replaced_where_the_solutions_differ(
     expert = _StubExpert(warm=0.0, cold=cold)
     space = StudentSpace(False, 1.0, _vector_env(venv).observation_layout.size)
     # The student's action (0.3) differs from the warm label (0) by more than the threshold: every state is checked.
-    data = collect(venv, expert, 4, space, np.random.default_rng(0), student=_StubStudent(0.3), cold_expert=expert,
-                   relabel_threshold=0.1)
+    data = collect(
+        venv,
+        expert,
+        4,
+        space,
+        np.random.default_rng(0),
+        student=_StubStudent(0.3),
+        cold_expert=expert,
+        relabel_threshold=0.1,
+    )
     assert data.checked == 8 == expert.cold_calls
     assert data.relabelled == (8 if relabelled else 0)
     np.testing.assert_allclose(data.label, cold if relabelled else 0.0)
@@ -367,8 +445,16 @@ def test_the_teacher_term_pulls_the_actor_back_toward_the_teacher() -> None:
     gaps = {}
     for coef in (0.0, 5.0):
         venv = normalize(make_native_env(config, 2, 0, training=True, monitor=False), config, training=True)
-        model = TeacherRegularizedPPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=10,
-                                      learning_rate=0.02, seed=0, policy_kwargs={"net_arch": [16, 16]})
+        model = TeacherRegularizedPPO(
+            "MlpPolicy",
+            venv,
+            n_steps=64,
+            batch_size=64,
+            n_epochs=10,
+            learning_rate=0.02,
+            seed=0,
+            policy_kwargs={"net_arch": [16, 16]},
+        )
         model.set_teacher(coef)
         with torch.no_grad():  # move the actor away from its teacher
             model.policy.action_net.bias.add_(0.5)

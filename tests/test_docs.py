@@ -19,8 +19,9 @@ README = ROOT / "README.md"
 sys.path.insert(0, str(ROOT / "docs" / "_scripts"))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-needs_agents = pytest.mark.skipif(importlib.util.find_spec("rliable") is None,
-                                  reason="the agents extra is not installed (pip install -e '.[agents]')")
+needs_agents = pytest.mark.skipif(
+    importlib.util.find_spec("rliable") is None, reason="the agents extra is not installed (pip install -e '.[agents]')"
+)
 
 
 def _header_and_widths(text: str) -> tuple[str, set[int]]:
@@ -31,14 +32,21 @@ def _header_and_widths(text: str) -> tuple[str, set[int]]:
 
 # --- the site and the README -----------------------------------------------------------------------------------
 
+
 def test_site_builds_strictly(tmp_path):
     """`mkdocs build --strict`: a broken link, a missing page or include, or a drifted environment table fails.
     Skipped where the docs extra is missing, except under `make test` (WMRTRACK_REQUIRE_EXTRAS=1), where it fails."""
     for module in ("mkdocs", "material", "mkdocstrings"):
         require_or_skip(module, "the docs extra is not installed (pip install -e '.[docs]'); make test installs it")
     env = {**os.environ, "NO_MKDOCS_2_WARNING": "1", "MPLBACKEND": "Agg"}
-    result = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path)],
-                            cwd=ROOT, capture_output=True, text=True, timeout=600, env=env)
+    result = subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
+    )
     assert result.returncode == 0, result.stdout + result.stderr
     assert (tmp_path / "environment" / "index.html").is_file()
 
@@ -64,10 +72,17 @@ def quickstart() -> str:
 def test_readme_quickstart_runs_as_written(tmp_path):
     """The block as the README has it, in a fresh interpreter, without torch or SB3 imported."""
     script = tmp_path / "quickstart.py"
-    script.write_text(quickstart() + "\nimport sys\nassert 'torch' not in sys.modules and "
-                      "'stable_baselines3' not in sys.modules\n")
-    result = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True,
-                            timeout=300, env={**os.environ, "MPLBACKEND": "Agg"})
+    script.write_text(
+        quickstart() + "\nimport sys\nassert 'torch' not in sys.modules and 'stable_baselines3' not in sys.modules\n"
+    )
+    result = subprocess.run(
+        [sys.executable, str(script)],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "MPLBACKEND": "Agg"},
+    )
     assert result.returncode == 0, result.stderr
     assert re.search(r"return -\d+\.\d+, SSE x_e \d", result.stdout), result.stdout
 
@@ -119,17 +134,22 @@ def test_no_history_talk():
     """The repository speaks of the software, not of its making (CHANGELOG.md and the model cards hold history),
     and the shipped agents' config.json files name no local path."""
     files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True).stdout.split()
-    pattern = re.compile(r"\bsessions?\b|\bissue \d|\bissue.s\b|\btoday\b|this (\d-core )?machine|fast state|slow state"
-                         r"|former default",
-                         re.I)
+    pattern = re.compile(
+        r"\bsessions?\b|\bissue \d|\bissue.s\b|\btoday\b|this (\d-core )?machine|fast state|slow state"
+        r"|former default",
+        re.I,
+    )
     # A shipped agent's config.json names no machine's directory: no absolute path, no local runs/ directory.
     local_path = re.compile(r'"/|(?<![\w-])runs/')
     hits = []
     for name in files:
         path = ROOT / name
         if name.startswith("agents/models/") and name.endswith("/config.json") and path.is_file():
-            hits += [f"{name}:{n}: {line.strip()[:100]}" for n, line in enumerate(path.read_text().splitlines(), 1)
-                     if local_path.search(line)]
+            hits += [
+                f"{name}:{n}: {line.strip()[:100]}"
+                for n, line in enumerate(path.read_text().splitlines(), 1)
+                if local_path.search(line)
+            ]
             continue
         if path.suffix not in (".py", ".md", ".toml", ".yml", ".yaml", ".cff", ".txt", "") or not path.is_file():
             continue
@@ -143,6 +163,7 @@ def test_no_history_talk():
 
 # --- every table file is what its command writes ---------------------------------------------------------------
 
+
 @needs_agents
 def test_headline_and_benchmark_report_are_what_the_report_writes(tmp_path):
     """A tiny wmr-benchmark run (the baselines on two 1 s scenarios) through agents.report gives the committed
@@ -150,8 +171,14 @@ def test_headline_and_benchmark_report_are_what_the_report_writes(tmp_path):
     from agents import report
     from agents.benchmark import named_suite, run_benchmark
 
-    run_benchmark(["adrc-mpc", "terminal"], named_suite("tiny", 1.0, [20000, 20001]), tmp_path, figures=False,
-                  backend="serial", reps=50)
+    run_benchmark(
+        ["adrc-mpc", "terminal"],
+        named_suite("tiny", 1.0, [20000, 20001]),
+        tmp_path,
+        figures=False,
+        backend="serial",
+        reps=50,
+    )
     report.write_report(tmp_path, reps=50)
     models = ROOT / "agents" / "models"
     for name in ("headline.md", "statistics.md"):
@@ -172,8 +199,9 @@ def test_headline_and_benchmark_report_are_what_the_report_writes(tmp_path):
     (copy / "figures").symlink_to(models / "figures")
     report.write_report(copy)
     for name in ("headline.md", "scores.md", "statistics.md", "training.md", "BENCHMARK.md"):
-        assert (copy / name).read_text() == (models / name).read_text(), f"agents/models/{name} is stale: run " \
-                                                                          "`python -m agents.report`"
+        assert (copy / name).read_text() == (models / name).read_text(), (
+            f"agents/models/{name} is stale: run `python -m agents.report`"
+        )
 
 
 @needs_agents
@@ -197,8 +225,9 @@ def test_model_cards_hold_their_scores():
         for section in ("## Config", "## Training", "## Held-out scores", "## Version history"):
             assert section in text, f"{card}: {section}"
         block = re.search(r"<!-- scores:start -->\n(.*?)<!-- scores:end -->", text, re.S)
-        assert block and block.group(1) == report.model_card_scores(card.parent.name, statistics, episodes), \
+        assert block and block.group(1) == report.model_card_scores(card.parent.name, statistics, episodes), (
             f"{card}: scores are stale, run `python -m agents.report`"
+        )
 
 
 def test_paper_metrics_are_what_wmr_bench_writes(tmp_path):
@@ -230,8 +259,10 @@ def test_robustness_tables_are_what_the_suite_writes():
 
             with tempfile.TemporaryDirectory() as tmp:
                 robustness.write_statistics(tmp, table)
-                assert Path(tmp, "robustness-statistics.md").read_text() == \
-                    (folder / "robustness-statistics.md").read_text(), folder
+                assert (
+                    Path(tmp, "robustness-statistics.md").read_text()
+                    == (folder / "robustness-statistics.md").read_text()
+                ), folder
 
 
 def test_speed_table_is_what_make_bench_writes(tmp_path):
@@ -246,16 +277,18 @@ def test_speed_table_is_what_make_bench_writes(tmp_path):
         assert any(line.startswith(prefix) for line in text.splitlines()), prefix
     assert _header_and_widths(text)[0] == _header_and_widths(shipped)[0] == speed_table.HEADER
     names = {line.split(" | ")[0][2:] for line in shipped.splitlines() if line.startswith("| ")}
-    assert {w.name for w in speed_table.workloads(tiny=False)} <= names | {speed_table.HEADER.split(" | ")[0][2:]}, \
+    assert {w.name for w in speed_table.workloads(tiny=False)} <= names | {speed_table.HEADER.split(" | ")[0][2:]}, (
         "docs/tables/speed.md lacks a workload: run `make bench`"
+    )
 
 
 def test_mpc_tables_writers():
     """mpc_solve_time's markdown writers give the structure the Baseline page includes (where measured)."""
     import mpc_solve_time
 
-    optimality = mpc_solve_time.optimality_markdown({"default": ([3e-4, 1e-4, -6e-4], 0.3)},
-                                                    {"circle": 2.45, "parallel_parking": 0.27, "regulation": 1.65})
+    optimality = mpc_solve_time.optimality_markdown(
+        {"default": ([3e-4, 1e-4, -6e-4], 0.3)}, {"circle": 2.45, "parallel_parking": 0.27, "regulation": 1.65}
+    )
     breakdown = mpc_solve_time.breakdown_markdown({"default": {"predict": 240.0, "QP": 190.0}})
     for text, name in ((optimality, "mpc-optimality.md"), (breakdown, "mpc-breakdown.md")):
         shipped = (ROOT / "docs" / "tables" / name).read_text()
@@ -293,8 +326,8 @@ def test_report_merge_adds_a_family_and_keeps_the_others(tmp_path):
     report.publish(run, models, merge=True)
     for kind, (_, shipped_name) in report.FILES.items():
         merged = report.read_csv(models / shipped_name)
-        assert merged[:len(shipped[kind])] == shipped[kind], kind  # the others kept, in place
-        assert {report._family(kind, r) for r in merged[len(shipped[kind]):]} == {"new-family"}, kind
+        assert merged[: len(shipped[kind])] == shipped[kind], kind  # the others kept, in place
+        assert {report._family(kind, r) for r in merged[len(shipped[kind]) :]} == {"new-family"}, kind
     report.write_report(models, reps=50)
     assert "| `new-family` | 5 |" in (models / "headline.md").read_text()
     other = [r for r in report.read_csv(models / "benchmark-episodes.csv") if r["family"] == "adrc-mpc"]

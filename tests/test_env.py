@@ -12,16 +12,27 @@ import pytest
 from wmr_gym import SCENARIOS, SERVOS, WMRTrackEnv
 from wmr_gym.model import RobotParams, velocity_to_diamond
 
-INFO_KEYS = {"t", "pose", "reference_pose", "tracking_error", "command", "constraint_value", "velocity",
-             "wheel_torques", "disturbance"}
+INFO_KEYS = {
+    "t",
+    "pose",
+    "reference_pose",
+    "tracking_error",
+    "command",
+    "constraint_value",
+    "velocity",
+    "wheel_torques",
+    "disturbance",
+}
 
 
 def test_registered_with_and_without_import():
     env = gym.make("WMRTrack-v0")
     assert isinstance(env.unwrapped, WMRTrackEnv)
     # Without the import: a fresh interpreter that never imports wmr_gym itself.
-    code = ("import gymnasium as gym; env = gym.make('wmr_gym:WMRTrack-v0', scenario='regulation'); "
-            "print(type(env.unwrapped).__name__, env.unwrapped.scenario.name)")
+    code = (
+        "import gymnasium as gym; env = gym.make('wmr_gym:WMRTrack-v0', scenario='regulation'); "
+        "print(type(env.unwrapped).__name__, env.unwrapped.scenario.name)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.split() == ["WMRTrackEnv", "regulation"]
 
@@ -143,8 +154,14 @@ def test_truncated_at_the_duration():
 
 
 def test_terminated_beyond_the_error_bound_with_a_penalty_for_the_time_left():
-    env = WMRTrackEnv(scenario="regulation", inner_loop="ideal", disturbance="none", initial_pose=(0, 0, 0),
-                      max_tracking_error=0.05, duration=10.0)
+    env = WMRTrackEnv(
+        scenario="regulation",
+        inner_loop="ideal",
+        disturbance="none",
+        initial_pose=(0, 0, 0),
+        max_tracking_error=0.05,
+        duration=10.0,
+    )
     env.reset(seed=0)
     for _ in range(1, 100):
         _, reward, terminated, truncated, info = env.step(np.array([1.0, 1.0], np.float32))
@@ -156,43 +173,49 @@ def test_terminated_beyond_the_error_bound_with_a_penalty_for_the_time_left():
     assert reward < -0.1 * 0.05**2 * left
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"scenario": "mars"}, "scenario='mars' is not known; valid choices: .*circle"),
-    ({"disturbance": "wind"}, "disturbance='wind' is not known; valid choices: .*paper"),
-    ({"disturbance": 3}, "disturbance must be one of"),
-    ({"inner_loop": "pid"}, "inner_loop='pid' is not known; valid choices: .*adrc"),
-    ({"action_mode": "torque"}, "action_mode='torque' is not known"),
-    ({"render_mode": "ascii"}, "render_mode='ascii' is not known"),
-    ({"inner_dt": 0.003}, "inner_dt=0.003 must divide control_dt=0.01"),
-    ({"control_dt": -0.01}, "control_dt must be a finite positive number"),
-    ({"inner_dt": float("nan")}, "inner_dt must be a finite positive number"),
-    ({"preview_dt": 0.015}, "control_dt=0.01 must divide preview_dt=0.015"),
-    ({"preview_dt": 0.001}, "preview_dt=0.001 must be at least control_dt"),
-    ({"preview_steps": 0}, "preview_steps must be a whole number >= 1"),
-    ({"preview_steps": 2.5}, "preview_steps must be a whole number >= 1"),
-    ({"duration": 0}, "duration must be a finite positive number"),
-    ({"initial_pose": (1, 2)}, "initial_pose must be three finite numbers"),
-    ({"initial_pose": (1, 2, np.inf)}, "initial_pose must be three finite numbers"),
-    ({"initial_pose_noise": -1}, "initial_pose_noise must be"),
-    ({"initial_pose_noise": [0.1, 0.2]}, "initial_pose_noise must be three finite numbers .* or one for all"),
-    ({"duration": 0.025}, "duration=0.025 must be a whole number of control steps"),
-    ({"initial_velocity": (1, 2, 3)}, "initial_velocity must be two finite numbers"),
-    ({"robot": {"m": 4}}, "robot must be a wmr_gym.RobotParams"),
-    ({"reward_weights": (0.1, 0.2)}, "reward_weights must be a wmr_gym.CostWeights"),
-    ({"max_tracking_error": 0}, "max_tracking_error must be a finite positive number"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"scenario": "mars"}, "scenario='mars' is not known; valid choices: .*circle"),
+        ({"disturbance": "wind"}, "disturbance='wind' is not known; valid choices: .*paper"),
+        ({"disturbance": 3}, "disturbance must be one of"),
+        ({"inner_loop": "pid"}, "inner_loop='pid' is not known; valid choices: .*adrc"),
+        ({"action_mode": "torque"}, "action_mode='torque' is not known"),
+        ({"render_mode": "ascii"}, "render_mode='ascii' is not known"),
+        ({"inner_dt": 0.003}, "inner_dt=0.003 must divide control_dt=0.01"),
+        ({"control_dt": -0.01}, "control_dt must be a finite positive number"),
+        ({"inner_dt": float("nan")}, "inner_dt must be a finite positive number"),
+        ({"preview_dt": 0.015}, "control_dt=0.01 must divide preview_dt=0.015"),
+        ({"preview_dt": 0.001}, "preview_dt=0.001 must be at least control_dt"),
+        ({"preview_steps": 0}, "preview_steps must be a whole number >= 1"),
+        ({"preview_steps": 2.5}, "preview_steps must be a whole number >= 1"),
+        ({"duration": 0}, "duration must be a finite positive number"),
+        ({"initial_pose": (1, 2)}, "initial_pose must be three finite numbers"),
+        ({"initial_pose": (1, 2, np.inf)}, "initial_pose must be three finite numbers"),
+        ({"initial_pose_noise": -1}, "initial_pose_noise must be"),
+        ({"initial_pose_noise": [0.1, 0.2]}, "initial_pose_noise must be three finite numbers .* or one for all"),
+        ({"duration": 0.025}, "duration=0.025 must be a whole number of control steps"),
+        ({"initial_velocity": (1, 2, 3)}, "initial_velocity must be two finite numbers"),
+        ({"robot": {"m": 4}}, "robot must be a wmr_gym.RobotParams"),
+        ({"reward_weights": (0.1, 0.2)}, "reward_weights must be a wmr_gym.CostWeights"),
+        ({"max_tracking_error": 0}, "max_tracking_error must be a finite positive number"),
+    ],
+)
 def test_bad_arguments_raise_clear_errors(kwargs, match):
     with pytest.raises(ValueError, match=match):
         WMRTrackEnv(**kwargs)
 
 
-@pytest.mark.parametrize("action, match", [
-    (np.array([np.nan, 0.0]), "action must be finite"),
-    (np.array([0.0, np.inf]), "action must be finite"),
-    (np.zeros(3), r"action must have shape \(2,\)"),
-    (np.zeros((2, 2)), r"action must have shape \(2,\)"),
-    (np.zeros((1, 2)), r"action must have shape \(2,\)"),
-])
+@pytest.mark.parametrize(
+    "action, match",
+    [
+        (np.array([np.nan, 0.0]), "action must be finite"),
+        (np.array([0.0, np.inf]), "action must be finite"),
+        (np.zeros(3), r"action must have shape \(2,\)"),
+        (np.zeros((2, 2)), r"action must have shape \(2,\)"),
+        (np.zeros((1, 2)), r"action must have shape \(2,\)"),
+    ],
+)
 def test_bad_actions_raise_clear_errors(action, match):
     env = WMRTrackEnv()
     env.reset(seed=0)
@@ -307,9 +330,13 @@ def test_docstring_example_runs():
 
 # --- the compiled inner loop (wmr_gym.kernel) against plant.advance on floats ---------------------------------
 
-_EVERY_OPTION = dict(robot_randomization={"m": 0.3, "I0": 0.3, "r": 0.1, "d": 0.1, "L": 0.1},
-                     observation_noise=[0.02, 0.02, 0.01, 0.05, 0.05], servo_noise=0.02, action_delay=2,
-                     torque_limit=(4.0, 5.0))
+_EVERY_OPTION = dict(
+    robot_randomization={"m": 0.3, "I0": 0.3, "r": 0.1, "d": 0.1, "L": 0.1},
+    observation_noise=[0.02, 0.02, 0.01, 0.05, 0.05],
+    servo_noise=0.02,
+    action_delay=2,
+    torque_limit=(4.0, 5.0),
+)
 
 
 def _run_backends(monkeypatch, steps, **kwargs):
@@ -351,16 +378,31 @@ def _assert_close(a, b, where):
 @pytest.mark.parametrize("inner_loop", ["adrc", "pi"])
 @pytest.mark.parametrize("disturbance", ["paper", "none", "random"])
 def test_compiled_and_float_physics_agree(monkeypatch, inner_loop, disturbance):
-    fast, slow = _run_backends(monkeypatch, 60, scenario="random", inner_loop=inner_loop, disturbance=disturbance,
-                               duration=0.25, initial_pose_noise=0.2)
+    fast, slow = _run_backends(
+        monkeypatch,
+        60,
+        scenario="random",
+        inner_loop=inner_loop,
+        disturbance=disturbance,
+        duration=0.25,
+        initial_pose_noise=0.2,
+    )
     _assert_close(fast, slow, f"{inner_loop}, {disturbance}")
 
 
 @pytest.mark.parametrize("inner_loop", ["adrc", "pi"])
 def test_compiled_and_float_physics_agree_with_every_option(monkeypatch, inner_loop):
-    fast, slow = _run_backends(monkeypatch, 300, scenario="random", inner_loop=inner_loop, disturbance="random",
-                               duration=1.5, initial_pose_noise=0.2, plant_robot=RobotParams(m=5.0, I0=2.2),
-                               **_EVERY_OPTION)
+    fast, slow = _run_backends(
+        monkeypatch,
+        300,
+        scenario="random",
+        inner_loop=inner_loop,
+        disturbance="random",
+        duration=1.5,
+        initial_pose_noise=0.2,
+        plant_robot=RobotParams(m=5.0, I0=2.2),
+        **_EVERY_OPTION,
+    )
     _assert_close(fast, slow, inner_loop)
     assert any(step[4]["torque_saturated"] for step in fast if len(step) == 5)
 
@@ -410,7 +452,7 @@ def test_command_history_appends_the_last_commands_given() -> None:
     assert layout.field_names()[-2:] == ["s1[-1]", "s2[-1]"]
     a, _ = plain.reset(seed=3)
     b, _ = env.reset(seed=3)
-    np.testing.assert_array_equal(b[:a.size], a)
+    np.testing.assert_array_equal(b[: a.size], a)
     assert not b[layout.commands].any()
     mpc = ADRCMPCPolicy.from_env(env)
     assert np.array_equal(mpc.predict(b)[0], ADRCMPCPolicy.from_env(plain).predict(a)[0])  # it reads its fields
@@ -418,10 +460,10 @@ def test_command_history_appends_the_last_commands_given() -> None:
     for t, action in enumerate(actions):
         a, *_ = plain.step(action)
         b, *_ = env.step(action)
-        np.testing.assert_array_equal(b[:a.size], a)
-        given = np.clip(actions[max(0, t - 2):t + 1], -1, 1)
+        np.testing.assert_array_equal(b[: a.size], a)
+        given = np.clip(actions[max(0, t - 2) : t + 1], -1, 1)
         expected = np.zeros((3, 2), np.float32)
-        expected[3 - len(given):] = given
+        expected[3 - len(given) :] = given
         np.testing.assert_allclose(layout.unpack(b)["commands"], expected, atol=1e-6)
         assert env.observation_space.contains(b)
     b, _ = env.reset(seed=4)

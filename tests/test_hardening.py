@@ -156,8 +156,12 @@ def test_two_processes_repairing_at_once_end_with_one_good_library(pristine, tmp
     for name in names:
         _damage(cache / name, "truncated")
     env = {**os.environ, "WMRTRACK_CACHE_DIR": str(cache), "PYTHONPATH": str(ROOT)}
-    children = [subprocess.Popen([sys.executable, "-c", _POLICY_CHILD], env=env, stdout=subprocess.PIPE,
-                                 stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    children = [
+        subprocess.Popen(
+            [sys.executable, "-c", _POLICY_CHILD], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        for _ in range(2)
+    ]
     runs = []
     for child in children:
         out, err = child.communicate(timeout=300)
@@ -179,14 +183,17 @@ def _tiny_functions():
 
 
 @needs_compiler
-@pytest.mark.parametrize("damage, problem", [
-    ("no record", "has no checksum record"),
-    ("garbled record", "has an unreadable checksum record"),
-    ("record a directory", "has an unreadable checksum record"),
-    ("other size recorded", "bytes where its record says"),
-    ("other checksum recorded", "does not match its recorded SHA-256"),
-    ("library missing", "is missing beside its record"),
-])
+@pytest.mark.parametrize(
+    "damage, problem",
+    [
+        ("no record", "has no checksum record"),
+        ("garbled record", "has an unreadable checksum record"),
+        ("record a directory", "has an unreadable checksum record"),
+        ("other size recorded", "bytes where its record says"),
+        ("other checksum recorded", "does not match its recorded SHA-256"),
+        ("library missing", "is missing beside its record"),
+    ],
+)
 def test_a_library_whose_record_does_not_vouch_for_it_is_rebuilt(monkeypatch, tmp_path, damage, problem) -> None:
     monkeypatch.setenv("WMRTRACK_CACHE_DIR", str(tmp_path))
     (f,), compiled = compile_functions(_tiny_functions(), "hardening_tiny", "c")
@@ -234,8 +241,9 @@ def test_a_library_that_matches_its_record_but_does_not_load_is_rebuilt(tmp_path
         print(json.dumps({"value": float(f(3.0)), "compiled": compiled, "warnings": [str(w.message) for w in caught]}))
     """)
     env = {**os.environ, "WMRTRACK_CACHE_DIR": str(tmp_path), "PYTHONPATH": str(ROOT)}
-    result = subprocess.run([sys.executable, "-c", code, str(tmp_path)], env=env, capture_output=True, text=True,
-                            timeout=120)
+    result = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path)], env=env, capture_output=True, text=True, timeout=120
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     run = json.loads(result.stdout)
     assert run["compiled"] and run["value"] == 10.0
@@ -246,9 +254,15 @@ def test_a_library_that_matches_its_record_but_does_not_load_is_rebuilt(tmp_path
 # --- num_envs ---------------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("num_envs, kwargs", [
-    (10**7, {}), (10**6, {}), (10**6, {"scenario": "random", "duration": 1.0}), (20_000, {"servo_noise": 0.1}),
-])
+@pytest.mark.parametrize(
+    "num_envs, kwargs",
+    [
+        (10**7, {}),
+        (10**6, {}),
+        (10**6, {"scenario": "random", "duration": 1.0}),
+        (20_000, {"servo_noise": 0.1}),
+    ],
+)
 def test_num_envs_beyond_the_memory_ceiling_is_refused_at_once(num_envs, kwargs) -> None:
     import gymnasium as gym
 
@@ -256,13 +270,19 @@ def test_num_envs_beyond_the_memory_ceiling_is_refused_at_once(num_envs, kwargs)
 
     start = time.perf_counter()
     with pytest.raises(ValueError, match=rf"^num_envs={num_envs} .* [\d.]+ GiB .*above the limit of 1 GiB; "):
-        gym.make_vec("WMRTrack-v0", num_envs=num_envs, vectorization_mode="vector_entry_point",
-                     **{"scenario": "circle", **kwargs})
+        gym.make_vec(
+            "WMRTrack-v0",
+            num_envs=num_envs,
+            vectorization_mode="vector_entry_point",
+            **{"scenario": "circle", **kwargs},
+        )
     assert time.perf_counter() - start < 1.0
 
 
-@pytest.mark.parametrize("kwargs", [{}, {"scenario": "random", "duration": 1.0}, {"servo_noise": 0.1},
-                                    {"preview_steps": 300, "action_delay": 4}])
+@pytest.mark.parametrize(
+    "kwargs",
+    [{}, {"scenario": "random", "duration": 1.0}, {"servo_noise": 0.1}, {"preview_steps": 300, "action_delay": 4}],
+)
 def test_the_ceiling_says_how_many_lanes_fit_and_that_many_do(kwargs) -> None:
     """The message's largest num_envs passes the check and one more does not (the check alone: the arithmetic,
     not 1 GiB of arrays)."""
@@ -291,8 +311,11 @@ def test_the_memory_estimate_is_above_what_a_vector_env_allocates() -> None:
     from wmr_gym.vector import WMRTrackVectorEnv, _shares_tables
 
     WMRTrackVectorEnv(num_envs=2, observation_noise=0.01, servo_noise=0.01).reset(seed=0)  # imports, kernels
-    for kwargs in ({}, {"observation_noise": 0.01, "servo_noise": 0.01, "action_delay": 3},
-                   {"scenario": "random", "duration": 0.5}):
+    for kwargs in (
+        {},
+        {"observation_noise": 0.01, "servo_noise": 0.01, "action_delay": 3},
+        {"scenario": "random", "duration": 0.5},
+    ):
         tracemalloc.start()
         try:
             env = WMRTrackVectorEnv(num_envs=100, **kwargs)
@@ -308,8 +331,10 @@ def test_the_memory_estimate_is_above_what_a_vector_env_allocates() -> None:
 # --- parameters: one rule per quantity ---------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("velocity, ok", [((30.0, 0.0), True), ((31.0, 0.0), False), ((0.0, 120.0), True),
-                                          ((0.0, 121.0), False), ((-30.0, -120.0), True)])
+@pytest.mark.parametrize(
+    "velocity, ok",
+    [((30.0, 0.0), True), ((31.0, 0.0), False), ((0.0, 120.0), True), ((0.0, 121.0), False), ((-30.0, -120.0), True)],
+)
 def test_initial_velocity_is_bounded_as_the_observation_space_and_the_termination_are(velocity, ok) -> None:
     """10 (a, b) = (30 m/s, 120 rad/s) for the paper's robot: inside, reset's observation is in the space and
     the first step does not terminate; outside, a ValueError naming initial_velocity and both bounds."""
@@ -329,16 +354,19 @@ def test_initial_velocity_is_bounded_as_the_observation_space_and_the_terminatio
     assert not env.step(np.zeros(2, np.float32))[2]
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"a": 1e38}, r"RobotParams\.a must be a finite positive number \[m/s\] in \[1e-06, 1000000.0\], got 1e\+38"),
-    ({"d": 1e-300}, r"RobotParams\.d must be .* in \[1e-06, 1000000.0\], got 1e-300"),
-    ({"m": 1e7}, r"RobotParams\.m must be .*\[kg\]"),
-    ({"I0": float("inf")}, r"RobotParams\.I0 must be a finite positive number"),
-    ({"L": True}, r"RobotParams\.L must be .*got True"),
-    ({"r": "0.1"}, r"RobotParams\.r must be .*got '0.1'"),
-    ({"a": (3.0,)}, r"RobotParams\.a must be .*got \(3.0,\)"),
-    ({"a": np.array([3.0])}, r"RobotParams\.a must be"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"a": 1e38}, r"RobotParams\.a must be a finite positive number \[m/s\] in \[1e-06, 1000000.0\], got 1e\+38"),
+        ({"d": 1e-300}, r"RobotParams\.d must be .* in \[1e-06, 1000000.0\], got 1e-300"),
+        ({"m": 1e7}, r"RobotParams\.m must be .*\[kg\]"),
+        ({"I0": float("inf")}, r"RobotParams\.I0 must be a finite positive number"),
+        ({"L": True}, r"RobotParams\.L must be .*got True"),
+        ({"r": "0.1"}, r"RobotParams\.r must be .*got '0.1'"),
+        ({"a": (3.0,)}, r"RobotParams\.a must be .*got \(3.0,\)"),
+        ({"a": np.array([3.0])}, r"RobotParams\.a must be"),
+    ],
+)
 def test_robot_params_out_of_range_are_refused_by_field(kwargs, match) -> None:
     from wmr_gym import RobotParams
 
@@ -348,18 +376,21 @@ def test_robot_params_out_of_range_are_refused_by_field(kwargs, match) -> None:
     assert time.perf_counter() - start < 1.0
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"P": ("a", 1)}, r"CostWeights\.P must be two finite numbers \(weights of x_e, y_e\) >= 0, got \('a', 1\)"),
-    ({"P": 1.0}, r"CostWeights\.P must be two finite numbers .*got 1.0"),
-    ({"P": (True, 1)}, r"CostWeights\.P must be two .*got \(True, 1\)"),
-    ({"P": (1e308, 1e308)}, r"CostWeights\.P must be .* in \[0.0, 1000000.0\]"),
-    ({"P": (0.1, -1.0)}, r"CostWeights\.P must be .* in \[0.0, 1000000.0\]"),
-    ({"R": (0.2, 0.4, 0.1)}, r"CostWeights\.R must be two finite numbers"),
-    ({"R": "ab"}, r"CostWeights\.R must be two finite numbers"),
-    ({"R": (0.2, float("nan"))}, r"CostWeights\.R must be two finite numbers"),
-    ({"terminal": True}, r"CostWeights\.terminal must be a finite number >= 0, got True"),
-    ({"terminal": 1e7}, r"CostWeights\.terminal must be at most 1e\+06"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"P": ("a", 1)}, r"CostWeights\.P must be two finite numbers \(weights of x_e, y_e\) >= 0, got \('a', 1\)"),
+        ({"P": 1.0}, r"CostWeights\.P must be two finite numbers .*got 1.0"),
+        ({"P": (True, 1)}, r"CostWeights\.P must be two .*got \(True, 1\)"),
+        ({"P": (1e308, 1e308)}, r"CostWeights\.P must be .* in \[0.0, 1000000.0\]"),
+        ({"P": (0.1, -1.0)}, r"CostWeights\.P must be .* in \[0.0, 1000000.0\]"),
+        ({"R": (0.2, 0.4, 0.1)}, r"CostWeights\.R must be two finite numbers"),
+        ({"R": "ab"}, r"CostWeights\.R must be two finite numbers"),
+        ({"R": (0.2, float("nan"))}, r"CostWeights\.R must be two finite numbers"),
+        ({"terminal": True}, r"CostWeights\.terminal must be a finite number >= 0, got True"),
+        ({"terminal": 1e7}, r"CostWeights\.terminal must be at most 1e\+06"),
+    ],
+)
 def test_cost_weights_out_of_range_are_refused_by_field(kwargs, match) -> None:
     from wmr_gym import CostWeights
 
@@ -378,16 +409,27 @@ def test_the_extreme_parameters_keep_every_derived_bound_a_finite_float32() -> N
     from wmr_gym.env import WMRTrackEnv
 
     heavy = CostWeights(P=(1e6, 1e6), R=(1e6, 1e6), terminal=1e6)
-    corners = [RobotParams(m=1e-6, I0=1e6, d=1e-6, a=1e6, L=1e6, r=1e-6),
-               RobotParams(m=1e-6, I0=1e-6, d=1e-6, a=1e-6, L=1e-6, r=1e-6)]
+    corners = [
+        RobotParams(m=1e-6, I0=1e6, d=1e-6, a=1e6, L=1e6, r=1e-6),
+        RobotParams(m=1e-6, I0=1e-6, d=1e-6, a=1e-6, L=1e-6, r=1e-6),
+    ]
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # numpy's overflow warnings included
         for robot in corners:
             for mode in ("normalized", "velocity"):
                 # The regulation's reference is at rest, so even the slowest robot can follow it.
-                env = WMRTrackEnv(scenario="regulation", robot=robot, reward_weights=heavy, max_tracking_error=1e6,
-                                  control_dt=10.0, inner_dt=1.0, preview_dt=10.0, duration=10.0, action_mode=mode,
-                                  observation_noise=100.0)
+                env = WMRTrackEnv(
+                    scenario="regulation",
+                    robot=robot,
+                    reward_weights=heavy,
+                    max_tracking_error=1e6,
+                    control_dt=10.0,
+                    inner_dt=1.0,
+                    preview_dt=10.0,
+                    duration=10.0,
+                    action_mode=mode,
+                    observation_noise=100.0,
+                )
                 for space in (env.observation_space, env.action_space):
                     assert np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))
                 obs, _ = env.reset(seed=0)
@@ -427,16 +469,20 @@ def _config_with(tmp_path: Path, algo: str, lines: dict[str, str], table: str = 
     return path
 
 
-@pytest.mark.parametrize("algo, key, value, takes", [
-    ("ppo", "learning_rate", '"fast"', "a number or a schedule"),
-    ("ppo", "n_steps", "64.5", "a whole number"),
-    ("ppo", "normalize_advantage", "1", "true or false"),
-    ("ppo", "rollout_buffer_kwargs", "3", "a table"),
-    ("sac", "train_freq", "[1, 2]", r"a whole number or a list \[a whole number, a string\]"),
-    ("sac", "action_noise", "0.1", "a Python ActionNoise object"),
-])
-def test_a_hyperparameter_of_the_wrong_type_is_one_error_line_with_status_2(tmp_path, capsys, algo, key, value,
-                                                                             takes) -> None:
+@pytest.mark.parametrize(
+    "algo, key, value, takes",
+    [
+        ("ppo", "learning_rate", '"fast"', "a number or a schedule"),
+        ("ppo", "n_steps", "64.5", "a whole number"),
+        ("ppo", "normalize_advantage", "1", "true or false"),
+        ("ppo", "rollout_buffer_kwargs", "3", "a table"),
+        ("sac", "train_freq", "[1, 2]", r"a whole number or a list \[a whole number, a string\]"),
+        ("sac", "action_noise", "0.1", "a Python ActionNoise object"),
+    ],
+)
+def test_a_hyperparameter_of_the_wrong_type_is_one_error_line_with_status_2(
+    tmp_path, capsys, algo, key, value, takes
+) -> None:
     pytest.importorskip("stable_baselines3")
     pytest.importorskip("sb3_contrib")
     import re
@@ -445,13 +491,30 @@ def test_a_hyperparameter_of_the_wrong_type_is_one_error_line_with_status_2(tmp_
 
     config = _config_with(tmp_path, algo, {key: value})
     with pytest.raises(SystemExit) as exit_:
-        main(["--algo", algo, "--mode", "command", "--config", str(config), "--out", str(tmp_path / "run"),
-              "--timesteps", "64", "--no-progress", "--no-final-eval"])
+        main(
+            [
+                "--algo",
+                algo,
+                "--mode",
+                "command",
+                "--config",
+                str(config),
+                "--out",
+                str(tmp_path / "run"),
+                "--timesteps",
+                "64",
+                "--no-progress",
+                "--no-final-eval",
+            ]
+        )
     assert exit_.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert "Traceback" not in "\n".join(err)
-    assert re.search(rf"wmr-train: error: config file .*: \[hyperparams\] {key} = .* is not valid for "
-                     rf"{algo.upper()}: it takes {takes}", err[-1]), err[-1]
+    assert re.search(
+        rf"wmr-train: error: config file .*: \[hyperparams\] {key} = .* is not valid for "
+        rf"{algo.upper()}: it takes {takes}",
+        err[-1],
+    ), err[-1]
     assert not (tmp_path / "run").exists()  # refused before anything was built
 
 
@@ -463,13 +526,31 @@ def test_a_value_sb3_refuses_is_one_error_line_with_status_2(tmp_path, capsys) -
 
     config = _config_with(tmp_path, "ppo", {"batch_size": "1", "n_steps": "16"})
     with pytest.raises(SystemExit) as exit_:
-        main(["--algo", "ppo", "--mode", "command", "--config", str(config), "--out", str(tmp_path / "run"),
-              "--timesteps", "64", "--n-envs", "1", "--no-progress", "--no-final-eval"])
+        main(
+            [
+                "--algo",
+                "ppo",
+                "--mode",
+                "command",
+                "--config",
+                str(config),
+                "--out",
+                str(tmp_path / "run"),
+                "--timesteps",
+                "64",
+                "--n-envs",
+                "1",
+                "--no-progress",
+                "--no-final-eval",
+            ]
+        )
     assert exit_.value.code == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err
-    assert "error: PPO refused the run's [hyperparams] or [policy_kwargs]: `batch_size` must be greater than 1" \
+    assert (
+        "error: PPO refused the run's [hyperparams] or [policy_kwargs]: `batch_size` must be greater than 1"
         in err.strip().splitlines()[-1]
+    )
 
 
 def _train_error(tmp_path: Path, capsys: pytest.CaptureFixture, algo: str, config: Path) -> str:
@@ -478,8 +559,22 @@ def _train_error(tmp_path: Path, capsys: pytest.CaptureFixture, algo: str, confi
     from agents.train import main
 
     with pytest.raises(SystemExit) as exit_:
-        main(["--algo", algo, "--mode", "command", "--config", str(config), "--out", str(tmp_path / "run"),
-              "--timesteps", "64", "--no-progress", "--no-final-eval"])
+        main(
+            [
+                "--algo",
+                algo,
+                "--mode",
+                "command",
+                "--config",
+                str(config),
+                "--out",
+                str(tmp_path / "run"),
+                "--timesteps",
+                "64",
+                "--no-progress",
+                "--no-final-eval",
+            ]
+        )
     assert exit_.value.code == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err and not (tmp_path / "run").exists()
@@ -488,29 +583,45 @@ def _train_error(tmp_path: Path, capsys: pytest.CaptureFixture, algo: str, confi
     return line
 
 
-@pytest.mark.parametrize("algo, key, value, takes", [
-    ("ppo", "net_arch", "3", r"a list of layer sizes \(whole numbers >= 1, e.g. \[64, 64\]\) or a table "
-                             r"\{pi = \[...\], vf = \[...\]\}"),
-    ("ppo", "net_arch", "[64, 0]", "a list of layer sizes"),
-    ("ppo", "net_arch", "{ pi = [64], qf = [64] }",
-     r"a list of layer sizes .* or a table \{pi = \[...\], vf = \[...\]\}"),
-    ("sac", "net_arch", "{ pi = [64] }", r"a list of layer sizes .* or a table \{pi = \[...\], qf = \[...\]\}"),
-    ("ppo", "log_std_init", "nan", "a finite number"),
-    ("ppo", "log_std_init", '"big"', "a finite number"),
-    ("ppo", "ortho_init", "1", "true or false"),
-    ("ppo", "activation_fn", '"swish"', r"one of \['tanh', 'relu', 'elu', 'leaky_relu'\]"),
-    ("sac", "n_critics", "0", "a whole number >= 1"),
-    ("ppo", "optimizer_kwargs", "3", "a table"),
-    ("ppo", "optimizer_class", '"Adam"', r"a Python class \(not in a config file\)"),
-])
-def test_a_policy_kwarg_of_the_wrong_kind_is_one_error_line_with_status_2(tmp_path, capsys, algo, key, value,
-                                                                          takes) -> None:
+@pytest.mark.parametrize(
+    "algo, key, value, takes",
+    [
+        (
+            "ppo",
+            "net_arch",
+            "3",
+            r"a list of layer sizes \(whole numbers >= 1, e.g. \[64, 64\]\) or a table "
+            r"\{pi = \[...\], vf = \[...\]\}",
+        ),
+        ("ppo", "net_arch", "[64, 0]", "a list of layer sizes"),
+        (
+            "ppo",
+            "net_arch",
+            "{ pi = [64], qf = [64] }",
+            r"a list of layer sizes .* or a table \{pi = \[...\], vf = \[...\]\}",
+        ),
+        ("sac", "net_arch", "{ pi = [64] }", r"a list of layer sizes .* or a table \{pi = \[...\], qf = \[...\]\}"),
+        ("ppo", "log_std_init", "nan", "a finite number"),
+        ("ppo", "log_std_init", '"big"', "a finite number"),
+        ("ppo", "ortho_init", "1", "true or false"),
+        ("ppo", "activation_fn", '"swish"', r"one of \['tanh', 'relu', 'elu', 'leaky_relu'\]"),
+        ("sac", "n_critics", "0", "a whole number >= 1"),
+        ("ppo", "optimizer_kwargs", "3", "a table"),
+        ("ppo", "optimizer_class", '"Adam"', r"a Python class \(not in a config file\)"),
+    ],
+)
+def test_a_policy_kwarg_of_the_wrong_kind_is_one_error_line_with_status_2(
+    tmp_path, capsys, algo, key, value, takes
+) -> None:
     pytest.importorskip("stable_baselines3")
     import re
 
     line = _train_error(tmp_path, capsys, algo, _config_with(tmp_path, algo, {key: value}, "policy_kwargs"))
-    assert re.fullmatch(rf"wmr-train: error: config file '[^']*': \[policy_kwargs\] {key} = .* is not valid for "
-                        rf"{algo.upper()}'s MlpPolicy: it takes {takes}.*", line), line
+    assert re.fullmatch(
+        rf"wmr-train: error: config file '[^']*': \[policy_kwargs\] {key} = .* is not valid for "
+        rf"{algo.upper()}'s MlpPolicy: it takes {takes}.*",
+        line,
+    ), line
 
 
 def test_the_config_file_is_named_once_and_the_top_level_keys_include_distill(tmp_path, capsys) -> None:
@@ -518,14 +629,19 @@ def test_the_config_file_is_named_once_and_the_top_level_keys_include_distill(tm
     file = tmp_path / "bad.toml"
     file.write_text('algo = "ppo"\nmode = "command"\n[distil]\nrounds = 2\n')
     line = _train_error(tmp_path, capsys, "ppo", file)
-    assert line == (f"wmr-train: error: config file {str(file)!r} has unknown top-level key(s) ['distil']; valid: "
-                    "algo, mode, [run], [env], [hyperparams], [policy_kwargs], [distill] (--algo bc or dagger)")
+    assert line == (
+        f"wmr-train: error: config file {str(file)!r} has unknown top-level key(s) ['distil']; valid: "
+        "algo, mode, [run], [env], [hyperparams], [policy_kwargs], [distill] (--algo bc or dagger)"
+    )
     file.write_text('algo = "ppo"\nmode = "command"\npolicy_kwargs = 3\n')
-    assert _train_error(tmp_path, capsys, "ppo", file) == \
-        f"wmr-train: error: config file {str(file)!r}: [policy_kwargs] must be a table, got 3"
+    assert (
+        _train_error(tmp_path, capsys, "ppo", file)
+        == f"wmr-train: error: config file {str(file)!r}: [policy_kwargs] must be a table, got 3"
+    )
     file.write_text('algo = "ppo"\nmode = "command"\n[run]\nn_env = 4\n')
     assert _train_error(tmp_path, capsys, "ppo", file).startswith(
-        f"wmr-train: error: config file {str(file)!r}: [run] has unknown key(s) ['n_env']; valid keys: ")
+        f"wmr-train: error: config file {str(file)!r}: [run] has unknown key(s) ['n_env']; valid keys: "
+    )
 
 
 def test_train_freq_as_a_toml_list_reaches_sb3_as_its_tuple() -> None:
@@ -547,16 +663,20 @@ def shipped_seed() -> Path:
     return seeds[0].parent
 
 
-@pytest.mark.parametrize("damage, file, says", [
-    ("config not json", "config.json", "is not a readable run configuration (JSONDecodeError"),
-    ("config a list", "config.json", "holds a JSON list, not a run configuration"),
-    ("config without run", "config.json", "lacks run: not a run configuration"),
-    ("config of an unknown algo", "config.json", "algo='dqn' is not known"),
-    ("model truncated", "model.zip", "cannot be loaded as a PPO model"),
-    ("statistics truncated", "vecnormalize.pkl", "is not readable VecNormalize statistics"),
-])
-def test_a_saved_family_with_an_unreadable_file_is_named_through_the_command_line(tmp_path, capsys, shipped_seed,
-                                                                                   damage, file, says) -> None:
+@pytest.mark.parametrize(
+    "damage, file, says",
+    [
+        ("config not json", "config.json", "is not a readable run configuration (JSONDecodeError"),
+        ("config a list", "config.json", "holds a JSON list, not a run configuration"),
+        ("config without run", "config.json", "lacks run: not a run configuration"),
+        ("config of an unknown algo", "config.json", "algo='dqn' is not known"),
+        ("model truncated", "model.zip", "cannot be loaded as a PPO model"),
+        ("statistics truncated", "vecnormalize.pkl", "is not readable VecNormalize statistics"),
+    ],
+)
+def test_a_saved_family_with_an_unreadable_file_is_named_through_the_command_line(
+    tmp_path, capsys, shipped_seed, damage, file, says
+) -> None:
     from agents.benchmark import main
 
     family = tmp_path / "family"
@@ -576,8 +696,19 @@ def test_a_saved_family_with_an_unreadable_file_is_named_through_the_command_lin
     else:
         target.write_bytes(target.read_bytes()[:100])
     with pytest.raises(SystemExit) as exit_:
-        main(["--policy", str(family), "--suite", "tiny", "--backend", "serial", "--no-figures",
-              "--out", str(tmp_path / "out")])
+        main(
+            [
+                "--policy",
+                str(family),
+                "--suite",
+                "tiny",
+                "--backend",
+                "serial",
+                "--no-figures",
+                "--out",
+                str(tmp_path / "out"),
+            ]
+        )
     assert exit_.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("wmr-benchmark: error: argument --policy: ")
@@ -589,8 +720,11 @@ def test_a_saved_family_with_an_unreadable_file_is_named_through_the_command_lin
 
 def _rows(costs: dict[str, list[float]]) -> list[dict]:
     """Episode rows of one scenario, one run per family, seed k costing ``costs[policy][k]``."""
-    return [{"policy": p, "family": p, "run": "0", "scenario": "random", "seed": k, "return": -c}
-            for p, cs in costs.items() for k, c in enumerate(cs)]
+    return [
+        {"policy": p, "family": p, "run": "0", "scenario": "random", "seed": k, "return": -c}
+        for p, cs in costs.items()
+        for k, c in enumerate(cs)
+    ]
 
 
 def test_the_share_above_1_counts_only_the_episodes_with_a_score() -> None:
@@ -635,24 +769,53 @@ def test_a_model_card_of_a_group_without_a_score_says_why() -> None:
     add_scores(rows)
     table, _ = group_statistics(rows, {"random": ["random"]}, reps=50)
     text = model_card_scores("agent", table, rows)
-    assert "| random | 1 x 0 (+2 without a score) | " + " | ".join([NO_SCORE] * 3) + \
-        " | n/a: no episode with a score | 1.5000 |" in text, text
+    assert (
+        "| random | 1 x 0 (+2 without a score) | "
+        + " | ".join([NO_SCORE] * 3)
+        + " | n/a: no episode with a score | 1.5000 |"
+        in text
+    ), text
     # As agents.report reads statistics.csv and benchmark-episodes.csv back: NaN for every missing number.
     nan = float("nan")
-    statistics = [{"group": "random", "policy": "agent", "runs": 1, "episodes": 0, "iqm": nan, "ci_low": nan,
-                   "ci_high": nan, "p_improvement": nan, "p_improvement_low": nan, "p_improvement_high": nan,
-                   "share_better": nan, "cost_ratio_iqm": nan}]
+    statistics = [
+        {
+            "group": "random",
+            "policy": "agent",
+            "runs": 1,
+            "episodes": 0,
+            "iqm": nan,
+            "ci_low": nan,
+            "ci_high": nan,
+            "p_improvement": nan,
+            "p_improvement_low": nan,
+            "p_improvement_high": nan,
+            "share_better": nan,
+            "cost_ratio_iqm": nan,
+        }
+    ]
     episodes = [{"family": "agent", "scenario": "random", "cost_ratio": nan}]
     text = model_card_scores("agent", statistics, episodes)
-    assert "| random | 1 x 0 | " + " | ".join([NO_SCORE] * 3) + " | n/a: no episode with a score | " \
-        "n/a: adrc-mpc's cost is 0 on every episode |" in text, text
+    assert (
+        "| random | 1 x 0 | " + " | ".join([NO_SCORE] * 3) + " | n/a: no episode with a score | "
+        "n/a: adrc-mpc's cost is 0 on every episode |" in text
+    ), text
     assert "n/a: no episode |" in model_card_scores("agent", statistics, [])
     # A score, but ADRC+MPC's cost is 0 on the episode: no cost ratio.
-    statistics[0].update(episodes=1, iqm=0.5, ci_low=0.5, ci_high=0.5, p_improvement=1.0, p_improvement_low=1.0,
-                         p_improvement_high=1.0, share_better=0.0)
+    statistics[0].update(
+        episodes=1,
+        iqm=0.5,
+        ci_low=0.5,
+        ci_high=0.5,
+        p_improvement=1.0,
+        p_improvement_low=1.0,
+        p_improvement_high=1.0,
+        share_better=0.0,
+    )
     text = model_card_scores("agent", statistics, episodes)
-    assert "| random | 1 x 1 | 0.500000 | 1.00 | 0 % | n/a: adrc-mpc's cost is 0 on an episode | " \
-        "n/a: adrc-mpc's cost is 0 on every episode |" in text, text
+    assert (
+        "| random | 1 x 1 | 0.500000 | 1.00 | 0 % | n/a: adrc-mpc's cost is 0 on an episode | "
+        "n/a: adrc-mpc's cost is 0 on every episode |" in text
+    ), text
     for case in (statistics, table):
         assert "nan" not in model_card_scores("agent", case, episodes + rows).lower()
 
@@ -666,8 +829,21 @@ def test_the_benchmark_on_a_cut_episode_prints_no_bare_nan(tmp_path, capsys) -> 
     from agents.benchmark import main
     from agents.statistics import NO_SCORE
 
-    main(["--policy", "terminal", "--suite", "tiny", "--duration", "0.5", "--backend", "serial", "--no-figures",
-          "--out", str(tmp_path)])
+    main(
+        [
+            "--policy",
+            "terminal",
+            "--suite",
+            "tiny",
+            "--duration",
+            "0.5",
+            "--backend",
+            "serial",
+            "--no-figures",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     out = capsys.readouterr().out
     assert NO_SCORE in out
     cells = [c.strip() for line in out.splitlines() if line.startswith("|") for c in line.strip("|").split("|")]
@@ -686,15 +862,38 @@ def test_robustness_statistics_of_unscored_episodes_say_why(tmp_path) -> None:
     from agents.statistics import NO_SCORE
 
     def job(variant, item, env_kwargs):
-        return [{"policy": variant.label, "scenario": item.label, "seed": seed, "cost": 1.0, "terminated": False,
-                 "steps": 10, "rmse_x_e": 0.1, "rmse_y_e": 0.2, "rmse_theta_e": 0.3, "max_constraint_value": 0.5,
-                 "fallbacks": 0, "peak_wheel_torque": 5.0, "saturated_steps": 0, "wall_s": 0.0}
-                for seed in item.seeds]
+        return [
+            {
+                "policy": variant.label,
+                "scenario": item.label,
+                "seed": seed,
+                "cost": 1.0,
+                "terminated": False,
+                "steps": 10,
+                "rmse_x_e": 0.1,
+                "rmse_y_e": 0.2,
+                "rmse_theta_e": 0.3,
+                "max_constraint_value": 0.5,
+                "fallbacks": 0,
+                "peak_wheel_torque": 5.0,
+                "saturated_steps": 0,
+                "wall_s": 0.0,
+            }
+            for seed in item.seeds
+        ]
 
     conditions = make_conditions(mass=(0.0, 0.25), pose_noise=(), delay=(), torque_limit=(), realistic=False)
-    run_robustness([PolicyVariant("terminal", "terminal")], tmp_path, conditions,
-                   make_suite(random_seeds=(7,), duration=1.0), backend="serial", runner=job, pi_servo=False,
-                   figures=False, reps=50)
+    run_robustness(
+        [PolicyVariant("terminal", "terminal")],
+        tmp_path,
+        conditions,
+        make_suite(random_seeds=(7,), duration=1.0),
+        backend="serial",
+        runner=job,
+        pi_servo=False,
+        figures=False,
+        reps=50,
+    )
     text = (tmp_path / "robustness-statistics.md").read_text()
     assert "nan" not in text.lower()
     rows = [line for line in text.splitlines() if line.startswith("| ") and "---" not in line][1:]

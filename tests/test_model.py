@@ -46,12 +46,15 @@ def test_robot_params_take_numpy_scalars():
     assert RobotParams(m=np.float32(4.0), a=np.int64(3)).b == 12.0
 
 
-@pytest.mark.parametrize("make, match", [
-    (lambda: __import__("wmr_gym").ADRCGains(delta=0.0), "ADRCGains.delta must be a finite positive number"),
-    (lambda: __import__("wmr_gym").ADRCGains(sigma=1.5), r"ADRCGains.sigma must be in \(0, 1\]"),
-    (lambda: __import__("wmr_gym").ADRCGains(k_tau=(20.0,)), "ADRCGains.k_tau must be two gains"),
-    (lambda: __import__("wmr_gym").PIGains(ki=(1.0, -1.0)), r"PIGains.ki\[1\] must be a finite positive number"),
-])
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda: __import__("wmr_gym").ADRCGains(delta=0.0), "ADRCGains.delta must be a finite positive number"),
+        (lambda: __import__("wmr_gym").ADRCGains(sigma=1.5), r"ADRCGains.sigma must be in \(0, 1\]"),
+        (lambda: __import__("wmr_gym").ADRCGains(k_tau=(20.0,)), "ADRCGains.k_tau must be two gains"),
+        (lambda: __import__("wmr_gym").PIGains(ki=(1.0, -1.0)), r"PIGains.ki\[1\] must be a finite positive number"),
+    ],
+)
 def test_servo_gains_reject_nonsense(make, match):
     with pytest.raises(ValueError, match=match):
         make()
@@ -84,8 +87,7 @@ def test_projection_onto_the_diamond_is_the_nearest_point(v, w):
         assert (pv, pw) == (v, w)
     # No point of the diamond's boundary is nearer (dense sample of the four edges).
     t = np.linspace(0, 1, 2001)
-    edge = np.concatenate([np.stack([sv * ROBOT.a * (1 - t), sw * ROBOT.b * t], 1)
-                           for sv in (-1, 1) for sw in (-1, 1)])
+    edge = np.concatenate([np.stack([sv * ROBOT.a * (1 - t), sw * ROBOT.b * t], 1) for sv in (-1, 1) for sw in (-1, 1)])
     best = np.min(np.hypot(edge[:, 0] - v, edge[:, 1] - w))
     assert math.hypot(pv - v, pw - w) <= best + 1e-6
 
@@ -104,9 +106,19 @@ def test_tracking_error_by_hand():
     assert tracking_error(3.0, -2.0, math.pi, 0.0, 0.0, math.pi / 4, np)[:2] == pytest.approx((3.0, -2.0))
 
 
-@pytest.mark.parametrize("angle, wrapped", [(math.pi, math.pi), (-math.pi, math.pi), (3 * math.pi / 2, -math.pi / 2),
-                                            (-3 * math.pi / 2, math.pi / 2), (7.0, 7.0 - 2 * math.pi), (0.0, 0.0),
-                                            (math.pi + 1e-9, -math.pi + 1e-9), (-math.pi - 1e-9, math.pi - 1e-9)])
+@pytest.mark.parametrize(
+    "angle, wrapped",
+    [
+        (math.pi, math.pi),
+        (-math.pi, math.pi),
+        (3 * math.pi / 2, -math.pi / 2),
+        (-3 * math.pi / 2, math.pi / 2),
+        (7.0, 7.0 - 2 * math.pi),
+        (0.0, 0.0),
+        (math.pi + 1e-9, -math.pi + 1e-9),
+        (-math.pi - 1e-9, math.pi - 1e-9),
+    ],
+)
 def test_heading_error_wraps_to_minus_pi_pi(angle, wrapped):
     assert wrap_angle(angle) == pytest.approx(wrapped, abs=1e-12)
     assert wrap_angle_scalar(angle) == pytest.approx(wrapped, abs=1e-12)
@@ -158,8 +170,9 @@ def test_fal_and_its_inlined_copies_agree_with_the_papers_two_branches(e, sigma,
 
     branch = e / delta ** (1 - sigma) if abs(e) <= delta else abs(e) ** sigma * math.copysign(1.0, e)
     assert fal(e, sigma, delta, SCALAR_OPS) == pytest.approx(branch, rel=1e-12, abs=1e-15)
-    assert NonlinearStateErrorFeedback(2.0, 0.5, sigma, delta, SCALAR_OPS)(e, 0.0, 0.0) == \
-        pytest.approx(2.0 * branch, rel=1e-12, abs=1e-15)
+    assert NonlinearStateErrorFeedback(2.0, 0.5, sigma, delta, SCALAR_OPS)(e, 0.0, 0.0) == pytest.approx(
+        2.0 * branch, rel=1e-12, abs=1e-15
+    )
     eso = ExtendedStateObserver(30.0, 255.0, 0.25, sigma, delta, SCALAR_OPS)
     eso.z1 = e
     eso.update(0.0, 0.0, 1e-3)
@@ -179,11 +192,18 @@ from wmr_gym.disturbances import (  # noqa: E402
 )
 
 
-@pytest.mark.parametrize("spec, match", [
-    (["paper"], "disturbance must be one of"), ({"paper": 1}, "disturbance must be one of"),
-    (3, "disturbance must be one of"), (True, "disturbance must be one of"), (None, "disturbance must be one of"),
-    (PaperDisturbance, "disturbance must be one of"), ("Paper", "disturbance='Paper' is not known; valid choices"),
-])
+@pytest.mark.parametrize(
+    "spec, match",
+    [
+        (["paper"], "disturbance must be one of"),
+        ({"paper": 1}, "disturbance must be one of"),
+        (3, "disturbance must be one of"),
+        (True, "disturbance must be one of"),
+        (None, "disturbance must be one of"),
+        (PaperDisturbance, "disturbance must be one of"),
+        ("Paper", "disturbance='Paper' is not known; valid choices"),
+    ],
+)
 def test_make_disturbance_refuses_anything_but_a_name_or_a_disturbance(spec, match):
     with pytest.raises(ValueError, match=match):
         make_disturbance(spec)
@@ -203,8 +223,9 @@ def test_disturbances_pickle_into_the_same_forces(name):
     assert type(clone) is type(disturbance) and repr(clone) == repr(disturbance)
     assert np.array_equal(clone.sample_parameters(np.random.default_rng(3)), params)
     for t in (0.0, 5.0, 12.0):
-        assert clone.force(t, 0.3, 1.0, 0.5, params, SCALAR_OPS) == disturbance.force(t, 0.3, 1.0, 0.5, params,
-                                                                                          SCALAR_OPS)
+        assert clone.force(t, 0.3, 1.0, 0.5, params, SCALAR_OPS) == disturbance.force(
+            t, 0.3, 1.0, 0.5, params, SCALAR_OPS
+        )
     assert repr(RandomDisturbance(0.5)) == "RandomDisturbance(scale=0.5)"
     assert isinstance(make_disturbance(NoDisturbance()), NoDisturbance)
 

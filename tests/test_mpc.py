@@ -22,8 +22,9 @@ ROBOT = RobotParams()
 LAYOUT = ObservationLayout(preview_steps=30, preview_dt=0.1)
 
 
-def observation(x_e: float, y_e: float, theta_e: float, v_r: float, w_r: float,
-                layout: ObservationLayout = LAYOUT) -> np.ndarray:
+def observation(
+    x_e: float, y_e: float, theta_e: float, v_r: float, w_r: float, layout: ObservationLayout = LAYOUT
+) -> np.ndarray:
     obs = np.zeros(layout.size, dtype=np.float32)
     obs[:8] = (x_e, y_e, math.sin(theta_e), math.cos(theta_e), v_r, w_r, v_r, w_r)
     obs[layout.preview] = np.tile((v_r, w_r), layout.preview_steps)
@@ -232,7 +233,7 @@ def test_batched_predict_equals_per_env_predict(solver: str) -> None:
         actions, _ = batch_policy.predict(obs, episode_start=starts)
         assert actions.shape == (2, 2) and actions.dtype == np.float32
         for i, policy in enumerate(singles):
-            single, _ = policy.predict(obs[i], episode_start=starts[i:i + 1])
+            single, _ = policy.predict(obs[i], episode_start=starts[i : i + 1])
             assert single.shape == (2,)
             np.testing.assert_allclose(actions[i], single, atol=1e-7)
             assert batch_policy.last_stats[i].iterations == policy.last_stats[0].iterations
@@ -259,14 +260,15 @@ def test_mapped_batch_equals_per_env_predict(solver: str) -> None:
         actions, _ = mapped.predict(obs, episode_start=starts)
         assert actions.shape == (3, 2) and actions.dtype == np.float32
         for i, policy in enumerate(singles):
-            single, _ = policy.predict(obs[i], episode_start=starts[i:i + 1])
+            single, _ = policy.predict(obs[i], episode_start=starts[i : i + 1])
             np.testing.assert_allclose(actions[i], single, atol=1e-7)
             st, ref = mapped.last_stats[i], policy.last_stats[0]
             assert st.cold_start == ref.cold_start == bool(starts[i])
             if solver == "rti":
                 assert (st.fallback, st.iterations, st.status) == (ref.fallback, ref.iterations, ref.status)
-                np.testing.assert_allclose((st.qp_primal, st.qp_dual, st.step), (ref.qp_primal, ref.qp_dual, ref.step),
-                                           rtol=1e-6, atol=1e-10)
+                np.testing.assert_allclose(
+                    (st.qp_primal, st.qp_dual, st.step), (ref.qp_primal, ref.qp_dual, ref.step), rtol=1e-6, atol=1e-10
+                )
             else:
                 assert st.fallback == ref.fallback and st.iterations == -1 and st.status == "mapped"
             assert st.cost == pytest.approx(ref.cost, abs=1e-9)
@@ -286,8 +288,9 @@ def test_mapped_batch_equals_per_env_predict(solver: str) -> None:
 @pytest.mark.parametrize("solver", ["rti", "sqp"])
 def test_mapped_batch_falls_back_per_env(solver: str) -> None:
     """In one mapped call an infeasible hard problem falls back to (28) while its neighbour keeps its plan."""
-    config = MPCConfig(terminal_constraint="hard", epsilon=1e-3, cold_max_iter=20, max_iter=20, batch="map",
-                       solver=solver)
+    config = MPCConfig(
+        terminal_constraint="hard", epsilon=1e-3, cold_max_iter=20, max_iter=20, batch="map", solver=solver
+    )
     policy = ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config=config)
     obs = np.stack([observation(9.0, 0.0, 0.0, 1.0, 0.0), observation(0.0, 0.0, 0.0, 1.0, 0.75)])
     actions, _ = policy.predict(obs)
@@ -314,8 +317,9 @@ def test_evaluate_policy_runs_unchanged() -> None:
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    vec_env = make_vec_env("WMRTrack-v0", n_envs=2, vec_env_cls=DummyVecEnv,
-                           env_kwargs={"scenario": "circle", "duration": 0.2})
+    vec_env = make_vec_env(
+        "WMRTrack-v0", n_envs=2, vec_env_cls=DummyVecEnv, env_kwargs={"scenario": "circle", "duration": 0.2}
+    )
     policy = ADRCMPCPolicy.from_env(vec_env.envs[0])
     mean, std = evaluate_policy(policy, vec_env, n_eval_episodes=4)
     assert math.isfinite(mean) and math.isfinite(std)
@@ -341,27 +345,30 @@ def test_short_closed_loop_stays_in_the_diamond() -> None:
 # --- bad inputs --------------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"solver": "osqp"}, "solver='osqp'.*valid choices"),
-    ({"horizon_steps": 0}, "horizon_steps"),
-    ({"horizon_dt": -0.1}, "horizon_dt"),
-    ({"terminal_constraint": "maybe"}, "terminal_constraint.*valid choices"),
-    ({"max_iter": 0}, "max_iter"),
-    ({"time_budget": 0.0}, "time_budget"),
-    ({"qpsol": "osqp"}, "qpsol='osqp'.*valid choices"),
-    ({"batch": "vector"}, "batch='vector'.*valid choices"),
-    ({"batch_threads": 0}, "batch_threads"),
-    ({"tol": True}, "MPCConfig.tol"),
-    ({"horizon_steps": True}, "MPCConfig.horizon_steps"),
-    ({"horizon_steps": 30.0}, "MPCConfig.horizon_steps"),
-    ({"horizon_dt": "0.1"}, "MPCConfig.horizon_dt"),
-    ({"max_iter": False}, "MPCConfig.max_iter"),
-    ({"k1": complex(1, 1)}, "MPCConfig.k1"),
-    ({"slack_weight": float("nan")}, "MPCConfig.slack_weight"),
-    ({"codegen": "yes"}, "codegen='yes'.*valid choices"),
-    ({"solver": ["rti"]}, "MPCConfig.solver"),
-    ({"qp_tol": -1.0}, "MPCConfig.qp_tol"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"solver": "osqp"}, "solver='osqp'.*valid choices"),
+        ({"horizon_steps": 0}, "horizon_steps"),
+        ({"horizon_dt": -0.1}, "horizon_dt"),
+        ({"terminal_constraint": "maybe"}, "terminal_constraint.*valid choices"),
+        ({"max_iter": 0}, "max_iter"),
+        ({"time_budget": 0.0}, "time_budget"),
+        ({"qpsol": "osqp"}, "qpsol='osqp'.*valid choices"),
+        ({"batch": "vector"}, "batch='vector'.*valid choices"),
+        ({"batch_threads": 0}, "batch_threads"),
+        ({"tol": True}, "MPCConfig.tol"),
+        ({"horizon_steps": True}, "MPCConfig.horizon_steps"),
+        ({"horizon_steps": 30.0}, "MPCConfig.horizon_steps"),
+        ({"horizon_dt": "0.1"}, "MPCConfig.horizon_dt"),
+        ({"max_iter": False}, "MPCConfig.max_iter"),
+        ({"k1": complex(1, 1)}, "MPCConfig.k1"),
+        ({"slack_weight": float("nan")}, "MPCConfig.slack_weight"),
+        ({"codegen": "yes"}, "codegen='yes'.*valid choices"),
+        ({"solver": ["rti"]}, "MPCConfig.solver"),
+        ({"qp_tol": -1.0}, "MPCConfig.qp_tol"),
+    ],
+)
 def test_bad_config(kwargs: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         MPCConfig(**kwargs)

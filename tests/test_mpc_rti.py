@@ -57,13 +57,25 @@ def gauss_newton_sqpmethod(policy: ADRCMPCPolicy) -> ca.Function:
     lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", pb.layout.ng)
     j_r = ca.jacobian(pb.residuals, pb.w)
     hessian = lam_f * (2 * ca.mtimes(j_r.T, j_r) + ca.hessian(pb.exact_quadratic, pb.w)[0])
-    hess_lag = ca.Function("nlp_hess_l", [pb.w, pb.p, lam_f, lam_g], [hessian],
-                           ["x", "p", "lam_f", "lam_g"], ["hess"])
+    hess_lag = ca.Function("nlp_hess_l", [pb.w, pb.p, lam_f, lam_g], [hessian], ["x", "p", "lam_f", "lam_g"], ["hess"])
     qp_opts = {**pb.layout.hpipm_structure(), "hpipm": {"mode": "robust", "res_g_max": 1e-10}, "error_on_fail": False}
-    return ca.nlpsol("gn_sqp", "sqpmethod", pb.nlp, {
-        "qpsol": "hpipm", "qpsol_options": qp_opts, "hess_lag": hess_lag, "max_iter": 1, "max_iter_ls": 0,
-        "print_header": False, "print_iteration": False, "print_status": False, "print_time": False,
-        "error_on_fail": False})
+    return ca.nlpsol(
+        "gn_sqp",
+        "sqpmethod",
+        pb.nlp,
+        {
+            "qpsol": "hpipm",
+            "qpsol_options": qp_opts,
+            "hess_lag": hess_lag,
+            "max_iter": 1,
+            "max_iter_ls": 0,
+            "print_header": False,
+            "print_iteration": False,
+            "print_status": False,
+            "print_time": False,
+            "error_on_fail": False,
+        },
+    )
 
 
 @pytest.fixture(scope="module")
@@ -104,8 +116,11 @@ def test_converged_mode_equals_ipopt() -> None:
     1e-10), cold and after a warm shift."""
     converged = ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config=MPCConfig.converged())
     ipopt = ADRCMPCPolicy(ROBOT, LAYOUT, 0.01, config=MPCConfig(solver="ipopt", tol=1e-10))
-    for obs in (observation(0.5, -0.3, 0.2, 1.0, 0.5), observation(0.45, -0.25, 0.18, 1.0, 0.5),
-                observation(1.5, 2.0, -0.4, 0.8, -0.2)):
+    for obs in (
+        observation(0.5, -0.3, 0.2, 1.0, 0.5),
+        observation(0.45, -0.25, 0.18, 1.0, 0.5),
+        observation(1.5, 2.0, -0.4, 0.8, -0.2),
+    ):
         a_rti, _ = converged.predict(obs)
         a_ipopt, _ = ipopt.predict(obs)
         st, ref = converged.last_stats[0], ipopt.last_stats[0]
@@ -204,8 +219,7 @@ def test_direct_qp_mapped_batch_equals_per_env(threads: int) -> None:
     assert mapped.fallbacks == 0
 
 
-def test_direct_qp_that_cannot_be_built_falls_back_to_conic_and_says_so_once(monkeypatch, rti: ADRCMPCPolicy
-                                                                              ) -> None:
+def test_direct_qp_that_cannot_be_built_falls_back_to_conic_and_says_so_once(monkeypatch, rti: ADRCMPCPolicy) -> None:
     import warnings
 
     import baselines.hpipm_qp as hpipm_qp
@@ -238,11 +252,14 @@ def test_direct_qp_policy_pickles_and_rebuilds_it() -> None:
     np.testing.assert_array_equal(clone.predict(obs)[0], policy.predict(obs)[0])
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"qp_interface": "fast"}, r"qp_interface='fast'.*valid choices: \['auto', 'direct', 'conic'\]"),
-    ({"qp_interface": "direct", "qpsol": "qrqp"}, "qp_interface='direct'.*qpsol"),
-    ({"qp_interface": "direct", "codegen": "vm"}, "qp_interface='direct'.*codegen='vm'"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"qp_interface": "fast"}, r"qp_interface='fast'.*valid choices: \['auto', 'direct', 'conic'\]"),
+        ({"qp_interface": "direct", "qpsol": "qrqp"}, "qp_interface='direct'.*qpsol"),
+        ({"qp_interface": "direct", "codegen": "vm"}, "qp_interface='direct'.*codegen='vm'"),
+    ],
+)
 def test_bad_qp_interface(kwargs: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         MPCConfig(**kwargs)

@@ -27,8 +27,14 @@ def test_ray_backend_on_a_local_instance_of_two_cpus():
 
 def _table(rows):
     """The rows without their wall-clock columns, which differ from run to run (NaN spelled out, as NaN != NaN)."""
-    return [{k: ("nan" if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items()
-             if not k.startswith("compute_ms")} for r in rows]
+    return [
+        {
+            k: ("nan" if isinstance(v, float) and math.isnan(v) else v)
+            for k, v in r.items()
+            if not k.startswith("compute_ms")
+        }
+        for r in rows
+    ]
 
 
 def test_ray_backend_gives_the_same_benchmark_table_as_the_local_pool(tmp_path):
@@ -50,11 +56,29 @@ def test_ray_backend_gives_the_same_benchmark_table_as_the_local_pool(tmp_path):
 def test_sweep_trains_in_parallel_and_benchmarks_every_run(tmp_path):
     from agents.sweep import sweep
 
-    small = {"run": {"n_envs": 1, "eval_freq": 10**6, "eval_episodes": 1, "checkpoint_freq": 10**6,
-                     "critic_warmup_steps": 0, "base": "terminal"},
-             "hyperparams": {"n_steps": 64, "batch_size": 64, "n_epochs": 1}}
-    rows = sweep(["ppo"], ["command", "residual"], [0], tmp_path, timesteps=64, backend="local", workers=2,
-                 suite="tiny", duration=0.2, overrides=small)
+    small = {
+        "run": {
+            "n_envs": 1,
+            "eval_freq": 10**6,
+            "eval_episodes": 1,
+            "checkpoint_freq": 10**6,
+            "critic_warmup_steps": 0,
+            "base": "terminal",
+        },
+        "hyperparams": {"n_steps": 64, "batch_size": 64, "n_epochs": 1},
+    }
+    rows = sweep(
+        ["ppo"],
+        ["command", "residual"],
+        [0],
+        tmp_path,
+        timesteps=64,
+        backend="local",
+        workers=2,
+        suite="tiny",
+        duration=0.2,
+        overrides=small,
+    )
     assert (tmp_path / "ppo-command-s0" / "model.zip").is_file()
     assert (tmp_path / "ppo-residual-s0" / "model.zip").is_file()
     assert {r["policy"] for r in rows} == {"adrc-mpc", "feedforward", "terminal", "ppo-command-s0", "ppo-residual-s0"}

@@ -27,8 +27,13 @@ def _hold(env, v_c, w_c, steps):
 
 def test_ideal_servo_traces_the_circle_of_kinematics_1():
     """A constant (v, w) moves o on a circle of radius sqrt((v/w)^2 + d^2) about the axle's turning centre."""
-    env = WMRTrackEnv(scenario="regulation", disturbance="none", inner_loop="ideal", initial_pose=(1.0, 2.0, 0.3),
-                      max_tracking_error=100.0)
+    env = WMRTrackEnv(
+        scenario="regulation",
+        disturbance="none",
+        inner_loop="ideal",
+        initial_pose=(1.0, 2.0, 0.3),
+        max_tracking_error=100.0,
+    )
     env.reset(seed=0)
     infos = _hold(env, 1.2, 0.8, 1000)
     v, w = infos[0]["command"]  # the float32 action's exact image
@@ -121,8 +126,13 @@ def test_a_reference_outside_the_diamond_is_refused_at_reset():
 
 
 def _servo_run(inner_loop, steps=2000, command=(1.0, 0.5)):
-    env = WMRTrackEnv(scenario="regulation", inner_loop=inner_loop, disturbance="paper", initial_pose=(0, 0, 0),
-                      max_tracking_error=100.0)
+    env = WMRTrackEnv(
+        scenario="regulation",
+        inner_loop=inner_loop,
+        disturbance="paper",
+        initial_pose=(0, 0, 0),
+        max_tracking_error=100.0,
+    )
     env.reset(seed=0)
     infos = _hold(env, *command, steps)
     t = np.array([i["t"] for i in infos])
@@ -167,17 +177,52 @@ from wmr_gym.plant import PlantParams, PlantState, advance, plant_params, stack_
 #: recorded again when fal's sigma = 0.5 gain became ``1 / sqrt`` instead of ``** -0.5`` (wmr_gym.servo); the
 #: recording before that, :data:`RECORDED_POW`, is the same to 1e-15.
 RECORDED = {
-    "adrc": (-5.42600363374143, -3.5955787702079047, 4.042783860516592, 0.7216679737903763, -0.38474953327539807,
-             -4.105404094968079, 3.7504147339568465, 1.3514562016345875, -1.780514324418931),
-    "pi": (-5.494380255079828, -3.763805239526494, 4.062352138581427, 0.730964692364796, -0.38721096618597456,
-           -3.881918878733563, 3.486766269023715, 1.348110921176326, -1.7922552215862178),
-    "ideal": (-5.488347742645492, -3.767241534456641, 4.0629279344069005, 0.7275077557380961, -0.3849703410708316,
-              0.0, 0.0, 1.3473563121182863, -1.7946742027949607),
+    "adrc": (
+        -5.42600363374143,
+        -3.5955787702079047,
+        4.042783860516592,
+        0.7216679737903763,
+        -0.38474953327539807,
+        -4.105404094968079,
+        3.7504147339568465,
+        1.3514562016345875,
+        -1.780514324418931,
+    ),
+    "pi": (
+        -5.494380255079828,
+        -3.763805239526494,
+        4.062352138581427,
+        0.730964692364796,
+        -0.38721096618597456,
+        -3.881918878733563,
+        3.486766269023715,
+        1.348110921176326,
+        -1.7922552215862178,
+    ),
+    "ideal": (
+        -5.488347742645492,
+        -3.767241534456641,
+        4.0629279344069005,
+        0.7275077557380961,
+        -0.3849703410708316,
+        0.0,
+        0.0,
+        1.3473563121182863,
+        -1.7946742027949607,
+    ),
 }
 
-RECORDED_POW = (-5.426003633741431, -3.5955787702079047, 4.042783860516592, 0.7216679737903764,
-                -0.38474953327539807, -4.1054040949680815, 3.7504147339568465, 1.3514562016345875,
-                -1.780514324418931)
+RECORDED_POW = (
+    -5.426003633741431,
+    -3.5955787702079047,
+    4.042783860516592,
+    0.7216679737903764,
+    -0.38474953327539807,
+    -4.1054040949680815,
+    3.7504147339568465,
+    1.3514562016345875,
+    -1.780514324418931,
+)
 
 
 def test_the_square_root_gain_moves_adrc_by_rounding_only():
@@ -229,7 +274,8 @@ def test_the_nominal_plant_given_explicitly_matches_the_default_to_rounding(name
     off, _ = _float_run(name, 300)
     given, _ = _float_run(name, 300, plant=plant_params(ROBOT))
     assert [getattr(given, k) for k in "x y theta v w".split()] == pytest.approx(
-        [getattr(off, k) for k in "x y theta v w".split()], abs=1e-11)
+        [getattr(off, k) for k in "x y theta v w".split()], abs=1e-11
+    )
 
 
 def test_plant_params_duck_type_the_robot_and_stack_per_lane():
@@ -250,8 +296,20 @@ def test_torque_limit_is_never_exceeded_and_saturation_is_flagged(name):
     servo.reset(0.0, 0.0)
     flags, worst = [], [0.0, 0.0]
     for k in range(200):  # a 2 m/s, 1 rad/s step from rest: the servo asks for more than the motors give
-        advance(state, servo, disturbances.PaperDisturbance(), (), 2.0, 1.0, k * 0.01, 1e-3, 10, ROBOT, SCALAR_OPS,
-                torque_limit=limit)
+        advance(
+            state,
+            servo,
+            disturbances.PaperDisturbance(),
+            (),
+            2.0,
+            1.0,
+            k * 0.01,
+            1e-3,
+            10,
+            ROBOT,
+            SCALAR_OPS,
+            torque_limit=limit,
+        )
         worst = [max(worst[0], abs(state.tau_l)), max(worst[1], abs(state.tau_r))]
         flags.append(state.saturated)
     assert worst[0] <= limit[0] and worst[1] <= limit[1]
@@ -268,8 +326,20 @@ def test_the_eso_sees_the_applied_torque_under_saturation_so_it_does_not_wind_up
     servo.reset(0.0, 0.0)
     estimates, flags = [], []
     for k in range(100):  # no disturbance: the ESO, fed the clipped torque, keeps z2 = varpi = 0
-        advance(state, servo, disturbances.NoDisturbance(), (), 2.0, 0.0, k * 0.01, 1e-3, 10, ROBOT, SCALAR_OPS,
-                torque_limit=(1.0, 1.0))
+        advance(
+            state,
+            servo,
+            disturbances.NoDisturbance(),
+            (),
+            2.0,
+            0.0,
+            k * 0.01,
+            1e-3,
+            10,
+            ROBOT,
+            SCALAR_OPS,
+            torque_limit=(1.0, 1.0),
+        )
         estimates.append(servo.disturbance_estimate()[0])
         flags.append(state.saturated)
     assert sum(flags) >= 10
@@ -283,8 +353,9 @@ def _step_response(name, true):
     servo.reset(0.0, 0.0)
     v = []
     for k in range(1000):  # 1 s of a 1 m/s step, recorded at the inner step
-        advance(state, servo, disturbances.NoDisturbance(), (), 1.0, 0.0, k * 1e-3, 1e-3, 1, ROBOT, SCALAR_OPS,
-                plant=true)
+        advance(
+            state, servo, disturbances.NoDisturbance(), (), 1.0, 0.0, k * 1e-3, 1e-3, 1, ROBOT, SCALAR_OPS, plant=true
+        )
         v.append(state.v)
     v = np.array(v)
     return (np.argmax(v >= 0.9) + 1) * 1e-3, v
@@ -308,8 +379,21 @@ def test_a_heavier_plant_slows_the_pi_servo_and_not_adrc():
 def test_the_ideal_servo_moves_on_the_true_plants_offset():
     state = PlantState()
     true = plant_params(RobotParams(d=0.1, I0=2.0))
-    advance(state, servo_module.IdealServo(ROBOT), disturbances.NoDisturbance(), (), 0.0, 1.0, 0.0, 1e-3, 10, ROBOT,
-            SCALAR_OPS, plant=true, torque_limit=(1.0, 1.0))
+    advance(
+        state,
+        servo_module.IdealServo(ROBOT),
+        disturbances.NoDisturbance(),
+        (),
+        0.0,
+        1.0,
+        0.0,
+        1e-3,
+        10,
+        ROBOT,
+        SCALAR_OPS,
+        plant=true,
+        torque_limit=(1.0, 1.0),
+    )
     # Turning on the spot about the axle: o moves on a circle of radius d = 0.1, not the nominal 0.25.
     assert math.hypot(state.x + 0.1 - 0.1 * math.cos(0.01), state.y - 0.1 * math.sin(0.01)) < 1e-12
     assert state.saturated is False and state.tau_l == 0.0
@@ -321,25 +405,49 @@ def test_servo_noise_reaches_the_servo_not_the_plant():
     state = PlantState(v=1.0)
     servo.reset(1.0, 0.0)
     noise = rng.normal(0.0, 0.05, size=(10, 2))
-    advance(state, servo, disturbances.NoDisturbance(), (), 1.0, 0.0, 0.0, 1e-3, 10, ROBOT, SCALAR_OPS,
-            servo_noise=noise)
+    advance(
+        state, servo, disturbances.NoDisturbance(), (), 1.0, 0.0, 0.0, 1e-3, 10, ROBOT, SCALAR_OPS, servo_noise=noise
+    )
     # The PI integral integrates the error the servo saw: the command minus the true velocity minus the noise.
     assert servo.get_state()[0] == pytest.approx(-1e-3 * noise[:, 0].sum(), abs=1e-5)
     with pytest.raises(ValueError, match="servo_noise must have shape"):
-        advance(state, servo, disturbances.NoDisturbance(), (), 1.0, 0.0, 0.0, 1e-3, 10, ROBOT, SCALAR_OPS,
-                servo_noise=np.zeros((9, 2)))
+        advance(
+            state,
+            servo,
+            disturbances.NoDisturbance(),
+            (),
+            1.0,
+            0.0,
+            0.0,
+            1e-3,
+            10,
+            ROBOT,
+            SCALAR_OPS,
+            servo_noise=np.zeros((9, 2)),
+        )
 
 
 N_LANES = 6
-LANE_ROBOTS = [RobotParams(m=4.0 * (1 + 0.1 * k), I0=2.5 * (1 + 0.08 * k), r=0.1 * (1 - 0.02 * k),
-                           L=0.3 * (1 + 0.03 * k), d=0.25 * (1 - 0.04 * k)) for k in range(N_LANES)]
+LANE_ROBOTS = [
+    RobotParams(
+        m=4.0 * (1 + 0.1 * k),
+        I0=2.5 * (1 + 0.08 * k),
+        r=0.1 * (1 - 0.02 * k),
+        L=0.3 * (1 + 0.03 * k),
+        d=0.25 * (1 - 0.04 * k),
+    )
+    for k in range(N_LANES)
+]
 DISTURBANCES = [disturbances.PaperDisturbance(), disturbances.RandomDisturbance(), disturbances.NoDisturbance()]
 
 
 def _lane_setup(name, disturbance):
     rng = np.random.default_rng(1)
-    params = (np.stack([disturbance.sample_parameters(np.random.default_rng(k)) for k in range(N_LANES)], axis=1)
-              if disturbance.sample_parameters(rng).size else np.zeros((0, N_LANES)))
+    params = (
+        np.stack([disturbance.sample_parameters(np.random.default_rng(k)) for k in range(N_LANES)], axis=1)
+        if disturbance.sample_parameters(rng).size
+        else np.zeros((0, N_LANES))
+    )
     noise = rng.normal(0.0, 0.02, size=(200, N_LANES, 10, 2))
     return params, noise
 
@@ -370,8 +478,9 @@ def _array_run(name, disturbance, use_kernel, options):
             advance(state, servo, disturbance, tuple(params), v_c, w_c, t, 1e-3, 10, ROBOT, np, **kwargs)
         sat |= state.saturated
         t = t + 0.01
-    values = np.array([getattr(state, f) for f in ("x", "y", "theta", "v", "w", "tau1", "tau2", "varpi1", "varpi2",
-                                                    "tau_l", "tau_r")])
+    values = np.array(
+        [getattr(state, f) for f in ("x", "y", "theta", "v", "w", "tau1", "tau2", "varpi1", "varpi2", "tau_l", "tau_r")]
+    )
     return values, np.array(servo.get_state()), sat
 
 
@@ -381,8 +490,7 @@ OPTION_SETS = {
     "limit": {"torque_limit": (3.0, 2.5)},
     "noise": {"servo_noise": True},
     "all": {"plant": stack_plant_params(LANE_ROBOTS), "torque_limit": (3.0, 2.5), "servo_noise": True},
-    "all, noise block": {"plant": stack_plant_params(LANE_ROBOTS), "torque_limit": (3.0, 2.5),
-                         "servo_noise": "block"},
+    "all, noise block": {"plant": stack_plant_params(LANE_ROBOTS), "torque_limit": (3.0, 2.5), "servo_noise": "block"},
 }
 
 
@@ -410,8 +518,14 @@ def test_the_kernel_checks_its_inputs_again_when_they_change():
     servo.reset(state.v.copy(), state.w.copy())
     fast = kernel.KernelPlant(servo, disturbance, ROBOT)
     plant = stack_plant_params(LANE_ROBOTS)
-    step = dict(params=np.zeros((0, N_LANES)), v_c=np.ones(N_LANES), w_c=np.zeros(N_LANES), t0=np.zeros(N_LANES),
-                dt=1e-3, substeps=2)
+    step = dict(
+        params=np.zeros((0, N_LANES)),
+        v_c=np.ones(N_LANES),
+        w_c=np.zeros(N_LANES),
+        t0=np.zeros(N_LANES),
+        dt=1e-3,
+        substeps=2,
+    )
     fast.advance(state, plant=plant, **step)
     state.x = np.zeros(N_LANES, dtype=np.float32)
     with pytest.raises(TypeError, match="PlantState.x"):
@@ -437,10 +551,26 @@ def test_lanes_of_the_array_path_equal_single_float_robots_with_every_option(nam
         servo.reset(state.v, state.w)
         for step in range(200):
             v_c, w_c = 1.5 + 0.5 * math.sin(0.05 * step), float(np.linspace(-1.0, 1.0, N_LANES)[k])
-            advance(state, servo, disturbance, (), v_c, w_c, step * 0.01, 1e-3, 10, ROBOT, SCALAR_OPS,
-                    plant=plant_params(LANE_ROBOTS[k]), torque_limit=(3.0, 2.5), servo_noise=noise[step, k])
-        got = [getattr(state, f) for f in ("x", "y", "theta", "v", "w", "tau1", "tau2", "varpi1", "varpi2", "tau_l",
-                                           "tau_r")]
+            advance(
+                state,
+                servo,
+                disturbance,
+                (),
+                v_c,
+                w_c,
+                step * 0.01,
+                1e-3,
+                10,
+                ROBOT,
+                SCALAR_OPS,
+                plant=plant_params(LANE_ROBOTS[k]),
+                torque_limit=(3.0, 2.5),
+                servo_noise=noise[step, k],
+            )
+        got = [
+            getattr(state, f)
+            for f in ("x", "y", "theta", "v", "w", "tau1", "tau2", "varpi1", "varpi2", "tau_l", "tau_r")
+        ]
         assert np.allclose(got, values[:, k], rtol=1e-11, atol=1e-11)
         assert np.allclose(servo.get_state(), z[:, k], rtol=1e-11, atol=1e-11)
 
@@ -484,8 +614,14 @@ def test_plant_state_zeros_has_an_array_for_every_field():
 def _env_velocity_iae(inner_loop, plant_robot):
     """``int |v_c - v| dt`` over the first second of a 1 m/s step from rest, at the control steps."""
     kwargs = {} if plant_robot is None else {"plant_robot": plant_robot}
-    env = WMRTrackEnv(scenario="regulation", disturbance="none", inner_loop=inner_loop, initial_pose=(0, 0, 0),
-                      max_tracking_error=100.0, **kwargs)
+    env = WMRTrackEnv(
+        scenario="regulation",
+        disturbance="none",
+        inner_loop=inner_loop,
+        initial_pose=(0, 0, 0),
+        max_tracking_error=100.0,
+        **kwargs,
+    )
     env.reset(seed=0)
     v = np.array([info["velocity"][0] for info in _hold(env, 1.0, 0.0, 100)])
     return float(np.sum(np.abs(1.0 - v)) * env.control_dt)

@@ -8,8 +8,18 @@ from baselines.reproduce import main, run
 
 
 def test_wmr_bench_writes_figures_and_tables(tmp_path, capsys):
-    main(["--scenarios", "double_lane_change", "regulation", "--policies", "terminal", "--out", str(tmp_path),
-          "--no-progress"])
+    main(
+        [
+            "--scenarios",
+            "double_lane_change",
+            "regulation",
+            "--policies",
+            "terminal",
+            "--out",
+            str(tmp_path),
+            "--no-progress",
+        ]
+    )
     table = (tmp_path / "metrics.md").read_text()
     assert "| terminal | double_lane_change |" in table and "| terminal | regulation |" in table
     assert "| paper (ADRC+MPC) | 0.0026 | 0.0051 | 0.0019 |" in table
@@ -24,11 +34,14 @@ def test_wmr_bench_writes_figures_and_tables(tmp_path, capsys):
     assert "figures and tables in" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"scenarios": ["moon"]}, "scenario 'moon' is not known; valid choices"),
-    ({"policies": ["pid"]}, "policy 'pid' is not known; valid choices"),
-    ({"grid": "fine"}, "grid='fine' is not known; valid choices"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"scenarios": ["moon"]}, "scenario 'moon' is not known; valid choices"),
+        ({"policies": ["pid"]}, "policy 'pid' is not known; valid choices"),
+        ({"grid": "fine"}, "grid='fine' is not known; valid choices"),
+    ],
+)
 def test_bad_arguments_name_the_valid_choices(tmp_path, kwargs, match):
     with pytest.raises(ValueError, match=match):
         run(out_dir=tmp_path, progress=False, **kwargs)

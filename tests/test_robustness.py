@@ -22,8 +22,13 @@ from agents.robustness import (
 from wmr_gym.model import RobotParams
 from wmr_gym.rules import CONFIG_FIELDS, ROBUSTNESS_FIELDS
 
-SCENARIO_COST = {"circle": 2.0, "double_lane_change": 1e-6, "parallel_parking": 0.3, "regulation": 1.5,
-                 "random (held out)": 0.5}
+SCENARIO_COST = {
+    "circle": 2.0,
+    "double_lane_change": 1e-6,
+    "parallel_parking": 0.3,
+    "regulation": 1.5,
+    "random (held out)": 0.5,
+}
 
 
 def _severity(env_kwargs):
@@ -37,11 +42,24 @@ def fake_job(variant, item, env_kwargs):
     for seed in item.seeds:
         factor = 2.0 if variant.label == "terminal" else 1.0
         cost = SCENARIO_COST[item.label] * factor * (1.0 + _severity(env_kwargs))
-        rows.append({"policy": variant.label, "scenario": item.label, "seed": seed, "cost": cost,
-                     "terminated": variant.label == "terminal" and item.scenario == "random" and bool(env_kwargs),
-                     "steps": 10, "rmse_x_e": 0.1 * factor, "rmse_y_e": 0.2, "rmse_theta_e": 0.3,
-                     "max_constraint_value": 0.5 * factor, "fallbacks": 1 if variant.source == BASELINE else 0,
-                     "peak_wheel_torque": 5.0, "saturated_steps": 0, "wall_s": 0.0})
+        rows.append(
+            {
+                "policy": variant.label,
+                "scenario": item.label,
+                "seed": seed,
+                "cost": cost,
+                "terminated": variant.label == "terminal" and item.scenario == "random" and bool(env_kwargs),
+                "steps": 10,
+                "rmse_x_e": 0.1 * factor,
+                "rmse_y_e": 0.2,
+                "rmse_theta_e": 0.3,
+                "max_constraint_value": 0.5 * factor,
+                "fallbacks": 1 if variant.source == BASELINE else 0,
+                "peak_wheel_torque": 5.0,
+                "saturated_steps": 0,
+                "wall_s": 0.0,
+            }
+        )
     return rows
 
 
@@ -58,8 +76,14 @@ def test_conditions_and_levels_are_the_documented_data():
     assert [lv.env_kwargs.get("action_delay", 0) for lv in by_name["delay"].levels] == [0, 1, 3, 5]
     assert [lv.env_kwargs.get("torque_limit") for lv in by_name["torque_limit"].levels] == [None, 16, 6, 2]
     assert by_name["realistic"].levels[1].env_kwargs == REALISTIC
-    assert set(REALISTIC) == {"plant_robot", "robot_randomization", "observation_noise", "servo_noise",
-                              "action_delay", "torque_limit"}
+    assert set(REALISTIC) == {
+        "plant_robot",
+        "robot_randomization",
+        "observation_noise",
+        "servo_noise",
+        "action_delay",
+        "torque_limit",
+    }
     # The evaluation conditions of wmr-train ([run] eval_conditions) take exactly these keys.
     assert set(ROBUSTNESS_FIELDS) == set(REALISTIC) and set(ROBUSTNESS_FIELDS) <= set(CONFIG_FIELDS)
     assert isinstance(REALISTIC["plant_robot"], RobotParams) and len(REALISTIC["observation_noise"]) == 5
@@ -101,16 +125,24 @@ def test_tables_and_figures_from_stand_in_rollouts(tmp_path):
     assert by[("delay", "2 steps", "terminal", "circle")]["cost_ratio"] == pytest.approx(2.0)
     assert by[("delay", "2 steps", "terminal", "all")]["cost_ratio"] == pytest.approx(2.0)
     assert by[("delay", "2 steps", "terminal", "all")]["cost_mean"] == pytest.approx(
-        2 * 2 * (2.0 + 1e-6 + 0.3 + 1.5 + 0.5 * 2) / 6)
+        2 * 2 * (2.0 + 1e-6 + 0.3 + 1.5 + 0.5 * 2) / 6
+    )
     assert by[("delay", "0 steps", "terminal", "all")]["failures"] == 0
     assert by[("delay", "2 steps", "terminal", "all")]["failures"] == 2
     assert by[("delay", "2 steps", BASELINE, "all")]["fallbacks"] == 6
     assert by[("mass", "+25 %", PI_SERVO.label, "all")]["cost_ratio"] == pytest.approx(1.0)
-    assert (("delay", "2 steps", PI_SERVO.label, "all") not in by)
+    assert ("delay", "2 steps", PI_SERVO.label, "all") not in by
     assert by[("realistic", "realistic", "terminal", "regulation")]["cost_mean"] == pytest.approx(
-        1.5 * 2 * (1 + len(REALISTIC)))
-    for name in ("robustness.csv", "robustness-episodes.csv", "robustness.md", "mass.png", "delay.png",
-                 "realistic.png"):
+        1.5 * 2 * (1 + len(REALISTIC))
+    )
+    for name in (
+        "robustness.csv",
+        "robustness-episodes.csv",
+        "robustness.md",
+        "mass.png",
+        "delay.png",
+        "realistic.png",
+    ):
         assert (tmp_path / name).stat().st_size > 0
     with open(tmp_path / "robustness-episodes.csv") as f:
         episodes = list(csv.DictReader(f))
@@ -144,8 +176,7 @@ def test_levels_are_plain_data():
 
 def test_redraw_rebuilds_the_table_and_figures_from_the_csv(tmp_path):
     conditions = make_conditions(mass=(0.0, 0.5), pose_noise=(), delay=(), torque_limit=(), realistic=False)
-    run_robustness(["terminal"], tmp_path, conditions, make_suite(random_seeds=(1,)), backend="serial",
-                   runner=fake_job)
+    run_robustness(["terminal"], tmp_path, conditions, make_suite(random_seeds=(1,)), backend="serial", runner=fake_job)
     table = (tmp_path / "robustness.md").read_text()
     (tmp_path / "robustness.md").unlink()
     (tmp_path / "mass.png").unlink()
@@ -168,9 +199,10 @@ def test_wmr_benchmark_suite_robustness_runs_the_robustness_benchmark(monkeypatc
         return []
 
     monkeypatch.setattr(agents.robustness, "run_robustness", fake_run)
-    benchmark.main(["--suite", "robustness", "--policy", "terminal", "--out", str(tmp_path), "--workers", "2",
-                    "--no-figures"])
-    (policies, out_dir, kwargs), = calls
+    benchmark.main(
+        ["--suite", "robustness", "--policy", "terminal", "--out", str(tmp_path), "--workers", "2", "--no-figures"]
+    )
+    ((policies, out_dir, kwargs),) = calls
     assert policies == ["terminal"] and out_dir == str(tmp_path)
     assert kwargs == {"backend": "local", "workers": 2, "address": None, "figures": False}
     assert "robustness table" in capsys.readouterr().out
@@ -189,8 +221,17 @@ def test_normalized_score_statistics_over_seeds_and_settings(tmp_path):
     conditions = make_conditions(mass=(0.0, 0.25), pose_noise=(), delay=(0, 2), torque_limit=(), realistic=False)
     suite = make_suite(random_seeds=(7, 8), duration=1.0)
     family = [PolicyVariant("fam/seed0", "terminal"), PolicyVariant("fam/seed1", "terminal")]
-    run_robustness(["terminal", *family], tmp_path, conditions, suite, backend="serial", runner=scored_job,
-                   pi_servo=False, figures=False, reps=200)
+    run_robustness(
+        ["terminal", *family],
+        tmp_path,
+        conditions,
+        suite,
+        backend="serial",
+        runner=scored_job,
+        pi_servo=False,
+        figures=False,
+        reps=200,
+    )
     with open(tmp_path / "robustness-statistics.csv") as f:
         table = {(r["group"], r["policy"]): r for r in csv.DictReader(f)}
     assert {g for g, _ in table} == {"robustness suite", "mass", "delay", "nominal"}
@@ -213,7 +254,9 @@ def test_a_family_directory_expands_to_its_seeds(tmp_path):
     variants = robustness.expand_variants([BASELINE, tmp_path / "ppo-x", tmp_path / "ppo-x" / "seed1"])
     assert [v.label for v in variants] == [BASELINE, "ppo-x/seed0", "ppo-x/seed1", "ppo-x/seed1"]
     assert robustness.family_of("ppo-x/seed1") == ("ppo-x", "seed1") and robustness.family_of("terminal") == (
-        "terminal", "0")
+        "terminal",
+        "0",
+    )
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match="without config.json"):
         robustness.expand_variants([tmp_path / "empty"])
@@ -222,6 +265,7 @@ def test_a_family_directory_expands_to_its_seeds(tmp_path):
 def test_episodes_without_a_scale_are_left_out_and_named(tmp_path):
     """Where the feed-forward is not worse than ADRC+MPC (the lane change under pose noise) the score has no
     scale: those episodes leave every group, and the statistics say which."""
+
     def job(variant, item, env_kwargs):
         rows = scored_job(variant, item, env_kwargs)
         if variant.label == "feedforward" and item.scenario == "double_lane_change" and env_kwargs:
@@ -229,9 +273,17 @@ def test_episodes_without_a_scale_are_left_out_and_named(tmp_path):
         return rows
 
     conditions = make_conditions(mass=(0.0, 0.25), pose_noise=(), delay=(), torque_limit=(), realistic=False)
-    run_robustness([PolicyVariant("fam/seed0", "terminal"), PolicyVariant("fam/seed1", "terminal")], tmp_path,
-                   conditions, make_suite(random_seeds=(7,), duration=1.0), backend="serial", runner=job,
-                   pi_servo=False, figures=False, reps=100)
+    run_robustness(
+        [PolicyVariant("fam/seed0", "terminal"), PolicyVariant("fam/seed1", "terminal")],
+        tmp_path,
+        conditions,
+        make_suite(random_seeds=(7,), duration=1.0),
+        backend="serial",
+        runner=job,
+        pi_servo=False,
+        figures=False,
+        reps=100,
+    )
     with open(tmp_path / "robustness-statistics.csv") as f:
         table = {(r["group"], r["policy"]): r for r in csv.DictReader(f)}
     fam = table[("robustness suite", "fam")]

@@ -28,12 +28,27 @@ def _trajectory(errors, dt=0.01):
     errors = np.asarray(errors, float)
     n = len(errors) - 1
     zeros3, zeros2 = np.zeros((n + 1, 3)), np.zeros((n + 1, 2))
-    return Trajectory(t=np.arange(n + 1) * dt, pose=zeros3, reference_pose=zeros3, tracking_error=errors,
-                      velocity=zeros2, wheel_torques=np.ones((n + 1, 2)), disturbance=zeros2,
-                      disturbance_estimate=zeros2, command=np.zeros((n, 2)), constraint_value=np.full(n, 0.5),
-                      reward=-np.ones(n), compute_time=np.full(n, 1e-3), fallback=np.array([True] + [False] * (n - 1)),
-                      solver_iterations=np.ones(n, int), terminated=False, scenario="s", policy="p", seed=0,
-                      control_dt=dt)
+    return Trajectory(
+        t=np.arange(n + 1) * dt,
+        pose=zeros3,
+        reference_pose=zeros3,
+        tracking_error=errors,
+        velocity=zeros2,
+        wheel_torques=np.ones((n + 1, 2)),
+        disturbance=zeros2,
+        disturbance_estimate=zeros2,
+        command=np.zeros((n, 2)),
+        constraint_value=np.full(n, 0.5),
+        reward=-np.ones(n),
+        compute_time=np.full(n, 1e-3),
+        fallback=np.array([True] + [False] * (n - 1)),
+        solver_iterations=np.ones(n, int),
+        terminated=False,
+        scenario="s",
+        policy="p",
+        seed=0,
+        control_dt=dt,
+    )
 
 
 def test_rollout_records_every_step_of_the_episode():

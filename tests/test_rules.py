@@ -34,8 +34,9 @@ def _steps(env, actions):
 @pytest.mark.parametrize("inner_loop", list(SERVOS))
 @pytest.mark.parametrize("disturbance", DISTURBANCES)
 def test_env_pickles_mid_episode_and_continues_bit_for_bit(scenario, inner_loop, disturbance):
-    env = gym.make("WMRTrack-v0", scenario=scenario, inner_loop=inner_loop, disturbance=disturbance,
-                   initial_pose_noise=0.1)
+    env = gym.make(
+        "WMRTrack-v0", scenario=scenario, inner_loop=inner_loop, disturbance=disturbance, initial_pose_noise=0.1
+    )
     env.reset(seed=3)
     rng = np.random.default_rng(0)
     _steps(env, rng.uniform(-1, 1, (40, 2)).astype(np.float32))
@@ -52,8 +53,15 @@ def test_env_pickles_mid_episode_and_continues_bit_for_bit(scenario, inner_loop,
 
 @pytest.mark.parametrize("inner_loop", ["adrc", "pi"])
 def test_vector_env_pickles_and_continues_bit_for_bit(inner_loop):
-    env = gym.make_vec("WMRTrack-v0", num_envs=3, vectorization_mode="vector_entry_point", scenario="random",
-                       disturbance="random", inner_loop=inner_loop, duration=0.5)
+    env = gym.make_vec(
+        "WMRTrack-v0",
+        num_envs=3,
+        vectorization_mode="vector_entry_point",
+        scenario="random",
+        disturbance="random",
+        inner_loop=inner_loop,
+        duration=0.5,
+    )
     env.reset(seed=0)
     for _ in range(30):
         env.step(np.full((3, 2), 0.3, np.float32))
@@ -74,8 +82,9 @@ def test_deep_copy_of_a_rendered_env_renders():
     twin = copy.deepcopy(env)
     frame, original = twin.render(), env.render()
     assert frame.shape == (480, 480, 3) and np.array_equal(frame, original)
-    vec = gym.make_vec("WMRTrack-v0", num_envs=2, vectorization_mode="vector_entry_point", render_mode="rgb_array",
-                       duration=1.0)
+    vec = gym.make_vec(
+        "WMRTrack-v0", num_envs=2, vectorization_mode="vector_entry_point", render_mode="rgb_array", duration=1.0
+    )
     vec.reset(seed=0)
     vec.render()
     assert len(copy.deepcopy(vec).render()) == 2
@@ -96,18 +105,21 @@ def test_signature_shows_every_keyword_with_its_default():
 # --- bounds -----------------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("kwargs, name, limit", [
-    ({"duration": 1e6}, "duration", f"{MAX_REFERENCE_ROWS:,}"),
-    ({"duration": 1e20}, "duration", f"{MAX_REFERENCE_ROWS:,}"),
-    ({"duration": 3600.0, "scenario": "random"}, "duration", f"{MAX_REFERENCE_ROWS:,}"),
-    ({"preview_steps": 10**4}, "preview_steps", str(MAX_PREVIEW_STEPS)),
-    ({"inner_dt": 1e-300}, "inner_dt", f"{MAX_SUBSTEPS:,}"),
-    ({"inner_dt": 1e-9}, "inner_dt", f"{MAX_SUBSTEPS:,}"),
-    ({"max_tracking_error": 1e300}, "max_tracking_error", "1e+06"),
-    ({"control_dt": 1e308}, "control_dt", "10"),
-    ({"initial_pose_noise": [1e308, 0, 0]}, "initial_pose_noise", "1000000"),
-    ({"initial_pose": [1e300, 0, 0]}, "initial_pose", "1000000"),
-])
+@pytest.mark.parametrize(
+    "kwargs, name, limit",
+    [
+        ({"duration": 1e6}, "duration", f"{MAX_REFERENCE_ROWS:,}"),
+        ({"duration": 1e20}, "duration", f"{MAX_REFERENCE_ROWS:,}"),
+        ({"duration": 3600.0, "scenario": "random"}, "duration", f"{MAX_REFERENCE_ROWS:,}"),
+        ({"preview_steps": 10**4}, "preview_steps", str(MAX_PREVIEW_STEPS)),
+        ({"inner_dt": 1e-300}, "inner_dt", f"{MAX_SUBSTEPS:,}"),
+        ({"inner_dt": 1e-9}, "inner_dt", f"{MAX_SUBSTEPS:,}"),
+        ({"max_tracking_error": 1e300}, "max_tracking_error", "1e+06"),
+        ({"control_dt": 1e308}, "control_dt", "10"),
+        ({"initial_pose_noise": [1e308, 0, 0]}, "initial_pose_noise", "1000000"),
+        ({"initial_pose": [1e300, 0, 0]}, "initial_pose", "1000000"),
+    ],
+)
 def test_sizes_and_rates_have_ceilings_named_in_the_error(kwargs, name, limit):
     start = time.perf_counter()
     with pytest.raises(ValueError) as single:
@@ -143,21 +155,33 @@ def test_the_longest_accepted_episode_resets_within_the_budget():
 
 
 def test_float32_arguments_stand_for_the_value_they_round_from():
-    env = WMRTrackEnv(control_dt=np.float32(0.01), inner_dt=np.float32(0.001), preview_dt=np.float32(0.1),
-                      duration=np.float32(2.0))
+    env = WMRTrackEnv(
+        control_dt=np.float32(0.01), inner_dt=np.float32(0.001), preview_dt=np.float32(0.1), duration=np.float32(2.0)
+    )
     assert env.control_dt == 0.01 and env.substeps == 10 and env.max_steps == 200
 
 
-@pytest.mark.parametrize("kwargs, name", [
-    ({"inner_loop": ["adrc"]}, "inner_loop"), ({"scenario": ["circle"]}, "scenario"),
-    ({"initial_pose": "abc"}, "initial_pose"), ({"initial_velocity": "abc"}, "initial_velocity"),
-    ({"initial_pose": {}}, "initial_pose"), ({"initial_pose": (1, 2, 3j)}, "initial_pose"),
-    ({"initial_pose": ["1", 2, 3]}, "initial_pose"), ({"control_dt": True}, "control_dt"),
-    ({"control_dt": "0.01"}, "control_dt"), ({"preview_steps": True}, "preview_steps"),
-    ({"preview_steps": 30.0}, "preview_steps"), ({"duration": 1j}, "duration"),
-    ({"max_tracking_error": [10]}, "max_tracking_error"), ({"initial_pose_noise": {"x": 1}}, "initial_pose_noise"),
-    ({"action_mode": None}, "action_mode"), ({"render_mode": ["rgb_array"]}, "render_mode"),
-])
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        ({"inner_loop": ["adrc"]}, "inner_loop"),
+        ({"scenario": ["circle"]}, "scenario"),
+        ({"initial_pose": "abc"}, "initial_pose"),
+        ({"initial_velocity": "abc"}, "initial_velocity"),
+        ({"initial_pose": {}}, "initial_pose"),
+        ({"initial_pose": (1, 2, 3j)}, "initial_pose"),
+        ({"initial_pose": ["1", 2, 3]}, "initial_pose"),
+        ({"control_dt": True}, "control_dt"),
+        ({"control_dt": "0.01"}, "control_dt"),
+        ({"preview_steps": True}, "preview_steps"),
+        ({"preview_steps": 30.0}, "preview_steps"),
+        ({"duration": 1j}, "duration"),
+        ({"max_tracking_error": [10]}, "max_tracking_error"),
+        ({"initial_pose_noise": {"x": 1}}, "initial_pose_noise"),
+        ({"action_mode": None}, "action_mode"),
+        ({"render_mode": ["rgb_array"]}, "render_mode"),
+    ],
+)
 def test_arguments_of_the_wrong_kind_raise_value_errors_naming_them(kwargs, name):
     with pytest.raises(ValueError) as single:
         WMRTrackEnv(**kwargs)
@@ -169,10 +193,25 @@ def test_arguments_of_the_wrong_kind_raise_value_errors_naming_them(kwargs, name
     assert name == "render_mode" or str(vector.value) == str(single.value)
 
 
-@pytest.mark.parametrize("action", [
-    "ab", {"s1": 0.1}, (x for x in (0.1, 0.2)), [0.1, 0.2j], np.array([0.1, 0.2j]), ["0.1", "0.2"],
-    [True, False], np.array([True, False]), [[0.1, 0.2]], [0.1, [0.2]], None, object(), {0.1, 0.2}, 0.5,
-])
+@pytest.mark.parametrize(
+    "action",
+    [
+        "ab",
+        {"s1": 0.1},
+        (x for x in (0.1, 0.2)),
+        [0.1, 0.2j],
+        np.array([0.1, 0.2j]),
+        ["0.1", "0.2"],
+        [True, False],
+        np.array([True, False]),
+        [[0.1, 0.2]],
+        [0.1, [0.2]],
+        None,
+        object(),
+        {0.1, 0.2},
+        0.5,
+    ],
+)
 def test_actions_of_the_wrong_kind_raise_value_errors_naming_the_action(action):
     env = WMRTrackEnv()
     env.reset(seed=0)
@@ -210,8 +249,13 @@ def test_a_huge_finite_velocity_command_is_projected_onto_the_diamond():
 # --- property tests: every input works or raises a ValueError naming it, the same in both envs ----------------
 
 _junk = st.one_of(
-    st.none(), st.booleans(), st.integers(-10**6, 10**6), st.floats(allow_nan=True, allow_infinity=True),
-    st.complex_numbers(max_magnitude=10), st.text(max_size=4), st.lists(st.floats(-10, 10), max_size=4),
+    st.none(),
+    st.booleans(),
+    st.integers(-(10**6), 10**6),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.complex_numbers(max_magnitude=10),
+    st.text(max_size=4),
+    st.lists(st.floats(-10, 10), max_size=4),
     st.dictionaries(st.text(max_size=2), st.integers(), max_size=2),
 )
 _ARGUMENTS = {
@@ -229,13 +273,17 @@ _ARGUMENTS = {
     "max_tracking_error": st.one_of(st.floats(0, 1e7), _junk),
     "action_mode": st.one_of(st.sampled_from(["normalized", "velocity"]), _junk),
     "plant_robot": st.one_of(st.just(RobotParams(m=5.0)), _junk),
-    "robot_randomization": st.one_of(st.floats(-0.5, 1.5), st.dictionaries(
-        st.sampled_from(["m", "I0", "r", "d", "L", "x"]), st.floats(-0.5, 1.0), max_size=3), _junk),
+    "robot_randomization": st.one_of(
+        st.floats(-0.5, 1.5),
+        st.dictionaries(st.sampled_from(["m", "I0", "r", "d", "L", "x"]), st.floats(-0.5, 1.0), max_size=3),
+        _junk,
+    ),
     "observation_noise": st.one_of(st.floats(-0.1, 200), st.lists(st.floats(-0.1, 1), min_size=5, max_size=5), _junk),
     "servo_noise": st.one_of(st.floats(-0.1, 200), st.lists(st.floats(-0.1, 1), min_size=2, max_size=2), _junk),
     "action_delay": st.one_of(st.integers(-2, 2000), _junk),
-    "torque_limit": st.one_of(st.none(), st.floats(-1, 1e7), st.lists(st.floats(-1, 50), min_size=2, max_size=2),
-                              _junk),
+    "torque_limit": st.one_of(
+        st.none(), st.floats(-1, 1e7), st.lists(st.floats(-1, 50), min_size=2, max_size=2), _junk
+    ),
 }
 
 
@@ -247,8 +295,9 @@ def test_every_argument_works_or_raises_a_value_error_naming_it(kwargs):
         env = WMRTrackEnv(**kwargs)
     except ValueError as error:
         message = str(error)
-        assert any(message.startswith(name) or f"{name}=" in message[:40] or f"scenario {name}" in message
-                   for name in kwargs), message
+        assert any(
+            message.startswith(name) or f"{name}=" in message[:40] or f"scenario {name}" in message for name in kwargs
+        ), message
         with pytest.raises(ValueError) as vector:
             WMRTrackVectorEnv(num_envs=2, **kwargs)
         assert str(vector.value) == message
@@ -267,9 +316,13 @@ def test_every_argument_works_or_raises_a_value_error_naming_it(kwargs):
 
 _actions = st.one_of(
     st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=0, max_size=3),
-    st.lists(st.one_of(st.floats(-2, 2), st.text(max_size=2), st.booleans(), st.complex_numbers(max_magnitude=2)),
-             min_size=2, max_size=2),
-    st.tuples(st.floats(-1e308, 1e308), st.floats(-1e308, 1e308)), _junk,
+    st.lists(
+        st.one_of(st.floats(-2, 2), st.text(max_size=2), st.booleans(), st.complex_numbers(max_magnitude=2)),
+        min_size=2,
+        max_size=2,
+    ),
+    st.tuples(st.floats(-1e308, 1e308), st.floats(-1e308, 1e308)),
+    _junk,
 )
 
 

@@ -20,9 +20,7 @@ from agents.statistics import (  # noqa: E402
     probability_of_improvement,
 )
 
-TABLE = np.array([[1.01, 0.99, 1.02, 1.00, 0.97],
-                  [1.03, 1.00, 0.98, 1.01, 1.02],
-                  [0.99, 1.04, 1.00, 0.96, 1.01]])
+TABLE = np.array([[1.01, 0.99, 1.02, 1.00, 0.97], [1.03, 1.00, 0.98, 1.01, 1.02], [0.99, 1.04, 1.00, 0.96, 1.01]])
 
 
 def test_the_baseline_scores_exactly_one_and_the_trivial_policy_zero() -> None:
@@ -39,8 +37,11 @@ def test_the_baseline_scores_exactly_one_and_the_trivial_policy_zero() -> None:
 
 
 def test_add_scores_per_episode() -> None:
-    rows = [{"policy": p, "scenario": "s", "seed": k, "return": -c} for k in (0, 1)
-            for p, c in (("adrc-mpc", 1.0 + k), ("feedforward", 11.0 + k), ("agent", 0.5 + k))]
+    rows = [
+        {"policy": p, "scenario": "s", "seed": k, "return": -c}
+        for k in (0, 1)
+        for p, c in (("adrc-mpc", 1.0 + k), ("feedforward", 11.0 + k), ("agent", 0.5 + k))
+    ]
     add_scores(rows)
     got = {(r["policy"], r["seed"]): r["score"] for r in rows}
     assert got[("adrc-mpc", 0)] == got[("adrc-mpc", 1)] == 1.0
@@ -59,8 +60,12 @@ def test_iqm_and_intervals_are_rliables_on_a_fixed_table() -> None:
     ours = iqm_interval({"agent": TABLE}, reps=500, seed=3)["agent"]
     assert iqm_interval({"agent": TABLE}, reps=500, seed=3)["agent"] == ours  # reproducible
     np.random.seed(3)  # rliable's bootstrap draws from numpy's global generator
-    points, cis = rly.get_interval_estimates({"agent": TABLE}, lambda x: np.array([metrics.aggregate_iqm(x)]),
-                                             reps=500, random_state=np.random.RandomState(3))
+    points, cis = rly.get_interval_estimates(
+        {"agent": TABLE},
+        lambda x: np.array([metrics.aggregate_iqm(x)]),
+        reps=500,
+        random_state=np.random.RandomState(3),
+    )
     assert ours == pytest.approx((points["agent"][0], cis["agent"][0, 0], cis["agent"][1, 0]))
     assert ours[1] <= ours[0] <= ours[2]
     p, low, high = probability_of_improvement({"agent": TABLE}, np.ones((1, 5)), reps=500, seed=3)["agent"]
@@ -73,11 +78,14 @@ def test_iqm_and_intervals_are_rliables_on_a_fixed_table() -> None:
 def test_group_statistics_treat_seeds_as_runs_and_episodes_as_tasks() -> None:
     rows = []
     for k in range(5):
-        for policy, family, run, cost in (("adrc-mpc", "adrc-mpc", "0", 1.0), ("feedforward", "feedforward", "0", 10.0),
-                                          *((f"agent/seed{i}", "agent", f"seed{i}", 1.0 - 0.1 * TABLE[i, k] + 0.1)
-                                            for i in range(3))):
-            rows.append({"policy": policy, "family": family, "run": run, "scenario": "random", "seed": k,
-                         "return": -cost})
+        for policy, family, run, cost in (
+            ("adrc-mpc", "adrc-mpc", "0", 1.0),
+            ("feedforward", "feedforward", "0", 10.0),
+            *((f"agent/seed{i}", "agent", f"seed{i}", 1.0 - 0.1 * TABLE[i, k] + 0.1) for i in range(3)),
+        ):
+            rows.append(
+                {"policy": policy, "family": family, "run": run, "scenario": "random", "seed": k, "return": -cost}
+            )
     add_scores(rows)
     table, matrices = group_statistics(rows, {"random": ["random"]}, reps=300)
     assert matrices["random"]["agent"].shape == (3, 5)

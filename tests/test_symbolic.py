@@ -84,8 +84,9 @@ def test_error_dynamics_and_stage_cost_equal_the_numeric_model(command):
         expected = error_dynamics(*q_e, v_c, w_c, *u_r, ROBOT.d, math)
         assert _f(f(q_e, u, u_r)) == pytest.approx(expected, rel=1e-14, abs=1e-15)
         u_e = kinematic_error_control(q_e[2], v_c, w_c, *u_r, ROBOT.d, math)
-        assert float(cost(q_e, u, u_r)) == pytest.approx(stage_cost(q_e[0], q_e[1], *u_e, WEIGHTS.P, WEIGHTS.R),
-                                                          rel=1e-14)
+        assert float(cost(q_e, u, u_r)) == pytest.approx(
+            stage_cost(q_e[0], q_e[1], *u_e, WEIGHTS.P, WEIGHTS.R), rel=1e-14
+        )
 
 
 def _rk4_numeric(q_e, v_c, w_c, ur0, ur1, dt):
@@ -127,13 +128,16 @@ def test_error_step_takes_mx_and_differentiates():
     assert float(out["cost"]) == 0.0 and _f(out["q_e_next"]) == pytest.approx([0, 0, 0])
 
 
-@pytest.mark.parametrize("call, match", [
-    (lambda: symbolic.error_step(0.0), "dt must be a finite positive number"),
-    (lambda: symbolic.error_step(True), "dt must be a finite positive number"),
-    (lambda: symbolic.error_dynamics(command="speed"), "command='speed' is not known"),
-    (lambda: symbolic.stage_cost(robot="paper"), "robot must be a wmr_gym.RobotParams"),
-    (lambda: symbolic.stage_cost(weights=(0.1, 0.1)), "weights must be a wmr_gym.CostWeights"),
-])
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (lambda: symbolic.error_step(0.0), "dt must be a finite positive number"),
+        (lambda: symbolic.error_step(True), "dt must be a finite positive number"),
+        (lambda: symbolic.error_dynamics(command="speed"), "command='speed' is not known"),
+        (lambda: symbolic.stage_cost(robot="paper"), "robot must be a wmr_gym.RobotParams"),
+        (lambda: symbolic.stage_cost(weights=(0.1, 0.1)), "weights must be a wmr_gym.CostWeights"),
+    ],
+)
 def test_bad_arguments_raise_value_errors_naming_them(call, match):
     with pytest.raises(ValueError, match=match):
         call()

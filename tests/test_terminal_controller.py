@@ -53,16 +53,20 @@ def test_policy_outside_the_diamond_is_projected() -> None:
 
 def test_batch_matches_single_and_stays_in_the_square() -> None:
     rng = np.random.default_rng(1)
-    obs = np.stack([observation(*rng.uniform(-4, 4, 2), rng.uniform(-3, 3), *rng.uniform(-1.5, 1.5, 2))
-                    for _ in range(16)])
+    obs = np.stack(
+        [observation(*rng.uniform(-4, 4, 2), rng.uniform(-3, 3), *rng.uniform(-1.5, 1.5, 2)) for _ in range(16)]
+    )
     policy = TerminalControllerPolicy(ROBOT, LAYOUT)
     batch, _ = policy.predict(obs)
     assert batch.shape == (16, 2) and batch.dtype == np.float32
     assert np.all(np.abs(batch) <= 1.0)
     for i in range(16):
         np.testing.assert_array_equal(policy.predict(obs[i])[0], batch[i])
-    np.testing.assert_allclose(terminal_action(obs[:, 0], obs[:, 1], np.arctan2(obs[:, 2], obs[:, 3]), obs[:, 6],
-                                               obs[:, 7], ROBOT), batch, atol=1e-6)
+    np.testing.assert_allclose(
+        terminal_action(obs[:, 0], obs[:, 1], np.arctan2(obs[:, 2], obs[:, 3]), obs[:, 6], obs[:, 7], ROBOT),
+        batch,
+        atol=1e-6,
+    )
 
 
 def test_bad_inputs() -> None:
@@ -105,11 +109,17 @@ def test_law_28_is_generic_over_ops() -> None:
     assert u_e == pytest.approx((-1.5 * 0.2, -1.5 * -0.1), abs=1e-14)
 
 
-@pytest.mark.parametrize("bad, needle", [
-    (np.zeros(LAYOUT.size, dtype=complex), "observation"), (["0.1"] * LAYOUT.size, "observation"),
-    ("abc", "observation"), ({"x": 1}, "observation"), (np.array([True] * LAYOUT.size), "observation"),
-    (np.full(LAYOUT.size, np.nan), "non-finite"),
-])
+@pytest.mark.parametrize(
+    "bad, needle",
+    [
+        (np.zeros(LAYOUT.size, dtype=complex), "observation"),
+        (["0.1"] * LAYOUT.size, "observation"),
+        ("abc", "observation"),
+        ({"x": 1}, "observation"),
+        (np.array([True] * LAYOUT.size), "observation"),
+        (np.full(LAYOUT.size, np.nan), "non-finite"),
+    ],
+)
 def test_predict_rejects_what_is_not_an_observation(bad, needle) -> None:
     with pytest.raises(ValueError, match=needle):
         TerminalControllerPolicy(ROBOT, LAYOUT).predict(bad)

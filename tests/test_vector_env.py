@@ -76,8 +76,9 @@ def _compare(kwargs, steps, num_envs=3, seed=11, autoreset_mode=AutoresetMode.NE
 def test_same_trajectories_as_single_envs(scenario, inner_loop, disturbance):
     """Every scenario x servo x disturbance, over two autoresets (0.2 s episodes, 45 steps), with start noise so
     that every draw of the generator is compared."""
-    kwargs = dict(scenario=scenario, inner_loop=inner_loop, disturbance=disturbance, duration=0.2,
-                  initial_pose_noise=0.2)
+    kwargs = dict(
+        scenario=scenario, inner_loop=inner_loop, disturbance=disturbance, duration=0.2, initial_pose_noise=0.2
+    )
     assert _compare(kwargs, steps=45) == 2 * 3
 
 
@@ -106,8 +107,7 @@ def test_velocity_action_mode_matches_single_envs():
 
 def test_terminations_match_single_envs():
     """A tight error bound ends episodes early, with the penalty for the time left, in some lanes only."""
-    kwargs = dict(scenario="random", inner_loop="ideal", max_tracking_error=0.3, duration=2.0,
-                  initial_pose_noise=0.5)
+    kwargs = dict(scenario="random", inner_loop="ideal", max_tracking_error=0.3, duration=2.0, initial_pose_noise=0.5)
     ours = _make_vec(4, **kwargs)
     theirs = _singles(4, **kwargs)
     _assert_same(ours.reset(seed=5), theirs.reset(seed=5), "reset")
@@ -159,8 +159,9 @@ def test_disabled_autoreset_needs_a_masked_reset():
     with pytest.raises(RuntimeError, match="reset_mask"):
         env.step(np.zeros((3, 2), np.float32))
     mask = np.array([True, False, True])
-    _assert_same(env.reset(options={"reset_mask": mask}), ref.reset(options={"reset_mask": mask.copy()}),
-                 "masked reset")
+    _assert_same(
+        env.reset(options={"reset_mask": mask}), ref.reset(options={"reset_mask": mask.copy()}), "masked reset"
+    )
     with pytest.raises(RuntimeError, match=r"envs \[1\]"):
         env.step(np.zeros((3, 2), np.float32))
 
@@ -206,11 +207,25 @@ def test_deterministic_scenarios_share_one_reference_table():
 
 
 BAD_ARGUMENTS = [
-    {"scenario": "mars"}, {"disturbance": "wind"}, {"disturbance": 3}, {"inner_loop": "pid"},
-    {"action_mode": "torque"}, {"inner_dt": 0.003}, {"control_dt": -0.01}, {"inner_dt": float("nan")},
-    {"preview_dt": 0.015}, {"preview_dt": 0.001}, {"preview_steps": 0}, {"preview_steps": 2.5}, {"duration": 0},
-    {"initial_pose": (1, 2)}, {"initial_pose": (1, 2, np.inf)}, {"initial_pose_noise": -1},
-    {"initial_velocity": (1, 2, 3)}, {"robot": {"m": 4}}, {"reward_weights": (0.1, 0.2)},
+    {"scenario": "mars"},
+    {"disturbance": "wind"},
+    {"disturbance": 3},
+    {"inner_loop": "pid"},
+    {"action_mode": "torque"},
+    {"inner_dt": 0.003},
+    {"control_dt": -0.01},
+    {"inner_dt": float("nan")},
+    {"preview_dt": 0.015},
+    {"preview_dt": 0.001},
+    {"preview_steps": 0},
+    {"preview_steps": 2.5},
+    {"duration": 0},
+    {"initial_pose": (1, 2)},
+    {"initial_pose": (1, 2, np.inf)},
+    {"initial_pose_noise": -1},
+    {"initial_velocity": (1, 2, 3)},
+    {"robot": {"m": 4}},
+    {"reward_weights": (0.1, 0.2)},
     {"max_tracking_error": 0},
 ]
 
@@ -224,22 +239,28 @@ def test_bad_arguments_raise_the_single_envs_errors(kwargs):
     assert str(vector.value) == str(single.value)
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"num_envs": 0}, "num_envs must be a whole number >= 1"),
-    ({"num_envs": 2.0}, "num_envs must be a whole number >= 1"),
-    ({"autoreset_mode": "sometimes"}, "autoreset_mode='sometimes' is not known; valid choices: .*next_step"),
-    ({"render_mode": "human"}, r"render_mode='human' is not known; valid choices: \['rgb_array', None\]"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"num_envs": 0}, "num_envs must be a whole number >= 1"),
+        ({"num_envs": 2.0}, "num_envs must be a whole number >= 1"),
+        ({"autoreset_mode": "sometimes"}, "autoreset_mode='sometimes' is not known; valid choices: .*next_step"),
+        ({"render_mode": "human"}, r"render_mode='human' is not known; valid choices: \['rgb_array', None\]"),
+    ],
+)
 def test_bad_vector_arguments_raise_clear_errors(kwargs, match):
     with pytest.raises(ValueError, match=match):
         WMRTrackVectorEnv(**{"num_envs": 2, **kwargs})
 
 
-@pytest.mark.parametrize("actions, match", [
-    (np.zeros(2), r"actions must have shape \(num_envs, 2\) = \(3, 2\)"),
-    (np.zeros((2, 2)), r"actions must have shape \(num_envs, 2\) = \(3, 2\)"),
-    (np.array([[0.0, 0.0], [np.nan, 0.0], [0.0, np.inf]]), r"actions must be finite.*envs \[1, 2\]"),
-])
+@pytest.mark.parametrize(
+    "actions, match",
+    [
+        (np.zeros(2), r"actions must have shape \(num_envs, 2\) = \(3, 2\)"),
+        (np.zeros((2, 2)), r"actions must have shape \(num_envs, 2\) = \(3, 2\)"),
+        (np.array([[0.0, 0.0], [np.nan, 0.0], [0.0, np.inf]]), r"actions must be finite.*envs \[1, 2\]"),
+    ],
+)
 def test_bad_actions_raise_clear_errors(actions, match):
     env = _make_vec(3)
     env.reset(seed=0)
@@ -330,8 +351,9 @@ def test_rgb_array_render_gives_a_frame_per_env():
 
 def test_registered_vector_entry_point():
     assert gym.spec("WMRTrack-v0").vector_entry_point == "wmr_gym.vector:WMRTrackVectorEnv"
-    env = gym.make_vec("wmr_gym:WMRTrack-v0", num_envs=2, vectorization_mode="vector_entry_point",
-                       scenario="regulation")
+    env = gym.make_vec(
+        "wmr_gym:WMRTrack-v0", num_envs=2, vectorization_mode="vector_entry_point", scenario="regulation"
+    )
     assert env.unwrapped.settings.scenario.name == "regulation" and wmr_gym.WMRTrackEnv is WMRTrackEnv
 
 
@@ -340,16 +362,34 @@ def test_registered_vector_entry_point():
 @pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
 def test_numba_kernel_and_numpy_path_agree(monkeypatch, inner_loop, disturbance, mode):
     """wmr_gym.kernel (numba) against plant.advance on numpy arrays (WMR_GYM_NUMBA=0), over autoresets."""
-    _compare_backends(monkeypatch, dict(scenario="random", inner_loop=inner_loop, disturbance=disturbance,
-                                        duration=0.2, initial_pose_noise=0.2, autoreset_mode=mode), steps=50)
+    _compare_backends(
+        monkeypatch,
+        dict(
+            scenario="random",
+            inner_loop=inner_loop,
+            disturbance=disturbance,
+            duration=0.2,
+            initial_pose_noise=0.2,
+            autoreset_mode=mode,
+        ),
+        steps=50,
+    )
 
 
 def test_numba_kernel_and_numpy_path_agree_past_the_paper_disturbance_step(monkeypatch):
     _compare_backends(monkeypatch, dict(scenario="circle", duration=10.05), steps=1010)
 
 
-NOISY = dict(scenario="random", disturbance="random", duration=1.5, observation_noise=0.01, servo_noise=0.005,
-             robot_randomization=0.1, action_delay=1, torque_limit=8.0)
+NOISY = dict(
+    scenario="random",
+    disturbance="random",
+    duration=1.5,
+    observation_noise=0.01,
+    servo_noise=0.005,
+    robot_randomization=0.1,
+    action_delay=1,
+    torque_limit=8.0,
+)
 
 
 def test_compiled_and_numpy_noise_agree_over_blocks_and_autoresets(monkeypatch):
@@ -424,12 +464,23 @@ def test_same_trajectories_as_single_envs_with_robustness_options(option, inner_
     """Each robustness option, and all of them at once, over autoresets (0.2 s episodes, so noise blocks and
     randomized plants are drawn again per episode)."""
     options = EVERY_OPTION if option == "all" else ROBUSTNESS_OPTIONS[option]
-    kwargs = dict(scenario="random", disturbance="random", inner_loop=inner_loop, duration=0.2,
-                  initial_pose_noise=0.2, **options)
+    kwargs = dict(
+        scenario="random", disturbance="random", inner_loop=inner_loop, duration=0.2, initial_pose_noise=0.2, **options
+    )
     assert _compare(kwargs, steps=45, autoreset_mode=mode) == 2 * 3
 
 
 @pytest.mark.parametrize("inner_loop", ["adrc", "pi"])
 def test_numba_kernel_and_numpy_path_agree_with_every_option(monkeypatch, inner_loop):
-    _compare_backends(monkeypatch, dict(scenario="random", inner_loop=inner_loop, disturbance="random",
-                                        duration=1.5, initial_pose_noise=0.2, **EVERY_OPTION), steps=400)
+    _compare_backends(
+        monkeypatch,
+        dict(
+            scenario="random",
+            inner_loop=inner_loop,
+            disturbance="random",
+            duration=1.5,
+            initial_pose_noise=0.2,
+            **EVERY_OPTION,
+        ),
+        steps=400,
+    )

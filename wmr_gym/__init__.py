@@ -15,12 +15,26 @@ from wmr_gym.servo import SERVOS, ADRCGains, PIGains
 __version__ = "0.1.0"
 
 __all__ = [
-    "ADRCGains", "CostWeights", "DISTURBANCES", "NoDisturbance", "ObservationLayout", "PAPER_SCENARIOS",
-    "PIGains", "PaperDisturbance", "RandomDisturbance", "RobotParams", "SCENARIOS", "SERVOS", "Scenario",
-    "WMRTrackEnv", "diamond_to_velocity", "velocity_to_diamond",
+    "ADRCGains",
+    "CostWeights",
+    "DISTURBANCES",
+    "NoDisturbance",
+    "ObservationLayout",
+    "PAPER_SCENARIOS",
+    "PIGains",
+    "PaperDisturbance",
+    "RandomDisturbance",
+    "RobotParams",
+    "SCENARIOS",
+    "SERVOS",
+    "Scenario",
+    "WMRTrackEnv",
+    "diamond_to_velocity",
+    "velocity_to_diamond",
 ]
 
 if "WMRTrack-v0" not in registry:
     # The env truncates at the scenario's duration itself, so no TimeLimit wrapper (max_episode_steps) is set.
-    register(id="WMRTrack-v0", entry_point="wmr_gym.env:WMRTrackEnv",
-             vector_entry_point="wmr_gym.vector:WMRTrackVectorEnv")
+    register(
+        id="WMRTrack-v0", entry_point="wmr_gym.env:WMRTrackEnv", vector_entry_point="wmr_gym.vector:WMRTrackVectorEnv"
+    )

@@ -34,8 +34,20 @@ def paper_force(t: Any, v_c: Any, w_c: Any, step_time: float, step_size: float, 
     return v_c + w_c + 0.2 + ops.sin(t) + ops.cos(t) + step_size * (t >= step_time)
 
 
-def random_force_component(t: Any, v_c: Any, w_c: Any, c_v: Any, c_w: Any, c_0: Any, amp: Any, omega: Any,
-                           phi: Any, step: Any, t_s: Any, ops: Any) -> Any:
+def random_force_component(
+    t: Any,
+    v_c: Any,
+    w_c: Any,
+    c_v: Any,
+    c_w: Any,
+    c_0: Any,
+    amp: Any,
+    omega: Any,
+    phi: Any,
+    step: Any,
+    t_s: Any,
+    ops: Any,
+) -> Any:
     """One component of :class:`RandomDisturbance`:
     ``c_v v_c + c_w w_c + c_0 + A sin(omega t + phi) + S [t >= t_s]``."""
     return c_v * v_c + c_w * w_c + c_0 + amp * ops.sin(omega * t + phi) + step * (t >= t_s)

@@ -198,8 +198,11 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
         self.scenario, self.disturbance, self.inner_loop = settings.scenario, settings.disturbance, settings.inner_loop
         self.robot, self.weights = settings.robot, settings.weights
         self.control_dt, self.inner_dt, self.substeps = settings.control_dt, settings.inner_dt, settings.substeps
-        self.preview_stride, self.duration, self.max_steps = (settings.preview_stride, settings.duration,
-                                                               settings.max_steps)
+        self.preview_stride, self.duration, self.max_steps = (
+            settings.preview_stride,
+            settings.duration,
+            settings.max_steps,
+        )
         self.initial_pose, self.initial_pose_noise = settings.initial_pose, settings.initial_pose_noise
         self.initial_velocity = settings.initial_velocity
         self.max_tracking_error, self.action_mode = settings.max_tracking_error, settings.action_mode
@@ -248,8 +251,9 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
 
     # --- reset ---------------------------------------------------------------------------------------------
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
-              ) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         start = draw_episode(self.settings, self.np_random)
         self._disturbance_params = tuple(float(p) for p in start.disturbance_params)
@@ -303,12 +307,35 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
         servo_noise = None if self._servo_noise is None else self._servo_noise[self._step % NOISE_BLOCK]
         try:
             if self._compiled is not None:
-                self._compiled.advance(s, self._kernel_params, v_c, w_c, self._t, self.inner_dt, self.substeps,
-                                       plant=self._plant, torque_limit=settings.torque_limit, servo_noise=servo_noise)
+                self._compiled.advance(
+                    s,
+                    self._kernel_params,
+                    v_c,
+                    w_c,
+                    self._t,
+                    self.inner_dt,
+                    self.substeps,
+                    plant=self._plant,
+                    torque_limit=settings.torque_limit,
+                    servo_noise=servo_noise,
+                )
             else:
-                advance(s, self.servo, self.disturbance, self._disturbance_params, v_c, w_c, self._t,
-                        self.inner_dt, self.substeps, self.robot, SCALAR_RULES, plant=self._plant,
-                        torque_limit=settings.torque_limit, servo_noise=servo_noise)
+                advance(
+                    s,
+                    self.servo,
+                    self.disturbance,
+                    self._disturbance_params,
+                    v_c,
+                    w_c,
+                    self._t,
+                    self.inner_dt,
+                    self.substeps,
+                    self.robot,
+                    SCALAR_RULES,
+                    plant=self._plant,
+                    torque_limit=settings.torque_limit,
+                    servo_noise=servo_noise,
+                )
         except (ValueError, OverflowError):
             # math's sin and cos raise on an infinite angle: the state has diverged, so the episode ends below
             # as a non-finite one, as the vector env's numpy would have it.
@@ -367,12 +394,20 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
         return obs
 
     def _info(self) -> dict[str, Any]:
-        values = info_columns(self._t, self.state, self._ref_pose[self._step], self._ref_velocity[self._step],
-                              self._error, self._command, self.robot)
+        values = info_columns(
+            self._t,
+            self.state,
+            self._ref_pose[self._step],
+            self._ref_velocity[self._step],
+            self._error,
+            self._command,
+            self.robot,
+        )
         # One new array per step and views into it (one numpy call instead of eight; the fields do not overlap).
         block = np.array(values)
-        info: dict[str, Any] = {key: values[start] if width == 1 else block[start:start + width]
-                                for key, start, width in _INFO_LAYOUT}
+        info: dict[str, Any] = {
+            key: values[start] if width == 1 else block[start : start + width] for key, start, width in _INFO_LAYOUT
+        }
         info[self._flag_key] = bool(self._action_changed)
         info["torque_saturated"] = bool(self.state.saturated)
         if self._plant is not None:
@@ -389,15 +424,22 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
             raise RuntimeError("call reset() before render()")
         s = self.state
         x_r, y_r, _ = self._ref_pose[self._step]
-        return RenderFrame(t=self._t, pose=(s.x, s.y, s.theta), trail=self._trail,
-                           reference_path=self._reference_path, reference_now=(x_r, y_r),
-                           tracking_error=self._error, command=self._command,
-                           render_fps=self.metadata["render_fps"])
+        return RenderFrame(
+            t=self._t,
+            pose=(s.x, s.y, s.theta),
+            trail=self._trail,
+            reference_path=self._reference_path,
+            reference_now=(x_r, y_r),
+            tracking_error=self._error,
+            command=self._command,
+            render_fps=self.metadata["render_fps"],
+        )
 
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human' to "
-                            "gym.make")
+            gym.logger.warn(
+                "render() called without a render_mode; pass render_mode='rgb_array' or 'human' to gym.make"
+            )
             return None
         frame = self.render_frame()
         from wmr_gym.rendering import Renderer

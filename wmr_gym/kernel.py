@@ -64,15 +64,26 @@ KernelRobot = namedtuple("KernelRobot", ("m", "reduced_inertia", "d", "r", "L"))
 
 #: The built-in servos the kernel compiles, by their ``name`` (the :class:`~wmr_gym.servo.Servo` Protocol's).
 SERVO_KINDS = {"adrc": 0, "pi": 1}
-DISTURBANCE_KINDS = {disturbances.NoDisturbance: 0, disturbances.PaperDisturbance: 1,
-                     disturbances.RandomDisturbance: 2}
+DISTURBANCE_KINDS = {disturbances.NoDisturbance: 0, disturbances.PaperDisturbance: 1, disturbances.RandomDisturbance: 2}
 
 #: The pure functions the kernel calls, compiled from their own source.
 _EQUATIONS = (
-    model.kinematics, model.sinc, model.pose_step, model.velocity_rate, model.disturbance_acceleration,
-    model.wheel_torques, model.generalized_forces, model.clip_scalar, model.clip_torque,
-    servo.fal_gain, servo.eso_step, servo.nlsef_force, servo.pi_force, servo.pi_integral_step,
-    disturbances.paper_force, disturbances.random_force_component,
+    model.kinematics,
+    model.sinc,
+    model.pose_step,
+    model.velocity_rate,
+    model.disturbance_acceleration,
+    model.wheel_torques,
+    model.generalized_forces,
+    model.clip_scalar,
+    model.clip_torque,
+    servo.fal_gain,
+    servo.eso_step,
+    servo.nlsef_force,
+    servo.pi_force,
+    servo.pi_integral_step,
+    disturbances.paper_force,
+    disturbances.random_force_component,
 )
 
 
@@ -95,10 +106,47 @@ def _make_kernel(source_hash: str) -> Any:
     paper_force, random_force_component = disturbances.paper_force, disturbances.random_force_component
 
     @numba.njit(cache=True)
-    def advance_kernel(x, y, th, v, w, tau1_out, tau2_out, varpi1_out, varpi2_out, tau_l_out, tau_r_out,
-                       saturated_out, z1, z2, z3, z4, v_c, w_c, t0, params, dt, substeps, robot, servo_kind, gains,
-                       disturbance_kind, disturbance_constants, has_plant, plant_m, plant_inertia, plant_d, plant_r,
-                       plant_L, limited, limit_l, limit_r, noisy, noise, phase):  # pragma: no cover - compiled
+    def advance_kernel(
+        x,
+        y,
+        th,
+        v,
+        w,
+        tau1_out,
+        tau2_out,
+        varpi1_out,
+        varpi2_out,
+        tau_l_out,
+        tau_r_out,
+        saturated_out,
+        z1,
+        z2,
+        z3,
+        z4,
+        v_c,
+        w_c,
+        t0,
+        params,
+        dt,
+        substeps,
+        robot,
+        servo_kind,
+        gains,
+        disturbance_kind,
+        disturbance_constants,
+        has_plant,
+        plant_m,
+        plant_inertia,
+        plant_d,
+        plant_r,
+        plant_L,
+        limited,
+        limit_l,
+        limit_r,
+        noisy,
+        noise,
+        phase,
+    ):  # pragma: no cover - compiled
         # source_hash is part of numba's cache key (a closure variable): a changed equation recompiles.
         if len(source_hash) == 0:
             return
@@ -145,21 +193,57 @@ def _make_kernel(source_hash: str) -> Any:
                     g1 = paper_force(t, vck, wck, disturbance_constants[0], disturbance_constants[1], NB_OPS)
                     g2 = g3 = g1
                 else:
-                    g1 = random_force_component(t, vck, wck, params[0, k], params[1, k], params[2, k], params[3, k],
-                                                params[4, k], params[5, k], params[6, k], params[7, k], NB_OPS)
-                    g2 = random_force_component(t, vck, wck, params[8, k], params[9, k], params[10, k],
-                                                params[11, k], params[12, k], params[13, k], params[14, k],
-                                                params[15, k], NB_OPS)
-                    g3 = random_force_component(t, vck, wck, params[16, k], params[17, k], params[18, k],
-                                                params[19, k], params[20, k], params[21, k], params[22, k],
-                                                params[23, k], NB_OPS)
+                    g1 = random_force_component(
+                        t,
+                        vck,
+                        wck,
+                        params[0, k],
+                        params[1, k],
+                        params[2, k],
+                        params[3, k],
+                        params[4, k],
+                        params[5, k],
+                        params[6, k],
+                        params[7, k],
+                        NB_OPS,
+                    )
+                    g2 = random_force_component(
+                        t,
+                        vck,
+                        wck,
+                        params[8, k],
+                        params[9, k],
+                        params[10, k],
+                        params[11, k],
+                        params[12, k],
+                        params[13, k],
+                        params[14, k],
+                        params[15, k],
+                        NB_OPS,
+                    )
+                    g3 = random_force_component(
+                        t,
+                        vck,
+                        wck,
+                        params[16, k],
+                        params[17, k],
+                        params[18, k],
+                        params[19, k],
+                        params[20, k],
+                        params[21, k],
+                        params[22, k],
+                        params[23, k],
+                        NB_OPS,
+                    )
                 p1, p2 = disturbance_acceleration(thk, g1, g2, g3, true, NB_OPS)
                 acc1, acc2 = velocity_rate(f1, f2, p1, p2, true)
                 if servo_kind == 0:
-                    z1k, z2k = eso_step(z1k, z2k, vm, tau1, dt, gains[0, 0], gains[0, 1], gains[0, 2],
-                                        gains[0, 3], gains[0, 4], NB_OPS)
-                    z3k, z4k = eso_step(z3k, z4k, wm, tau2, dt, gains[1, 0], gains[1, 1], gains[1, 2],
-                                        gains[1, 3], gains[1, 4], NB_OPS)
+                    z1k, z2k = eso_step(
+                        z1k, z2k, vm, tau1, dt, gains[0, 0], gains[0, 1], gains[0, 2], gains[0, 3], gains[0, 4], NB_OPS
+                    )
+                    z3k, z4k = eso_step(
+                        z3k, z4k, wm, tau2, dt, gains[1, 0], gains[1, 1], gains[1, 2], gains[1, 3], gains[1, 4], NB_OPS
+                    )
                 else:
                     z1k = pi_integral_step(z1k, vck, vm, dt)
                     z2k = pi_integral_step(z2k, wck, wm, dt)
@@ -206,14 +290,67 @@ def one_robot_kernel() -> Any:
         advance_kernel = kernel()
 
         @numba.njit(cache=True)
-        def advance_one(buf, saturated, params, dt, substeps, robot, servo_kind, gains, disturbance_kind,
-                        disturbance_constants, has_plant, plant, limited, limit_l, limit_r, noisy,
-                        noise, phase):  # pragma: no cover - compiled
-            advance_kernel(buf[0:1], buf[1:2], buf[2:3], buf[3:4], buf[4:5], buf[5:6], buf[6:7], buf[7:8],
-                           buf[8:9], buf[9:10], buf[10:11], saturated, buf[11:12], buf[12:13], buf[13:14],
-                           buf[14:15], buf[15:16], buf[16:17], buf[17:18], params, dt, substeps, robot, servo_kind,
-                           gains, disturbance_kind, disturbance_constants, has_plant, plant[0:1], plant[1:2],
-                           plant[2:3], plant[3:4], plant[4:5], limited, limit_l, limit_r, noisy, noise, phase)
+        def advance_one(
+            buf,
+            saturated,
+            params,
+            dt,
+            substeps,
+            robot,
+            servo_kind,
+            gains,
+            disturbance_kind,
+            disturbance_constants,
+            has_plant,
+            plant,
+            limited,
+            limit_l,
+            limit_r,
+            noisy,
+            noise,
+            phase,
+        ):  # pragma: no cover - compiled
+            advance_kernel(
+                buf[0:1],
+                buf[1:2],
+                buf[2:3],
+                buf[3:4],
+                buf[4:5],
+                buf[5:6],
+                buf[6:7],
+                buf[7:8],
+                buf[8:9],
+                buf[9:10],
+                buf[10:11],
+                saturated,
+                buf[11:12],
+                buf[12:13],
+                buf[13:14],
+                buf[14:15],
+                buf[15:16],
+                buf[16:17],
+                buf[17:18],
+                params,
+                dt,
+                substeps,
+                robot,
+                servo_kind,
+                gains,
+                disturbance_kind,
+                disturbance_constants,
+                has_plant,
+                plant[0:1],
+                plant[1:2],
+                plant[2:3],
+                plant[3:4],
+                plant[4:5],
+                limited,
+                limit_l,
+                limit_r,
+                noisy,
+                noise,
+                phase,
+            )
 
         _ONE = advance_one
     return _ONE
@@ -236,8 +373,17 @@ def kernel_constants(servo_object: servo.Servo, disturbance: disturbances.Distur
         adrc = cast(servo.ADRCServo, servo_object)
         g, b0 = adrc.gains, adrc.b0
         for row in range(2):
-            gains[row] = (g.beta1[row], g.beta2[row], b0[row], g.sigma, g.delta, g.k_tau[row], b0[row], g.sigma,
-                          g.delta)
+            gains[row] = (
+                g.beta1[row],
+                g.beta2[row],
+                b0[row],
+                g.sigma,
+                g.delta,
+                g.k_tau[row],
+                b0[row],
+                g.sigma,
+                g.delta,
+            )
     else:
         pi = cast(servo.PIServo, servo_object).gains
         gains[:, 0], gains[:, 1] = pi.kp, pi.ki
@@ -278,11 +424,14 @@ class _CompiledPlant:
 
     def __init__(self, servo_object: servo.Servo, disturbance: disturbances.Disturbance, robot: RobotParams) -> None:
         if not supports(servo_object, disturbance):
-            raise ValueError(f"the kernel steps the servos {list(SERVO_KINDS)} and the "
-                             f"disturbances {[c.__name__ for c in DISTURBANCE_KINDS]} only")
+            raise ValueError(
+                f"the kernel steps the servos {list(SERVO_KINDS)} and the "
+                f"disturbances {[c.__name__ for c in DISTURBANCE_KINDS]} only"
+            )
         self.servo, self.disturbance, self.nominal = servo_object, disturbance, robot
-        self.robot = KernelRobot(float(robot.m), float(robot.reduced_inertia), float(robot.d), float(robot.r),
-                                 float(robot.L))
+        self.robot = KernelRobot(
+            float(robot.m), float(robot.reduced_inertia), float(robot.d), float(robot.r), float(robot.L)
+        )
         self.servo_kind = SERVO_KINDS[servo_object.name]
         self.disturbance_kind = DISTURBANCE_KINDS[type(disturbance)]
         self.gains, self.constants = kernel_constants(servo_object, disturbance)
@@ -306,24 +455,49 @@ class KernelPlant(_CompiledPlant):
         self._checked_state: tuple[np.ndarray, ...] = ()
         self._checked_plant: tuple[np.ndarray, ...] = ()
         # Compile (or load from the cache) now, on empty arrays, rather than in the first step.
-        empty = types.SimpleNamespace(**{k: np.zeros(0) for k in _STATE_FIELDS},
-                                      saturated=np.zeros(0, dtype=bool))
-        self._call(empty, [np.zeros(0) for _ in range(4)], np.zeros((24 if self.disturbance_kind == 2 else 0, 0)),
-                   np.zeros(0), np.zeros(0), np.zeros(0), 1e-3, 1, None, None, None)
+        empty = types.SimpleNamespace(**{k: np.zeros(0) for k in _STATE_FIELDS}, saturated=np.zeros(0, dtype=bool))
+        self._call(
+            empty,
+            [np.zeros(0) for _ in range(4)],
+            np.zeros((24 if self.disturbance_kind == 2 else 0, 0)),
+            np.zeros(0),
+            np.zeros(0),
+            np.zeros(0),
+            1e-3,
+            1,
+            None,
+            None,
+            None,
+        )
 
     def _servo_arrays(self, n: int) -> list[np.ndarray]:
         arrays = list(self.servo.get_state())  # the live arrays (ADRC: z1_v, z2_v, z1_w, z2_w; PI: the integrals)
         arrays += [np.zeros(n) for _ in range(4 - len(arrays))]
         for a in arrays:  # the kernel writes in place: each must be its own contiguous float array
-            if not (isinstance(a, np.ndarray) and a.dtype == np.float64 and a.flags.c_contiguous
-                    and a.flags.writeable and a.shape == (n,)):
+            if not (
+                isinstance(a, np.ndarray)
+                and a.dtype == np.float64
+                and a.flags.c_contiguous
+                and a.flags.writeable
+                and a.shape == (n,)
+            ):
                 raise TypeError("servo state must be writeable float64 arrays of shape (num_envs,)")
         return arrays
 
-    def advance(self, state: PlantState, params: np.ndarray, v_c: np.ndarray, w_c: np.ndarray, t0: np.ndarray,
-                dt: float, substeps: int, plant: PlantParams | None = None,
-                torque_limit: tuple[float, float] | None = None,
-                servo_noise: np.ndarray | None = None, noise_phase: np.ndarray | None = None) -> None:
+    def advance(
+        self,
+        state: PlantState,
+        params: np.ndarray,
+        v_c: np.ndarray,
+        w_c: np.ndarray,
+        t0: np.ndarray,
+        dt: float,
+        substeps: int,
+        plant: PlantParams | None = None,
+        torque_limit: tuple[float, float] | None = None,
+        servo_noise: np.ndarray | None = None,
+        noise_phase: np.ndarray | None = None,
+    ) -> None:
         """:func:`wmr_gym.plant.advance` with ``ops=numpy``, in place (``params`` is the ``(count, n)`` array).
 
         :param plant: the true plants, a :class:`wmr_gym.plant.PlantParams` of ``(n,)`` arrays (one robot per
@@ -347,8 +521,20 @@ class KernelPlant(_CompiledPlant):
         sat = state.saturated
         if not (isinstance(sat, np.ndarray) and sat.shape == (n,) and sat.dtype == np.bool_):
             state.saturated = np.zeros(n, dtype=bool)
-        self._call(state, self._servo_arrays(n), params, v_c, w_c, t0, dt, substeps, plant, torque_limit,
-                   servo_noise, noise_phase)
+        self._call(
+            state,
+            self._servo_arrays(n),
+            params,
+            v_c,
+            w_c,
+            t0,
+            dt,
+            substeps,
+            plant,
+            torque_limit,
+            servo_noise,
+            noise_phase,
+        )
 
     def _state_arrays(self, state: Any) -> tuple[np.ndarray, ...]:
         """The state's 11 float arrays and ``saturated``, checked once per set of arrays: a step passes the same
@@ -358,12 +544,12 @@ class KernelPlant(_CompiledPlant):
         if len(last) == len(arrays) and all(a is b for a, b in zip(arrays, last)):
             return arrays
         for name, a in zip(_STATE_FIELDS, arrays):
-            if not (isinstance(a, np.ndarray) and a.dtype == np.float64 and a.flags.c_contiguous
-                    and a.flags.writeable):
+            if not (isinstance(a, np.ndarray) and a.dtype == np.float64 and a.flags.c_contiguous and a.flags.writeable):
                 raise TypeError(f"PlantState.{name} must be a writeable float64 array")
         sat = arrays[-1]
-        if not (isinstance(sat, np.ndarray) and sat.dtype == np.bool_ and sat.flags.c_contiguous
-                and sat.flags.writeable):
+        if not (
+            isinstance(sat, np.ndarray) and sat.dtype == np.bool_ and sat.flags.c_contiguous and sat.flags.writeable
+        ):
             raise TypeError("PlantState.saturated must be a writeable bool array")
         self._checked_state = arrays
         return arrays
@@ -380,9 +566,21 @@ class KernelPlant(_CompiledPlant):
             self._checked_plant = arrays
         return checked
 
-    def _call(self, state: Any, servo_arrays: list[np.ndarray], params: np.ndarray, v_c: np.ndarray,
-              w_c: np.ndarray, t0: np.ndarray, dt: float, substeps: int, plant: Any, torque_limit: Any,
-              servo_noise: Any, noise_phase: Any = None) -> None:
+    def _call(
+        self,
+        state: Any,
+        servo_arrays: list[np.ndarray],
+        params: np.ndarray,
+        v_c: np.ndarray,
+        w_c: np.ndarray,
+        t0: np.ndarray,
+        dt: float,
+        substeps: int,
+        plant: Any,
+        torque_limit: Any,
+        servo_noise: Any,
+        noise_phase: Any = None,
+    ) -> None:
         arrays = self._state_arrays(state)
         n = arrays[0].shape[0]
         plant_arrays: tuple[np.ndarray, ...]
@@ -398,11 +596,29 @@ class KernelPlant(_CompiledPlant):
             noisy, noise, phase = False, _EMPTY4, _PHASE0
         else:
             noisy, noise, phase = True, *_noise_rows(servo_noise, noise_phase, n, substeps)
-        self._kernel(*arrays, *servo_arrays,
-                     np.ascontiguousarray(v_c, dtype=np.float64), np.ascontiguousarray(w_c, dtype=np.float64),
-                     np.ascontiguousarray(t0, dtype=np.float64), np.ascontiguousarray(params, dtype=np.float64),
-                     float(dt), int(substeps), self.robot, self.servo_kind, self.gains, self.disturbance_kind,
-                     self.constants, has_plant, *plant_arrays, limited, limit_l, limit_r, noisy, noise, phase)
+        self._kernel(
+            *arrays,
+            *servo_arrays,
+            np.ascontiguousarray(v_c, dtype=np.float64),
+            np.ascontiguousarray(w_c, dtype=np.float64),
+            np.ascontiguousarray(t0, dtype=np.float64),
+            np.ascontiguousarray(params, dtype=np.float64),
+            float(dt),
+            int(substeps),
+            self.robot,
+            self.servo_kind,
+            self.gains,
+            self.disturbance_kind,
+            self.constants,
+            has_plant,
+            *plant_arrays,
+            limited,
+            limit_l,
+            limit_r,
+            noisy,
+            noise,
+            phase,
+        )
 
 
 def _noise_rows(servo_noise: Any, noise_phase: Any, n: int, substeps: int) -> tuple[np.ndarray, np.ndarray]:
@@ -414,12 +630,15 @@ def _noise_rows(servo_noise: Any, noise_phase: Any, n: int, substeps: int) -> tu
     noise = np.ascontiguousarray(servo_noise, dtype=np.float64)
     if noise_phase is None:
         if noise.shape != (n, substeps, 2):
-            raise ValueError(f"servo_noise must have shape (num_envs, substeps, 2) = ({n}, {substeps}, 2), "
-                             f"got {noise.shape}")
+            raise ValueError(
+                f"servo_noise must have shape (num_envs, substeps, 2) = ({n}, {substeps}, 2), got {noise.shape}"
+            )
         return noise.reshape(n, 1, substeps, 2), np.zeros(n, dtype=np.int64)
     if noise.ndim != 4 or noise.shape[0] != n or noise.shape[2:] != (substeps, 2):
-        raise ValueError(f"servo_noise with noise_phase must have shape (num_envs, rows, substeps, 2) = ({n}, rows, "
-                         f"{substeps}, 2), got {noise.shape}")
+        raise ValueError(
+            f"servo_noise with noise_phase must have shape (num_envs, rows, substeps, 2) = ({n}, rows, "
+            f"{substeps}, 2), got {noise.shape}"
+        )
     phase = np.ascontiguousarray(noise_phase, dtype=np.int64)
     if phase.shape != (n,) or (n and (phase.min() < 0 or phase.max() >= noise.shape[1])):
         raise ValueError(f"noise_phase must be {n} integers in [0, {noise.shape[1]}), got {noise_phase!r}")
@@ -449,9 +668,19 @@ class OneRobotPlant(_CompiledPlant):
         """The disturbance's episode parameters (a sequence of floats) as the kernel reads them: one column."""
         return np.array(params, dtype=np.float64).reshape(-1, 1) if len(params) else self._no_params
 
-    def advance(self, state: PlantState, params: np.ndarray, v_c: float, w_c: float, t0: float, dt: float,
-                substeps: int, plant: PlantParams | None = None, torque_limit: tuple[float, float] | None = None,
-                servo_noise: np.ndarray | None = None) -> None:
+    def advance(
+        self,
+        state: PlantState,
+        params: np.ndarray,
+        v_c: float,
+        w_c: float,
+        t0: float,
+        dt: float,
+        substeps: int,
+        plant: PlantParams | None = None,
+        torque_limit: tuple[float, float] | None = None,
+        servo_noise: np.ndarray | None = None,
+    ) -> None:
         """:func:`wmr_gym.plant.advance` on floats, in place, for the servo this plant was built with.
 
         :param params: :meth:`disturbance_array` of the episode's disturbance parameters.
@@ -462,11 +691,27 @@ class OneRobotPlant(_CompiledPlant):
         buf, slots = self._buf, self._slots
         z = self.servo.get_state()
         if slots == 4:
-            buf[:] = (state.x, state.y, state.theta, state.v, state.w, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *z, v_c, w_c,
-                      t0)
+            buf[:] = (state.x, state.y, state.theta, state.v, state.w, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *z, v_c, w_c, t0)
         else:
-            buf[:] = (state.x, state.y, state.theta, state.v, state.w, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *z, 0.0, 0.0,
-                      v_c, w_c, t0)
+            buf[:] = (
+                state.x,
+                state.y,
+                state.theta,
+                state.v,
+                state.w,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                *z,
+                0.0,
+                0.0,
+                v_c,
+                w_c,
+                t0,
+            )
         has_plant = plant is not None
         if has_plant:
             self._plant[:] = plant
@@ -478,11 +723,40 @@ class OneRobotPlant(_CompiledPlant):
             noisy, noise = False, _EMPTY4
         else:
             noisy, noise = True, np.ascontiguousarray(servo_noise, dtype=np.float64).reshape(1, 1, substeps, 2)
-        self._kernel(buf, self._saturated, params, float(dt), int(substeps), self.robot, self.servo_kind, self.gains,
-                     self.disturbance_kind, self.constants, has_plant, self._plant, limited, limit_l, limit_r, noisy,
-                     noise, _PHASE0)
-        (state.x, state.y, state.theta, state.v, state.w, state.tau1, state.tau2, state.varpi1, state.varpi2,
-         state.tau_l, state.tau_r, *rest) = buf.tolist()
+        self._kernel(
+            buf,
+            self._saturated,
+            params,
+            float(dt),
+            int(substeps),
+            self.robot,
+            self.servo_kind,
+            self.gains,
+            self.disturbance_kind,
+            self.constants,
+            has_plant,
+            self._plant,
+            limited,
+            limit_l,
+            limit_r,
+            noisy,
+            noise,
+            _PHASE0,
+        )
+        (
+            state.x,
+            state.y,
+            state.theta,
+            state.v,
+            state.w,
+            state.tau1,
+            state.tau2,
+            state.varpi1,
+            state.varpi2,
+            state.tau_l,
+            state.tau_r,
+            *rest,
+        ) = buf.tolist()
         self.servo.set_state(tuple(rest[:slots]))
         state.saturated = bool(self._saturated[0])
 
@@ -495,9 +769,11 @@ _NOISE: Any = None
 def _noise_kernel() -> Any:
     global _NOISE
     if _NOISE is None:
+
         @numba.njit(cache=True)
-        def noise_blocks(generators, lanes, observation, observation_std, servo_noise, servo_std,
-                         bound):  # pragma: no cover - compiled
+        def noise_blocks(
+            generators, lanes, observation, observation_std, servo_noise, servo_std, bound
+        ):  # pragma: no cover - compiled
             for i in lanes:
                 g = generators[i]
                 # rules.draw_noise_block's order and arithmetic: the observation's block, then the servo's, in C
@@ -538,8 +814,9 @@ class LaneNoise:
         from numba.typed import List
 
         self._typed = List(generators)
-        self._observation_std = np.ascontiguousarray(observation_std if observation_std is not None else [0.0] * 5,
-                                                     dtype=float)
+        self._observation_std = np.ascontiguousarray(
+            observation_std if observation_std is not None else [0.0] * 5, dtype=float
+        )
         self._servo_std = np.ascontiguousarray(servo_std if servo_std is not None else [0.0] * 2, dtype=float)
         self._bound = float(bound)
         self._draw = _noise_kernel()
@@ -553,9 +830,15 @@ class LaneNoise:
     def draw(self, lanes: np.ndarray, observation: np.ndarray | None, servo_noise: np.ndarray | None) -> None:
         """Overwrite ``observation[i]`` (``(lanes, NOISE_BLOCK, 5)``) and ``servo_noise[i]`` (``(lanes,
         NOISE_BLOCK, substeps, 2)``) for every ``i`` in ``lanes`` with lane ``i``'s next block; None where off."""
-        self._draw(self._typed, np.asarray(lanes, dtype=np.intp),
-                   self._no_observation if observation is None else observation, self._observation_std,
-                   self._no_servo if servo_noise is None else servo_noise, self._servo_std, self._bound)
+        self._draw(
+            self._typed,
+            np.asarray(lanes, dtype=np.intp),
+            self._no_observation if observation is None else observation,
+            self._observation_std,
+            self._no_servo if servo_noise is None else servo_noise,
+            self._servo_std,
+            self._bound,
+        )
 
 
 _NOISY_HEAD: Any = None
@@ -588,10 +871,18 @@ def noisy_observation_head() -> Any:
                 return
             for i in range(out.shape[0]):
                 k = phase[i]
-                error = tracking_error(x[i] + noise[i, k, 0], y[i] + noise[i, k, 1], theta[i] + noise[i, k, 2],
-                                       reference[i, 0], reference[i, 1], reference[i, 2], NB_OPS)
-                head = observation_head(error, v[i] + noise[i, k, 3], w[i] + noise[i, k, 4], reference[i, 3],
-                                        reference[i, 4], NB_OPS)
+                error = tracking_error(
+                    x[i] + noise[i, k, 0],
+                    y[i] + noise[i, k, 1],
+                    theta[i] + noise[i, k, 2],
+                    reference[i, 0],
+                    reference[i, 1],
+                    reference[i, 2],
+                    NB_OPS,
+                )
+                head = observation_head(
+                    error, v[i] + noise[i, k, 3], w[i] + noise[i, k, 4], reference[i, 3], reference[i, 4], NB_OPS
+                )
                 for j in range(8):
                     out[i, j] = head[j]
 

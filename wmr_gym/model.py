@@ -130,9 +130,7 @@ def sinc(x: Any, ops: Any = np) -> Any:
     return ops.sin(x) / x
 
 
-def pose_step(
-    x: Any, y: Any, theta: Any, v: Any, w: Any, dt: float, d: float, ops: Any = np
-) -> tuple[Any, Any, Any]:
+def pose_step(x: Any, y: Any, theta: Any, v: Any, w: Any, dt: float, d: float, ops: Any = np) -> tuple[Any, Any, Any]:
     """Exact step of kinematics (1) over ``dt`` with ``(v, w)`` held constant (zero-order hold).
 
     Over an arc of constant ``(v, w)`` the displacement of ``o`` points along the mid-step heading and is
@@ -232,9 +230,7 @@ def wrap_angle_scalar(angle: float) -> float:
     return wrapped - math.pi
 
 
-def tracking_error(
-    x: Any, y: Any, theta: Any, x_r: Any, y_r: Any, theta_r: Any, ops: Any = np
-) -> tuple[Any, Any, Any]:
+def tracking_error(x: Any, y: Any, theta: Any, x_r: Any, y_r: Any, theta_r: Any, ops: Any = np) -> tuple[Any, Any, Any]:
     """State-following error (2)-(3) in the robot's frame: ``xi_e = R(theta)(xi_r - xi)``,
     ``theta_e = theta_r - theta`` (not wrapped here: wrap with :func:`wrap_angle` where an angle is reported).
 
@@ -266,9 +262,7 @@ def error_dynamics(
     return w_c * y_e + u_e1, -w_c * x_e + u_e2, w_r - w_c
 
 
-def stage_cost(
-    x_e: Any, y_e: Any, u_e1: Any, u_e2: Any, p: tuple[float, float], r: tuple[float, float]
-) -> Any:
+def stage_cost(x_e: Any, y_e: Any, u_e1: Any, u_e2: Any, p: tuple[float, float], r: tuple[float, float]) -> Any:
     """Stage cost ``L = ||xi_e||_P^2 + ||u_e||_R^2`` of (26) with ``P = diag(p)``, ``R = diag(r)``."""
     return p[0] * x_e * x_e + p[1] * y_e * y_e + r[0] * u_e1 * u_e1 + r[1] * u_e2 * u_e2
 

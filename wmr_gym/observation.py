@@ -68,9 +68,11 @@ class ObservationLayout:
         """
         obs = np.asarray(observation)
         if obs.shape[-1] != self.size:
-            raise ValueError(f"observation has {obs.shape[-1]} entries on its last axis; this layout needs "
-                             f"{self.size} (8 + 2 x preview_steps={self.preview_steps} + 2 x command_history="
-                             f"{self.command_history})")
+            raise ValueError(
+                f"observation has {obs.shape[-1]} entries on its last axis; this layout needs "
+                f"{self.size} (8 + 2 x preview_steps={self.preview_steps} + 2 x command_history="
+                f"{self.command_history})"
+            )
         heading = obs[..., self.heading_error]
         fields = {
             "tracking_error": obs[..., self.tracking_error],

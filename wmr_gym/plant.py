@@ -114,14 +114,27 @@ def _noise_columns(servo_noise: Any, substeps: int) -> tuple[Any, Any]:
         return noise[:, 0].tolist(), noise[:, 1].tolist()
     if noise.ndim == 3 and noise.shape[1:] == (substeps, 2):
         return noise[:, :, 0].T, noise[:, :, 1].T
-    raise ValueError(f"servo_noise must have shape (substeps, 2) = ({substeps}, 2) for one robot or "
-                     f"(num_envs, {substeps}, 2) for many, got {noise.shape}")
+    raise ValueError(
+        f"servo_noise must have shape (substeps, 2) = ({substeps}, 2) for one robot or "
+        f"(num_envs, {substeps}, 2) for many, got {noise.shape}"
+    )
 
 
 def advance(
-    state: PlantState, servo: Servo, disturbance: Disturbance, params: Any, v_c: Any, w_c: Any, t0: Any, dt: float,
-    substeps: int, robot: RobotParams, ops: Any, plant: PlantParams | None = None,
-    torque_limit: tuple[Any, Any] | None = None, servo_noise: Any = None,
+    state: PlantState,
+    servo: Servo,
+    disturbance: Disturbance,
+    params: Any,
+    v_c: Any,
+    w_c: Any,
+    t0: Any,
+    dt: float,
+    substeps: int,
+    robot: RobotParams,
+    ops: Any,
+    plant: PlantParams | None = None,
+    torque_limit: tuple[Any, Any] | None = None,
+    servo_noise: Any = None,
 ) -> None:
     """Hold the command ``(v_c, w_c)`` for ``substeps`` inner steps of ``dt`` from time ``t0``, in place.
 

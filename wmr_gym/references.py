@@ -44,7 +44,11 @@ class ReferenceTrajectory:
 
 
 def integrate_reference(
-    profile: VelocityProfile, initial_pose: tuple[float, float, float], t_end: float, dt: float, d: float,
+    profile: VelocityProfile,
+    initial_pose: tuple[float, float, float],
+    t_end: float,
+    dt: float,
+    d: float,
     refine: int = 10,
 ) -> ReferenceTrajectory:
     """Tabulate ``q_r`` and ``u_r`` on ``[0, t_end]`` (rounded up to whole steps ``dt``) through kinematics (1).
@@ -123,8 +127,12 @@ def parking_velocity(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     phi = c0 * t + math.pi / 4
     moving = t <= PARKING_END
     v = 2 * c0 * np.sqrt(a0**2 * np.sin(phi) ** 2 + b0**2 * np.cos(2 * phi) ** 2)
-    w = a0 * b0 * c0 * (np.cos(phi) * np.cos(2 * phi) + 2 * np.sin(phi) * np.sin(2 * phi)) / (
-        (a0 * np.sin(phi)) ** 2 + (b0 * np.cos(2 * phi)) ** 2
+    w = (
+        a0
+        * b0
+        * c0
+        * (np.cos(phi) * np.cos(2 * phi) + 2 * np.sin(phi) * np.sin(2 * phi))
+        / ((a0 * np.sin(phi)) ** 2 + (b0 * np.cos(2 * phi)) ** 2)
     )
     return np.where(moving, v, 0.0), np.where(moving, w, 0.0)
 
@@ -172,8 +180,9 @@ class RandomProfile:
         return v, w
 
 
-def sample_random_profile(np_random: np.random.Generator, robot: RobotParams | None = None,
-                          components: int = 3) -> RandomProfile:
+def sample_random_profile(
+    np_random: np.random.Generator, robot: RobotParams | None = None, components: int = 3
+) -> RandomProfile:
     """Draw a :class:`RandomProfile` for ``robot`` (default: the paper's). For the paper's robot: ``v0`` in
     [0.3, 1.2] m/s, ``sum |A_k| <= min(v0, 1.5 - v0)``, ``sum |B_k|`` in [0, 1.2] rad/s, frequencies in [0.1, 0.8]
     rad/s. Speeds scale with ``a / 3`` and turn rates with ``b / 12`` for another robot, so ``0 <= v_r <= a/2``
@@ -251,8 +260,9 @@ def _triple(values: Sequence[float]) -> tuple[float, float, float]:
     return a, b, c
 
 
-def _fixed(profile: VelocityProfile, reference_start: Sequence[float], robot_pose: Sequence[float],
-           start_moving: bool) -> FixedDraw:
+def _fixed(
+    profile: VelocityProfile, reference_start: Sequence[float], robot_pose: Sequence[float], start_moving: bool
+) -> FixedDraw:
     return FixedDraw(profile, _triple(reference_start), _triple(robot_pose), start_moving)
 
 
@@ -273,23 +283,55 @@ _parking_start = tuple(float(c[0]) for c in parking_path(np.zeros(1)))
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
     for s in (
-        Scenario("circle", 30.0, _fixed(circle_velocity, (0.0, 0.0, math.pi / 4), (3.0, -2.0, math.pi), False),
-                 "5.1: v_r = 1, w_r = 0.75 then ramped to 0 at 18 s; start (3, -2, pi) against (0, 0, pi/4)"),
-        Scenario("double_lane_change", 100.0,
-                 _fixed(lane_change_velocity, (0.0, float(lane_change_path(np.zeros(1))[0][0]),
-                                               float(np.arctan(lane_change_path(np.zeros(1))[1][0]))),
-                        (0.0, float(lane_change_path(np.zeros(1))[0][0]),
-                         float(np.arctan(lane_change_path(np.zeros(1))[1][0]))), True),
-                 "5.2: y_r(x), theta_r(x) at x' = 1 m/s for x in [0, 100] m; starts on the reference, moving"),
-        Scenario("parallel_parking", 25.0, _fixed(parking_velocity, _parking_start, (5.0, 3.0, 3 * math.pi / 4), False),
-                 "5.3: a0 = b0 = 2, c0 = 0.1, ends at 15.7 s at (0, 0, pi); start (5, 3, 3pi/4)"),
-        Scenario("regulation", 20.0, _fixed(_zero_velocity, (0.0, 0.0, 0.0), (0.0, 3.0, 3 * math.pi / 4), False),
-                 "5.3: constant reference (0, 0, 0); start (0, 3, 3pi/4)"),
-        Scenario("figure_eight", FIGURE_EIGHT_PERIOD,
-                 _fixed(figure_eight_velocity, (0.0, 0.0, math.pi / 4), (0.0, 0.0, math.pi / 4), True),
-                 "lemniscate of Gerono, 3 m, one lap in 30 s; starts on the reference, moving"),
-        Scenario("random", 20.0, _draw_random,
-                 "a new smooth reference each reset (|v_r| <= 1.5, |w_r| <= 1.2); start up to 2 m, pi/2 off"),
+        Scenario(
+            "circle",
+            30.0,
+            _fixed(circle_velocity, (0.0, 0.0, math.pi / 4), (3.0, -2.0, math.pi), False),
+            "5.1: v_r = 1, w_r = 0.75 then ramped to 0 at 18 s; start (3, -2, pi) against (0, 0, pi/4)",
+        ),
+        Scenario(
+            "double_lane_change",
+            100.0,
+            _fixed(
+                lane_change_velocity,
+                (
+                    0.0,
+                    float(lane_change_path(np.zeros(1))[0][0]),
+                    float(np.arctan(lane_change_path(np.zeros(1))[1][0])),
+                ),
+                (
+                    0.0,
+                    float(lane_change_path(np.zeros(1))[0][0]),
+                    float(np.arctan(lane_change_path(np.zeros(1))[1][0])),
+                ),
+                True,
+            ),
+            "5.2: y_r(x), theta_r(x) at x' = 1 m/s for x in [0, 100] m; starts on the reference, moving",
+        ),
+        Scenario(
+            "parallel_parking",
+            25.0,
+            _fixed(parking_velocity, _parking_start, (5.0, 3.0, 3 * math.pi / 4), False),
+            "5.3: a0 = b0 = 2, c0 = 0.1, ends at 15.7 s at (0, 0, pi); start (5, 3, 3pi/4)",
+        ),
+        Scenario(
+            "regulation",
+            20.0,
+            _fixed(_zero_velocity, (0.0, 0.0, 0.0), (0.0, 3.0, 3 * math.pi / 4), False),
+            "5.3: constant reference (0, 0, 0); start (0, 3, 3pi/4)",
+        ),
+        Scenario(
+            "figure_eight",
+            FIGURE_EIGHT_PERIOD,
+            _fixed(figure_eight_velocity, (0.0, 0.0, math.pi / 4), (0.0, 0.0, math.pi / 4), True),
+            "lemniscate of Gerono, 3 m, one lap in 30 s; starts on the reference, moving",
+        ),
+        Scenario(
+            "random",
+            20.0,
+            _draw_random,
+            "a new smooth reference each reset (|v_r| <= 1.5, |w_r| <= 1.2); start up to 2 m, pi/2 off",
+        ),
     )
 }
 

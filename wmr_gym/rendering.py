@@ -53,8 +53,10 @@ class Renderer:
         if render_mode == "human" and not self.window:
             from gymnasium import logger
 
-            logger.warn("render_mode='human' needs a display and matplotlib has none (backend Agg): nothing is "
-                        "drawn; use render_mode='rgb_array' to get the frames as arrays")
+            logger.warn(
+                "render_mode='human' needs a display and matplotlib has none (backend Agg): nothing is "
+                "drawn; use render_mode='rgb_array' to get the frames as arrays"
+            )
         if not self.window:
             from matplotlib.backends.backend_agg import FigureCanvasAgg
             from matplotlib.figure import Figure
@@ -81,8 +83,9 @@ class Renderer:
         (self._artists["trail"],) = ax.plot([], [], "-", color="tab:blue", lw=1.5, label="robot")
         (self._artists["body"],) = ax.fill([0], [0], color="tab:blue", alpha=0.6)
         (self._artists["target"],) = ax.plot([], [], "o", color="tab:red", ms=5, label="reference now")
-        self._artists["text"] = ax.text(0.02, 0.98, "", transform=ax.transAxes, va="top", family="monospace",
-                                        fontsize=8)
+        self._artists["text"] = ax.text(
+            0.02, 0.98, "", transform=ax.transAxes, va="top", family="monospace", fontsize=8
+        )
         # The reference and the robot's start (not its pose now): the same limits whenever the episode's first
         # frame is drawn.
         start = frame.trail[0] if len(frame.trail) else frame.pose[:2]

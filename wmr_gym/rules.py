@@ -152,16 +152,24 @@ class EnvConfig:
 
 CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(EnvConfig))
 #: The robustness conditions' keyword arguments (:data:`REALISTIC_CONDITIONS` sets each of them).
-ROBUSTNESS_FIELDS = ("plant_robot", "robot_randomization", "observation_noise", "servo_noise", "action_delay",
-                     "torque_limit")
+ROBUSTNESS_FIELDS = (
+    "plant_robot",
+    "robot_randomization",
+    "observation_noise",
+    "servo_noise",
+    "action_delay",
+    "torque_limit",
+)
 
 
 def config_signature(leading: Sequence[inspect.Parameter] = ()) -> inspect.Signature:
     """A signature ``(self, *leading, *, <the fields of EnvConfig with their defaults>)`` for an env's
     ``__init__``, so ``help()`` and IDEs show the keyword arguments while their defaults stay in one place."""
     params = [inspect.Parameter("self", inspect.Parameter.POSITIONAL_OR_KEYWORD), *leading]
-    params += [inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=f.default, annotation=f.type)
-               for f in dataclasses.fields(EnvConfig)]
+    params += [
+        inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=f.default, annotation=f.type)
+        for f in dataclasses.fields(EnvConfig)
+    ]
     return inspect.Signature(params)
 
 
@@ -255,8 +263,7 @@ class EnvSettings:
         head = [error, error, 1.0, 1.0, speed, turn, a, b]
         layout = self.observation_layout
         # The past commands are normalized actions, in [-1, 1] each.
-        return np.array(head + [a, b] * layout.preview_steps + [1.0, 1.0] * layout.command_history,
-                        dtype=np.float32)
+        return np.array(head + [a, b] * layout.preview_steps + [1.0, 1.0] * layout.command_history, dtype=np.float32)
 
     def observation_space(self) -> spaces.Box:
         """The observation space of one robot."""
@@ -287,17 +294,27 @@ def make_settings(render_modes: Sequence[str], config: EnvConfig | None = None, 
         scenario = SCENARIOS[check_choice("scenario", c.scenario, SCENARIOS, "or a wmr_gym.references.Scenario")]
     disturbance = make_disturbance(c.disturbance)
     inner_loop = check_choice("inner_loop", c.inner_loop, SERVOS)
-    robot = check_instance("robot", c.robot if c.robot is not None else RobotParams(), RobotParams,
-                           "a wmr_gym.RobotParams")
-    weights = check_instance("reward_weights", c.reward_weights if c.reward_weights is not None else CostWeights(),
-                             CostWeights, "a wmr_gym.CostWeights(P=..., R=...)")
+    robot = check_instance(
+        "robot", c.robot if c.robot is not None else RobotParams(), RobotParams, "a wmr_gym.RobotParams"
+    )
+    weights = check_instance(
+        "reward_weights",
+        c.reward_weights if c.reward_weights is not None else CostWeights(),
+        CostWeights,
+        "a wmr_gym.CostWeights(P=..., R=...)",
+    )
     action_mode = check_choice("action_mode", c.action_mode, ACTION_MODES)
     render_mode = check_choice("render_mode", c.render_mode, [*render_modes, None])
     control_dt = check_positive("control_dt", c.control_dt, high=MAX_CONTROL_DT, unit="s")
     inner_dt = check_positive("inner_dt", c.inner_dt, unit="s")
     substeps = whole_ratio("inner_dt", inner_dt, "control_dt", control_dt)
-    check_ceiling("inner_dt", substeps, MAX_SUBSTEPS, "inner steps per control step",
-                  f"about {4e-6 * substeps:.3g} s of servo integration per step of one robot")
+    check_ceiling(
+        "inner_dt",
+        substeps,
+        MAX_SUBSTEPS,
+        "inner steps per control step",
+        f"about {4e-6 * substeps:.3g} s of servo integration per step of one robot",
+    )
     preview_steps = check_whole("preview_steps", c.preview_steps, low=1, high=MAX_PREVIEW_STEPS)
     preview_dt = check_positive("preview_dt", c.preview_dt, unit="s")
     if preview_dt < control_dt * (1 - 2e-7):
@@ -307,20 +324,36 @@ def make_settings(render_modes: Sequence[str], config: EnvConfig | None = None, 
     ratio = duration / control_dt
     # The table holds the episode's rows plus the preview's reach beyond its end: blame whichever part overflows.
     preview_reach = preview_steps * preview_stride
-    check_ceiling("duration" if ratio > preview_reach else "preview_dt", ratio + preview_reach, MAX_REFERENCE_ROWS,
-                  f"reference table rows at control_dt={control_dt:g} (with the preview)",
-                  f"about {5e-6 * ratio:.3g} s and {ratio * (80 + 8 * preview_steps) / 2**30:.3g} GiB to tabulate at "
-                  "each reset; a longer control_dt tabulates fewer rows")
+    check_ceiling(
+        "duration" if ratio > preview_reach else "preview_dt",
+        ratio + preview_reach,
+        MAX_REFERENCE_ROWS,
+        f"reference table rows at control_dt={control_dt:g} (with the preview)",
+        f"about {5e-6 * ratio:.3g} s and {ratio * (80 + 8 * preview_steps) / 2**30:.3g} GiB to tabulate at "
+        "each reset; a longer control_dt tabulates fewer rows",
+    )
     steps = round(ratio)
     if steps < 1 or abs(ratio - steps) > 2e-7 * max(1.0, ratio):
-        raise ValueError(f"duration={duration:g} must be a whole number of control steps control_dt={control_dt:g} "
-                         f"(got {ratio:.6g} steps); e.g. duration={max(1, steps) * control_dt:g}")
+        raise ValueError(
+            f"duration={duration:g} must be a whole number of control steps control_dt={control_dt:g} "
+            f"(got {ratio:.6g} steps); e.g. duration={max(1, steps) * control_dt:g}"
+        )
     pose = None
     if c.initial_pose is not None:
-        pose = tuple(check_vector("initial_pose", c.initial_pose, 3, "(x [m], y [m], theta [rad])",
-                                  low=-MAX_DISTANCE, high=MAX_DISTANCE).tolist())
-    noise = check_vector("initial_pose_noise", c.initial_pose_noise, 3,
-                         "(half-widths x [m], y [m], theta [rad]) >= 0", low=0.0, high=MAX_DISTANCE, broadcast=True)
+        pose = tuple(
+            check_vector(
+                "initial_pose", c.initial_pose, 3, "(x [m], y [m], theta [rad])", low=-MAX_DISTANCE, high=MAX_DISTANCE
+            ).tolist()
+        )
+    noise = check_vector(
+        "initial_pose_noise",
+        c.initial_pose_noise,
+        3,
+        "(half-widths x [m], y [m], theta [rad]) >= 0",
+        low=0.0,
+        high=MAX_DISTANCE,
+        broadcast=True,
+    )
     velocity = None
     if c.initial_velocity is not None:
         velocity = _check_initial_velocity(c.initial_velocity, robot)
@@ -337,33 +370,73 @@ def make_settings(render_modes: Sequence[str], config: EnvConfig | None = None, 
         except ValueError as error:
             raise ValueError(f"plant_robot={dict(c.plant_robot)!r}: {error}") from None
     elif c.plant_robot is not None:
-        plant_robot = check_instance("plant_robot", c.plant_robot, RobotParams,
-                                     "None, a wmr_gym.RobotParams or a mapping of its fields")
+        plant_robot = check_instance(
+            "plant_robot", c.plant_robot, RobotParams, "None, a wmr_gym.RobotParams or a mapping of its fields"
+        )
     spreads = _check_randomization(c.robot_randomization, plant_robot or robot)
-    observation_noise = check_vector("observation_noise", c.observation_noise, 5,
-                                     "(standard deviations of x [m], y [m], theta [rad], v [m/s], w [rad/s]) >= 0",
-                                     low=0.0, high=MAX_NOISE, broadcast=True)
-    servo_noise = check_vector("servo_noise", c.servo_noise, 2, "(standard deviations of v [m/s], w [rad/s]) >= 0",
-                               low=0.0, high=MAX_NOISE, broadcast=True)
+    observation_noise = check_vector(
+        "observation_noise",
+        c.observation_noise,
+        5,
+        "(standard deviations of x [m], y [m], theta [rad], v [m/s], w [rad/s]) >= 0",
+        low=0.0,
+        high=MAX_NOISE,
+        broadcast=True,
+    )
+    servo_noise = check_vector(
+        "servo_noise",
+        c.servo_noise,
+        2,
+        "(standard deviations of v [m/s], w [rad/s]) >= 0",
+        low=0.0,
+        high=MAX_NOISE,
+        broadcast=True,
+    )
     delay = check_whole("action_delay", c.action_delay, low=0, high=MAX_ACTION_DELAY)
     history = check_whole("command_history", c.command_history, low=0, high=MAX_COMMAND_HISTORY)
     torque_limit = None
     if c.torque_limit is not None:
-        limits = check_vector("torque_limit", c.torque_limit, 2, "(left, right wheel torque limits [N m]) > 0",
-                              low=0.0, high=MAX_TORQUE, broadcast=True)
+        limits = check_vector(
+            "torque_limit",
+            c.torque_limit,
+            2,
+            "(left, right wheel torque limits [N m]) > 0",
+            low=0.0,
+            high=MAX_TORQUE,
+            broadcast=True,
+        )
         if np.any(limits <= 0):
-            raise ValueError(f"torque_limit must be None or positive wheel torque limits [N m] (one number or "
-                             f"(left, right)), got {c.torque_limit!r}")
+            raise ValueError(
+                f"torque_limit must be None or positive wheel torque limits [N m] (one number or "
+                f"(left, right)), got {c.torque_limit!r}"
+            )
         torque_limit = (float(limits[0]), float(limits[1]))
     return EnvSettings(
-        config=c, scenario=scenario, disturbance=disturbance, inner_loop=inner_loop, robot=robot, weights=weights,
-        control_dt=control_dt, inner_dt=inner_dt, substeps=substeps, preview_stride=preview_stride,
-        duration=duration, max_steps=steps, initial_pose=pose, initial_pose_noise=noise, initial_velocity=velocity,
-        max_tracking_error=max_error, action_mode=action_mode, render_mode=render_mode,
+        config=c,
+        scenario=scenario,
+        disturbance=disturbance,
+        inner_loop=inner_loop,
+        robot=robot,
+        weights=weights,
+        control_dt=control_dt,
+        inner_dt=inner_dt,
+        substeps=substeps,
+        preview_stride=preview_stride,
+        duration=duration,
+        max_steps=steps,
+        initial_pose=pose,
+        initial_pose_noise=noise,
+        initial_velocity=velocity,
+        max_tracking_error=max_error,
+        action_mode=action_mode,
+        render_mode=render_mode,
         observation_layout=ObservationLayout(preview_steps, preview_dt, history),
-        plant_robot=plant_robot, robot_randomization=spreads,
+        plant_robot=plant_robot,
+        robot_randomization=spreads,
         observation_noise=observation_noise if np.any(observation_noise > 0) else None,
-        servo_noise=servo_noise if np.any(servo_noise > 0) else None, action_delay=delay, torque_limit=torque_limit,
+        servo_noise=servo_noise if np.any(servo_noise > 0) else None,
+        action_delay=delay,
+        torque_limit=torque_limit,
     )
 
 
@@ -376,9 +449,11 @@ def _check_initial_velocity(value: Any, robot: RobotParams) -> tuple[float, floa
     v, w = check_vector("initial_velocity", value, 2, "(v [m/s], w [rad/s])").tolist()
     v_max, w_max = VELOCITY_BOUND * robot.a, VELOCITY_BOUND * robot.b
     if abs(v) > v_max or abs(w) > w_max:
-        raise ValueError(f"initial_velocity must be (v [m/s], w [rad/s]) with |v| <= {v_max:g} and |w| <= {w_max:g} "
-                         f"({VELOCITY_BOUND:g} (a, b) of the robot, the observation space's and the termination's "
-                         f"bounds), got {value!r}")
+        raise ValueError(
+            f"initial_velocity must be (v [m/s], w [rad/s]) with |v| <= {v_max:g} and |w| <= {w_max:g} "
+            f"({VELOCITY_BOUND:g} (a, b) of the robot, the observation space's and the termination's "
+            f"bounds), got {value!r}"
+        )
     return float(v), float(w)
 
 
@@ -394,11 +469,18 @@ def _check_randomization(value: Any, robot: RobotParams) -> tuple[tuple[str, flo
         unknown = sorted(set(map(str, value)) - set(names))
         if unknown:
             raise ValueError(f"robot_randomization has unknown parameter(s) {unknown}; valid choices: {list(names)}")
-        spreads = {name: check_number(f"robot_randomization[{name!r}]", value[name], 0.0, MAX_SPREAD,
-                                      "a relative spread") for name in value}
+        spreads = {
+            name: check_number(f"robot_randomization[{name!r}]", value[name], 0.0, MAX_SPREAD, "a relative spread")
+            for name in value
+        }
     else:
-        spread = check_number("robot_randomization", value, 0.0, MAX_SPREAD,
-                              "a relative spread (one number, or a mapping over m, I0, r, d, L)")
+        spread = check_number(
+            "robot_randomization",
+            value,
+            0.0,
+            MAX_SPREAD,
+            "a relative spread (one number, or a mapping over m, I0, r, d, L)",
+        )
         spreads = {name: spread for name in names}
     low = {name: 1.0 - spreads.get(name, 0.0) for name in names}
     high = {name: 1.0 + spreads.get(name, 0.0) for name in names}
@@ -406,11 +488,15 @@ def _check_randomization(value: Any, robot: RobotParams) -> tuple[tuple[str, flo
     for name in names:
         drawn = (getattr(robot, name) * low[name], getattr(robot, name) * high[name])
         if drawn[0] < PARAMETER_RANGE[0] or drawn[1] > PARAMETER_RANGE[1]:
-            raise ValueError(f"robot_randomization={value!r} can draw {name} in [{drawn[0]:g}, {drawn[1]:g}], outside "
-                             f"RobotParams' range [{PARAMETER_RANGE[0]:g}, {PARAMETER_RANGE[1]:g}]; narrow its spread")
+            raise ValueError(
+                f"robot_randomization={value!r} can draw {name} in [{drawn[0]:g}, {drawn[1]:g}], outside "
+                f"RobotParams' range [{PARAMETER_RANGE[0]:g}, {PARAMETER_RANGE[1]:g}]; narrow its spread"
+            )
     if robot.I0 * low["I0"] <= robot.m * high["m"] * (robot.d * high["d"]) ** 2:
-        raise ValueError(f"robot_randomization={value!r} can draw I0 <= m d^2 (no positive reduced inertia) for "
-                         f"{robot}: narrow the spreads of m, I0 or d")
+        raise ValueError(
+            f"robot_randomization={value!r} can draw I0 <= m d^2 (no positive reduced inertia) for "
+            f"{robot}: narrow the spreads of m, I0 or d"
+        )
     return tuple((name, spreads[name]) for name in names if spreads.get(name, 0.0) > 0)
 
 
@@ -421,11 +507,13 @@ def check_table_memory(settings: EnvSettings, tables: int, name: str = "num_envs
     """
     total = tables * settings.table_bytes
     if total > MAX_TABLE_BYTES:
-        raise ValueError(f"{name}={tables} with duration={settings.duration:g} s, control_dt={settings.control_dt:g} "
-                         f"and preview_steps={settings.observation_layout.preview_steps} would hold "
-                         f"{total / 2**30:.3g} GiB of reference tables, above the limit of "
-                         f"{MAX_TABLE_BYTES / 2**30:g} GiB; "
-                         "use fewer envs, a shorter duration or a coarser control_dt")
+        raise ValueError(
+            f"{name}={tables} with duration={settings.duration:g} s, control_dt={settings.control_dt:g} "
+            f"and preview_steps={settings.observation_layout.preview_steps} would hold "
+            f"{total / 2**30:.3g} GiB of reference tables, above the limit of "
+            f"{MAX_TABLE_BYTES / 2**30:g} GiB; "
+            "use fewer envs, a shorter duration or a coarser control_dt"
+        )
 
 
 def vector_env_bytes(settings: EnvSettings, num_envs: int, shared_table: bool) -> int:
@@ -450,8 +538,9 @@ def vector_env_bytes(settings: EnvSettings, num_envs: int, shared_table: bool) -
 def _lane_bytes(settings: EnvSettings) -> int:
     lane = 2048 + 12 * settings.observation_layout.size + 16 * (settings.action_delay + 1)
     if settings.noisy:
-        widths = (5 if settings.observation_noise is not None else 0) \
-            + (2 * settings.substeps if settings.servo_noise is not None else 0)
+        widths = (5 if settings.observation_noise is not None else 0) + (
+            2 * settings.substeps if settings.servo_noise is not None else 0
+        )
         lane += 4096 + 3 * 8 * NOISE_BLOCK * widths
     return lane
 
@@ -477,9 +566,11 @@ def check_vector_memory(settings: EnvSettings, num_envs: int, shared_table: bool
     total = vector_env_bytes(settings, num_envs, shared_table)
     if total > MAX_VECTOR_BYTES:
         fits = max_num_envs(settings, shared_table)
-        raise ValueError(f"num_envs={num_envs} would allocate about {total / 2**30:.3g} GiB of state, reference and "
-                         f"observation arrays, above the limit of {MAX_VECTOR_BYTES / 2**30:g} GiB; with these "
-                         f"arguments at most num_envs={fits:,} fit")
+        raise ValueError(
+            f"num_envs={num_envs} would allocate about {total / 2**30:.3g} GiB of state, reference and "
+            f"observation arrays, above the limit of {MAX_VECTOR_BYTES / 2**30:g} GiB; with these "
+            f"arguments at most num_envs={fits:,} fit"
+        )
 
 
 # --- the episode's draw and its reference ------------------------------------------------------------------
@@ -516,13 +607,24 @@ def draw_episode(settings: EnvSettings, rng: np.random.Generator) -> EpisodeStar
     if settings.robot_randomization:
         base = plant or settings.robot
         factors = rng.uniform(-1.0, 1.0, len(settings.robot_randomization))
-        plant = dataclasses.replace(base, **{name: getattr(base, name) * (1.0 + spread * factor)
-                                             for (name, spread), factor in zip(settings.robot_randomization, factors)})
+        plant = dataclasses.replace(
+            base,
+            **{
+                name: getattr(base, name) * (1.0 + spread * factor)
+                for (name, spread), factor in zip(settings.robot_randomization, factors)
+            },
+        )
     # The noise has a generator of its own, seeded from the episode's: its draws, in blocks, never shift the
     # next episode's draws, and a lane of the vector env draws the same noise as the single env.
     noise_rng = np.random.default_rng(int(rng.integers(2**63))) if settings.noisy else None
-    return EpisodeStart(episode, params, (float(pose[0]), float(pose[1]), float(pose[2])),
-                        (float(velocity[0]), float(velocity[1])), plant, noise_rng)
+    return EpisodeStart(
+        episode,
+        params,
+        (float(pose[0]), float(pose[1]), float(pose[2])),
+        (float(velocity[0]), float(velocity[1])),
+        plant,
+        noise_rng,
+    )
 
 
 def draw_noise_block(settings: EnvSettings, rng: np.random.Generator) -> tuple[np.ndarray | None, np.ndarray | None]:
@@ -605,19 +707,27 @@ def reference_key(episode: Episode) -> Any:
 def episode_reference(settings: EnvSettings, episode: Episode) -> ReferenceTrajectory:
     """Tabulate the episode's reference at ``control_dt`` over the episode and the preview beyond it
     (``settings.reference_steps + 1`` rows), after checking it stays within the robot's velocity limits."""
-    reference = integrate_reference(episode.profile, episode.reference_start,
-                                    settings.reference_steps * settings.control_dt, settings.control_dt,
-                                    settings.robot.d)
+    reference = integrate_reference(
+        episode.profile,
+        episode.reference_start,
+        settings.reference_steps * settings.control_dt,
+        settings.control_dt,
+        settings.robot.d,
+    )
     robot = settings.robot
     v_r, w_r = reference.velocity[:, 0], reference.velocity[:, 1]
     worst = float(np.max(constraint_value(v_r, w_r, robot)))
     if worst > 1.0:
-        raise ValueError(f"scenario {settings.scenario.name!r} has reference velocities outside the robot's diamond "
-                         f"(25): max |v_r|/a + |w_r|/b = {worst:.4g} > 1 with a={robot.a}, b={robot.b}; slow the "
-                         "reference or pass a faster robot=RobotParams(...)")
+        raise ValueError(
+            f"scenario {settings.scenario.name!r} has reference velocities outside the robot's diamond "
+            f"(25): max |v_r|/a + |w_r|/b = {worst:.4g} > 1 with a={robot.a}, b={robot.b}; slow the "
+            "reference or pass a faster robot=RobotParams(...)"
+        )
     if np.max(np.abs(v_r)) >= robot.a / math.sqrt(2):
-        gym.logger.warn(f"scenario {settings.scenario.name!r} has |v_r| up to {np.max(np.abs(v_r)):.4g} >= a/sqrt(2) = "
-                        f"{robot.a / math.sqrt(2):.4g}: Lemma 1's terminal region (and the MPC's guarantee) needs less")
+        gym.logger.warn(
+            f"scenario {settings.scenario.name!r} has |v_r| up to {np.max(np.abs(v_r)):.4g} >= a/sqrt(2) = "
+            f"{robot.a / math.sqrt(2):.4g}: Lemma 1's terminal region (and the MPC's guarantee) needs less"
+        )
     return reference
 
 
@@ -635,8 +745,14 @@ def preview_rows(settings: EnvSettings, reference: ReferenceTrajectory) -> np.nd
 # --- the rules of a step, generic over floats (one robot) and numpy arrays (many) ---------------------------
 
 
-def _scalar_tracking_error(x: float, y: float, theta: float, x_r: float, y_r: float, th_r: float,
-                           ) -> tuple[float, float, float]:
+def _scalar_tracking_error(
+    x: float,
+    y: float,
+    theta: float,
+    x_r: float,
+    y_r: float,
+    th_r: float,
+) -> tuple[float, float, float]:
     if not math.isfinite(theta):  # math.cos raises on inf; numpy gives NaN, and the episode ends on it
         return math.nan, math.nan, math.nan
     x_e, y_e, th_e = tracking_error(x, y, theta, x_r, y_r, th_r, SCALAR_RULES)
@@ -650,14 +766,31 @@ def _array_tracking_error(x: Any, y: Any, theta: Any, x_r: Any, y_r: Any, th_r: 
 
 #: The rules' operations on Python floats (one robot): ``math`` is several times faster than numpy on scalars.
 SCALAR_RULES = types.SimpleNamespace(
-    cos=math.cos, sin=math.sin, fmax=max, fmin=min, isfinite=math.isfinite, hypot=math.hypot,
-    clip=clip_scalar, any=bool, logical_not=operator.not_, where=lambda condition, yes, no: yes if condition else no,
+    cos=math.cos,
+    sin=math.sin,
+    fmax=max,
+    fmin=min,
+    isfinite=math.isfinite,
+    hypot=math.hypot,
+    clip=clip_scalar,
+    any=bool,
+    logical_not=operator.not_,
+    where=lambda condition, yes, no: yes if condition else no,
     tracking_error=_scalar_tracking_error,
 )
 #: The rules' operations on numpy arrays of shape ``(num_envs,)``.
 ARRAY_RULES = types.SimpleNamespace(
-    cos=np.cos, sin=np.sin, fmax=np.fmax, fmin=np.fmin, isfinite=np.isfinite, hypot=np.hypot,
-    clip=np.clip, any=np.any, logical_not=np.logical_not, where=np.where, tracking_error=_array_tracking_error,
+    cos=np.cos,
+    sin=np.sin,
+    fmax=np.fmax,
+    fmin=np.fmin,
+    isfinite=np.isfinite,
+    hypot=np.hypot,
+    clip=np.clip,
+    any=np.any,
+    logical_not=np.logical_not,
+    where=np.where,
+    tracking_error=_array_tracking_error,
 )
 
 
@@ -683,8 +816,18 @@ def action_to_command(s1: Any, s2: Any, action_mode: str, robot: RobotParams, op
     return s1 * 1.0, s2 * 1.0, flag
 
 
-def step_cost(x_e: Any, y_e: Any, theta_e: Any, v_r: Any, w_r: Any, v_c: Any, w_c: Any, robot: RobotParams,
-              weights: CostWeights, ops: Any) -> Any:
+def step_cost(
+    x_e: Any,
+    y_e: Any,
+    theta_e: Any,
+    v_r: Any,
+    w_r: Any,
+    v_c: Any,
+    w_c: Any,
+    robot: RobotParams,
+    weights: CostWeights,
+    ops: Any,
+) -> Any:
     """The stage cost ``L`` of (26) at one instant, ``u_e`` of (5) from the command."""
     u1, u2 = kinematic_error_control(theta_e, v_c, w_c, v_r, w_r, robot.d, ops)
     return stage_cost(x_e, y_e, u1, u2, weights.P, weights.R)
@@ -699,9 +842,12 @@ def is_terminated(x_e: Any, y_e: Any, theta: Any, v: Any, w: Any, settings: EnvS
     """Whether the episode ends here: ``||xi_e|| > max_tracking_error``, a state that is no longer finite, or a
     measured velocity beyond ``VELOCITY_BOUND (a, b)`` (the servo has diverged)."""
     robot = settings.robot
-    return (ops.logical_not(ops.isfinite(x_e + y_e + theta + v + w))
-            | (ops.hypot(x_e, y_e) > settings.max_tracking_error)
-            | (abs(v) > VELOCITY_BOUND * robot.a) | (abs(w) > VELOCITY_BOUND * robot.b))
+    return (
+        ops.logical_not(ops.isfinite(x_e + y_e + theta + v + w))
+        | (ops.hypot(x_e, y_e) > settings.max_tracking_error)
+        | (abs(v) > VELOCITY_BOUND * robot.a)
+        | (abs(w) > VELOCITY_BOUND * robot.b)
+    )
 
 
 def early_end_reward(reward: Any, steps_done: Any, settings: EnvSettings, ops: Any) -> Any:
@@ -732,21 +878,51 @@ def clip_terminal_observation(observation: np.ndarray, space: spaces.Box) -> np.
 #: ``disturbance_estimate``, and where the plant may differ from the nominal robot ``plant_robot``
 #: (:data:`RANDOMIZED_PARAMETERS` of the episode's true plant).
 INFO_FIELDS: tuple[tuple[str, int], ...] = (
-    ("t", 1), ("pose", 3), ("reference_pose", 3), ("reference_velocity", 2), ("tracking_error", 3),
-    ("command", 2), ("constraint_value", 1), ("velocity", 2), ("wheel_torques", 2), ("disturbance", 2),
+    ("t", 1),
+    ("pose", 3),
+    ("reference_pose", 3),
+    ("reference_velocity", 2),
+    ("tracking_error", 3),
+    ("command", 2),
+    ("constraint_value", 1),
+    ("velocity", 2),
+    ("wheel_torques", 2),
+    ("disturbance", 2),
 )
 
 
-def info_columns(t: Any, state: Any, reference_pose: Sequence[Any], reference_velocity: Sequence[Any],
-                 error: tuple[Any, Any, Any], command: tuple[Any, Any], robot: RobotParams) -> list[Any]:
+def info_columns(
+    t: Any,
+    state: Any,
+    reference_pose: Sequence[Any],
+    reference_velocity: Sequence[Any],
+    error: tuple[Any, Any, Any],
+    command: tuple[Any, Any],
+    robot: RobotParams,
+) -> list[Any]:
     """The numbers of :data:`INFO_FIELDS`, flat and in order (floats for one robot, arrays for many).
 
     :param state: the :class:`~wmr_gym.plant.PlantState`.
     """
     v_c, w_c = command
-    return [t, state.x, state.y, state.theta, *reference_pose, *reference_velocity, *error, v_c, w_c,
-            constraint_value(v_c, w_c, robot), state.v, state.w, state.tau_l, state.tau_r, state.varpi1,
-            state.varpi2]
+    return [
+        t,
+        state.x,
+        state.y,
+        state.theta,
+        *reference_pose,
+        *reference_velocity,
+        *error,
+        v_c,
+        w_c,
+        constraint_value(v_c, w_c, robot),
+        state.v,
+        state.w,
+        state.tau_l,
+        state.tau_r,
+        state.varpi1,
+        state.varpi2,
+    ]
 
 
 def plant_info(plant: RobotParams) -> list[float]:

@@ -46,8 +46,19 @@ def fal(e: Any, sigma: float, delta: float, ops: Any = np) -> Any:
 # :mod:`wmr_gym.kernel` both call these (floats, numpy arrays, or compiled by numba with a module as ``ops``). ---
 
 
-def eso_step(z1: Any, z2: Any, x1: Any, tau: Any, dt: float, beta1: float, beta2: float, b0: float, sigma: float,
-             delta: float, ops: Any = np) -> tuple[Any, Any]:
+def eso_step(
+    z1: Any,
+    z2: Any,
+    x1: Any,
+    tau: Any,
+    dt: float,
+    beta1: float,
+    beta2: float,
+    b0: float,
+    sigma: float,
+    delta: float,
+    ops: Any = np,
+) -> tuple[Any, Any]:
     """One forward-Euler step of ``dt`` of the ESO (12)-(13): ``e1 = z1 - x1``,
     ``z1 += dt (z2 - beta1 e1 + b0 tau)``, ``z2 -= dt beta2 fal(e1, sigma, delta)``.
 
@@ -59,8 +70,9 @@ def eso_step(z1: Any, z2: Any, x1: Any, tau: Any, dt: float, beta1: float, beta2
     return z1 + dt * (z2 - beta1 * e1 + b0 * tau), z2 - dt * beta2 * e1 * fal_gain(e1, sigma, delta, ops)
 
 
-def nlsef_force(command: Any, z1: Any, z2: Any, k_tau: float, b0: float, sigma: float, delta: float,
-                ops: Any = np) -> Any:
+def nlsef_force(
+    command: Any, z1: Any, z2: Any, k_tau: float, b0: float, sigma: float, delta: float, ops: Any = np
+) -> Any:
     """NLSEF (20): ``tau = k_tau fal(u_c - z1, sigma, delta) - z2 / b0``."""
     e = command - z1
     return k_tau * e * fal_gain(e, sigma, delta, ops) - z2 / b0
@@ -198,8 +210,9 @@ class ExtendedStateObserver:
 
     def update(self, x1: Any, tau: Any, dt: float) -> None:
         """Advance the observer by ``dt`` given the measurement ``x1`` and the applied input ``tau``."""
-        self.z1, self.z2 = eso_step(self.z1, self.z2, x1, tau, dt, self.beta1, self.beta2, self.b0, self.sigma,
-                                    self.delta, self.ops)
+        self.z1, self.z2 = eso_step(
+            self.z1, self.z2, x1, tau, dt, self.beta1, self.beta2, self.b0, self.sigma, self.delta, self.ops
+        )
 
     __getstate__ = _ops_state
     __setstate__ = _restore_ops
@@ -252,8 +265,10 @@ class ADRCServo:
         # The pure functions called directly, not through the objects' methods: one Python call fewer per channel
         # and inner step (this runs 2000 times per simulated second in the single env).
         (ov, ow), (fv, fw) = self.observers, self.feedbacks
-        return (nlsef_force(v_c, ov.z1, ov.z2, fv.k_tau, fv.b0, fv.sigma, fv.delta, fv.ops),
-                nlsef_force(w_c, ow.z1, ow.z2, fw.k_tau, fw.b0, fw.sigma, fw.delta, fw.ops))
+        return (
+            nlsef_force(v_c, ov.z1, ov.z2, fv.k_tau, fv.b0, fv.sigma, fv.delta, fv.ops),
+            nlsef_force(w_c, ow.z1, ow.z2, fw.k_tau, fw.b0, fw.sigma, fw.delta, fw.ops),
+        )
 
     def update(self, v_c: Any, w_c: Any, v: Any, w: Any, tau1: Any, tau2: Any, dt: float) -> None:
         """Advance the servo's state by ``dt`` after applying ``(tau1, tau2)`` at the measured ``(v, w)``."""

@@ -57,8 +57,16 @@ from wmr_gym.model import CostWeights, RobotParams
 from wmr_gym.validation import check_choice, check_instance, check_positive
 
 __all__ = [
-    "COMMANDS", "RK4_WEIGHTS", "SymbolicModel", "dynamics", "dynamics_step", "error_dynamics", "error_step",
-    "stage_cost", "symbolic_model", "tracking_error",
+    "COMMANDS",
+    "RK4_WEIGHTS",
+    "SymbolicModel",
+    "dynamics",
+    "dynamics_step",
+    "error_dynamics",
+    "error_step",
+    "stage_cost",
+    "symbolic_model",
+    "tracking_error",
 ]
 
 #: What the command input ``u`` of the error Functions is: ``(v_c, w_c)`` or the normalized action ``s``.
@@ -70,8 +78,9 @@ def _robot(robot: RobotParams | None) -> RobotParams:
 
 
 def _weights(weights: CostWeights | None) -> CostWeights:
-    return CostWeights() if weights is None else check_instance("weights", weights, CostWeights,
-                                                                "a wmr_gym.CostWeights")
+    return (
+        CostWeights() if weights is None else check_instance("weights", weights, CostWeights, "a wmr_gym.CostWeights")
+    )
 
 
 def _command(u: ca.SX, command: str, robot: RobotParams) -> tuple[ca.SX, ca.SX]:
@@ -95,8 +104,13 @@ def dynamics(robot: RobotParams | None = None) -> ca.Function:
     q, eta, tau, varpi = ca.SX.sym("q", 3), ca.SX.sym("eta", 2), ca.SX.sym("tau", 2), ca.SX.sym("varpi", 2)
     q_dot = model.kinematics(q[2], eta[0], eta[1], robot.d, ca)
     eta_dot = model.velocity_rate(tau[0], tau[1], varpi[0], varpi[1], robot)
-    return ca.Function("wmr_dynamics", [q, eta, tau, varpi], [ca.vertcat(*q_dot), ca.vertcat(*eta_dot)],
-                       ["q", "eta", "tau", "varpi"], ["q_dot", "eta_dot"])
+    return ca.Function(
+        "wmr_dynamics",
+        [q, eta, tau, varpi],
+        [ca.vertcat(*q_dot), ca.vertcat(*eta_dot)],
+        ["q", "eta", "tau", "varpi"],
+        ["q_dot", "eta_dot"],
+    )
 
 
 def dynamics_step(dt: float, robot: RobotParams | None = None) -> ca.Function:
@@ -119,8 +133,13 @@ def dynamics_step(dt: float, robot: RobotParams | None = None) -> ca.Function:
     k3 = rate(x + 0.5 * dt * k2)
     k4 = rate(x + dt * k3)
     x_next = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return ca.Function("wmr_dynamics_step", [q, eta, tau, varpi], [x_next[:3], x_next[3:]],
-                       ["q", "eta", "tau", "varpi"], ["q_next", "eta_next"])
+    return ca.Function(
+        "wmr_dynamics_step",
+        [q, eta, tau, varpi],
+        [x_next[:3], x_next[3:]],
+        ["q", "eta", "tau", "varpi"],
+        ["q_next", "eta_next"],
+    )
 
 
 def tracking_error() -> ca.Function:
@@ -141,12 +160,12 @@ def error_dynamics(robot: RobotParams | None = None, command: str = "velocity") 
     q_e, u, u_r = ca.SX.sym("q_e", 3), ca.SX.sym(_u_name(command), 2), ca.SX.sym("u_r", 2)
     v_c, w_c = _command(u, command, robot)
     rate = model.error_dynamics(q_e[0], q_e[1], q_e[2], v_c, w_c, u_r[0], u_r[1], robot.d, ca)
-    return ca.Function("wmr_error_dynamics", [q_e, u, u_r], [ca.vertcat(*rate)], ["q_e", "u", "u_r"],
-                       ["q_e_dot"])
+    return ca.Function("wmr_error_dynamics", [q_e, u, u_r], [ca.vertcat(*rate)], ["q_e", "u", "u_r"], ["q_e_dot"])
 
 
-def stage_cost(robot: RobotParams | None = None, weights: CostWeights | None = None,
-               command: str = "velocity") -> ca.Function:
+def stage_cost(
+    robot: RobotParams | None = None, weights: CostWeights | None = None, command: str = "velocity"
+) -> ca.Function:
     """``wmr_stage_cost``: ``(q_e[3], u[2], u_r[2]) -> L[1]``, the stage cost (26)
     ``L = ||xi_e||_P^2 + ||u_e||_R^2`` with ``u_e`` the kinematic error control of (5). The env's reward is minus
     its integral over the control step.
@@ -165,8 +184,13 @@ def stage_cost(robot: RobotParams | None = None, weights: CostWeights | None = N
 RK4_WEIGHTS = (1.0 / 6.0, 2.0 / 6.0, 2.0 / 6.0, 1.0 / 6.0)
 
 
-def error_step(dt: float, robot: RobotParams | None = None, weights: CostWeights | None = None,
-               command: str = "velocity", residuals: bool = False) -> ca.Function:
+def error_step(
+    dt: float,
+    robot: RobotParams | None = None,
+    weights: CostWeights | None = None,
+    command: str = "velocity",
+    residuals: bool = False,
+) -> ca.Function:
     """``wmr_error_step``: ``(q_e[3], u[2], u_r0[2], u_r1[2]) -> (q_e_next[3], cost[1])``, one RK4 step of ``dt``
     [s] of :func:`error_dynamics` with ``u`` held and ``u_r`` linear from ``u_r0`` (start) to ``u_r1`` (end),
     and the integral of :func:`stage_cost` over the step by the same RK4 (a quadrature state).
@@ -188,8 +212,11 @@ def error_step(dt: float, robot: RobotParams | None = None, weights: CostWeights
     def rate(x: ca.SX, ur: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
         dx = model.error_dynamics(x[0], x[1], x[2], v_c, w_c, ur[0], ur[1], d, ca)
         u_e1, u_e2 = model.kinematic_error_control(x[2], v_c, w_c, ur[0], ur[1], d, ca)
-        return (ca.vertcat(*dx), model.stage_cost(x[0], x[1], u_e1, u_e2, weights.P, weights.R),
-                ca.vertcat(x[0], x[1], u_e1, u_e2))
+        return (
+            ca.vertcat(*dx),
+            model.stage_cost(x[0], x[1], u_e1, u_e2, weights.P, weights.R),
+            ca.vertcat(x[0], x[1], u_e1, u_e2),
+        )
 
     urm = 0.5 * (ur0 + ur1)
     k1, q1, z1 = rate(xs, ur0)
@@ -218,10 +245,16 @@ class SymbolicModel(NamedTuple):
     error_step: ca.Function
 
 
-def symbolic_model(dt: float, robot: RobotParams | None = None, weights: CostWeights | None = None,
-                   command: str = "velocity") -> SymbolicModel:
+def symbolic_model(
+    dt: float, robot: RobotParams | None = None, weights: CostWeights | None = None, command: str = "velocity"
+) -> SymbolicModel:
     """Every Function of this module at once, for ``robot`` (the paper's by default), ``weights`` and a
     discretization step ``dt`` [s] (the MPC's stage length, 0.1 s by default there)."""
-    return SymbolicModel(dynamics(robot), dynamics_step(dt, robot), tracking_error(),
-                         error_dynamics(robot, command), stage_cost(robot, weights, command),
-                         error_step(dt, robot, weights, command))
+    return SymbolicModel(
+        dynamics(robot),
+        dynamics_step(dt, robot),
+        tracking_error(),
+        error_dynamics(robot, command),
+        stage_cost(robot, weights, command),
+        error_step(dt, robot, weights, command),
+    )

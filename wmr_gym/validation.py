@@ -24,9 +24,22 @@ from typing import Any, Iterable
 import numpy as np
 
 __all__ = [
-    "MAX_WEIGHT", "PARAMETER_RANGE", "as_float", "check_choice", "check_ceiling", "check_instance", "check_nonnegative",
-    "check_number", "check_parameter", "check_positive", "check_real_array", "check_vector", "check_weights",
-    "check_whole", "is_real_number", "whole_ratio",
+    "MAX_WEIGHT",
+    "PARAMETER_RANGE",
+    "as_float",
+    "check_choice",
+    "check_ceiling",
+    "check_instance",
+    "check_nonnegative",
+    "check_number",
+    "check_parameter",
+    "check_positive",
+    "check_real_array",
+    "check_vector",
+    "check_weights",
+    "check_whole",
+    "is_real_number",
+    "whole_ratio",
 ]
 
 #: The range of every physical parameter of a robot, in SI units (mass [kg], lengths [m], inertia [kg m^2],
@@ -57,8 +70,9 @@ def _describe(value: Any) -> str:
     return text if len(text) <= 80 else text[:77] + "..."
 
 
-def check_number(name: str, value: Any, low: float | None = None, high: float | None = None,
-                 what: str = "a finite number") -> float:
+def check_number(
+    name: str, value: Any, low: float | None = None, high: float | None = None, what: str = "a finite number"
+) -> float:
     """``value`` as a float, if it is a finite real number in ``[low, high]`` (either end may be None).
 
     :param name: the argument's name, as the user wrote it (``"control_dt"``, ``"MPCConfig.tol"``).
@@ -123,8 +137,7 @@ def check_choice(name: str, value: Any, choices: Iterable[Any], extra: str = "")
     """
     options = list(choices)
     try:
-        known = value in options if isinstance(value, (str, int, type(None))) and not isinstance(value, bool) \
-            else False
+        known = value in options if isinstance(value, (str, int, type(None))) and not isinstance(value, bool) else False
     except TypeError:
         known = False
     if not known:
@@ -144,8 +157,15 @@ def check_instance(name: str, value: Any, kind: type | tuple[type, ...], what: s
     return value
 
 
-def check_vector(name: str, value: Any, length: int, what: str, low: float | None = None,
-                 high: float | None = None, broadcast: bool = False) -> np.ndarray:
+def check_vector(
+    name: str,
+    value: Any,
+    length: int,
+    what: str,
+    low: float | None = None,
+    high: float | None = None,
+    broadcast: bool = False,
+) -> np.ndarray:
     """``value`` as a float64 array of shape ``(length,)``, if it is a flat sequence or array of that many
     finite real numbers in ``[low, high]``; with ``broadcast``, one number stands for all ``length``.
 
@@ -207,16 +227,21 @@ def check_real_array(name: str, value: Any, shape_text: str) -> np.ndarray:
         array = value
     else:
         if isinstance(value, (str, bytes, Mapping, set, frozenset)) or inspect.isgenerator(value) or value is None:
-            raise ValueError(f"{name} must be an array of real numbers of shape {shape_text}, got "
-                             f"{type(value).__name__} {_describe(value)}")
+            raise ValueError(
+                f"{name} must be an array of real numbers of shape {shape_text}, got "
+                f"{type(value).__name__} {_describe(value)}"
+            )
         try:
             array = np.asarray(value)
         except (TypeError, ValueError) as error:
-            raise ValueError(f"{name} must be an array of real numbers of shape {shape_text}, got "
-                             f"{_describe(value)} ({error})") from None
+            raise ValueError(
+                f"{name} must be an array of real numbers of shape {shape_text}, got {_describe(value)} ({error})"
+            ) from None
     if array.dtype.kind not in "iuf":
-        raise ValueError(f"{name} must be an array of real numbers of shape {shape_text}, got {array.dtype} "
-                         f"entries: {_describe(value)}")
+        raise ValueError(
+            f"{name} must be an array of real numbers of shape {shape_text}, got {array.dtype} "
+            f"entries: {_describe(value)}"
+        )
     return array
 
 
@@ -228,8 +253,9 @@ def check_ceiling(name: str, count: float, limit: int, what: str, cost: str) -> 
     :raises ValueError: naming ``name``, the limit and the cost.
     """
     if count > limit:
-        raise ValueError(f"{name} would need {count:.4g} {what}, above the limit of {limit:,} ({cost}); "
-                         f"choose a smaller {name}")
+        raise ValueError(
+            f"{name} would need {count:.4g} {what}, above the limit of {limit:,} ({cost}); choose a smaller {name}"
+        )
 
 
 def whole_ratio(name: str, value: float, of_name: str, of: float) -> int:
@@ -244,6 +270,8 @@ def whole_ratio(name: str, value: float, of_name: str, of: float) -> int:
     n = round(ratio) if math.isfinite(ratio) else 0
     if n < 1 or abs(ratio - n) > 2e-7 * max(1.0, ratio):
         suggestion = of / max(1, n)
-        raise ValueError(f"{name}={value:g} must divide {of_name}={of:g} a whole number of times "
-                         f"(got {of_name}/{name} = {ratio:.6g}); e.g. {name}={suggestion:g}")
+        raise ValueError(
+            f"{name}={value:g} must divide {of_name}={of:g} a whole number of times "
+            f"(got {of_name}/{name} = {ratio:.6g}); e.g. {name}={suggestion:g}"
+        )
     return n

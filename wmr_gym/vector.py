@@ -107,8 +107,9 @@ class WMRTrackVectorEnv(VectorEnv):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50, "autoreset_mode": AutoresetMode.NEXT_STEP}
 
-    def __init__(self, num_envs: int = 1, autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
-                 **kwargs: Any) -> None:
+    def __init__(
+        self, num_envs: int = 1, autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP, **kwargs: Any
+    ) -> None:
         """:param num_envs: number of robots.
         :param autoreset_mode: Gymnasium's autoreset mode (see the class docstring).
         :param kwargs: the keyword arguments of :class:`~wmr_gym.env.WMRTrackEnv` (:class:`wmr_gym.rules.EnvConfig`).
@@ -120,9 +121,11 @@ class WMRTrackVectorEnv(VectorEnv):
         name = autoreset_mode.replace("_", "").lower() if isinstance(autoreset_mode, str) else None
         mode = autoreset_mode if isinstance(autoreset_mode, AutoresetMode) else modes.get(name)
         if mode is None:
-            raise ValueError(f"autoreset_mode={autoreset_mode!r} is not known; valid choices: 'next_step', "
-                             "'same_step', 'disabled' (or Gymnasium's 'NextStep', 'SameStep', 'Disabled') or a "
-                             "gymnasium.vector.AutoresetMode")
+            raise ValueError(
+                f"autoreset_mode={autoreset_mode!r} is not known; valid choices: 'next_step', "
+                "'same_step', 'disabled' (or Gymnasium's 'NextStep', 'SameStep', 'Disabled') or a "
+                "gymnasium.vector.AutoresetMode"
+            )
         settings = rules.make_settings(self.metadata["render_modes"], rules.make_config(kwargs))
         # Lanes of a deterministic scenario share one table; a random one's need one each.
         shared = _shares_tables(settings)
@@ -193,10 +196,11 @@ class WMRTrackVectorEnv(VectorEnv):
     def _grow_slots(self, capacity: int) -> None:
         old = self._capacity
         table = np.zeros((capacity, self._rows, 5))
-        preview = np.zeros((capacity * (self.max_steps + 1), 2 * self.observation_layout.preview_steps),
-                           dtype=np.float32)
+        preview = np.zeros(
+            (capacity * (self.max_steps + 1), 2 * self.observation_layout.preview_steps), dtype=np.float32
+        )
         if old:
-            table[:old], preview[:len(self._preview)] = self._table, self._preview
+            table[:old], preview[: len(self._preview)] = self._table, self._preview
         self._table, self._preview = table, preview
         self._slot_users = np.concatenate([self._slot_users, np.zeros(capacity - old, dtype=np.intp)])
         self._slot_key += [None] * (capacity - old)
@@ -221,7 +225,7 @@ class WMRTrackVectorEnv(VectorEnv):
             self._table[slot, :, :3] = reference.pose
             self._table[slot, :, 3:] = reference.velocity
             n = self.max_steps + 1
-            self._preview[slot * n:(slot + 1) * n] = rules.preview_rows(self.settings, reference)
+            self._preview[slot * n : (slot + 1) * n] = rules.preview_rows(self.settings, reference)
             self._slot_key[slot] = key
             self._slot_reference[slot] = reference
             self._slot_path[slot] = reference.pose[: self.max_steps + 1]  # one view a reference: the renderer's key
@@ -255,8 +259,9 @@ class WMRTrackVectorEnv(VectorEnv):
         self.np_random  # noqa: B018  (creates the unseeded generators)
         return tuple(cast(list[int], self._seeds))
 
-    def reset(self, *, seed: int | Sequence[int | None] | None = None,
-              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | Sequence[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         """Reset every lane, or the lanes of ``options["reset_mask"]``, and return the batched observation and info.
 
         :param seed: ``None`` (continue each lane's generator, or seed it randomly on the first reset), an int
@@ -302,10 +307,12 @@ class WMRTrackVectorEnv(VectorEnv):
         self._plant_info = np.zeros((n, len(rules.RANDOMIZED_PARAMETERS)))
         self._noise_rngs: list[np.random.Generator | None] = [None] * n
         self._lane_noise = self._compiled_noise()
-        self._observation_noise = (np.zeros((n, rules.NOISE_BLOCK, 5)) if settings.observation_noise is not None
-                                   else None)
-        self._servo_noise = (np.zeros((n, rules.NOISE_BLOCK, settings.substeps, 2)) if settings.servo_noise is not None
-                             else None)
+        self._observation_noise = (
+            np.zeros((n, rules.NOISE_BLOCK, 5)) if settings.observation_noise is not None else None
+        )
+        self._servo_noise = (
+            np.zeros((n, rules.NOISE_BLOCK, settings.substeps, 2)) if settings.servo_noise is not None else None
+        )
         self._delay = rules.CommandDelay(settings.action_delay, n) if settings.action_delay else None
         # The observation option command_history: per lane the last commands given, oldest first.
         self._history = np.zeros((n, self.observation_layout.command_history, 2))
@@ -408,8 +415,10 @@ class WMRTrackVectorEnv(VectorEnv):
         any_pending = bool(self._done.any())
         pending = self._done.copy() if any_pending else self._done  # the reset below clears self._done
         if any_pending and self.autoreset_mode == AutoresetMode.DISABLED:
-            raise RuntimeError(f"envs {np.flatnonzero(pending).tolist()} have ended; with autoreset_mode=DISABLED "
-                               "reset them with reset(options={'reset_mask': mask}) before stepping")
+            raise RuntimeError(
+                f"envs {np.flatnonzero(pending).tolist()} have ended; with autoreset_mode=DISABLED "
+                "reset them with reset(options={'reset_mask': mask}) before stepping"
+            )
         settings, s = self.settings, self.state
         a = rules.as_actions(actions, (self.num_envs, 2), name="actions")
         v_c, w_c, changed = rules.action_to_command(a[:, 0], a[:, 1], self.action_mode, self.robot, rules.ARRAY_RULES)
@@ -422,14 +431,37 @@ class WMRTrackVectorEnv(VectorEnv):
         if self._kernel_plant is not None:
             # The kernel reads each lane's row of its noise block in place.
             phase = None if self._servo_noise is None else self._step % rules.NOISE_BLOCK
-            self._kernel_plant.advance(s, self._params_array, v_c, w_c, self._t, settings.inner_dt, settings.substeps,
-                                       servo_noise=self._servo_noise, noise_phase=phase, **options)
+            self._kernel_plant.advance(
+                s,
+                self._params_array,
+                v_c,
+                w_c,
+                self._t,
+                settings.inner_dt,
+                settings.substeps,
+                servo_noise=self._servo_noise,
+                noise_phase=phase,
+                **options,
+            )
         else:
             servo_noise = None
             if self._servo_noise is not None:
                 servo_noise = self._servo_noise[self._lanes, self._step % rules.NOISE_BLOCK]
-            advance(s, self.servo, settings.disturbance, self._params, v_c, w_c, self._t,
-                    settings.inner_dt, settings.substeps, self.robot, np, servo_noise=servo_noise, **options)
+            advance(
+                s,
+                self.servo,
+                settings.disturbance,
+                self._params,
+                v_c,
+                w_c,
+                self._t,
+                settings.inner_dt,
+                settings.substeps,
+                self.robot,
+                np,
+                servo_noise=servo_noise,
+                **options,
+            )
         self._step += 1
         np.multiply(self._step, settings.control_dt, out=self._t)
         if settings.noisy:
@@ -449,8 +481,9 @@ class WMRTrackVectorEnv(VectorEnv):
             reward[pending] = 0.0
         if terminated.any():
             truncated &= ~terminated
-            reward[terminated] = rules.early_end_reward(reward[terminated], self._step[terminated], settings,
-                                                        rules.ARRAY_RULES)
+            reward[terminated] = rules.early_end_reward(
+                reward[terminated], self._step[terminated], settings, rules.ARRAY_RULES
+            )
         self._done = terminated | truncated
         if self.render_mode is not None:
             for i in self._lanes:
@@ -474,8 +507,9 @@ class WMRTrackVectorEnv(VectorEnv):
     def _cost(self, v_c: np.ndarray, w_c: np.ndarray) -> np.ndarray:
         x_e, y_e, th_e = self._error
         ref = self._ref
-        cost: np.ndarray = rules.step_cost(x_e, y_e, th_e, ref[:, 3], ref[:, 4], v_c, w_c, self.robot,
-                                           self.settings.weights, rules.ARRAY_RULES)
+        cost: np.ndarray = rules.step_cost(
+            x_e, y_e, th_e, ref[:, 3], ref[:, 4], v_c, w_c, self.robot, self.settings.weights, rules.ARRAY_RULES
+        )
         return cost
 
     def _measure(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -492,16 +526,19 @@ class WMRTrackVectorEnv(VectorEnv):
         if self._observation_noise is None:
             head = rules.observation_head(self._error, s.v, s.w, ref[:, 3], ref[:, 4], rules.ARRAY_RULES)
         elif self._noisy_head is not None:  # compiled: the measured pose's error and the head in one call
-            self._noisy_head(obs, s.x, s.y, s.theta, s.v, s.w, ref, self._observation_noise,
-                             self._step % rules.NOISE_BLOCK)
+            self._noisy_head(
+                obs, s.x, s.y, s.theta, s.v, s.w, ref, self._observation_noise, self._step % rules.NOISE_BLOCK
+            )
             head = None
         else:
             # What the policy sees: the error of the measured pose and the measured velocities.
             noise = self._observation_noise[self._lanes, self._step % rules.NOISE_BLOCK]
-            error = rules.ARRAY_RULES.tracking_error(s.x + noise[:, 0], s.y + noise[:, 1], s.theta + noise[:, 2],
-                                                     ref[:, 0], ref[:, 1], ref[:, 2])
-            head = rules.observation_head(error, s.v + noise[:, 3], s.w + noise[:, 4], ref[:, 3], ref[:, 4],
-                                          rules.ARRAY_RULES)
+            error = rules.ARRAY_RULES.tracking_error(
+                s.x + noise[:, 0], s.y + noise[:, 1], s.theta + noise[:, 2], ref[:, 0], ref[:, 1], ref[:, 2]
+            )
+            head = rules.observation_head(
+                error, s.v + noise[:, 3], s.w + noise[:, 4], ref[:, 3], ref[:, 4], rules.ARRAY_RULES
+            )
         if head is not None:
             obs[:, :8] = np.array(head).T  # half the time of np.stack(axis=1) into the strided columns
         rows = self._slot * (self.max_steps + 1)
@@ -512,8 +549,9 @@ class WMRTrackVectorEnv(VectorEnv):
         else:
             np.take(self._preview, rows, axis=0, out=obs[:, 8:])
         if terminated is not None and terminated.any():
-            obs[terminated] = rules.clip_terminal_observation(obs[terminated],
-                                                              cast(spaces.Box, self.single_observation_space))
+            obs[terminated] = rules.clip_terminal_observation(
+                obs[terminated], cast(spaces.Box, self.single_observation_space)
+            )
 
         columns = rules.info_columns(self._t, s, ref[:, :3].T, ref[:, 3:].T, self._error, self._command, self.robot)
         if self._has_estimate:
@@ -527,14 +565,14 @@ class WMRTrackVectorEnv(VectorEnv):
         info: dict[str, Any] = {}
         column = 0
         for key, width in rules.INFO_FIELDS:
-            info[key] = block[column] if width == 1 else block[column:column + width].T
+            info[key] = block[column] if width == 1 else block[column : column + width].T
             info["_" + key] = next(masks)
             column += width
         flag_key = self.settings.flag_key
         info[flag_key], info["_" + flag_key] = self._action_changed.copy(), next(masks)
         info["torque_saturated"], info["_torque_saturated"] = s.saturated.copy(), next(masks)
         if self._has_estimate:
-            info["disturbance_estimate"], info["_disturbance_estimate"] = block[column:column + 2].T, next(masks)
+            info["disturbance_estimate"], info["_disturbance_estimate"] = block[column : column + 2].T, next(masks)
         if self._plant is not None:
             info["plant_robot"], info["_plant_robot"] = self._plant_info.copy(), next(masks)
         return obs, info
@@ -550,8 +588,10 @@ class WMRTrackVectorEnv(VectorEnv):
         reference = self.reference(lane)
         x_e, y_e, th_e = self._error
         return RenderFrame(
-            t=float(self._t[lane]), pose=(float(s.x[lane]), float(s.y[lane]), float(s.theta[lane])),
-            trail=self._trails[lane], reference_path=self._slot_path[self._slot[lane]],
+            t=float(self._t[lane]),
+            pose=(float(s.x[lane]), float(s.y[lane]), float(s.theta[lane])),
+            trail=self._trails[lane],
+            reference_path=self._slot_path[self._slot[lane]],
             reference_now=(float(reference.pose[step, 0]), float(reference.pose[step, 1])),
             tracking_error=(float(x_e[lane]), float(y_e[lane]), float(th_e[lane])),
             command=(float(self._command[0][lane]), float(self._command[1][lane])),
@@ -599,11 +639,17 @@ class WMRTrackVectorEnv(VectorEnv):
         self._noisy_head = self._compiled_noisy_head()
 
 
-WMRTrackVectorEnv.__init__.__signature__ = rules.config_signature([  # type: ignore[attr-defined]
-    inspect.Parameter("num_envs", inspect.Parameter.POSITIONAL_OR_KEYWORD, default=1, annotation="int"),
-    inspect.Parameter("autoreset_mode", inspect.Parameter.POSITIONAL_OR_KEYWORD, default=AutoresetMode.NEXT_STEP,
-                      annotation="str | AutoresetMode"),
-])
+WMRTrackVectorEnv.__init__.__signature__ = rules.config_signature(  # type: ignore[attr-defined]
+    [
+        inspect.Parameter("num_envs", inspect.Parameter.POSITIONAL_OR_KEYWORD, default=1, annotation="int"),
+        inspect.Parameter(
+            "autoreset_mode",
+            inspect.Parameter.POSITIONAL_OR_KEYWORD,
+            default=AutoresetMode.NEXT_STEP,
+            annotation="str | AutoresetMode",
+        ),
+    ]
+)
 
 
 def _shares_tables(settings: rules.EnvSettings) -> bool:
@@ -649,6 +695,8 @@ def _reset_mask(options: Any, n: int) -> np.ndarray | None:
         return None
     mask = np.asarray(mask)
     if mask.shape != (n,) or mask.dtype != np.bool_ or not mask.any():
-        raise ValueError(f"options['reset_mask'] must be a bool array of shape ({n},) with at least one "
-                         f"True, got {options['reset_mask']!r}")
+        raise ValueError(
+            f"options['reset_mask'] must be a bool array of shape ({n},) with at least one "
+            f"True, got {options['reset_mask']!r}"
+        )
     return mask

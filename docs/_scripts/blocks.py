@@ -39,6 +39,7 @@ def fill_generated(text: str) -> str:
 
     :raises KeyError: an unknown NAME.
     """
+
     def render(m: re.Match) -> str:
         name = m.group("name")
         if name not in GENERATORS:
@@ -56,8 +57,10 @@ def fill(text: str) -> str:
 def sources() -> list[Path]:
     """The files with blocks: README.md and every page under docs/ (not the included files themselves)."""
     pages = sorted(p for p in (ROOT / "docs").rglob("*.md") if "_scripts" not in p.parts)
-    return [ROOT / "README.md", *[p for p in pages if "<!-- include:" in p.read_text()
-                                  or "<!-- generate:" in p.read_text()]]
+    return [
+        ROOT / "README.md",
+        *[p for p in pages if "<!-- include:" in p.read_text() or "<!-- generate:" in p.read_text()],
+    ]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -22,9 +22,13 @@ PROSE_SECTIONS = ("Description", "Action Space", "Rewards", "Starting State", "E
 def rst_to_markdown(text: str) -> str:
     """The docstrings' reST-isms as Markdown: ````x```` -> ```x```, ``:func:`~a.b``` -> ```b```,
     ``:class:`a.b``` -> ```a.b```, doctest lines as a Python block."""
-    text = re.sub(r":(?:func|class|mod|meth|attr|data|obj):`~?([^`]+)`",
-                  lambda m: "`" + (m.group(1).rsplit(".", 1)[-1] if m.group(0).split("`")[1].startswith("~")
-                                   else m.group(1)) + "`", text)
+    text = re.sub(
+        r":(?:func|class|mod|meth|attr|data|obj):`~?([^`]+)`",
+        lambda m: (
+            "`" + (m.group(1).rsplit(".", 1)[-1] if m.group(0).split("`")[1].startswith("~") else m.group(1)) + "`"
+        ),
+        text,
+    )
     text = re.sub(r"``([^`]+)``", r"`\1`", text)
     out, block = [], False
     for line in text.split("\n"):
@@ -120,8 +124,10 @@ def _argument_rows(robustness: bool) -> list[list[str]]:
     missing = [f.name for f in fields if f.name not in meanings]
     stray = sorted(set(meanings) - names)
     if missing or stray:
-        raise ValueError(f"WMRTrackEnv's Arguments tables and EnvConfig disagree: undocumented {missing}, "
-                         f"documented but not arguments {stray}")
+        raise ValueError(
+            f"WMRTrackEnv's Arguments tables and EnvConfig disagree: undocumented {missing}, "
+            f"documented but not arguments {stray}"
+        )
     return [[f"``{f.name}``", _type(f), _default(f), meanings[f.name]] for f in fields]
 
 
@@ -139,8 +145,11 @@ def env_robustness() -> str:
     for row in rows:
         value = REALISTIC_CONDITIONS.get(row[0].strip("`"))
         if dataclasses.is_dataclass(value):
-            value = ", ".join(f"{f.name}={getattr(value, f.name):g}" for f in dataclasses.fields(value)
-                              if getattr(value, f.name) != f.default)
+            value = ", ".join(
+                f"{f.name}={getattr(value, f.name):g}"
+                for f in dataclasses.fields(value)
+                if getattr(value, f.name) != f.default
+            )
         row.insert(3, "off" if value is None else f"``{value}``")
     return _table(["argument", "type", "default", "realistic mix", "meaning"], rows)
 
@@ -157,10 +166,15 @@ def env_observation() -> str:
     if len(layout.field_names()) != 8 + 2 * defaults.preview_steps:
         raise ValueError("the observation layout's fields do not match the docstring's 8 + 2 N entries")
     prose = [line for line in section.split("\n\n") if not line.lstrip().startswith("|") and ">>>" not in line]
-    return (rst_to_markdown(prose[0]) + "\n\n" + _table(table[0], table[1:]) + "\n"
-            + "".join(rst_to_markdown(p) + "\n" for p in prose[1:])
-            + f"\nWith the defaults (`preview_steps={defaults.preview_steps}`, `preview_dt={defaults.preview_dt}`) "
-            f"the observation has {layout.size} entries and the preview covers {layout.horizon:g} s.\n")
+    return (
+        rst_to_markdown(prose[0])
+        + "\n\n"
+        + _table(table[0], table[1:])
+        + "\n"
+        + "".join(rst_to_markdown(p) + "\n" for p in prose[1:])
+        + f"\nWith the defaults (`preview_steps={defaults.preview_steps}`, `preview_dt={defaults.preview_dt}`) "
+        f"the observation has {layout.size} entries and the preview covers {layout.horizon:g} s.\n"
+    )
 
 
 def _info_of_a_step() -> dict[str, Any]:
@@ -192,8 +206,10 @@ def env_info() -> str:
     info = _info_of_a_step()
     missing, stray = [k for k in info if k not in meanings], [k for k in meanings if k not in info]
     if missing or stray:
-        raise ValueError(f"WMRTrackEnv's Info table and the env's info disagree: undocumented {missing}, "
-                         f"documented but never reported {stray}")
+        raise ValueError(
+            f"WMRTrackEnv's Info table and the env's info disagree: undocumented {missing}, "
+            f"documented but never reported {stray}"
+        )
     rows = []
     for key in meanings:
         array = np.asarray(info[key])
@@ -205,6 +221,7 @@ def env_info() -> str:
 
 def env_section(name: str) -> Callable[[], str]:
     """A docstring section as Markdown (its tables rendered as the page's generated ones are)."""
+
     def render() -> str:
         text = docstring_sections()[name]
         tables = parse_tables(text)
@@ -270,12 +287,20 @@ def env_bounds() -> str:
         ["`action_delay`", f"{rules.MAX_ACTION_DELAY:,} steps"],
         ["`torque_limit`", f"{rules.MAX_TORQUE:g} N m"],
         ["`robot_randomization` spread", f"{rules.MAX_SPREAD:g}"],
-        ["reference tables of a vector env (one per lane for `random`, one shared otherwise)",
-         f"{rules.MAX_TABLE_BYTES / 2**30:g} GiB"],
-        ["`num_envs`: a vector env's state, reference and observation arrays (`wmr_gym.rules.vector_env_bytes`; "
-         f"{default_lanes:,} lanes with the defaults)", f"{rules.MAX_VECTOR_BYTES / 2**30:g} GiB"],
-        ["`initial_velocity`", f"`abs(v) <= {rules.VELOCITY_BOUND:g} a`, `abs(w) <= {rules.VELOCITY_BOUND:g} b` (the "
-         "observation space's and the termination's bounds)"],
+        [
+            "reference tables of a vector env (one per lane for `random`, one shared otherwise)",
+            f"{rules.MAX_TABLE_BYTES / 2**30:g} GiB",
+        ],
+        [
+            "`num_envs`: a vector env's state, reference and observation arrays (`wmr_gym.rules.vector_env_bytes`; "
+            f"{default_lanes:,} lanes with the defaults)",
+            f"{rules.MAX_VECTOR_BYTES / 2**30:g} GiB",
+        ],
+        [
+            "`initial_velocity`",
+            f"`abs(v) <= {rules.VELOCITY_BOUND:g} a`, `abs(w) <= {rules.VELOCITY_BOUND:g} b` (the "
+            "observation space's and the termination's bounds)",
+        ],
         ["every `RobotParams` field (SI units)", f"[{PARAMETER_RANGE[0]:g}, {PARAMETER_RANGE[1]:g}]"],
         ["every `CostWeights` weight", f"[0, {MAX_WEIGHT:g}]"],
     ]
