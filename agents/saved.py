@@ -26,6 +26,8 @@ from stable_baselines3.common.vec_env import VecNormalize
 from agents.algos import algo_class
 from agents.config import run_from_saved
 from agents.residual import augment_observation, combine_actions, make_base, residual_gate
+from baselines.terminal_controller import FeedForwardPolicy
+from wmr_gym.model import project_onto_diamond, velocity_to_diamond
 
 WHICH = ("best", "final")
 #: How :class:`AgentPolicy` runs the model: its numpy forward pass, or SB3's ``predict``.
@@ -203,6 +205,10 @@ class AgentPolicy:
         self.residual_gate = run.residual_gate
         self.layout = env.unwrapped.observation_layout
         self.clips = 0
+        # The reference's feed-forward as a base is a few float operations (FeedForwardPolicy's, for one
+        # observation): a distilled student's step is then the network's alone.
+        self._feedforward = isinstance(self.base, FeedForwardPolicy)
+        self._robot = getattr(env.unwrapped, "robot", None)
 
     @property
     def last_stats(self) -> Any:
@@ -228,6 +234,8 @@ class AgentPolicy:
     ) -> tuple[np.ndarray, Any]:
         """SB3-style ``predict`` on the plain env's observation(s); returns the env's normalized action(s)."""
         obs = np.asarray(observation, dtype=np.float32)
+        if obs.ndim == 1 and self.actor is not None and deterministic and obs.shape == (self.layout.size,):
+            return self._predict_one(obs, episode_start), state
         if not self.residual:
             action, state = self._model_action(obs, state, episode_start, deterministic)
             return np.clip(action, -1.0, 1.0).astype(np.float32), state
@@ -237,3 +245,36 @@ class AgentPolicy:
         action, clipped = combine_actions(base_action, residual, self.residual_scale, gate)
         self.clips += int(np.sum(clipped))
         return action, state
+
+    def _predict_one(self, obs: np.ndarray, episode_start: Any) -> np.ndarray:
+        """One observation through the numpy actor, the arithmetic of :meth:`predict` on Python floats (the
+        same rules: the feed-forward projected onto the diamond, the gate, the residual clipped, then the sum)."""
+        assert self.actor is not None
+        if not self.residual:
+            return self.actor.one(obs).astype(np.float32)
+        if self._feedforward:
+            v_r, w_r = (
+                float(obs[self.layout.reference_velocity.start]),
+                float(obs[self.layout.reference_velocity.start + 1]),
+            )
+            robot = self._robot
+            if abs(v_r) / robot.a + abs(w_r) / robot.b > 1.0:
+                v_r, w_r = project_onto_diamond(v_r, w_r, robot)
+            s1, s2 = velocity_to_diamond(v_r, w_r, robot)
+            base = np.array((min(1.0, max(-1.0, s1)), min(1.0, max(-1.0, s2))), dtype=np.float32)
+        else:
+            base = np.asarray(
+                self.base.predict(obs, episode_start=episode_start, deterministic=True)[0], dtype=np.float32
+            )
+        residual = self.actor.one(np.concatenate((obs, base)))
+        g = 1.0
+        if self.residual_gate > 0.0:
+            e0 = self.layout.tracking_error.start
+            x_e, y_e = float(obs[e0]), float(obs[e0 + 1])
+            g = min(1.0, (x_e * x_e + y_e * y_e) / (self.residual_gate * self.residual_gate))
+        k = self.residual_scale * g
+        a1 = float(base[0]) + k * float(residual[0])
+        a2 = float(base[1]) + k * float(residual[1])
+        if abs(a1) > 1.0 or abs(a2) > 1.0:
+            self.clips += 1
+        return np.array((min(1.0, max(-1.0, a1)), min(1.0, max(-1.0, a2))), dtype=np.float32)

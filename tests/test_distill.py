@@ -470,3 +470,25 @@ def test_distillation_refuses_the_flags_it_cannot_honour() -> None:
     for flags in (["--timesteps", "1000"], ["--n-envs", "4"], ["--init-from", "x"]):
         result = train_cli("--algo", "dagger", *flags, "--out", "/tmp/never-written")
         assert result.returncode == 2 and flags[0] in result.stderr and "[distill]" in result.stderr
+
+
+@pytest.mark.parametrize("shipped", [None, "ppo-residual-mpc-robust/seed0", "ppo-command/seed0"])
+def test_one_observation_takes_the_lean_path_and_equals_the_batch_path(dagger_run: Path, shipped: str | None) -> None:
+    """AgentPolicy's single-observation path (floats, NumpyActor.one) against its batch path (the general
+    arithmetic) on the same states: a residual over the feed-forward, a gated residual over ADRC+MPC, a command
+    agent."""
+    import gymnasium as gym
+
+    from agents.report import MODELS_DIR
+
+    agent = load_agent(dagger_run if shipped is None else MODELS_DIR / shipped)
+    env = gym.make("WMRTrack-v0", scenario="random", disturbance="random", duration=0.5)
+    one, batch = agent.build(env), agent.build(env)
+    obs, _ = env.reset(seed=8)
+    for t in range(30):
+        a, _ = one.predict(obs, episode_start=t == 0)
+        b, _ = batch.predict(obs[None, :], episode_start=np.array([t == 0]))
+        np.testing.assert_allclose(a, b[0], atol=2e-6)
+        obs, *_ = env.step(a)
+    assert one.clips == batch.clips
+    env.close()
