@@ -48,7 +48,7 @@ from agents.statistics import (
 from agents.suite import PolicySpec, SuiteItem, expand_sources, rollouts, write_csv
 from baselines.metrics import episode_metrics, summarize
 from baselines.plots import plot_comparison
-from baselines.policies import BASELINES
+from baselines.policies import BASELINES, CONDITION_BASELINES
 from baselines.rollout import Trajectory
 from wmr_gym.references import PAPER_SCENARIOS
 
@@ -533,7 +533,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = p.parse_args(argv)
     if args.duration is not None and not args.duration > 0:
         p.error(f"argument --duration: must be a positive number of seconds, got {args.duration}")
-    policies = args.policy or [*BASELINES, *map(str, shipped_models())]
+    policies = args.policy or [*(b for b in BASELINES if b not in CONDITION_BASELINES), *map(str, shipped_models())]
     if args.video and args.suite == "random":
         p.error("argument --video: renders the paper scenarios; use --suite default or paper")
     try:

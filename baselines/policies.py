@@ -36,6 +36,12 @@ BASELINES: dict[str, tuple[Callable[..., Any], str]] = {
 }
 
 
+#: Baselines that differ from another only under a robustness condition (name -> the env keyword): the robustness
+#: suite takes them (``--policy``); the RL benchmark's default set leaves them out, since on its episodes they are
+#: the other baseline, action for action.
+CONDITION_BASELINES: dict[str, str] = {"adrc-mpc-delay": "action_delay"}
+
+
 def baseline_names() -> list[str]:
     """The registry's names, in order."""
     return list(BASELINES)
