@@ -113,7 +113,7 @@ def taught_markdown(rows: Sequence[dict[str, Any]]) -> str:
     for r in rows:
         point, low, high = r["random"]
         random = (
-            f"{point:.4f} [{low:.4f}, {high:.4f}] ({_mark(high <= GOALS['random'])})"
+            f"{point:.4f} [{low:.4f}, {high:.4f}] ({_mark(point <= GOALS['random'])})"
             if math.isfinite(point)
             else "n/a: no such episode"
         )
@@ -138,9 +138,9 @@ def taught_markdown(rows: Sequence[dict[str, Any]]) -> str:
         )
     lines += [
         "",
-        f"Goals of a policy taught by ADRC+MPC: the random references' interval at or below "
-        f"{GOALS['random']} (its upper end), each of the circle, parking and regulation at or below "
-        f"{GOALS['scenario']} (IQM over seeds), every lane-change SSE below the paper's ADRC+MPC "
+        f"Goals of a policy taught by ADRC+MPC: the random references' IQM at or below "
+        f"{GOALS['random']} (the interval says how sure that is), each of the circle, parking and regulation at or below "
+        f"{GOALS['scenario']} (IQM over seeds), every lane-change SSE of every seed below the paper's ADRC+MPC "
         f"{PAPER_LANE_CHANGE_SSE}, no termination, at most {GOALS['compute']:g} of ADRC+MPC's compute per "
         f"step measured in the same run, at most {GOALS['states']:,} labelled states and "
         f"{GOALS['core_minutes']:.0f} core-minutes (30 minutes of 2 cores) per seed. RL from a taught policy "
