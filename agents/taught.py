@@ -139,7 +139,8 @@ def taught_markdown(rows: Sequence[dict[str, Any]]) -> str:
     lines += [
         "",
         f"Goals of a policy taught by ADRC+MPC: the random references' IQM at or below "
-        f"{GOALS['random']} (the interval says how sure that is), each of the circle, parking and regulation at or below "
+        f"{GOALS['random']} (the interval says how sure that is), each of the circle, parking and regulation at "
+        "or below "
         f"{GOALS['scenario']} (IQM over seeds), every lane-change SSE of every seed below the paper's ADRC+MPC "
         f"{PAPER_LANE_CHANGE_SSE}, no termination, at most {GOALS['compute']:g} of ADRC+MPC's compute per "
         f"step measured in the same run, at most {GOALS['states']:,} labelled states and "
