@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import math
 import os
 import platform
 import subprocess
@@ -33,8 +34,11 @@ from env_throughput import ALL_OPTIONS  # noqa: E402
 import wmr_gym  # noqa: E402,F401  (registers WMRTrack-v0)
 
 ROOT = Path(__file__).resolve().parent.parent
-HEADER = "| workload | unit | median | quartiles | ratio to Pendulum-v1 |"
+HEADER = "| workload | unit | median | quartiles | ratio to Pendulum-v1 | ratio to the numpy kernel |"
 REFERENCE = "Pendulum-v1 via gym.make"
+#: The second reference: pure numpy, no Python-level env code, so two machines' tables compare on both kinds of
+#: work (an interpreter-bound loop, and small dense arithmetic).
+NUMPY_REFERENCE = "fixed numpy kernel: x = tanh(A x), A 64 x 64"
 
 
 @dataclass
@@ -91,6 +95,47 @@ def _env_steps(env: gym.Env | gym.vector.VectorEnv, steps: int, seed: int = 0) -
             _, _, terminated, truncated, _ = env.step(action)
             if lanes is None and (terminated or truncated):
                 env.reset()
+        return time.perf_counter() - start
+
+    return run
+
+
+def _numpy_kernel(calls: int) -> Callable[[], float]:
+    a = np.random.default_rng(0).normal(0.0, 0.125, (64, 64))
+    x0 = np.random.default_rng(1).normal(size=64)
+
+    def run() -> float:
+        x = x0.copy()
+        start = time.perf_counter()
+        for _ in range(calls):
+            x = np.tanh(a @ x)
+        return time.perf_counter() - start
+
+    return run
+
+
+def _student_predicts(calls: int) -> Callable[[], float] | None:
+    """A distilled student's ``predict`` on one observation (``agents/models/dagger-mpc/seed0``: its numpy actor
+    over the feed-forward), on the circle's recorded observations; None without the agents extra or the model."""
+    model = ROOT / "agents" / "models" / "dagger-mpc" / "seed0"
+    try:
+        from agents.saved import load_agent
+    except ImportError:
+        return None
+    if not (model / "config.json").is_file():
+        return None
+    env = gym.make("WMRTrack-v0", scenario="circle", disturbance="paper")
+    policy = load_agent(model).build(env)
+    obs, _ = env.reset(seed=0)
+    observations = []
+    for _ in range(calls):
+        observations.append(obs)
+        obs, *_ = env.step(policy.predict(obs)[0])
+
+    def run() -> float:
+        start = time.perf_counter()
+        for o in observations:
+            policy.predict(o)
         return time.perf_counter() - start
 
     return run
@@ -163,8 +208,19 @@ def workloads(tiny: bool = False, num_envs: int = 256) -> list[Workload]:
     lanes = 4 if tiny else num_envs
     kwargs = dict(scenario="circle", disturbance="paper", inner_loop="adrc", duration=900.0, max_tracking_error=1e6)
     vec = dict(num_envs=lanes, vectorization_mode="vector_entry_point")
+    student = _student_predicts(predicts)
+    extra = (
+        []
+        if student is None
+        else [
+            Workload(
+                "a distilled student's `predict` (`dagger-mpc/seed0`, one observation)", "predicts/s", predicts, student
+            )
+        ]
+    )
     return [
         Workload(REFERENCE, "steps/s", steps, _env_steps(gym.make("Pendulum-v1", max_episode_steps=10**9), steps)),
+        Workload(NUMPY_REFERENCE, "kernels/s", steps, _numpy_kernel(steps)),
         Workload(
             "WMRTrack-v0 via gym.make, ADRC servo, paper disturbance",
             "steps/s",
@@ -203,6 +259,7 @@ def workloads(tiny: bool = False, num_envs: int = 256) -> list[Workload]:
             (4 if tiny else 64) * (2 if tiny else 50),
             _mpc_in_the_loop(4 if tiny else 64, 2 if tiny else 50),
         ),
+        *extra,
     ]
 
 
@@ -220,6 +277,7 @@ def measure(items: list[Workload], rounds: int) -> dict[str, np.ndarray]:
 def markdown(items: list[Workload], rates: dict[str, np.ndarray], command: str, rounds: int) -> str:
     """The table, its header naming the machine, commit, date and command."""
     reference = float(np.median(rates[REFERENCE]))
+    kernel = float(np.median(rates[NUMPY_REFERENCE])) if NUMPY_REFERENCE in rates else math.nan
     backend = getattr(gym.make("WMRTrack-v0").unwrapped, "physics_backend", "?")
     lines = [
         f"Machine: {machine()}; Python {platform.python_version()}, physics backend `{backend}`. ",
@@ -227,16 +285,21 @@ def markdown(items: list[Workload], rates: dict[str, np.ndarray], command: str, 
         f"Command: `{command}` (medians and quartiles over {rounds} interleaved rounds).",
         "",
         HEADER,
-        "|---|---|---|---|---|",
+        "|---|---|---|---|---|---|",
     ]
     for w in items:
         r = rates[w.name]
         q1, med, q3 = np.percentile(r, [25, 50, 75])
-        lines.append(f"| {w.name} | {w.unit} | {med:,.0f} | {q1:,.0f}-{q3:,.0f} | {med / reference:.3g} |")
+        by_kernel = f"{med / kernel:.3g}" if math.isfinite(kernel) else "n/a: the kernel was not timed"
+        lines.append(
+            f"| {w.name} | {w.unit} | {med:,.0f} | {q1:,.0f}-{q3:,.0f} | {med / reference:.3g} | {by_kernel} |"
+        )
     lines += [
         "",
-        "Ratio: the workload's rate over Pendulum-v1's steps/s in the same rounds (a machine twice as fast "
-        "doubles both). Time per unit is 1/rate: a `predict` at 4,000 predicts/s takes 0.25 ms.",
+        "Ratios: the workload's rate over Pendulum-v1's steps/s, and over the numpy kernel's rate, in the same "
+        "rounds (a machine twice as fast doubles both). Time per unit is 1/rate: a `predict` at 4,000 predicts/s "
+        "takes 0.25 ms; ADRC+MPC's rate (30 stages) over the distilled student's is the student's share of the MPC's "
+        "compute per step.",
     ]
     return "\n".join(lines) + "\n"
 
