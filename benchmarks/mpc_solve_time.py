@@ -524,12 +524,14 @@ def main() -> None:
         from speed_table import commit, machine  # this script's folder is on the path
 
         os.makedirs(args.markdown, exist_ok=True)
+        # The header before any file is opened: opening one for writing would make the work tree look changed.
+        header = (
+            f"Written by `python benchmarks/mpc_solve_time.py {' '.join(sys.argv[1:])}` on {machine()}, "
+            f"commit `{commit()}`, {time.strftime('%Y-%m-%d', time.gmtime())}.\n\n"
+        )
         for name, text in tables.items():
             with open(os.path.join(args.markdown, name), "w") as f:
-                f.write(
-                    f"Written by `python benchmarks/mpc_solve_time.py {' '.join(sys.argv[1:])}` on {machine()}, "
-                    f"commit `{commit()}`, {time.strftime('%Y-%m-%d', time.gmtime())}.\n\n" + text
-                )
+                f.write(header + text)
 
 
 if __name__ == "__main__":
