@@ -40,7 +40,8 @@ VEC_ENVS = ("native", "dummy")
 TOP_LEVEL_KEYS = ("algo", "mode", "run", "env", "hyperparams", "policy_kwargs", "distill")
 
 
-def _check_bool(name: str, value: Any) -> bool:
+def check_bool(name: str, value: Any) -> bool:
+    """:raises ValueError: unless ``value`` is a bool (a TOML ``true`` or ``false``), naming ``name``."""
     if not isinstance(value, bool):
         raise ValueError(f"{name} must be true or false, got {value!r}")
     return value
@@ -111,7 +112,7 @@ class RunConfig:
         self.residual_gate = check_nonnegative("[run] residual_gate", self.residual_gate, high=100.0, unit="m")
         self.residual_penalty = check_nonnegative("[run] residual_penalty", self.residual_penalty, high=1e6)
         for name in ("zero_init", "normalize_obs", "normalize_reward"):
-            setattr(self, name, _check_bool(f"[run] {name}", getattr(self, name)))
+            setattr(self, name, check_bool(f"[run] {name}", getattr(self, name)))
         for name in ("n_envs", "timesteps", "eval_freq", "eval_episodes", "checkpoint_freq"):
             setattr(self, name, check_whole(f"[run] {name}", getattr(self, name), low=1))
         self.n_envs = check_whole("[run] n_envs", self.n_envs, low=1, high=4096)

@@ -55,7 +55,7 @@ from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from agents.algos import actor_parameters, make_model, mean_action
-from agents.config import json_default
+from agents.config import check_bool, json_default
 from agents.envs import ConcatVecEnv, make_native_env
 from baselines.policies import BASELINES, make_baseline
 from wmr_gym.validation import check_choice, check_nonnegative, check_positive, check_whole
@@ -65,12 +65,6 @@ from wmr_gym.validation import check_choice, check_nonnegative, check_positive, 
 #: ``COLLECTION_SEED + 10000 s + 1000 k + i``.
 COLLECTION_SEED = 100_000
 LOSS_WEIGHTS = ("uniform", "error")
-
-
-def _check_bool(name: str, value: Any) -> bool:
-    if not isinstance(value, bool):
-        raise ValueError(f"{name} must be true or false, got {value!r}")
-    return value
 
 
 @dataclass
@@ -153,7 +147,7 @@ class DistillConfig:
         )
         self.eval_episodes = check_whole("[distill] eval_episodes", self.eval_episodes, low=1, high=1000)
         self.max_labels = check_whole("[distill] max_labels", self.max_labels, low=1)
-        self.save_data = _check_bool("[distill] save_data", self.save_data)
+        self.save_data = check_bool("[distill] save_data", self.save_data)
         if self.labels > self.max_labels:
             raise ValueError(
                 f"[distill] would label {self.labels:,} states (first_round_envs x round_steps + rounds "
