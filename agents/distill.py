@@ -57,6 +57,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 from agents.algos import actor_parameters, make_model, mean_action
 from agents.config import check_bool, json_default
 from agents.envs import ConcatVecEnv, make_native_env
+from agents.residual import combine_actions
 from baselines.policies import BASELINES, make_baseline
 from wmr_gym.validation import check_choice, check_nonnegative, check_positive, check_whole
 
@@ -192,10 +193,9 @@ class StudentSpace:
         return obs[:, : self.size]
 
     def to_env(self, obs: np.ndarray, output: np.ndarray) -> np.ndarray:
-        out = np.clip(output, -1.0, 1.0)
         if not self.residual:
-            return out.astype(np.float32)
-        return np.clip(obs[:, self.size : self.size + 2] + self.scale * out, -1.0, 1.0).astype(np.float32)
+            return np.clip(output, -1.0, 1.0).astype(np.float32)
+        return combine_actions(obs[:, self.size : self.size + 2], output, self.scale)[0]
 
     def from_env(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
         """The student output that gives the env ``action`` (the label's target)."""
@@ -380,7 +380,7 @@ def collect(
         starts = np.asarray(dones, dtype=bool) | restart
         if progress is not None:
             progress.update(n)
-    stacked = {k: np.concatenate(v) if v[0].ndim > 1 else np.concatenate(v) for k, v in columns.items()}
+    stacked = {k: np.concatenate(v) for k, v in columns.items()}
     dim = stacked["obs"].shape[1]
     final_obs = np.array(finals, dtype=np.float32).reshape(-1, dim)
     return Rollouts(**stacked, final_obs=final_obs, relabelled=relabelled, checked=checked)
