@@ -11,28 +11,30 @@ predictor on the MPC's own model. At ``action_delay = 0`` it is the plain MPC, a
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
 
+from baselines.mpc_problem import interpolation_matrix
 from baselines.terminal_controller import check_episode_start, check_normalized_actions
 from wmr_gym.model import RobotParams, diamond_to_velocity, pose_step, tracking_error, wrap_angle
 from wmr_gym.observation import ObservationLayout
 
 
-def _reference_velocity(obs: np.ndarray, layout: ObservationLayout, times: np.ndarray) -> np.ndarray:
-    """``(v_r, w_r)`` at ``times`` [s] after the observation, interpolated linearly in its preview (held after the
-    preview's end); shape ``(n, len(times), 2)``."""
-    n = len(obs)
-    grid = np.arange(layout.preview_steps + 1) * layout.preview_dt
-    values = np.concatenate(
-        [obs[:, layout.reference_velocity][:, None, :], obs[:, layout.preview].reshape(n, layout.preview_steps, 2)],
-        axis=1,
-    )
-    out = np.empty((n, len(times), 2))
-    for j in range(2):
-        out[:, :, j] = np.stack([np.interp(times, grid, values[i, :, j]) for i in range(n)])
-    return out
+@functools.lru_cache(maxsize=64)
+def _preview_maps(preview_steps: int, preview_dt: float, k: int, control_dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """The linear maps from the observation's reference velocities (now and the preview's ``N`` points) to their
+    values at the ``k`` mid-steps ahead and on the preview's grid ``k h`` later (held after its end)."""
+    grid = np.arange(preview_steps + 1) * preview_dt
+    mid = interpolation_matrix(grid, (np.arange(k) + 0.5) * control_dt)
+    ahead = interpolation_matrix(grid, k * control_dt + grid)
+    return mid, ahead
+
+
+def _reference_velocities(obs: np.ndarray, layout: ObservationLayout) -> np.ndarray:
+    """``(v_r, w_r)`` now and at the preview's points, ``(n, N + 1, 2)``."""
+    return obs[:, layout.reference_velocity.start : layout.preview.stop].reshape(len(obs), -1, 2)
 
 
 def predict_observation(
@@ -67,7 +69,9 @@ def predict_observation(
     x = np.zeros(len(obs))
     y = np.zeros(len(obs))
     th = np.zeros(len(obs))
-    mid = _reference_velocity(obs, layout, (np.arange(k) + 0.5) * control_dt)
+    to_mid, to_ahead = _preview_maps(layout.preview_steps, layout.preview_dt, k, control_dt)
+    reference = _reference_velocities(obs, layout)
+    mid = np.matmul(to_mid, reference)
     for i in range(k):
         v_c, w_c = diamond_to_velocity(cmd[:, i, 0], cmd[:, i, 1], robot)
         x, y, th = pose_step(x, y, th, v_c, w_c, control_dt, robot.d)
@@ -78,9 +82,7 @@ def predict_observation(
     out[:, e0], out[:, e0 + 1] = x_e, y_e
     out[:, h0], out[:, h0 + 1] = np.sin(theta_e), np.cos(theta_e)
     out[:, layout.velocity] = np.column_stack(diamond_to_velocity(cmd[:, -1, 0], cmd[:, -1, 1], robot))
-    shift = k * control_dt
-    times = shift + np.arange(layout.preview_steps + 1) * layout.preview_dt
-    ahead = _reference_velocity(obs, layout, times)
+    ahead = np.matmul(to_ahead, reference)
     out[:, layout.reference_velocity] = ahead[:, 0]
     out[:, layout.preview] = ahead[:, 1:].reshape(len(obs), -1)
     return out[0] if single else out
