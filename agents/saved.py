@@ -27,7 +27,6 @@ from agents.algos import algo_class
 from agents.config import run_from_saved
 from agents.residual import augment_observation, combine_actions, make_base, residual_gate
 from baselines.terminal_controller import FeedForwardPolicy
-from wmr_gym.model import project_onto_diamond, velocity_to_diamond
 
 WHICH = ("best", "final")
 #: How :class:`AgentPolicy` runs the model: its numpy forward pass, or SB3's ``predict``.
@@ -208,7 +207,6 @@ class AgentPolicy:
         # The reference's feed-forward as a base is a few float operations (FeedForwardPolicy's, for one
         # observation): a distilled student's step is then the network's alone.
         self._feedforward = isinstance(self.base, FeedForwardPolicy)
-        self._robot = getattr(env.unwrapped, "robot", None)
 
     @property
     def last_stats(self) -> Any:
@@ -253,15 +251,8 @@ class AgentPolicy:
         if not self.residual:
             return self.actor.one(obs).astype(np.float32)
         if self._feedforward:
-            v_r, w_r = (
-                float(obs[self.layout.reference_velocity.start]),
-                float(obs[self.layout.reference_velocity.start + 1]),
-            )
-            robot = self._robot
-            if abs(v_r) / robot.a + abs(w_r) / robot.b > 1.0:
-                v_r, w_r = project_onto_diamond(v_r, w_r, robot)
-            s1, s2 = velocity_to_diamond(v_r, w_r, robot)
-            base = np.array((min(1.0, max(-1.0, s1)), min(1.0, max(-1.0, s2))), dtype=np.float32)
+            i = self.layout.reference_velocity.start
+            base = self.base.action_one(float(obs[i]), float(obs[i + 1]))
         else:
             base = np.asarray(
                 self.base.predict(obs, episode_start=episode_start, deterministic=True)[0], dtype=np.float32

@@ -234,6 +234,15 @@ class FeedForwardPolicy:
         base = check_normalized_actions(env, "FeedForwardPolicy")
         return cls(base.robot, base.observation_layout)
 
+    def action_one(self, v_r: float, w_r: float) -> np.ndarray:
+        """:meth:`predict`'s action for one ``(v_r, w_r)`` on Python floats, the unchecked step of a control loop
+        (:class:`agents.saved.AgentPolicy` over this base); equal to :meth:`predict` (tested)."""
+        robot = self.robot
+        if abs(v_r) / robot.a + abs(w_r) / robot.b > 1.0:  # inside, the projection is the identity
+            v_r, w_r = project_onto_diamond(v_r, w_r, robot)
+        s1, s2 = velocity_to_diamond(v_r, w_r, robot)
+        return np.array((min(1.0, max(-1.0, s1)), min(1.0, max(-1.0, s2))), dtype=np.float32)
+
     def predict(
         self,
         observation: Any,

@@ -159,3 +159,20 @@ def test_feedforward_is_the_reference_velocity_and_batches() -> None:
         expected = np.array(velocity_to_diamond(float(obs[i, 6]), float(obs[i, 7]), ROBOT), dtype=np.float32)
         np.testing.assert_allclose(policy.predict(obs[i])[0], expected, atol=1e-6)
         np.testing.assert_array_equal(policy.predict(obs[i])[0], batch[i])
+
+
+def test_feedforward_action_one_is_predict_on_one_observation() -> None:
+    """FeedForwardPolicy.action_one (floats, a control loop's step) equals predict, inside and outside the diamond."""
+    import gymnasium as gym
+
+    from baselines.terminal_controller import FeedForwardPolicy
+
+    env = gym.make("WMRTrack-v0", scenario="random", disturbance="random")
+    policy = FeedForwardPolicy.from_env(env)
+    layout = env.unwrapped.observation_layout
+    obs, _ = env.reset(seed=2)
+    for v_r, w_r in [(0.7, 0.3), (-1.2, 5.0), (2.9, 11.0), (0.0, 0.0), (-3.0, -12.0)]:
+        o = obs.copy()
+        o[layout.reference_velocity] = v_r, w_r
+        i = layout.reference_velocity.start  # the observation's float32 values, as a control loop reads them
+        np.testing.assert_array_equal(policy.action_one(float(o[i]), float(o[i + 1])), policy.predict(o)[0])
