@@ -8,7 +8,10 @@ of a step, and ADRC+MPC keeps one warm start per robot along the trajectory it i
   ``dart_sigma`` on the action it executes (never on the label), so the data holds the states just off its own
   trajectory that the student will drift into. A share ``wide_start_share`` of the robots starts up to
   ``wide_start`` further off the reference than the random scenario does (``initial_pose_noise``), so the data
-  covers far starts such as the paper's regulation and circle ones (3-3.6 m, 3 pi/4 off).
+  covers far starts such as the paper's regulation and circle ones (3-3.6 m, 3 pi/4 off). ``mix`` splits every
+  round's robots between envs of other settings (a stationary reference, ``random_stop``; slow ones,
+  ``random_slow``; a robustness condition), each with a teacher of its own, so the data covers references and
+  conditions the training's scenario lacks.
 - **Rounds 1..rounds** (DAgger; Ross et al. 2011): the student drives (a share ``expert_share`` of the robots is
   driven by the teacher instead), the teacher labels every state it visits, the rounds' data is aggregated and the
   student trained on all of it, continuing from its weights.
@@ -80,6 +83,9 @@ class DistillConfig:
     :param round_steps: control steps each robot runs in a round (episodes restart as they end).
     :param wide_start_share: share of each round's robots that start farther off the reference.
     :param wide_start: their extra start noise, half-widths ``(x, y, theta)`` of ``initial_pose_noise``.
+    :param mix: the collection's envs: a list of tables ``{share = s, <WMRTrack-v0 keyword> = value, ...}``, each
+        a share of every round's robots on the ``[env]`` settings with those keywords replaced (the shares sum to
+        1); empty: every robot on ``[env]``. The evaluation stays on ``[env]``.
     :param dart_sigma: standard deviation of the Gaussian noise on the teacher's executed action (round 0).
     :param student_noise: standard deviation of the noise on the student's executed action (DAgger rounds).
     :param expert_share: share of a DAgger round's robots that the teacher drives (DAgger's beta).
@@ -104,6 +110,7 @@ class DistillConfig:
     round_steps: int = 2000
     wide_start_share: float = 0.5
     wide_start: list[float] = field(default_factory=lambda: [1.5, 1.5, math.pi / 2])
+    mix: list[dict[str, Any]] = field(default_factory=list)
     dart_sigma: float = 0.1
     student_noise: float = 0.0
     expert_share: float = 0.0
@@ -136,6 +143,7 @@ class DistillConfig:
         self.wide_start = [
             check_nonnegative(f"[distill] wide_start[{i}]", v, high=100.0) for i, v in enumerate(self.wide_start)
         ]
+        self.mix = check_mix(self.mix)
         for name in ("dart_sigma", "student_noise", "relabel_threshold"):
             setattr(self, name, check_nonnegative(f"[distill] {name}", getattr(self, name), high=2.0))
         for name in ("first_epochs", "round_epochs"):
@@ -175,6 +183,42 @@ class DistillConfig:
                 )
             values["rounds"] = 0
         return cls(**values)
+
+
+def check_mix(mix: Any) -> list[dict[str, Any]]:
+    """``[distill] mix`` checked: tables with a positive ``share`` (summing to 1) and env keywords.
+
+    :raises ValueError: not a list of tables, a share missing or out of (0, 1], shares that do not sum to 1, or a
+        keyword ``WMRTrack-v0`` does not take (naming the valid ones).
+    """
+    from wmr_gym.rules import CONFIG_FIELDS
+
+    if not isinstance(mix, (list, tuple)) or not all(isinstance(part, dict) for part in mix):
+        raise ValueError(f"[distill] mix must be a list of tables {{share = ..., <env keyword> = ...}}, got {mix!r}")
+    checked = []
+    for i, part in enumerate(mix):
+        if "share" not in part:
+            raise ValueError(f"[distill] mix[{i}] has no share (the part of every round's robots it gets)")
+        share = check_positive(f"[distill] mix[{i}].share", part["share"], high=1.0)
+        unknown = sorted(set(part) - {"share"} - set(CONFIG_FIELDS))
+        if unknown:
+            raise ValueError(
+                f"[distill] mix[{i}] has unknown key(s) {unknown}; valid keys: share and {list(CONFIG_FIELDS)}"
+            )
+        checked.append({**part, "share": share})
+    total = sum(part["share"] for part in checked)
+    if checked and abs(total - 1.0) > 1e-6:
+        raise ValueError(f"[distill] mix's shares sum to {total:.6g}; they must sum to 1")
+    return checked
+
+
+def split_robots(n: int, shares: Sequence[float]) -> list[int]:
+    """``n`` robots split by ``shares`` (summing to 1), rounded by largest remainder so the counts sum to ``n``."""
+    exact = np.asarray(shares, dtype=float) * n
+    counts = np.floor(exact).astype(int)
+    for i in np.argsort(-(exact - counts), kind="stable")[: n - int(counts.sum())]:
+        counts[i] += 1
+    return [int(c) for c in counts]
 
 
 # --- the student's action space -------------------------------------------------------------------------------
@@ -269,28 +313,71 @@ def load_rollouts(path: str | Path) -> Rollouts:
 
 
 def collection_env(
-    config: dict[str, Any], n_envs: int, seed: int, wide_share: float, wide_start: Sequence[float]
+    config: dict[str, Any],
+    n_envs: int,
+    seed: int,
+    wide_share: float,
+    wide_start: Sequence[float],
+    mix: Sequence[dict[str, Any]] = (),
 ) -> VecEnv:
-    """``n_envs`` robots of the student's env (no penalty), a share started ``wide_start`` farther off."""
-    wide = int(round(n_envs * wide_share))
-    parts = []
-    if n_envs - wide:
-        parts.append(make_native_env(config, n_envs - wide, seed, training=False, monitor=False))
-    if wide:
-        noise = config["env"].get("initial_pose_noise", 0.0)
-        wide_env = {**config["env"], "initial_pose_noise": list(np.maximum(noise, np.asarray(wide_start, float)))}
-        parts.append(
-            make_native_env({**config, "env": wide_env}, wide, seed + n_envs - wide, training=False, monitor=False)
-        )
+    """``n_envs`` robots of the student's env (no penalty): one part per ``mix`` entry (``[env]`` alone without),
+    each split into robots at the env's start and a ``wide_share`` started ``wide_start`` farther off. Robot ``i``
+    is seeded ``seed + i``."""
+    mix = list(mix) or [{"share": 1.0}]
+    parts, offset = [], 0
+    for part, count in zip(mix, split_robots(n_envs, [p["share"] for p in mix])):
+        env = {**config["env"], **{k: v for k, v in part.items() if k != "share"}}
+        wide = int(round(count * wide_share))
+        noise = env.get("initial_pose_noise", 0.0)
+        wide_env = {**env, "initial_pose_noise": list(np.maximum(noise, np.asarray(wide_start, float)))}
+        for settings, robots in ((env, count - wide), (wide_env, wide)):
+            if robots:
+                parts.append(
+                    make_native_env({**config, "env": settings}, robots, seed + offset, training=False, monitor=False)
+                )
+                offset += robots
     return parts[0] if len(parts) == 1 else ConcatVecEnv(parts)
 
 
+def _native_parts(venv: VecEnv) -> list[Any]:
+    """The native vector envs under SB3 wrappers, one per part of a :class:`ConcatVecEnv` (the robot, layout,
+    control period and conditions each part's teacher needs)."""
+    found = []
+    for part in venv.parts if isinstance(venv, ConcatVecEnv) else [venv]:
+        while not hasattr(part, "vector_env"):
+            part = part.venv
+        found.append(part.vector_env)
+    return found
+
+
 def _vector_env(venv: VecEnv) -> Any:
-    """The first native vector env under SB3 wrappers (the robot, layout and control period the teacher needs)."""
-    part = venv.parts[0] if isinstance(venv, ConcatVecEnv) else venv
-    while not hasattr(part, "vector_env"):
-        part = part.venv
-    return part.vector_env
+    """The first native vector env under SB3 wrappers."""
+    return _native_parts(venv)[0]
+
+
+class PartTeachers:
+    """One teacher per part of a collection env, behind one batch ``predict``: a part's robots are labelled by a
+    teacher built on that part's env (so a teacher that reads the env's conditions, such as ``adrc-mpc-delay``'s
+    delay, sees its part's)."""
+
+    def __init__(self, name: str, venv: VecEnv, kwargs: dict[str, Any]) -> None:
+        envs = _native_parts(venv)
+        self.teachers = [make_baseline(name, env, **kwargs) for env in envs]
+        self.bounds = np.cumsum([0] + [env.num_envs for env in envs])
+
+    def predict(self, obs: np.ndarray, episode_start: np.ndarray, deterministic: bool = True) -> tuple[Any, None]:
+        actions = [
+            np.asarray(
+                t.predict(obs[a:b], episode_start=episode_start[a:b], deterministic=deterministic)[0], np.float32
+            ).reshape(b - a, 2)
+            for t, a, b in zip(self.teachers, self.bounds[:-1], self.bounds[1:])
+        ]
+        return np.concatenate(actions), None
+
+    def predict_robot(self, i: int, obs: np.ndarray) -> np.ndarray:
+        """Robot ``i``'s label from a cold start (its part's teacher, ``episode_start=True``)."""
+        k = int(np.searchsorted(self.bounds, i, side="right")) - 1
+        return np.asarray(self.teachers[k].predict(obs, episode_start=True, deterministic=True)[0], np.float32)
 
 
 class Student:
@@ -324,14 +411,14 @@ def collect(
     """Run every robot of ``venv`` for ``steps`` control steps and label every state with ``expert``.
 
     :param venv: the student's env (:func:`collection_env`), already seeded.
-    :param expert: the teacher, with a batch ``predict`` (one warm start per robot).
+    :param expert: the teacher (:class:`PartTeachers`), with a batch ``predict`` (one warm start per robot).
     :param steps: control steps per robot.
     :param space: the student's action space.
     :param rng: the noise's generator.
     :param student: the driver; None: the teacher drives (round 0).
     :param noise: standard deviation of the Gaussian noise on the executed action.
     :param expert_share: with a student, the share of robots the teacher drives instead.
-    :param cold_expert: a second teacher that solves a state from a cold start (``episode_start=True``), for the
+    :param cold_expert: a second :class:`PartTeachers` that solves a robot's state from a cold start, for the
         labels that differ from the student's action by more than ``relabel_threshold``.
     :param progress: a tqdm bar to advance by the robots' steps.
     """
@@ -357,7 +444,7 @@ def collect(
             if cold_expert is not None and relabel_threshold > 0:
                 suspect = np.flatnonzero(np.max(np.abs(label - own), axis=1) > relabel_threshold)
                 for i in suspect:
-                    cold, _ = cold_expert.predict(env_obs[i], episode_start=True, deterministic=True)
+                    cold = cold_expert.predict_robot(int(i), env_obs[i])
                     checked += 1
                     if np.max(np.abs(np.asarray(cold) - label[i])) > relabel_threshold:
                         label[i] = cold
@@ -570,10 +657,15 @@ def train_distilled(config: dict[str, Any], out: str | Path, progress: bool = Tr
     for k in range(cfg.rounds + 1):
         n_envs = cfg.first_round_envs if k == 0 else cfg.round_envs
         venv = collection_env(
-            config, n_envs, COLLECTION_SEED + 10_000 * seed + 1_000 * k, cfg.wide_start_share, cfg.wide_start
+            config,
+            n_envs,
+            COLLECTION_SEED + 10_000 * seed + 1_000 * k,
+            cfg.wide_start_share,
+            cfg.wide_start,
+            cfg.mix,
         )
-        expert = make_baseline(cfg.expert, _vector_env(venv), **cfg.expert_kwargs)
-        cold_expert = make_baseline(cfg.expert, _vector_env(venv), **cfg.expert_kwargs) if k else None
+        expert = PartTeachers(cfg.expert, venv, cfg.expert_kwargs)
+        cold_expert = PartTeachers(cfg.expert, venv, cfg.expert_kwargs) if k else None
         t0 = time.perf_counter()
         with tqdm(
             total=n_envs * cfg.round_steps, unit="state", dynamic_ncols=True, disable=not progress, desc=f"round {k}"

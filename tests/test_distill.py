@@ -17,15 +17,19 @@ pytest.importorskip("stable_baselines3")
 from agents.config import load_config  # noqa: E402
 from agents.distill import (  # noqa: E402
     DistillConfig,
+    PartTeachers,
     Student,
     StudentSpace,
+    _native_parts,
     _vector_env,
+    check_mix,
     collect,
     collection_env,
     evaluate_student,
     evaluation_seeds,
     load_rollouts,
     loss_weights,
+    split_robots,
 )
 from agents.saved import load_agent, read_run_config  # noqa: E402
 from baselines.policies import make_baseline  # noqa: E402
@@ -137,7 +141,7 @@ def test_the_distilled_agent_reloads_and_reproduces_its_recorded_evaluation(dagg
 def test_the_expert_labels_are_the_baselines_predict_on_the_same_observations(tmp_path: Path) -> None:
     config = load_config("dagger", "residual", tiny_config(tmp_path))
     venv = collection_env(config, 3, 123, 0.34, [1.0, 1.0, 0.5])
-    expert = make_baseline("adrc-mpc", _vector_env(venv))
+    expert = PartTeachers("adrc-mpc", venv, {})
     space = StudentSpace(True, 2.0, _vector_env(venv).observation_layout.size)
     data = collect(venv, expert, 40, space, np.random.default_rng(0), noise=0.1)
     # A fresh ADRC+MPC fed the recorded observations, robot by robot, with its warm start along them.
@@ -160,6 +164,48 @@ def test_the_wide_start_share_starts_farther_off(tmp_path: Path) -> None:
     err = np.hypot(obs[:, 0], obs[:, 1])
     assert err[:20].max() <= 2.0 * np.sqrt(2) + 1e-6  # the random scenario's own starts
     assert err[20:].max() > 2.0 * np.sqrt(2)
+
+
+def test_the_mix_splits_the_robots_between_envs_each_with_its_teacher(tmp_path: Path) -> None:
+    config = load_config("dagger", "residual", tiny_config(tmp_path))
+    mix = check_mix([{"share": 0.5}, {"share": 0.25, "scenario": "random_stop"}, {"share": 0.25, "action_delay": 2}])
+    assert split_robots(10, [0.5, 0.25, 0.25]) == [5, 3, 2] and split_robots(3, [1 / 3] * 3) == [1, 1, 1]
+    venv = collection_env(config, 10, 7, 0.0, [0.0, 0.0, 0.0], mix)
+    parts = _native_parts(venv)
+    assert [p.num_envs for p in parts] == [5, 3, 2]
+    assert [p.settings.scenario.name for p in parts] == ["random", "random_stop", "random"]
+    assert [p.settings.action_delay for p in parts] == [0, 0, 2]
+    layout = _vector_env(venv).observation_layout
+    obs = venv.reset()[:, : layout.size]  # without the residual's base action
+    v_r = obs[:, layout.reference_velocity]
+    assert np.all(v_r[5:8] == 0) and np.all(v_r[:5, 0] > 0)  # the stationary references are part 2's
+    # Each part has its own teacher, built on its env: the delay-compensating MPC sees part 3's delay.
+    teachers = PartTeachers("adrc-mpc-delay", venv, {})
+    assert [t.delay for t in teachers.teachers] == [0, 0, 2]
+    labels, _ = teachers.predict(obs, episode_start=np.ones(10, dtype=bool))
+    for i, (a, b) in enumerate(zip(teachers.bounds[:-1], teachers.bounds[1:])):
+        fresh = make_baseline("adrc-mpc-delay", parts[i])
+        np.testing.assert_array_equal(labels[a:b], fresh.predict(obs[a:b], episode_start=np.ones(b - a, bool))[0])
+    np.testing.assert_array_equal(
+        teachers.predict_robot(9, obs[9]),
+        make_baseline("adrc-mpc-delay", parts[2]).predict(obs[9], episode_start=True)[0],
+    )
+    venv.close()
+
+
+@pytest.mark.parametrize(
+    "mix, match",
+    [
+        ({"share": 1.0}, "list of tables"),
+        ([{"scenario": "random"}], "no share"),
+        ([{"share": 0.5}, {"share": 0.6}], "sum to 1.1"),
+        ([{"share": 1.0, "speed": 2}], r"unknown key\(s\) \['speed'\]"),
+        ([{"share": 0.0}], "share"),
+    ],
+)
+def test_a_bad_mix_is_refused_naming_the_entry(mix, match) -> None:
+    with pytest.raises(ValueError, match=match):
+        check_mix(mix)
 
 
 def test_bc_through_the_command_line_and_its_config_errors(tmp_path: Path) -> None:
@@ -394,6 +440,9 @@ class _StubExpert:
             return np.full(2, self.cold, np.float32), state
         self.restarts.append(np.asarray(episode_start, dtype=bool).copy())
         return np.full((len(obs), 2), self.warm, np.float32), state
+
+    def predict_robot(self, i, obs):
+        return self.predict(obs, episode_start=True)[0]
 
 
 class _StubStudent:

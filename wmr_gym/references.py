@@ -181,15 +181,19 @@ class RandomProfile:
 
 
 def sample_random_profile(
-    np_random: np.random.Generator, robot: RobotParams | None = None, components: int = 3
+    np_random: np.random.Generator,
+    robot: RobotParams | None = None,
+    components: int = 3,
+    mean_speed: tuple[float, float] = (0.3, 1.2),
 ) -> RandomProfile:
     """Draw a :class:`RandomProfile` for ``robot`` (default: the paper's). For the paper's robot: ``v0`` in
-    [0.3, 1.2] m/s, ``sum |A_k| <= min(v0, 1.5 - v0)``, ``sum |B_k|`` in [0, 1.2] rad/s, frequencies in [0.1, 0.8]
-    rad/s. Speeds scale with ``a / 3`` and turn rates with ``b / 12`` for another robot, so ``0 <= v_r <= a/2``
-    and ``|w_r| <= b/10``: always ``|v_r|/a + |w_r|/b <= 0.6`` and ``v_r < a/sqrt(2)``."""
+    ``mean_speed`` ([0.3, 1.2] m/s), ``sum |A_k| <= min(v0, 1.5 - v0)``, ``sum |B_k|`` in [0, 1.2] rad/s,
+    frequencies in [0.1, 0.8] rad/s. Speeds scale with ``a / 3`` and turn rates with ``b / 12`` for another robot,
+    so ``0 <= v_r <= a/2`` and ``|w_r| <= b/10``: always ``|v_r|/a + |w_r|/b <= 0.6`` and ``v_r < a/sqrt(2)``
+    (``mean_speed`` within [0, 1.5])."""
     robot = robot if robot is not None else RobotParams()
     v_unit, w_unit = robot.a / 3.0, robot.b / 12.0
-    v0 = np_random.uniform(0.3, 1.2)
+    v0 = np_random.uniform(*mean_speed)
     v_share = np_random.dirichlet(np.ones(components)) * np_random.uniform(0.0, min(v0, 1.5 - v0))
     w_share = np_random.dirichlet(np.ones(components)) * np_random.uniform(0.0, 1.2)
     return RandomProfile(
@@ -270,12 +274,28 @@ def _zero_velocity(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.zeros_like(t), np.zeros_like(t)
 
 
-def _draw_random(np_random: np.random.Generator, robot: RobotParams | None = None) -> Episode:
-    profile = sample_random_profile(np_random, robot)
+def _random_start(np_random: np.random.Generator, profile: VelocityProfile) -> Episode:
+    """The random scenarios' start: the reference at the origin with a random heading, the robot at rest up to
+    2 m and pi/2 off it."""
     start = (0.0, 0.0, float(np_random.uniform(-np.pi, np.pi)))
     offset = np_random.uniform([-2.0, -2.0, -np.pi / 2], [2.0, 2.0, np.pi / 2])
     pose = _triple([float(s + o) for s, o in zip(start, offset)])
     return Episode(profile, start, pose, (0.0, 0.0))
+
+
+def _draw_random(np_random: np.random.Generator, robot: RobotParams | None = None) -> Episode:
+    return _random_start(np_random, sample_random_profile(np_random, robot))
+
+
+def _draw_random_slow(np_random: np.random.Generator, robot: RobotParams | None = None) -> Episode:
+    return _random_start(np_random, sample_random_profile(np_random, robot, mean_speed=(0.0, 0.3)))
+
+
+def _draw_random_stop(np_random: np.random.Generator, robot: RobotParams | None = None) -> Episode:
+    # A RandomProfile at rest rather than _zero_velocity: a new object each episode, so the vector env gives every
+    # lane a table of its own (its start differs) instead of taking the scenario for a deterministic one.
+    zero = np.zeros(3)
+    return _random_start(np_random, RandomProfile(0.0, zero, zero, zero, zero, zero, zero))
 
 
 _parking_start = tuple(float(c[0]) for c in parking_path(np.zeros(1)))
@@ -331,6 +351,18 @@ SCENARIOS: dict[str, Scenario] = {
             20.0,
             _draw_random,
             "a new smooth reference each reset (|v_r| <= 1.5, |w_r| <= 1.2); start up to 2 m, pi/2 off",
+        ),
+        Scenario(
+            "random_slow",
+            20.0,
+            _draw_random_slow,
+            "as random, at a mean speed of 0-0.3 m/s (|v_r| <= 0.6): a training scenario for slow references",
+        ),
+        Scenario(
+            "random_stop",
+            20.0,
+            _draw_random_stop,
+            "a stationary reference, random's start (up to 2 m, pi/2 off): a training scenario for regulation",
         ),
     )
 }
