@@ -7,6 +7,11 @@ as a control engineer would measure it: the env's ``action_delay``), so it predi
 (:func:`predict_observation`: the robot and the reference stepped ``k`` times by kinematics (1), the robot with the
 commands in flight, the reference with its previewed velocities) and lets the MPC plan from there: a Smith
 predictor on the MPC's own model. At ``action_delay = 0`` it is the plain MPC, action for action.
+
+Where the observation carries the commands given (the env's ``command_history >= action_delay``), the commands
+in flight are read from it rather than from the policy's memory: they are then the ones the robot was given even
+where another controller drove (a DAgger student, whose states this policy labels) or the policy restarted
+mid-episode.
 """
 
 from __future__ import annotations
@@ -140,10 +145,14 @@ class DelayCompensatedMPCPolicy:
         batch = np.atleast_2d(obs)
         n = len(batch)
         starts = check_episode_start(episode_start, n)
-        if len(self.commands_in_flight) != n:
-            self.commands_in_flight = np.zeros((n, self.delay, 2))
-        if starts is not None and starts.any():
-            self.commands_in_flight[starts] = 0.0
+        if self.layout.command_history >= self.delay:
+            given = batch[:, self.layout.commands].reshape(n, -1, 2)
+            self.commands_in_flight = given[:, given.shape[1] - self.delay :].astype(np.float64)
+        else:
+            if len(self.commands_in_flight) != n:
+                self.commands_in_flight = np.zeros((n, self.delay, 2))
+            if starts is not None and starts.any():
+                self.commands_in_flight[starts] = 0.0
         ahead = predict_observation(batch, self.commands_in_flight, self.robot, self.layout, self.control_dt)
         action, state = self.mpc.predict(ahead[0] if single else ahead, state, episode_start, deterministic)
         self.commands_in_flight = np.concatenate(

@@ -82,6 +82,25 @@ def test_with_a_known_history_it_is_the_plain_mpc_from_the_propagated_state() ->
     np.testing.assert_array_equal(policy.commands_in_flight[0, :2], np.zeros((2, 2)))
 
 
+def test_with_the_command_history_it_reads_the_commands_in_flight_from_the_observation() -> None:
+    # Another controller drives (a DAgger student): the commands in flight are the ones the robot was given, which
+    # the observation's command history holds, not the policy's own.
+    env = gym.make("WMRTrack-v0", scenario="random", disturbance="random", action_delay=3, command_history=4)
+    obs, _ = env.reset(seed=4)
+    given = [np.array(normalized(0.2 * k, 0.1 * (-1) ** k), np.float32) for k in range(1, 7)]
+    for action in given:
+        obs, *_ = env.step(action)
+    policy = DelayCompensatedMPCPolicy.from_env(env)
+    action, _ = policy.predict(obs, episode_start=True)  # a restart mid-episode forgets nothing the robot has
+    plain = ADRCMPCPolicy.from_env(env)
+    layout = env.unwrapped.observation_layout
+    expected, _ = plain.predict(
+        predict_observation(obs, np.array(given[-3:]), env.unwrapped.robot, layout, env.unwrapped.control_dt),
+        episode_start=True,
+    )
+    np.testing.assert_array_equal(action, expected)
+
+
 def test_without_delay_it_is_the_plain_mpc_action_for_action() -> None:
     env = gym.make("WMRTrack-v0", scenario="random", disturbance="random", duration=0.5)
     a, b = make_baseline("adrc-mpc-delay", env), make_baseline("adrc-mpc", env)
