@@ -23,6 +23,12 @@ def _adrc_mpc_delay(env: Any, **kwargs: Any) -> Any:
     return DelayCompensatedMPCPolicy.from_env(env, **kwargs)
 
 
+def _adrc_mpc_filter(env: Any, **kwargs: Any) -> Any:
+    from baselines.pose_filter import FilteredMPCPolicy
+
+    return FilteredMPCPolicy.from_env(env, **kwargs)
+
+
 #: ``name -> (factory(env, **kwargs), one-line description)``; kwargs go to the policy's ``from_env``.
 BASELINES: dict[str, tuple[Callable[..., Any], str]] = {
     "adrc-mpc": (_adrc_mpc, "the paper's MPC (26)-(33) over the env's ADRC servo"),
@@ -30,6 +36,11 @@ BASELINES: dict[str, tuple[Callable[..., Any], str]] = {
         _adrc_mpc_delay,
         "ADRC+MPC planning from the state its command acts in, predicted through "
         "the commands in flight (the env's action_delay); the plain MPC without delay",
+    ),
+    "adrc-mpc-filter": (
+        _adrc_mpc_filter,
+        "ADRC+MPC planning from the tracking error filtered against the env's pose noise (observation_noise) by "
+        "kinematics (1); the plain MPC without noise",
     ),
     "terminal": (TerminalControllerPolicy.from_env, "the terminal controller (28) alone, projected onto the diamond"),
     "feedforward": (FeedForwardPolicy.from_env, "the reference's feed-forward u_c = u_r, no feedback (score 0)"),
@@ -39,7 +50,7 @@ BASELINES: dict[str, tuple[Callable[..., Any], str]] = {
 #: Baselines that differ from another only under a robustness condition (name -> the env keyword): the robustness
 #: suite takes them (``--policy``); the RL benchmark's default set leaves them out, since on its episodes they are
 #: the other baseline, action for action.
-CONDITION_BASELINES: dict[str, str] = {"adrc-mpc-delay": "action_delay"}
+CONDITION_BASELINES: dict[str, str] = {"adrc-mpc-delay": "action_delay", "adrc-mpc-filter": "observation_noise"}
 
 
 def baseline_names() -> list[str]:
