@@ -123,7 +123,7 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
 
     | argument | default | meaning |
     |---|---|---|
-    | ``scenario`` | ``"circle"`` | ``circle``, ``double_lane_change``, ``parallel_parking``, ``regulation`` (section 5), ``figure_eight``, ``random``, or a :class:`~wmr_gym.references.Scenario` |
+    | ``scenario`` | ``"circle"`` | ``circle``, ``double_lane_change``, ``parallel_parking``, ``regulation`` (section 5), ``figure_eight``, ``random``, ``random_slow``, ``random_stop`` (training distributions for slow and stationary references), or a :class:`~wmr_gym.references.Scenario` |
     | ``disturbance`` | ``"paper"`` | ``paper`` (section 5), ``none``, ``random``, or an object (see :mod:`wmr_gym.disturbances`) |
     | ``inner_loop`` | ``"adrc"`` | ``adrc`` (ESO (12)-(13) + NLSEF (20)), ``pi``, ``ideal`` (``eta = u_c``) |
     | ``control_dt`` | 0.01 | outer-loop period ``h`` [s] |
@@ -150,7 +150,7 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
     | ``robot_randomization`` | 0 | relative spread ``s`` of a per-episode uniform draw ``p (1 + U(-s, s))`` of the true ``m``, ``I0``, ``r``, ``d``, ``L`` around ``plant_robot`` (or ``robot``): one number for all, or a mapping per parameter; ``s < 0.9`` and ``I0 > m d^2`` for every draw |
     | ``observation_noise`` | 0 | standard deviations of zero-mean Gaussian noise (truncated at 6 sigma) on the measured ``x`` [m], ``y`` [m], ``theta`` [rad], ``v`` [m/s], ``w`` [rad/s] the policy sees: one number or five. The observation's errors come from the noisy pose; reward, termination and ``info`` use the true state |
     | ``servo_noise`` | 0 | standard deviations of Gaussian encoder noise on the ``v`` [m/s], ``w`` [rad/s] the servo measures at each inner step (the ESO filters it): one number or two |
-    | ``action_delay`` | 0 | whole control steps ``k``: the command applied during step ``t`` is the action given at step ``t - k``; the first ``k`` steps of an episode apply the stop command ``(0, 0)``. The observation does not show the commands in flight |
+    | ``action_delay`` | 0 | whole control steps ``k``: the command applied during step ``t`` is the action given at step ``t - k``; the first ``k`` steps of an episode apply the stop command ``(0, 0)``. The observation shows the commands in flight only with ``command_history >= k`` |
     | ``torque_limit`` | None | wheel torque saturation [N m], one number or ``(left, right)``: the servo's torques are clipped before they act, and ADRC's observer is fed the applied torque (no wind-up) |
 
     All their draws come from the env's ``np_random``: the plant's parameters at reset, and a generator for the
