@@ -29,6 +29,12 @@ def _adrc_mpc_filter(env: Any, **kwargs: Any) -> Any:
     return FilteredMPCPolicy.from_env(env, **kwargs)
 
 
+def _adrc_mpc_governor(env: Any, **kwargs: Any) -> Any:
+    from baselines.rate_governor import RateGovernedMPCPolicy
+
+    return RateGovernedMPCPolicy.from_env(env, **kwargs)
+
+
 #: ``name -> (factory(env, **kwargs), one-line description)``; kwargs go to the policy's ``from_env``.
 BASELINES: dict[str, tuple[Callable[..., Any], str]] = {
     "adrc-mpc": (_adrc_mpc, "the paper's MPC (26)-(33) over the env's ADRC servo"),
@@ -42,6 +48,11 @@ BASELINES: dict[str, tuple[Callable[..., Any], str]] = {
         "ADRC+MPC planning from the tracking error filtered against the env's pose noise (observation_noise) by "
         "kinematics (1); the plain MPC without noise",
     ),
+    "adrc-mpc-governor": (
+        _adrc_mpc_governor,
+        "ADRC+MPC whose command changes no faster than half of what the env's torque_limit can accelerate the "
+        "robot by; the plain MPC without a limit",
+    ),
     "terminal": (TerminalControllerPolicy.from_env, "the terminal controller (28) alone, projected onto the diamond"),
     "feedforward": (FeedForwardPolicy.from_env, "the reference's feed-forward u_c = u_r, no feedback (score 0)"),
 }
@@ -50,7 +61,11 @@ BASELINES: dict[str, tuple[Callable[..., Any], str]] = {
 #: Baselines that differ from another only under a robustness condition (name -> the env keyword): the robustness
 #: suite takes them (``--policy``); the RL benchmark's default set leaves them out, since on its episodes they are
 #: the other baseline, action for action.
-CONDITION_BASELINES: dict[str, str] = {"adrc-mpc-delay": "action_delay", "adrc-mpc-filter": "observation_noise"}
+CONDITION_BASELINES: dict[str, str] = {
+    "adrc-mpc-delay": "action_delay",
+    "adrc-mpc-filter": "observation_noise",
+    "adrc-mpc-governor": "torque_limit",
+}
 
 
 def baseline_names() -> list[str]:

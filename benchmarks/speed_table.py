@@ -114,10 +114,14 @@ def _numpy_kernel(calls: int) -> Callable[[], float]:
     return run
 
 
-def _student_predicts(calls: int) -> Callable[[], float] | None:
-    """A distilled student's ``predict`` on one observation (``agents/models/dagger-mpc/seed0``: its numpy actor
+#: The distilled families whose first seed the table times.
+STUDENTS = ("dagger-mpc", "dagger-mpc-small")
+
+
+def _student_predicts(calls: int, family: str = "dagger-mpc") -> Callable[[], float] | None:
+    """A distilled student's ``predict`` on one observation (``agents/models/<family>/seed0``: its numpy actor
     over the feed-forward), on the circle's recorded observations; None without the agents extra or the model."""
-    model = ROOT / "agents" / "models" / "dagger-mpc" / "seed0"
+    model = ROOT / "agents" / "models" / family / "seed0"
     try:
         from agents.saved import load_agent
     except ImportError:
@@ -208,16 +212,12 @@ def workloads(tiny: bool = False, num_envs: int = 256) -> list[Workload]:
     lanes = 4 if tiny else num_envs
     kwargs = dict(scenario="circle", disturbance="paper", inner_loop="adrc", duration=900.0, max_tracking_error=1e6)
     vec = dict(num_envs=lanes, vectorization_mode="vector_entry_point")
-    student = _student_predicts(predicts)
-    extra = (
-        []
-        if student is None
-        else [
-            Workload(
-                "a distilled student's `predict` (`dagger-mpc/seed0`, one observation)", "predicts/s", predicts, student
-            )
-        ]
-    )
+    extra = []
+    for family in STUDENTS:
+        student = _student_predicts(predicts, family)
+        if student is not None:
+            name = f"a distilled student's `predict` (`{family}/seed0`, one observation)"
+            extra.append(Workload(name, "predicts/s", predicts, student))
     return [
         Workload(REFERENCE, "steps/s", steps, _env_steps(gym.make("Pendulum-v1", max_episode_steps=10**9), steps)),
         Workload(NUMPY_REFERENCE, "kernels/s", steps, _numpy_kernel(steps)),

@@ -1,0 +1,79 @@
+"""ADRC+MPC with a command-rate governor (baselines.rate_governor)."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import wmr_gym  # noqa: F401
+from baselines.policies import make_baseline
+from baselines.rate_governor import RateGovernedMPCPolicy, command_rate_limits
+from wmr_gym.model import RobotParams, diamond_to_velocity
+
+
+def test_the_rate_limits_are_half_of_what_the_torque_accelerates_by_in_a_step() -> None:
+    # Hand-computed for the paper's robot at 2 N m a wheel: force 2 x 2 / 0.1 = 40 N on 4 kg is 10 m/s^2; moment
+    # 2 x 0.3 x 2 / 0.1 = 12 N m on I0 - m d^2 = 2.25 kg m^2 is 5.33 rad/s^2; half of each over 10 ms.
+    limits = command_rate_limits(2.0, RobotParams(), 0.01, 0.5)
+    np.testing.assert_allclose(limits, [0.05, 0.5 * 0.01 * 12 / 2.25])
+
+
+def test_without_a_torque_limit_it_is_the_plain_mpc_action_for_action() -> None:
+    env = gym.make("WMRTrack-v0", scenario="random", disturbance="random", duration=0.5)
+    a, b = make_baseline("adrc-mpc-governor", env), make_baseline("adrc-mpc", env)
+    assert a.rate_limits is None
+    obs, _ = env.reset(seed=1)
+    for t in range(50):
+        x, _ = a.predict(obs, episode_start=t == 0)
+        y, _ = b.predict(obs, episode_start=t == 0)
+        np.testing.assert_array_equal(x, y)
+        obs, *_ = env.step(x)
+
+
+def test_the_command_moves_at_most_the_limits_and_follows_the_plan_within_them() -> None:
+    env = gym.make("WMRTrack-v0", scenario="regulation", torque_limit=2.0)
+    policy = make_baseline("adrc-mpc-governor", env)
+    plain = make_baseline("adrc-mpc", env)
+    robot = env.unwrapped.robot
+    obs, _ = env.reset(seed=0)
+    last = np.zeros(2)
+    within = 0
+    for t in range(1500):
+        action, _ = policy.predict(obs, episode_start=t == 0)
+        planned, _ = plain.predict(obs, episode_start=t == 0)
+        command = np.array(diamond_to_velocity(float(action[0]), float(action[1]), robot))
+        wanted = np.array(diamond_to_velocity(float(planned[0]), float(planned[1]), robot))
+        assert np.all(np.abs(command - last) <= policy.rate_limits + 1e-6)
+        if np.all(np.abs(wanted - last) < policy.rate_limits - 1e-6):
+            np.testing.assert_allclose(command, wanted, atol=1e-5)
+            within += 1
+        last = command
+        obs, *_ = env.step(action)
+    assert within > 300  # once the start is past, the plan's steps fit
+
+
+def test_a_batch_equals_each_env_alone() -> None:
+    venv = gym.make_vec(
+        "WMRTrack-v0", num_envs=2, vectorization_mode="vector_entry_point", scenario="random", torque_limit=3.0
+    )
+    batch = make_baseline("adrc-mpc-governor", venv)
+    obs, _ = venv.reset(seed=[5, 6])
+    singles = []
+    for i in range(2):
+        env = gym.make("WMRTrack-v0", scenario="random", torque_limit=3.0)
+        singles.append((env, make_baseline("adrc-mpc-governor", env), env.reset(seed=5 + i)[0]))
+    for t in range(20):
+        actions, _ = batch.predict(obs, episode_start=np.full(2, t == 0))
+        for i, (env, policy, single_obs) in enumerate(singles):
+            action, _ = policy.predict(single_obs, episode_start=t == 0)
+            np.testing.assert_allclose(action, actions[i], atol=1e-6)
+            singles[i] = (env, policy, env.step(action)[0])
+        obs, *_ = venv.step(actions)
+
+
+@pytest.mark.parametrize("kwargs, match", [({"torque_limit": -1.0}, "torque_limit"), ({"headroom": 0.0}, "headroom")])
+def test_bad_settings_are_refused_by_name(kwargs, match) -> None:
+    settings = {"torque_limit": 2.0, "headroom": 0.5, **kwargs}
+    with pytest.raises(ValueError, match=match):
+        RateGovernedMPCPolicy(None, settings["torque_limit"], RobotParams(), 0.01, settings["headroom"])
