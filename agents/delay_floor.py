@@ -134,7 +134,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     suite = make_suite()
     rows = measure(args.delays, suite)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    stamp = f"Measured at commit {commit or 'unknown'} on {datetime.date.today().isoformat()}.\n\n"
+    stamp = f"Measured at commit `{commit or 'unknown'}` on {datetime.datetime.now(datetime.UTC):%Y-%m-%d}.\n\n"
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(stamp + markdown(rows, sum(len(i.seeds) for i in suite)))
     print(args.out.read_text())

@@ -283,6 +283,12 @@ def _config_rows(config: dict[str, Any]) -> list[tuple[str, str]]:
                 "off",
             )
         )
+        if distill.get("mix"):
+            parts = [
+                f"{part['share']:g}: " + (", ".join(f"{k}={v!r}" for k, v in part.items() if k != "share") or "[env]")
+                for part in distill["mix"]
+            ]
+            rows.append(("robots' envs (share: settings)", "; ".join(parts)))
         rows.append(
             (
                 "fit",

@@ -23,6 +23,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from agents.report import BASELINE, MODELS_DIR, cost_ratio_intervals, find_file, read_csv
+from baselines.policies import BASELINES
 
 #: The paper's ADRC+MPC on the double lane change (section 5.2): SSE of x_e, y_e, theta_e.
 PAPER_LANE_CHANGE_SSE = (0.0026, 0.0051, 0.0019)
@@ -30,7 +31,7 @@ PAPER_LANE_CHANGE_SSE = (0.0026, 0.0051, 0.0019)
 GOALS = {"random": 1.005, "scenario": 1.01, "compute": 0.1, "states": 1_000_000, "core_minutes": 60.0}
 OTHER_SCENARIOS = ("circle", "parallel_parking", "regulation")
 LANE_CHANGE = "double_lane_change"
-BASELINE_FAMILIES = ("adrc-mpc", "adrc-mpc-delay", "terminal", "feedforward")
+BASELINE_FAMILIES = tuple(BASELINES)
 
 
 def _iqm(values: Sequence[float]) -> float:

@@ -93,6 +93,11 @@ def predict_observation(
     return out[0] if single else out
 
 
+def env_action_delay(env: Any) -> int:
+    """An env's ``action_delay`` [control steps] (0 for an env without the option)."""
+    return int(getattr(getattr(env, "settings", None), "action_delay", 0) or 0)
+
+
 class DelayCompensatedMPCPolicy:
     """ADRC+MPC planning from the observation predicted ``delay`` steps ahead through its commands in flight.
 
@@ -118,9 +123,12 @@ class DelayCompensatedMPCPolicy:
         from baselines.mpc import ADRCMPCPolicy
 
         base = check_normalized_actions(env, "DelayCompensatedMPCPolicy")
-        delay = int(getattr(getattr(base, "settings", None), "action_delay", 0) or 0)
         return cls(
-            ADRCMPCPolicy.from_env(env, **mpc_kwargs), delay, base.robot, base.observation_layout, base.control_dt
+            ADRCMPCPolicy.from_env(env, **mpc_kwargs),
+            env_action_delay(base),
+            base.robot,
+            base.observation_layout,
+            base.control_dt,
         )
 
     @property

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from typing import Any, Callable
 
-from baselines.terminal_controller import FeedForwardPolicy, TerminalControllerPolicy
+from baselines.terminal_controller import FeedForwardPolicy, TerminalControllerPolicy, check_normalized_actions
 
 
 def _adrc_mpc(env: Any, **kwargs: Any) -> Any:
@@ -35,6 +35,21 @@ def _adrc_mpc_governor(env: Any, **kwargs: Any) -> Any:
     return RateGovernedMPCPolicy.from_env(env, **kwargs)
 
 
+def _adrc_mpc_aware(env: Any, **kwargs: Any) -> Any:
+    # The three compensations nested, each the identity where its condition is off: the governor limits the
+    # command the MPC plans from the predicted (delay) state of the filtered (noise) observation.
+    from baselines.delay_compensation import DelayCompensatedMPCPolicy, env_action_delay
+    from baselines.mpc import ADRCMPCPolicy
+    from baselines.pose_filter import FilteredMPCPolicy, env_pose_noise
+    from baselines.rate_governor import RateGovernedMPCPolicy, env_torque_limit
+
+    base = check_normalized_actions(env, "adrc-mpc-aware")
+    robot, layout, h = base.robot, base.observation_layout, base.control_dt
+    delayed = DelayCompensatedMPCPolicy(ADRCMPCPolicy.from_env(env, **kwargs), env_action_delay(base), robot, layout, h)
+    filtered = FilteredMPCPolicy(delayed, env_pose_noise(base), robot, layout, h)
+    return RateGovernedMPCPolicy(filtered, env_torque_limit(base), robot, h, layout=layout)
+
+
 #: ``name -> (factory(env, **kwargs), one-line description)``; kwargs go to the policy's ``from_env``.
 BASELINES: dict[str, tuple[Callable[..., Any], str]] = {
     "adrc-mpc": (_adrc_mpc, "the paper's MPC (26)-(33) over the env's ADRC servo"),
@@ -53,6 +68,11 @@ BASELINES: dict[str, tuple[Callable[..., Any], str]] = {
         "ADRC+MPC whose command changes no faster than half of what the env's torque_limit can accelerate the "
         "robot by; the plain MPC without a limit",
     ),
+    "adrc-mpc-aware": (
+        _adrc_mpc_aware,
+        "adrc-mpc-governor over adrc-mpc-filter over adrc-mpc-delay: each compensation where its condition is on; "
+        "the plain MPC where none is",
+    ),
     "terminal": (TerminalControllerPolicy.from_env, "the terminal controller (28) alone, projected onto the diamond"),
     "feedforward": (FeedForwardPolicy.from_env, "the reference's feed-forward u_c = u_r, no feedback (score 0)"),
 }
@@ -65,6 +85,7 @@ CONDITION_BASELINES: dict[str, str] = {
     "adrc-mpc-delay": "action_delay",
     "adrc-mpc-filter": "observation_noise",
     "adrc-mpc-governor": "torque_limit",
+    "adrc-mpc-aware": "action_delay, observation_noise, torque_limit",
 }
 
 

@@ -43,6 +43,12 @@ def steady_state_gain(measurement_std: float, process_std: float) -> float:
     return p / (p + r)
 
 
+def env_pose_noise(env: Any) -> np.ndarray:
+    """The standard deviations ``(x, y, theta)`` of an env's ``observation_noise`` (zeros without noise)."""
+    noise = getattr(getattr(env, "settings", None), "observation_noise", None)
+    return np.zeros(3) if noise is None else np.asarray(noise, dtype=float)[:3]
+
+
 class FilteredMPCPolicy:
     """ADRC+MPC planning from the filtered tracking error.
 
@@ -88,11 +94,9 @@ class FilteredMPCPolicy:
         from baselines.mpc import ADRCMPCPolicy
 
         base = check_normalized_actions(env, "FilteredMPCPolicy")
-        noise = getattr(getattr(base, "settings", None), "observation_noise", None)
-        pose_noise = np.zeros(3) if noise is None else np.asarray(noise, dtype=float)[:3]
         return cls(
             ADRCMPCPolicy.from_env(env, **mpc_kwargs),
-            pose_noise,
+            env_pose_noise(base),
             base.robot,
             base.observation_layout,
             base.control_dt,

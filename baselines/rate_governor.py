@@ -13,7 +13,9 @@ its limit, the other terms zero):
 
 the rest of the torque left to the ESO's rejection of the disturbance. The torque limit is the env's
 ``torque_limit`` (the motors' data sheet; the smaller wheel's if they differ); the episode starts from the stop
-command. Without a torque limit it is the plain MPC, action for action.
+command. Where the observation carries the commands given (the env's ``command_history``), the last one is read
+from it, so the limit holds against the command the robot was given even where another controller drove (a DAgger
+student). Without a torque limit it is the plain MPC, action for action.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import numpy as np
 
 from baselines.terminal_controller import check_episode_start, check_normalized_actions
 from wmr_gym.model import RobotParams, diamond_to_velocity, generalized_forces, velocity_rate, velocity_to_diamond
+from wmr_gym.observation import ObservationLayout
 
 #: The share of the torque limit's acceleration the command may ask for: half, the other half left to the
 #: disturbance's rejection. Of 0.3, 0.5, 1 and 2, the cheapest at 2 N m on development references (random seeds
@@ -41,6 +44,12 @@ def command_rate_limits(torque_limit: float, robot: RobotParams, control_dt: flo
     return headroom * control_dt * np.array([linear, angular], dtype=float)
 
 
+def env_torque_limit(env: Any) -> float | None:
+    """The smaller wheel's torque limit of an env's ``torque_limit`` [N m], or None."""
+    limit = getattr(getattr(env, "settings", None), "torque_limit", None)
+    return None if limit is None else float(np.min(np.asarray(limit, dtype=float)))
+
+
 class RateGovernedMPCPolicy:
     """ADRC+MPC whose command changes by at most :func:`command_rate_limits` a control step.
 
@@ -49,16 +58,23 @@ class RateGovernedMPCPolicy:
     :param robot: the nominal robot.
     :param control_dt: the control period ``h`` [s].
     :param headroom: :data:`HEADROOM`.
+    :param layout: the env's observation layout, to read the last command from (None: the policy's own memory).
     """
 
     def __init__(
-        self, mpc: Any, torque_limit: float | None, robot: RobotParams, control_dt: float, headroom: float = HEADROOM
+        self,
+        mpc: Any,
+        torque_limit: float | None,
+        robot: RobotParams,
+        control_dt: float,
+        headroom: float = HEADROOM,
+        layout: ObservationLayout | None = None,
     ) -> None:
         if torque_limit is not None and not (np.isfinite(torque_limit) and torque_limit > 0):
             raise ValueError(f"torque_limit must be None or a finite number > 0 [N m], got {torque_limit!r}")
         if not (np.isfinite(headroom) and 0 < headroom <= 10):
             raise ValueError(f"headroom must be a number in (0, 10], got {headroom!r}")
-        self.mpc, self.robot, self.control_dt = mpc, robot, float(control_dt)
+        self.mpc, self.robot, self.control_dt, self.layout = mpc, robot, float(control_dt), layout
         #: Largest change of ``(v_c, w_c)`` a step; None without a torque limit.
         self.rate_limits = (
             None if torque_limit is None else command_rate_limits(float(torque_limit), robot, control_dt, headroom)
@@ -72,9 +88,14 @@ class RateGovernedMPCPolicy:
         from baselines.mpc import ADRCMPCPolicy
 
         base = check_normalized_actions(env, "RateGovernedMPCPolicy")
-        limit = getattr(getattr(base, "settings", None), "torque_limit", None)
-        torque = None if limit is None else float(np.min(np.asarray(limit, dtype=float)))
-        return cls(ADRCMPCPolicy.from_env(env, **mpc_kwargs), torque, base.robot, base.control_dt, headroom)
+        return cls(
+            ADRCMPCPolicy.from_env(env, **mpc_kwargs),
+            env_torque_limit(base),
+            base.robot,
+            base.control_dt,
+            headroom,
+            base.observation_layout,
+        )
 
     @property
     def last_stats(self) -> Any:
@@ -96,10 +117,14 @@ class RateGovernedMPCPolicy:
         planned = np.atleast_2d(np.asarray(action, dtype=np.float64))
         n = len(planned)
         starts = check_episode_start(episode_start, n)
-        if len(self.last_command) != n:
-            self.last_command = np.zeros((n, 2))
-        if starts is not None and starts.any():
-            self.last_command[starts] = 0.0
+        if self.layout is not None and self.layout.command_history > 0:
+            given = np.atleast_2d(np.asarray(observation, dtype=np.float64))[:, self.layout.commands][:, -2:]
+            self.last_command = np.column_stack(diamond_to_velocity(given[:, 0], given[:, 1], self.robot))
+        else:
+            if len(self.last_command) != n:
+                self.last_command = np.zeros((n, 2))
+            if starts is not None and starts.any():
+                self.last_command[starts] = 0.0
         v, w = diamond_to_velocity(planned[:, 0], planned[:, 1], self.robot)
         step = np.clip(np.column_stack([v, w]) - self.last_command, -self.rate_limits, self.rate_limits)
         moved = self.last_command + step

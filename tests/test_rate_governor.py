@@ -77,3 +77,57 @@ def test_bad_settings_are_refused_by_name(kwargs, match) -> None:
     settings = {"torque_limit": 2.0, "headroom": 0.5, **kwargs}
     with pytest.raises(ValueError, match=match):
         RateGovernedMPCPolicy(None, settings["torque_limit"], RobotParams(), 0.01, settings["headroom"])
+
+
+def test_with_the_command_history_the_limit_holds_against_the_command_given() -> None:
+    # Another controller drove (a DAgger student): the governor moves from the command the robot was given.
+    env = gym.make("WMRTrack-v0", scenario="random", torque_limit=2.0, command_history=1)
+    robot = env.unwrapped.robot
+    obs, _ = env.reset(seed=2)
+    given = np.array([0.4, -0.3], np.float32)
+    for _ in range(3):
+        obs, *_ = env.step(given)
+    policy = make_baseline("adrc-mpc-governor", env)
+    action, _ = policy.predict(obs, episode_start=True)
+    last = np.array(diamond_to_velocity(float(given[0]), float(given[1]), robot))
+    command = np.array(diamond_to_velocity(float(action[0]), float(action[1]), robot))
+    assert np.all(np.abs(command - last) <= policy.rate_limits + 1e-6)
+    assert np.any(np.abs(command) > policy.rate_limits)  # not from the stop command
+
+
+def test_the_aware_baseline_is_the_plain_mpc_without_conditions_and_the_three_nested_with_them() -> None:
+    from baselines.delay_compensation import DelayCompensatedMPCPolicy
+    from baselines.mpc import ADRCMPCPolicy
+    from baselines.pose_filter import FilteredMPCPolicy
+
+    env = gym.make("WMRTrack-v0", scenario="random", disturbance="random", duration=0.3)
+    a, b = make_baseline("adrc-mpc-aware", env), make_baseline("adrc-mpc", env)
+    obs, _ = env.reset(seed=1)
+    for t in range(30):
+        x, _ = a.predict(obs, episode_start=t == 0)
+        np.testing.assert_array_equal(x, b.predict(obs, episode_start=t == 0)[0])
+        obs, *_ = env.step(x)
+    kwargs = dict(action_delay=2, observation_noise=0.02, torque_limit=4.0, command_history=2, duration=0.3)
+    env = gym.make("WMRTrack-v0", scenario="random", disturbance="random", **kwargs)
+    base = env.unwrapped
+    aware = make_baseline("adrc-mpc-aware", env)
+    nested = RateGovernedMPCPolicy(
+        FilteredMPCPolicy(
+            DelayCompensatedMPCPolicy(
+                ADRCMPCPolicy.from_env(env), 2, base.robot, base.observation_layout, base.control_dt
+            ),
+            [0.02, 0.02, 0.02],
+            base.robot,
+            base.observation_layout,
+            base.control_dt,
+        ),
+        4.0,
+        base.robot,
+        base.control_dt,
+        layout=base.observation_layout,
+    )
+    obs, _ = env.reset(seed=3)
+    for t in range(30):
+        x, _ = aware.predict(obs, episode_start=t == 0)
+        np.testing.assert_array_equal(x, nested.predict(obs, episode_start=t == 0)[0])
+        obs, *_ = env.step(x)
