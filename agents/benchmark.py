@@ -100,7 +100,7 @@ def named_suite(name: str, duration: float | None = None, seeds: Sequence[int] |
 
 def evaluate(spec: PolicySpec, item: SuiteItem) -> tuple[list[dict[str, Any]], list[Trajectory]]:
     """Run ``spec`` on every seed of ``item``: one metrics row and one trajectory per episode."""
-    env = item.make_env()
+    env = item.make_env(**spec.env_kwargs)
     policy = spec.build(env)
     rows, trajectories = [], []
     for _, traj, _ in rollouts(policy, env, item.seeds, spec.name):

@@ -58,7 +58,7 @@ import gymnasium as gym
 import numpy as np
 
 from agents.parallel import BACKENDS, run_tasks
-from agents.suite import SuiteItem, build_policy, expand_sources, rollouts, seed_run, write_csv
+from agents.suite import SuiteItem, build_policy, expand_sources, observation_kwargs, rollouts, seed_run, write_csv
 from wmr_gym.model import RobotParams
 from wmr_gym.references import PAPER_SCENARIOS
 from wmr_gym.rules import REALISTIC_CONDITIONS
@@ -250,10 +250,15 @@ def as_variant(policy: str | Path | PolicyVariant) -> PolicyVariant:
     path = Path(text)
     if not path.exists():
         raise ValueError(f"policy {text!r} is neither a baseline {list(BASELINES)} nor an existing agent directory")
+    from agents.saved import read_run_config
+
+    directory = path if path.is_dir() else path.parent
+    config_file = directory / "config.json"
+    options = observation_kwargs(read_run_config(config_file)) if config_file.is_file() else {}
     found = seed_run(path)
     if found is not None:
-        return PolicyVariant("/".join(found), text)
-    return PolicyVariant((path if path.is_dir() else path.parent).name, text)
+        return PolicyVariant("/".join(found), text, options)
+    return PolicyVariant(directory.name, text, options)
 
 
 def expand_variants(policies: Sequence[str | Path | PolicyVariant]) -> list[PolicyVariant]:

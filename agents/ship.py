@@ -89,12 +89,14 @@ def record_checks(directory: Path) -> dict[str, float]:
 
     import wmr_gym  # noqa: F401
     from agents.saved import load_agent
+    from agents.suite import observation_kwargs
     from baselines.rollout import rollout
 
     agent = load_agent(directory)
+    options = observation_kwargs(agent.config)  # the observation its network takes (e.g. command_history)
     returns = {}
     for label, kwargs, seed in CHECK_EPISODES:
-        env = gym.make("WMRTrack-v0", **kwargs)
+        env = gym.make("WMRTrack-v0", **kwargs, **options)
         returns[label] = float(rollout(agent.build(env), env, seed=seed).reward.sum())
         env.close()
     return returns

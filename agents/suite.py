@@ -87,6 +87,17 @@ def expand_sources(policies: Sequence[Any]) -> list[tuple[Any, str | None, str |
     return out
 
 
+#: The env keywords that shape an agent's observation (not its conditions): an agent trained with one runs in
+#: every env of a suite with it, since its network takes that observation.
+OBSERVATION_OPTIONS = ("command_history",)
+
+
+def observation_kwargs(agent_config: Mapping[str, Any]) -> dict[str, Any]:
+    """The :data:`OBSERVATION_OPTIONS` a saved agent's training env set (``config.json``'s ``env`` table)."""
+    env = agent_config.get("env", {}) or {}
+    return {k: env[k] for k in OBSERVATION_OPTIONS if env.get(k)}
+
+
 def build_policy(source: str, env: Any) -> Any:
     """The policy ``source`` names, bound to ``env`` (bases and baselines read the robot and layout from it)."""
     if source in BASELINES:
@@ -126,6 +137,8 @@ class PolicySpec:
         #: Whether this spec is one seed of a family (its name is ``family/run``).
         self.grouped = family is not None
         self.path = None if self.agent is None else Path(text)
+        #: The env keywords every env it runs in needs (:func:`observation_kwargs`; none for a baseline).
+        self.env_kwargs: dict[str, Any] = {} if self.agent is None else observation_kwargs(self.agent.config)
         #: What rebuilds this spec in another process (a worker of the local pool or a Ray task).
         self.source = text
 

@@ -115,12 +115,12 @@ def video_job(sources: Sequence[tuple[str, str | None, str | None]], item: Any, 
     from baselines.rollout import rollout
 
     trajectories, labels = [], []
-    env = item.make_env()
     for source, family, run in sources:
         spec = PolicySpec(source, family, run)
+        env = item.make_env(**spec.env_kwargs)
         trajectories.append(rollout(spec.build(env), env, seed=item.seeds[0], policy_name=spec.name))
         labels.append(spec.name)
-    env.close()
+        env.close()
     return str(write_video(trajectories, labels, path, title=f"{item.label} (x{DEFAULT_SPEED:g} real time)"))
 
 

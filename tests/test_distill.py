@@ -541,3 +541,18 @@ def test_one_observation_takes_the_lean_path_and_equals_the_batch_path(dagger_ru
         obs, *_ = env.step(a)
     assert one.clips == batch.clips
     env.close()
+
+
+def test_an_agent_with_an_observation_option_runs_in_every_suite_env_with_it(tmp_path: Path) -> None:
+    from agents.robustness import as_variant
+    from agents.suite import observation_kwargs
+
+    assert observation_kwargs({"env": {"command_history": 2, "action_delay": 1}}) == {"command_history": 2}
+    assert observation_kwargs({"env": {"command_history": 0}}) == {}
+    run = tmp_path / "family" / "seed0"
+    run.mkdir(parents=True)
+    config = load_config("dagger", "residual", tiny_config(tmp_path))
+    config["env"] = {**config["env"], "command_history": 1}
+    (run / "config.json").write_text(json.dumps({**config, "run": vars(config["run"])}, default=str))
+    variant = as_variant(run)
+    assert variant.label == "family/seed0" and dict(variant.env_kwargs) == {"command_history": 1}
