@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import math
 import time
 import warnings
@@ -250,11 +251,12 @@ def as_variant(policy: str | Path | PolicyVariant) -> PolicyVariant:
     path = Path(text)
     if not path.exists():
         raise ValueError(f"policy {text!r} is neither a baseline {list(BASELINES)} nor an existing agent directory")
-    from agents.saved import read_run_config
-
     directory = path if path.is_dir() else path.parent
-    config_file = directory / "config.json"
-    options = observation_kwargs(read_run_config(config_file)) if config_file.is_file() else {}
+    try:
+        config = json.loads((directory / "config.json").read_text())
+    except (OSError, ValueError):
+        config = {}  # loading the agent in its job names what is wrong with the file
+    options = observation_kwargs(config) if isinstance(config, dict) else {}
     found = seed_run(path)
     if found is not None:
         return PolicyVariant("/".join(found), text, options)
