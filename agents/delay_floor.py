@@ -34,7 +34,7 @@ DELAYS = (1, 3, 5)
 
 class StoppedStartMPC:
     """ADRC+MPC whose first ``steps`` commands of every episode are the stop command ``(0, 0)`` (the MPC still
-    solves them, so its warm start follows the robot).
+    solves them, so its warm start follows the robot). One env, one observation a call.
 
     :param env: the env (no delay).
     :param steps: control steps of the stop command at each episode's start.
@@ -48,7 +48,9 @@ class StoppedStartMPC:
         self.mpc.reset()
         self.t = 0
 
-    def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True):
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[np.ndarray, Any]:
         if episode_start is not None and bool(np.all(episode_start)):
             self.t = 0
         action, state = self.mpc.predict(observation, state, episode_start, deterministic)
@@ -77,7 +79,9 @@ def summed_cost(make_policy: Any, suite: Sequence[SuiteItem], **env_kwargs: Any)
     """The suite's summed cost of the policy ``make_policy(env)`` builds (one per scenario)."""
     total = 0.0
     for item in suite:
-        policy = make_policy(item.make_env(**env_kwargs).unwrapped)
+        env = item.make_env(**env_kwargs)
+        policy = make_policy(env.unwrapped)
+        env.close()
         total += sum(episode_cost(policy, item, seed, **env_kwargs) for seed in item.seeds)
     return total
 

@@ -185,6 +185,10 @@ class DistillConfig:
         return cls(**values)
 
 
+#: Env keywords a ``[distill] mix`` part may not change: the student's observation and control period are one.
+MIX_FIXED = ("command_history", "preview_steps", "preview_dt", "control_dt", "action_mode", "robot")
+
+
 def check_mix(mix: Any) -> list[dict[str, Any]]:
     """``[distill] mix`` checked: tables with a positive ``share`` (summing to 1) and env keywords.
 
@@ -204,6 +208,12 @@ def check_mix(mix: Any) -> list[dict[str, Any]]:
         if unknown:
             raise ValueError(
                 f"[distill] mix[{i}] has unknown key(s) {unknown}; valid keys: share and {list(CONFIG_FIELDS)}"
+            )
+        shaping = sorted(set(part) & set(MIX_FIXED))
+        if shaping:
+            raise ValueError(
+                f"[distill] mix[{i}] sets {shaping}: every part must share [env]'s observation and control period "
+                f"(set {shaping} in [env]); a part may change {sorted(set(CONFIG_FIELDS) - set(MIX_FIXED))}"
             )
         checked.append({**part, "share": share})
     total = sum(part["share"] for part in checked)
@@ -324,8 +334,14 @@ def collection_env(
     each split into robots at the env's start and a ``wide_share`` started ``wide_start`` farther off. Robot ``i``
     is seeded ``seed + i``."""
     mix = list(mix) or [{"share": 1.0}]
+    counts = split_robots(n_envs, [p["share"] for p in mix])
+    if 0 in counts:
+        raise ValueError(
+            f"[distill] mix[{counts.index(0)}] gets no robot of {n_envs} (share {mix[counts.index(0)]['share']}): "
+            "raise its share or the round's robots"
+        )
     parts, offset = [], 0
-    for part, count in zip(mix, split_robots(n_envs, [p["share"] for p in mix])):
+    for part, count in zip(mix, counts):
         env = {**config["env"], **{k: v for k, v in part.items() if k != "share"}}
         wide = int(round(count * wide_share))
         noise = env.get("initial_pose_noise", 0.0)
@@ -363,6 +379,16 @@ class PartTeachers:
     def __init__(self, name: str, venv: VecEnv, kwargs: dict[str, Any]) -> None:
         envs = _native_parts(venv)
         self.teachers = [make_baseline(name, env, **kwargs) for env in envs]
+        for env, teacher in zip(envs, self.teachers):
+            # A teacher that remembers its own commands (in flight, or the last one a governor moves from) labels
+            # a student's states right only if the observation shows the commands the robot was given.
+            needed = int(getattr(teacher, "history_needed", 0))
+            if needed > env.observation_layout.command_history:
+                raise ValueError(
+                    f"[distill] expert {name!r} on an env with action_delay={env.settings.action_delay}, "
+                    f"torque_limit={env.settings.torque_limit} needs command_history >= {needed} in [env] (it has "
+                    f"{env.observation_layout.command_history}): the commands the robot was given, not its own"
+                )
         self.bounds = np.cumsum([0] + [env.num_envs for env in envs])
 
     def predict(self, obs: np.ndarray, episode_start: np.ndarray, deterministic: bool = True) -> tuple[Any, None]:

@@ -96,7 +96,7 @@ def record_checks(directory: Path) -> dict[str, float]:
     options = observation_kwargs(agent.config)  # the observation its network takes (e.g. command_history)
     returns = {}
     for label, kwargs, seed in CHECK_EPISODES:
-        env = gym.make("WMRTrack-v0", **kwargs, **options)
+        env = gym.make("WMRTrack-v0", **{**kwargs, **options})
         returns[label] = float(rollout(agent.build(env), env, seed=seed).reward.sum())
         env.close()
     return returns

@@ -135,6 +135,12 @@ class DelayCompensatedMPCPolicy:
     def last_stats(self) -> Any:
         return self.mpc.last_stats
 
+    @property
+    def history_needed(self) -> int:
+        """The ``command_history`` an observation needs for this policy to label states another controller drove
+        into (its own memory of the commands in flight is of its own commands)."""
+        return max(self.delay, int(getattr(self.mpc, "history_needed", 0)))
+
     def reset(self, n_envs: int | None = None) -> None:
         """Forget the MPC's warm starts and the commands in flight (a new episode starts with the stop command)."""
         self.mpc.reset(n_envs)

@@ -36,8 +36,9 @@ def _adrc_mpc_governor(env: Any, **kwargs: Any) -> Any:
 
 
 def _adrc_mpc_aware(env: Any, **kwargs: Any) -> Any:
-    # The three compensations nested, each the identity where its condition is off: the governor limits the
-    # command the MPC plans from the predicted (delay) state of the filtered (noise) observation.
+    # The three compensations nested, each the identity where its condition is off: the MPC plans from the
+    # predicted (delay) state of the filtered (noise) observation, and the governor limits its command inside the
+    # delay's layer, so the commands that layer remembers in flight are the governed ones the robot is given.
     from baselines.delay_compensation import DelayCompensatedMPCPolicy, env_action_delay
     from baselines.mpc import ADRCMPCPolicy
     from baselines.pose_filter import FilteredMPCPolicy, env_pose_noise
@@ -45,9 +46,11 @@ def _adrc_mpc_aware(env: Any, **kwargs: Any) -> Any:
 
     base = check_normalized_actions(env, "adrc-mpc-aware")
     robot, layout, h = base.robot, base.observation_layout, base.control_dt
-    delayed = DelayCompensatedMPCPolicy(ADRCMPCPolicy.from_env(env, **kwargs), env_action_delay(base), robot, layout, h)
-    filtered = FilteredMPCPolicy(delayed, env_pose_noise(base), robot, layout, h)
-    return RateGovernedMPCPolicy(filtered, env_torque_limit(base), robot, h, layout=layout)
+    governed = RateGovernedMPCPolicy(
+        ADRCMPCPolicy.from_env(env, **kwargs), env_torque_limit(base), robot, h, layout=layout
+    )
+    delayed = DelayCompensatedMPCPolicy(governed, env_action_delay(base), robot, layout, h)
+    return FilteredMPCPolicy(delayed, env_pose_noise(base), robot, layout, h)
 
 
 #: ``name -> (factory(env, **kwargs), one-line description)``; kwargs go to the policy's ``from_env``.
@@ -70,7 +73,7 @@ BASELINES: dict[str, tuple[Callable[..., Any], str]] = {
     ),
     "adrc-mpc-aware": (
         _adrc_mpc_aware,
-        "adrc-mpc-governor over adrc-mpc-filter over adrc-mpc-delay: each compensation where its condition is on; "
+        "adrc-mpc-filter over adrc-mpc-delay over adrc-mpc-governor: each compensation where its condition is on; "
         "the plain MPC where none is",
     ),
     "terminal": (TerminalControllerPolicy.from_env, "the terminal controller (28) alone, projected onto the diamond"),

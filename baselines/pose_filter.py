@@ -107,6 +107,11 @@ class FilteredMPCPolicy:
     def last_stats(self) -> Any:
         return self.mpc.last_stats
 
+    @property
+    def history_needed(self) -> int:
+        """What the policy inside needs of the observation's ``command_history`` (the filter needs none)."""
+        return int(getattr(self.mpc, "history_needed", 0))
+
     def reset(self, n_envs: int | None = None) -> None:
         """Forget the MPC's warm starts and the estimates (the next observation starts them)."""
         self.mpc.reset(n_envs)
@@ -139,7 +144,7 @@ class FilteredMPCPolicy:
         out[:, e0], out[:, e0 + 1] = x_e, y_e
         out[:, h0], out[:, h0 + 1] = np.sin(theta_e), np.cos(theta_e)
         out[fresh] = batch[fresh]
-        self._estimate = out
+        self._estimate = out.copy()  # the caller's copy may be changed; the filter's state may not
         return out[0] if single else out
 
     def predict(

@@ -101,6 +101,12 @@ class RateGovernedMPCPolicy:
     def last_stats(self) -> Any:
         return self.mpc.last_stats
 
+    @property
+    def history_needed(self) -> int:
+        """The ``command_history`` an observation needs for this policy to label states another controller drove
+        into: the last command given (1), with a torque limit."""
+        return 0 if self.rate_limits is None else 1
+
     def reset(self, n_envs: int | None = None) -> None:
         """Forget the MPC's warm starts; the next command starts from the stop command."""
         self.mpc.reset(n_envs)

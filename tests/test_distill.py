@@ -168,6 +168,7 @@ def test_the_wide_start_share_starts_farther_off(tmp_path: Path) -> None:
 
 def test_the_mix_splits_the_robots_between_envs_each_with_its_teacher(tmp_path: Path) -> None:
     config = load_config("dagger", "residual", tiny_config(tmp_path))
+    config["env"] = {**config["env"], "command_history": 2}  # the delay teacher reads the commands in flight there
     mix = check_mix([{"share": 0.5}, {"share": 0.25, "scenario": "random_stop"}, {"share": 0.25, "action_delay": 2}])
     assert split_robots(10, [0.5, 0.25, 0.25]) == [5, 3, 2] and split_robots(3, [1 / 3] * 3) == [1, 1, 1]
     venv = collection_env(config, 10, 7, 0.0, [0.0, 0.0, 0.0], mix)
@@ -201,6 +202,7 @@ def test_the_mix_splits_the_robots_between_envs_each_with_its_teacher(tmp_path: 
         ([{"share": 0.5}, {"share": 0.6}], "sum to 1.1"),
         ([{"share": 1.0, "speed": 2}], r"unknown key\(s\) \['speed'\]"),
         ([{"share": 0.0}], "share"),
+        ([{"share": 1.0, "command_history": 2}], r"mix\[0\] sets \['command_history'\]"),
     ],
 )
 def test_a_bad_mix_is_refused_naming_the_entry(mix, match) -> None:
@@ -556,3 +558,17 @@ def test_an_agent_with_an_observation_option_runs_in_every_suite_env_with_it(tmp
     (run / "config.json").write_text(json.dumps({**config, "run": vars(config["run"])}, default=str))
     variant = as_variant(run)
     assert variant.label == "family/seed0" and dict(variant.env_kwargs) == {"command_history": 1}
+
+
+def test_the_training_scenarios_draw_what_their_descriptions_say() -> None:
+    from wmr_gym.references import SCENARIOS, sample_random_profile
+
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.0, 20.0, 401)
+    for _ in range(50):
+        v, w = SCENARIOS["random_slow"].draw(rng).profile(t)
+        assert np.all(v >= -1e-12) and np.all(v <= 0.6 + 1e-12) and np.all(np.abs(w) <= 1.2 + 1e-12)
+        v, w = SCENARIOS["random_stop"].draw(rng).profile(t)
+        assert not np.any(v) and not np.any(w)
+    with pytest.raises(ValueError, match="mean_speed"):
+        sample_random_profile(rng, mean_speed=(0.5, 2.0))

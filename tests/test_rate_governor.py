@@ -111,23 +111,28 @@ def test_the_aware_baseline_is_the_plain_mpc_without_conditions_and_the_three_ne
     env = gym.make("WMRTrack-v0", scenario="random", disturbance="random", **kwargs)
     base = env.unwrapped
     aware = make_baseline("adrc-mpc-aware", env)
-    nested = RateGovernedMPCPolicy(
-        FilteredMPCPolicy(
-            DelayCompensatedMPCPolicy(
-                ADRCMPCPolicy.from_env(env), 2, base.robot, base.observation_layout, base.control_dt
-            ),
-            [0.02, 0.02, 0.02],
-            base.robot,
-            base.observation_layout,
-            base.control_dt,
-        ),
-        4.0,
-        base.robot,
-        base.control_dt,
-        layout=base.observation_layout,
+    governed = RateGovernedMPCPolicy(
+        ADRCMPCPolicy.from_env(env), 4.0, base.robot, base.control_dt, layout=base.observation_layout
     )
+    delayed = DelayCompensatedMPCPolicy(governed, 2, base.robot, base.observation_layout, base.control_dt)
+    nested = FilteredMPCPolicy(delayed, [0.02, 0.02, 0.02], base.robot, base.observation_layout, base.control_dt)
     obs, _ = env.reset(seed=3)
     for t in range(30):
         x, _ = aware.predict(obs, episode_start=t == 0)
         np.testing.assert_array_equal(x, nested.predict(obs, episode_start=t == 0)[0])
         obs, *_ = env.step(x)
+
+
+def test_without_a_command_history_the_aware_baseline_remembers_the_commands_it_gave() -> None:
+    # The governor sits inside the delay's prediction, so the commands taken as in flight are the governed ones.
+    env = gym.make("WMRTrack-v0", scenario="regulation", action_delay=3, torque_limit=2.0, duration=0.5)
+    aware = make_baseline("adrc-mpc-aware", env)
+    delayed = aware.mpc
+    obs, _ = env.reset(seed=0)
+    given = []
+    for t in range(20):
+        action, _ = aware.predict(obs, episode_start=t == 0)
+        given.append(action)
+        obs, *_ = env.step(action)
+    np.testing.assert_allclose(delayed.commands_in_flight[0], np.array(given[-3:]), atol=1e-6)
+    assert delayed.history_needed == 3 and aware.history_needed == 3

@@ -191,9 +191,12 @@ def sample_random_profile(
     frequencies in [0.1, 0.8] rad/s. Speeds scale with ``a / 3`` and turn rates with ``b / 12`` for another robot,
     so ``0 <= v_r <= a/2`` and ``|w_r| <= b/10``: always ``|v_r|/a + |w_r|/b <= 0.6`` and ``v_r < a/sqrt(2)``
     (``mean_speed`` within [0, 1.5])."""
+    low, high = (float(v) for v in mean_speed)
+    if not 0.0 <= low <= high <= 1.5:
+        raise ValueError(f"mean_speed must be (low, high) with 0 <= low <= high <= 1.5, got {mean_speed!r}")
     robot = robot if robot is not None else RobotParams()
     v_unit, w_unit = robot.a / 3.0, robot.b / 12.0
-    v0 = np_random.uniform(*mean_speed)
+    v0 = np_random.uniform(low, high)
     v_share = np_random.dirichlet(np.ones(components)) * np_random.uniform(0.0, min(v0, 1.5 - v0))
     w_share = np_random.dirichlet(np.ones(components)) * np_random.uniform(0.0, 1.2)
     return RandomProfile(
@@ -294,8 +297,7 @@ def _draw_random_slow(np_random: np.random.Generator, robot: RobotParams | None 
 def _draw_random_stop(np_random: np.random.Generator, robot: RobotParams | None = None) -> Episode:
     # A RandomProfile at rest rather than _zero_velocity: a new object each episode, so the vector env gives every
     # lane a table of its own (its start differs) instead of taking the scenario for a deterministic one.
-    zero = np.zeros(3)
-    return _random_start(np_random, RandomProfile(0.0, zero, zero, zero, zero, zero, zero))
+    return _random_start(np_random, RandomProfile(0.0, *(np.zeros(3) for _ in range(6))))
 
 
 _parking_start = tuple(float(c[0]) for c in parking_path(np.zeros(1)))
