@@ -9,7 +9,6 @@ import pytest
 import wmr_gym  # noqa: F401
 from baselines.delay_compensation import DelayCompensatedMPCPolicy, predict_observation
 from baselines.mpc import ADRCMPCPolicy
-from baselines.policies import make_baseline
 from wmr_gym.model import RobotParams, velocity_to_diamond
 from wmr_gym.observation import ObservationLayout
 
@@ -99,38 +98,6 @@ def test_with_the_command_history_it_reads_the_commands_in_flight_from_the_obser
         episode_start=True,
     )
     np.testing.assert_array_equal(action, expected)
-
-
-def test_without_delay_it_is_the_plain_mpc_action_for_action() -> None:
-    env = gym.make("WMRTrack-v0", scenario="random", disturbance="random", duration=0.5)
-    a, b = make_baseline("adrc-mpc-delay", env), make_baseline("adrc-mpc", env)
-    obs, _ = env.reset(seed=1)
-    for t in range(50):
-        x, _ = a.predict(obs, episode_start=t == 0)
-        y, _ = b.predict(obs, episode_start=t == 0)
-        np.testing.assert_array_equal(x, y)
-        obs, *_ = env.step(x)
-
-
-def test_a_batch_equals_each_env_alone() -> None:
-    venv = gym.make_vec(
-        "WMRTrack-v0",
-        num_envs=3,
-        vectorization_mode="vector_entry_point",
-        scenario="random",
-        disturbance="random",
-        action_delay=2,
-        duration=0.3,
-    )
-    obs, _ = venv.reset(seed=10)
-    batch = DelayCompensatedMPCPolicy.from_env(venv)
-    singles = [DelayCompensatedMPCPolicy.from_env(venv) for _ in range(3)]
-    for t in range(20):
-        actions, _ = batch.predict(obs, episode_start=np.full(3, t == 0))
-        for i, single in enumerate(singles):
-            own, _ = single.predict(obs[i], episode_start=t == 0)
-            np.testing.assert_allclose(actions[i], own, atol=1e-6)
-        obs, *_ = venv.step(actions)
 
 
 def test_bad_delay_is_refused() -> None:

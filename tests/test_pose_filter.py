@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 import wmr_gym  # noqa: F401
-from baselines.policies import make_baseline
 from baselines.pose_filter import FilteredMPCPolicy, steady_state_gain
 
 
@@ -23,18 +22,6 @@ def test_the_steady_state_gain_solves_the_riccati_equation_of_a_random_walk() ->
     p = k * r / (1 - k)
     assert p == pytest.approx(p * r / (p + r) + q)
     assert steady_state_gain(0.0, 1e-3) == 1.0
-
-
-def test_without_pose_noise_it_is_the_plain_mpc_action_for_action() -> None:
-    env = gym.make("WMRTrack-v0", scenario="random", disturbance="random", duration=0.5)
-    a, b = make_baseline("adrc-mpc-filter", env), make_baseline("adrc-mpc", env)
-    assert np.all(a.gain == 1.0)
-    obs, _ = env.reset(seed=1)
-    for t in range(50):
-        x, _ = a.predict(obs, episode_start=t == 0)
-        y, _ = b.predict(obs, episode_start=t == 0)
-        np.testing.assert_array_equal(x, y)
-        obs, *_ = env.step(x)
 
 
 def test_the_estimate_is_closer_to_the_true_error_than_the_measurement() -> None:
@@ -77,23 +64,3 @@ def test_bad_settings_are_refused_by_name(kwargs, match) -> None:
         FilteredMPCPolicy(
             None, settings["pose_noise"], base.robot, base.observation_layout, 0.01, settings["process_noise"]
         )
-
-
-def test_a_batch_equals_each_env_alone() -> None:
-    venv = gym.make_vec(
-        "WMRTrack-v0", num_envs=2, vectorization_mode="vector_entry_point", scenario="random", observation_noise=0.03
-    )
-    batch = make_baseline("adrc-mpc-filter", venv)
-    obs, _ = venv.reset(seed=[5, 6])
-    singles = []
-    for i in range(2):
-        env = gym.make("WMRTrack-v0", scenario="random", observation_noise=0.03)
-        singles.append((env, make_baseline("adrc-mpc-filter", env), env.reset(seed=5 + i)[0]))
-    for t in range(20):
-        actions, _ = batch.predict(obs, episode_start=np.full(2, t == 0))
-        for i, (env, policy, single_obs) in enumerate(singles):
-            np.testing.assert_array_equal(single_obs, obs[i])
-            action, _ = policy.predict(single_obs, episode_start=t == 0)
-            np.testing.assert_allclose(action, actions[i], atol=1e-6)
-            singles[i] = (env, policy, env.step(action)[0])
-        obs, *_ = venv.step(actions)

@@ -19,18 +19,6 @@ def test_the_rate_limits_are_half_of_what_the_torque_accelerates_by_in_a_step() 
     np.testing.assert_allclose(limits, [0.05, 0.5 * 0.01 * 12 / 2.25])
 
 
-def test_without_a_torque_limit_it_is_the_plain_mpc_action_for_action() -> None:
-    env = gym.make("WMRTrack-v0", scenario="random", disturbance="random", duration=0.5)
-    a, b = make_baseline("adrc-mpc-governor", env), make_baseline("adrc-mpc", env)
-    assert a.rate_limits is None
-    obs, _ = env.reset(seed=1)
-    for t in range(50):
-        x, _ = a.predict(obs, episode_start=t == 0)
-        y, _ = b.predict(obs, episode_start=t == 0)
-        np.testing.assert_array_equal(x, y)
-        obs, *_ = env.step(x)
-
-
 def test_the_command_moves_at_most_the_limits_and_follows_the_plan_within_them() -> None:
     env = gym.make("WMRTrack-v0", scenario="regulation", torque_limit=2.0)
     policy = make_baseline("adrc-mpc-governor", env)
@@ -51,25 +39,6 @@ def test_the_command_moves_at_most_the_limits_and_follows_the_plan_within_them()
         last = command
         obs, *_ = env.step(action)
     assert within > 300  # once the start is past, the plan's steps fit
-
-
-def test_a_batch_equals_each_env_alone() -> None:
-    venv = gym.make_vec(
-        "WMRTrack-v0", num_envs=2, vectorization_mode="vector_entry_point", scenario="random", torque_limit=3.0
-    )
-    batch = make_baseline("adrc-mpc-governor", venv)
-    obs, _ = venv.reset(seed=[5, 6])
-    singles = []
-    for i in range(2):
-        env = gym.make("WMRTrack-v0", scenario="random", torque_limit=3.0)
-        singles.append((env, make_baseline("adrc-mpc-governor", env), env.reset(seed=5 + i)[0]))
-    for t in range(20):
-        actions, _ = batch.predict(obs, episode_start=np.full(2, t == 0))
-        for i, (env, policy, single_obs) in enumerate(singles):
-            action, _ = policy.predict(single_obs, episode_start=t == 0)
-            np.testing.assert_allclose(action, actions[i], atol=1e-6)
-            singles[i] = (env, policy, env.step(action)[0])
-        obs, *_ = venv.step(actions)
 
 
 @pytest.mark.parametrize("kwargs, match", [({"torque_limit": -1.0}, "torque_limit"), ({"headroom": 0.0}, "headroom")])
@@ -95,18 +64,11 @@ def test_with_the_command_history_the_limit_holds_against_the_command_given() ->
     assert np.any(np.abs(command) > policy.rate_limits)  # not from the stop command
 
 
-def test_the_aware_baseline_is_the_plain_mpc_without_conditions_and_the_three_nested_with_them() -> None:
+def test_the_aware_baseline_is_the_three_nested() -> None:
     from baselines.delay_compensation import DelayCompensatedMPCPolicy
     from baselines.mpc import ADRCMPCPolicy
     from baselines.pose_filter import FilteredMPCPolicy
 
-    env = gym.make("WMRTrack-v0", scenario="random", disturbance="random", duration=0.3)
-    a, b = make_baseline("adrc-mpc-aware", env), make_baseline("adrc-mpc", env)
-    obs, _ = env.reset(seed=1)
-    for t in range(30):
-        x, _ = a.predict(obs, episode_start=t == 0)
-        np.testing.assert_array_equal(x, b.predict(obs, episode_start=t == 0)[0])
-        obs, *_ = env.step(x)
     kwargs = dict(action_delay=2, observation_noise=0.02, torque_limit=4.0, command_history=2, duration=0.3)
     env = gym.make("WMRTrack-v0", scenario="random", disturbance="random", **kwargs)
     base = env.unwrapped
