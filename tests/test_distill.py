@@ -37,8 +37,8 @@ from baselines.policies import make_baseline  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 TINY = {
     "rounds": 1,
-    "first_round_envs": 3,
-    "round_envs": 2,
+    "first_round_envs": 7,  # every part of the shipped mix (0.6, 0.15, 0.25) gets a robot: 4, 1, 2
+    "round_envs": 7,
     "round_steps": 60,
     "first_epochs": 3,
     "round_epochs": 2,
@@ -112,14 +112,14 @@ def test_dagger_through_the_command_line_writes_the_agent_layout(dagger_run: Pat
     config = json.loads((dagger_run / "config.json").read_text())
     rounds = config["distill"]["rounds_record"]
     # Aggregation: each round adds its robots' states to all the earlier ones.
-    assert [r["states"] for r in rounds] == [3 * 60, 2 * 60]
-    assert [r["labelled_states"] for r in rounds] == [180, 300]
-    assert config["training"]["labelled_states"] == 300
+    assert [r["states"] for r in rounds] == [7 * 60, 7 * 60]
+    assert [r["labelled_states"] for r in rounds] == [420, 840]
+    assert config["training"]["labelled_states"] == 840
     curve = np.load(dagger_run / "eval" / "evaluations.npz")
-    assert curve["timesteps"].tolist() == [180, 300] and curve["results"].shape == (2, 2)
+    assert curve["timesteps"].tolist() == [420, 840] and curve["results"].shape == (2, 2)
     # DAgger's round is driven by the student: its executed actions are not the labels.
     round1 = load_rollouts(dagger_run / "data" / "round1.npz")
-    assert len(round1.label) == 120 and not np.allclose(round1.action, round1.label)
+    assert len(round1.label) == 420 and not np.allclose(round1.action, round1.label)
     assert round1.checked >= round1.relabelled >= 0
 
 
@@ -370,8 +370,9 @@ def test_the_minari_export_reads_back(dagger_run: Path, tmp_path: Path, monkeypa
         np.testing.assert_array_equal(got.infos["expert_action"][:-1], want["expert_action"][:-1])
         assert len(got.observations) == len(got.actions) + 1
         assert got.terminations[-1] or got.truncations[-1]
-    # Every transition of the round is in the dataset, but for the last step of an episode the round cut short.
-    assert loaded.total_steps >= len(round0.label) - 3
+    # Every transition of the round is in the dataset, but for the last step of each robot's episode the round cut
+    # short.
+    assert loaded.total_steps >= len(round0.label) - len(set(round0.robot.tolist()))
     baselines = json.loads((dagger_run / "eval" / "baselines.json").read_text())["mean_return"]
     assert float(minari.get_normalized_score(loaded, np.array([baselines["adrc-mpc"]]))[0]) == pytest.approx(1.0)
     with pytest.raises(ValueError, match="rounds \\[7\\]"):
