@@ -125,14 +125,11 @@ class FilteredMPCPolicy:
         batch = np.atleast_2d(obs)
         n = len(batch)
         starts = check_episode_start(episode_start, n)
-        fresh = np.ones(n, dtype=bool) if self._estimate is None or len(self._estimate) != n else np.zeros(n, bool)
-        if starts is not None:
-            fresh |= starts
-        if self._estimate is None or len(self._estimate) != n:
-            self._estimate = batch.copy()
+        new_batch = self._estimate is None or len(self._estimate) != n
+        last = batch.copy() if new_batch or self._estimate is None else self._estimate
+        fresh = np.full(n, new_batch) if starts is None else starts | new_batch
         layout = self.layout
         e0, h0, v0 = layout.tracking_error.start, layout.heading_error.start, layout.velocity.start
-        last = self._estimate
         moving = np.column_stack(velocity_to_diamond(last[:, v0], last[:, v0 + 1], self.robot))
         prior = predict_observation(last, moving[:, None, :], self.robot, layout, self.control_dt)
         x_e = prior[:, e0] + self.gain[0] * (batch[:, e0] - prior[:, e0])

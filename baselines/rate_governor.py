@@ -44,6 +44,10 @@ def command_rate_limits(torque_limit: float, robot: RobotParams, control_dt: flo
     return headroom * control_dt * np.array([linear, angular], dtype=float)
 
 
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+
+
 def env_torque_limit(env: Any) -> float | None:
     """The smaller wheel's torque limit of an env's ``torque_limit`` [N m], or None."""
     limit = getattr(getattr(env, "settings", None), "torque_limit", None)
@@ -70,9 +74,11 @@ class RateGovernedMPCPolicy:
         headroom: float = HEADROOM,
         layout: ObservationLayout | None = None,
     ) -> None:
-        if torque_limit is not None and not (np.isfinite(torque_limit) and torque_limit > 0):
+        if torque_limit is not None and not (
+            _is_number(torque_limit) and np.isfinite(torque_limit) and torque_limit > 0
+        ):
             raise ValueError(f"torque_limit must be None or a finite number > 0 [N m], got {torque_limit!r}")
-        if not (np.isfinite(headroom) and 0 < headroom <= 10):
+        if not (_is_number(headroom) and np.isfinite(headroom) and 0 < headroom <= 10):
             raise ValueError(f"headroom must be a number in (0, 10], got {headroom!r}")
         self.mpc, self.robot, self.control_dt, self.layout = mpc, robot, float(control_dt), layout
         #: Largest change of ``(v_c, w_c)`` a step; None without a torque limit.

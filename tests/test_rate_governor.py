@@ -41,7 +41,14 @@ def test_the_command_moves_at_most_the_limits_and_follows_the_plan_within_them()
     assert within > 300  # once the start is past, the plan's steps fit
 
 
-@pytest.mark.parametrize("kwargs, match", [({"torque_limit": -1.0}, "torque_limit"), ({"headroom": 0.0}, "headroom")])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"torque_limit": -1.0}, "torque_limit"),
+        ({"torque_limit": "2"}, "torque_limit"),
+        ({"headroom": 0.0}, "headroom"),
+    ],
+)
 def test_bad_settings_are_refused_by_name(kwargs, match) -> None:
     settings = {"torque_limit": 2.0, "headroom": 0.5, **kwargs}
     with pytest.raises(ValueError, match=match):
