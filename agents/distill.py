@@ -69,6 +69,9 @@ from wmr_gym.validation import check_choice, check_nonnegative, check_positive, 
 #: ``COLLECTION_SEED + 10000 s + 1000 k + i``.
 COLLECTION_SEED = 100_000
 LOSS_WEIGHTS = ("uniform", "error")
+#: Observation fields (:class:`wmr_gym.observation.ObservationLayout`'s) a student can be kept from seeing while its
+#: env, and so its teacher, still has them (``[distill] hidden_inputs``).
+HIDEABLE_INPUTS = ("commands",)
 
 
 @dataclass
@@ -98,6 +101,10 @@ class DistillConfig:
     :param loss_weight: ``uniform`` or ``error`` (see the module docstring).
     :param loss_weight_scale: ``e_0`` [m] of the ``error`` weight ``1 / (e + e_0)``.
     :param eval_episodes: evaluation episodes after each round (seeds 10000 on), beside the teacher's.
+    :param hidden_inputs: observation fields the student does not see (a subset of :data:`HIDEABLE_INPUTS`): the
+        actor's first-layer weights on them are zero and stay zero, so its action does not depend on them while
+        the teacher, reading the same observation, does. ``["commands"]`` with ``[env] command_history`` teaches a
+        student that sees no past command from a teacher that needs them, so it cannot learn to copy the last one.
     :param max_labels: refuse a config that would label more states than this.
     :param save_data: write each round's rollouts to ``data/round<k>.npz``.
     """
@@ -122,6 +129,7 @@ class DistillConfig:
     loss_weight: str = "error"
     loss_weight_scale: float = 0.2
     eval_episodes: int = 12
+    hidden_inputs: list[str] = field(default_factory=list)
     max_labels: int = 1_000_000
     save_data: bool = True
 
@@ -155,6 +163,15 @@ class DistillConfig:
             "[distill] loss_weight_scale", self.loss_weight_scale, high=100.0, unit="m"
         )
         self.eval_episodes = check_whole("[distill] eval_episodes", self.eval_episodes, low=1, high=1000)
+        if not isinstance(self.hidden_inputs, (list, tuple)):
+            raise ValueError(
+                f"[distill] hidden_inputs must be a list of observation fields from {list(HIDEABLE_INPUTS)}, got "
+                f"{self.hidden_inputs!r}"
+            )
+        self.hidden_inputs = [
+            check_choice(f"[distill] hidden_inputs[{i}]", name, HIDEABLE_INPUTS)
+            for i, name in enumerate(self.hidden_inputs)
+        ]
         self.max_labels = check_whole("[distill] max_labels", self.max_labels, low=1)
         self.save_data = check_bool("[distill] save_data", self.save_data)
         if self.labels > self.max_labels:
@@ -520,6 +537,32 @@ def loss_weights(obs: np.ndarray, kind: str, scale: float) -> np.ndarray:
     return (w / w.mean()).astype(np.float32)
 
 
+def hidden_columns(layout: Any, names: Sequence[str]) -> np.ndarray:
+    """The observation's entries of the fields ``names`` (``[distill] hidden_inputs``).
+
+    :raises ValueError: a field the observation does not have (``commands`` with ``command_history = 0``).
+    """
+    columns: list[int] = []
+    for name in names:
+        part = getattr(layout, name)
+        if part.stop <= part.start:
+            raise ValueError(
+                f"[distill] hidden_inputs names {name!r}, which this observation does not have: set [env] "
+                f"command_history > 0 (the teacher reads the commands; the student is kept from them)"
+            )
+        columns += range(part.start, part.stop)
+    return np.array(columns, dtype=np.int64)
+
+
+def hide_inputs(policy: Any, columns: np.ndarray) -> None:
+    """Zero the actor's first-layer weights on the input ``columns``: its action no longer depends on them."""
+    if len(columns) == 0:
+        return
+    first = next(m for m in [*policy.mlp_extractor.policy_net, policy.action_net] if isinstance(m, torch.nn.Linear))
+    with torch.no_grad():
+        first.weight[:, torch.as_tensor(columns)] = 0.0
+
+
 def fit(
     policy: Any,
     inputs: np.ndarray,
@@ -532,9 +575,11 @@ def fit(
     writer: Any = None,
     step0: int = 0,
     progress: bool = True,
+    hidden: np.ndarray | None = None,
 ) -> tuple[float, int]:
     """Fit the policy's mean action to ``targets`` on normalized ``inputs`` (weighted mean squared error, Adam,
-    cosine-annealed to a tenth of ``learning_rate``).
+    cosine-annealed to a tenth of ``learning_rate``); the input columns ``hidden`` stay unseen (:func:`hide_inputs`
+    after every step).
 
     :return: the last epoch's mean loss and the number of minibatch updates made.
     """
@@ -549,6 +594,8 @@ def fit(
     x_all = torch.as_tensor(inputs)
     y_all = torch.as_tensor(targets)
     w_all = torch.as_tensor(weights)
+    hidden = np.zeros(0, dtype=np.int64) if hidden is None else hidden
+    hide_inputs(policy, hidden)
     policy.set_training_mode(True)
     last = math.nan
     updates = 0
@@ -563,6 +610,7 @@ def fit(
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
+            hide_inputs(policy, hidden)
             schedule.step()
             running += loss.item() * len(idx)
             updates += 1
@@ -660,6 +708,8 @@ def train_distilled(config: dict[str, Any], out: str | Path, progress: bool = Tr
         "ppo", vecnormalize, config["hyperparams"], config["policy_kwargs"], seed, config["device"], None
     )
     policy = model.policy
+    hidden = hidden_columns(layout, cfg.hidden_inputs)
+    hide_inputs(policy, hidden)
     student = Student(policy, vecnormalize, space)
     writer = SummaryWriter(str(out / "tb" / f"{config['algo']}_1"))
     config = {**config, "versions": _versions()}
@@ -734,6 +784,7 @@ def train_distilled(config: dict[str, Any], out: str | Path, progress: bool = Tr
             writer,
             step0=1000 * k,
             progress=progress,
+            hidden=hidden,
         )
         fit_s = time.perf_counter() - t0
         returns = evaluate_student(config, student, seeds)
