@@ -1,0 +1,193 @@
+"""The hard conditions' goal table: at each severe level of the robustness suite, what share of the condition's cost
+to ADRC+MPC each policy takes back, from the files the suite writes (no rollout is run again).
+
+A policy *recovers half* of a condition at a level when its summed cost over the suite's episodes there is at most
+``c_on - (c_on - c_off) / 2``: ``c_on`` ADRC+MPC's summed cost at that level, ``c_off`` its cost with the condition
+off, on the same episodes. A learned family counts with its mean over seeds (its worst seed beside it); it must
+also stay within :data:`NOMINAL_GOAL` of ADRC+MPC's cost on the RL benchmark's held-out random references (IQM
+cost ratio over seeds x episodes, from ``benchmark-episodes.csv``). The goal beyond: below every model-based
+reference under that level (the baselines in the suite's files other than ADRC+MPC and the feed-forward).
+
+``python -m agents.recovery docs/figures/robustness-adrc-mpc-aware docs/figures/robustness-dagger-mpc-aware
+--out docs/tables/recovery.md`` reads each folder's ``robustness-episodes.csv``; the Robustness page includes the
+table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections import defaultdict
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from agents.report import BASELINE, MODELS_DIR, cost_ratio_intervals, read_csv
+
+#: The severe levels the goal is set at: (condition, level index) of :func:`agents.robustness.make_conditions`.
+SEVERE_LEVELS = (("pose_noise", 3), ("torque_limit", 3), ("delay", 3), ("realistic", 1))
+#: The largest held-out nominal IQM cost ratio a family may have while it recovers a condition.
+NOMINAL_GOAL = 1.01
+FEEDFORWARD = "feedforward"
+PAPER_SCENARIOS = {"circle", "double_lane_change", "parallel_parking", "regulation"}
+
+
+def _family(policy: str) -> str:
+    return policy.split("/")[0]
+
+
+def _summed_costs(rows: Sequence[dict[str, Any]]) -> dict[tuple[str, str, int], dict[tuple[str, Any], float]]:
+    """``(policy, condition, level index) -> {(scenario, seed): cost}``."""
+    out: dict[tuple[str, str, int], dict[tuple[str, Any], float]] = defaultdict(dict)
+    for r in rows:
+        out[(str(r["policy"]), str(r["condition"]), int(r["level_index"]))][(str(r["scenario"]), r["seed"])] = float(
+            r["cost"]
+        )
+    return out
+
+
+def read_suites(folders: Sequence[str | Path]) -> list[dict[str, Any]]:
+    """Every episode row of the suites' ``robustness-episodes.csv`` files, ADRC+MPC's and the feed-forward's kept
+    once (each suite runs them on the same episodes).
+
+    :raises FileNotFoundError: a folder without the file, naming it.
+    """
+    rows: list[dict[str, Any]] = []
+    seen: set[str] = set()
+    for folder in folders:
+        path = Path(folder) / "robustness-episodes.csv"
+        if not path.is_file():
+            raise FileNotFoundError(f"{str(path)!r} not found: pass folders written by python -m agents.robustness")
+        here = read_csv(path)
+        policies = {str(r["policy"]) for r in here}
+        rows += [r for r in here if str(r["policy"]) not in seen]
+        seen |= policies
+    return rows
+
+
+def nominal_ratios(benchmark_episodes: str | Path | None) -> dict[str, tuple[float, float, float]]:
+    """Per family, the held-out random references' IQM cost ratio [95 % CI] of a ``wmr-benchmark`` run."""
+    if benchmark_episodes is None or not Path(benchmark_episodes).is_file():
+        return {}
+    episodes = read_csv(benchmark_episodes)
+    held_out = {str(e["scenario"]) for e in episodes} - PAPER_SCENARIOS
+    return cost_ratio_intervals(episodes, held_out)
+
+
+def recovery_rows(
+    rows: Sequence[dict[str, Any]], nominal: dict[str, tuple[float, float, float]]
+) -> list[dict[str, Any]]:
+    """One row per severe level and policy family: its summed cost, the share it recovers, the goals.
+
+    :raises ValueError: a policy that ran other episodes than ADRC+MPC at a level.
+    """
+    costs = _summed_costs(rows)
+    families: dict[str, list[str]] = defaultdict(list)
+    for policy in sorted({p for p, _, _ in costs}):
+        if policy not in (BASELINE, FEEDFORWARD):
+            families[_family(policy)].append(policy)
+    out = []
+    for condition, level in SEVERE_LEVELS:
+        on_episodes = costs.get((BASELINE, condition, level))
+        off_episodes = costs.get((BASELINE, condition, 0))
+        if not on_episodes or not off_episodes:
+            continue
+        on, off = sum(on_episodes.values()), sum(off_episodes.values())
+        line = on - 0.5 * (on - off)
+        level_name = next(str(r["level"]) for r in rows if r["condition"] == condition and r["level_index"] == level)
+        per_family: dict[str, list[float]] = {}
+        for family, policies in families.items():
+            sums = []
+            for policy in policies:
+                episodes = costs.get((policy, condition, level))
+                if episodes is None:
+                    continue
+                if set(episodes) != set(on_episodes):
+                    raise ValueError(f"{policy} ran other episodes than {BASELINE} under {condition} {level_name}")
+                sums.append(sum(episodes.values()))
+            if sums:
+                per_family[family] = sums
+        references = {f: s[0] for f, s in per_family.items() if len(families[f]) == 1 and "/" not in families[f][0]}
+        best_reference = min(references.values(), default=math.nan)
+        for family, sums in per_family.items():
+            cost = float(np.mean(sums))
+            learned = family not in references
+            point = nominal.get(family, (math.nan,) * 3)[0] if learned else math.nan
+            out.append(
+                {
+                    "condition": condition,
+                    "level": level_name,
+                    "family": family,
+                    "learned": learned,
+                    "seeds": len(sums),
+                    "cost": cost,
+                    "worst_seed": float(max(sums)),
+                    "adrc_mpc_off": off,
+                    "adrc_mpc_on": on,
+                    "half_line": line,
+                    "recovered": (on - cost) / (on - off) if on != off else math.nan,
+                    "half": cost <= line,
+                    "nominal": point,
+                    "beyond": cost < best_reference if learned else None,
+                }
+            )
+    return out
+
+
+def recovery_markdown(rows: Sequence[dict[str, Any]]) -> str:
+    """The table of :func:`recovery_rows`: costs are sums over the level's episodes."""
+    lines = [
+        "Summed cost over the suite's 7 episodes at each severe level. Half line: ADRC+MPC's cost there minus half "
+        "of what the condition costs it (its cost there less its cost with the condition off). A learned family's "
+        "cost is its mean over seeds; nominal: its held-out random IQM cost ratio in the RL benchmark (goal "
+        f"<= {NOMINAL_GOAL}); beyond: below every model-based reference at that level.",
+        "",
+        "| level | policy | seeds | summed cost (worst seed) | ADRC+MPC off -> on | half line | recovered | "
+        "half recovered | nominal | beyond |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        cost = f"{r['cost']:.3f}" + (f" ({r['worst_seed']:.3f})" if r["seeds"] > 1 else "")
+        recovered = f"{100 * r['recovered']:.0f} %" if math.isfinite(r["recovered"]) else "n/a"
+        if not r["learned"]:
+            half, nominal, beyond = ("yes" if r["half"] else "no") + " (reference)", "", ""
+        else:
+            nominal_ok = math.isfinite(r["nominal"]) and r["nominal"] <= NOMINAL_GOAL
+            half = "yes" if r["half"] and nominal_ok else "no"
+            nominal = f"{r['nominal']:.4f} ({'yes' if nominal_ok else 'no'})" if math.isfinite(r["nominal"]) else "n/a"
+            beyond = "yes" if r["beyond"] else "no"
+        where = r["condition"] if r["level"] == r["condition"] else f"{r['condition']} {r['level']}"
+        lines.append(
+            f"| {where} | `{r['family']}` | {r['seeds']} | {cost} | "
+            f"{r['adrc_mpc_off']:.3f} -> {r['adrc_mpc_on']:.3f} | {r['half_line']:.3f} | {recovered} | {half} | "
+            f"{nominal} | {beyond} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m agents.recovery", description=__doc__.split("\n\n")[0])
+    parser.add_argument("folders", nargs="+", help="folders written by python -m agents.robustness")
+    parser.add_argument(
+        "--benchmark",
+        default=str(MODELS_DIR / "benchmark-episodes.csv"),
+        help="a wmr-benchmark episodes file, for the learned families' nominal cost ratio",
+    )
+    parser.add_argument("--out", help="write the table here (default: print it)")
+    args = parser.parse_args(argv)
+    try:
+        table = recovery_markdown(recovery_rows(read_suites(args.folders), nominal_ratios(args.benchmark)))
+    except (FileNotFoundError, ValueError) as exc:
+        parser.error(str(exc))
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(table)
+        print(f"wrote {args.out}")
+    else:
+        print(table, end="")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
