@@ -1,0 +1,81 @@
+"""Development episodes, for choosing between configs without looking at the benchmark: the paper scenarios'
+references under the *random* disturbance at development seeds (:data:`DEVELOPMENT_SEEDS`), which neither the
+training (seeds below 100 and 100000 on), its evaluation (10000 on), the RL benchmark (the paper disturbance and
+random seeds 20000 on) nor the robustness suite (20000-20002) runs.
+
+``python -m agents.develop runs/distill/dagger-mpc-v3/seed0 agents/models/dagger-mpc/seed0 --scenario
+double_lane_change --scenario parallel_parking`` prints, per policy and scenario, the mean cost ratio to
+ADRC+MPC on the same episodes and the largest sum of squared errors per component over the seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import defaultdict
+from typing import Any, Sequence
+
+import numpy as np
+
+from agents.benchmark import evaluate, expand_policies
+from agents.suite import SuiteItem
+from wmr_gym.references import PAPER_SCENARIOS
+
+#: Reset seeds of the development episodes (the random disturbance's draw).
+DEVELOPMENT_SEEDS = (700, 701, 702)
+
+
+def develop_rows(
+    sources: Sequence[str], scenarios: Sequence[str], seeds: Sequence[int] = DEVELOPMENT_SEEDS
+) -> list[dict[str, Any]]:
+    """Per policy (ADRC+MPC first) and scenario: the mean cost ratio to ADRC+MPC and the largest SSE per error
+    component over the seeds."""
+    specs = [s for s in expand_policies(list(sources)) if s.name != "feedforward"]
+    cost: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for scenario in scenarios:
+        item = SuiteItem(scenario, scenario, "random", tuple(seeds))
+        for spec in specs:
+            cost[(spec.name, scenario)] = evaluate(spec, item)[0]
+    out = []
+    for spec in specs:
+        for scenario in scenarios:
+            rows, base = cost[(spec.name, scenario)], cost[("adrc-mpc", scenario)]
+            ratio = [-r["return"] / -b["return"] for r, b in zip(rows, base)]
+            out.append(
+                {
+                    "policy": spec.name,
+                    "scenario": scenario,
+                    "cost_ratio": float(np.mean(ratio)),
+                    "worst": float(np.max(ratio)),
+                    **{f"sse_{c}": max(float(r[f"sse_{c}"]) for r in rows) for c in ("x_e", "y_e", "theta_e")},
+                    "terminations": int(sum(r["terminated"] for r in rows)),
+                }
+            )
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m agents.develop", description=__doc__.split("\n\n")[0])
+    parser.add_argument("policies", nargs="+", help="baselines by name, or saved agents' run or family directories")
+    parser.add_argument(
+        "--scenario",
+        action="append",
+        choices=sorted(PAPER_SCENARIOS),
+        help="a paper scenario's reference (repeatable; default: every one)",
+    )
+    parser.add_argument("--seeds", type=int, nargs="+", default=list(DEVELOPMENT_SEEDS), help="development seeds")
+    args = parser.parse_args(argv)
+    if any(20_000 <= s for s in args.seeds):
+        parser.error(f"--seeds {args.seeds}: seeds from 20000 on are the benchmark's held-out ones")
+    rows = develop_rows(args.policies, args.scenario or sorted(PAPER_SCENARIOS), args.seeds)
+    print("| policy | scenario | mean cost ratio | worst | max SSE x_e | max SSE y_e | max SSE theta_e | terminated |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(
+            f"| {r['policy']} | {r['scenario']} | {r['cost_ratio']:.4f} | {r['worst']:.4f} | {r['sse_x_e']:.3g} | "
+            f"{r['sse_y_e']:.3g} | {r['sse_theta_e']:.3g} | {r['terminations']} |"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,21 @@
+"""Development episodes (agents.develop): ADRC+MPC is its own reference, other policies are measured against it,
+and the benchmark's held-out seeds are refused."""
+
+from __future__ import annotations
+
+import pytest
+
+from agents.develop import develop_rows, main
+
+
+def test_development_rows_measure_each_policy_against_adrc_mpc_on_the_same_episodes() -> None:
+    rows = {r["policy"]: r for r in develop_rows(["terminal"], ["regulation"], seeds=(700,))}
+    assert set(rows) == {"adrc-mpc", "terminal"}
+    assert rows["adrc-mpc"]["cost_ratio"] == 1.0
+    assert rows["terminal"]["cost_ratio"] > 1.0 and rows["terminal"]["terminations"] == 0
+
+
+def test_the_benchmarks_held_out_seeds_are_refused(capsys: pytest.CaptureFixture) -> None:
+    with pytest.raises(SystemExit):
+        main(["terminal", "--seeds", "20000"])
+    assert "held-out" in capsys.readouterr().err
