@@ -203,7 +203,15 @@ class DistillConfig:
 
 
 #: Env keywords a ``[distill] mix`` part may not change: the student's observation and control period are one.
-MIX_FIXED = ("command_history", "preview_steps", "preview_dt", "control_dt", "action_mode", "robot")
+MIX_FIXED = (
+    "command_history",
+    "observe_torque_limit",
+    "preview_steps",
+    "preview_dt",
+    "control_dt",
+    "action_mode",
+    "robot",
+)
 
 
 def check_mix(mix: Any) -> list[dict[str, Any]]:

@@ -89,7 +89,7 @@ def expand_sources(policies: Sequence[Any]) -> list[tuple[Any, str | None, str |
 
 #: The env keywords that shape an agent's observation (not its conditions): an agent trained with one runs in
 #: every env of a suite with it, since its network takes that observation.
-OBSERVATION_OPTIONS = ("command_history",)
+OBSERVATION_OPTIONS = ("command_history", "observe_torque_limit")
 
 
 def observation_kwargs(agent_config: Mapping[str, Any]) -> dict[str, Any]:

@@ -15,7 +15,10 @@ the rest of the torque left to the ESO's rejection of the disturbance. The torqu
 ``torque_limit`` (the motors' data sheet; the smaller wheel's if they differ); the episode starts from the stop
 command. Where the observation carries the commands given (the env's ``command_history``), the last one is read
 from it, so the limit holds against the command the robot was given even where another controller drove (a DAgger
-student). Without a torque limit it is the plain MPC, action for action.
+student). With ``move_from="velocity"`` the command moves from the measured velocity ``(v, w)`` instead: a function
+of the observation alone, which a student without the command history can learn (its headroom of 1 was the
+cheapest of 0.5, 1 and 2 at 2 N m on the development references below). Without a torque limit it is the plain
+MPC, action for action.
 """
 
 from __future__ import annotations
@@ -32,6 +35,8 @@ from wmr_gym.observation import ObservationLayout
 #: disturbance's rejection. Of 0.3, 0.5, 1 and 2, the cheapest at 2 N m on development references (random seeds
 #: 700-702, never the benchmark's or the robustness suite's).
 HEADROOM = 0.5
+#: What the command moves from: the last command given, or the measured velocity.
+MOVE_FROM = ("command", "velocity")
 
 
 def command_rate_limits(torque_limit: float, robot: RobotParams, control_dt: float, headroom: float) -> np.ndarray:
@@ -63,6 +68,7 @@ class RateGovernedMPCPolicy:
     :param control_dt: the control period ``h`` [s].
     :param headroom: :data:`HEADROOM`.
     :param layout: the env's observation layout, to read the last command from (None: the policy's own memory).
+    :param move_from: ``command`` or ``velocity`` (:data:`MOVE_FROM`; ``velocity`` needs ``layout``).
     """
 
     def __init__(
@@ -73,6 +79,7 @@ class RateGovernedMPCPolicy:
         control_dt: float,
         headroom: float = HEADROOM,
         layout: ObservationLayout | None = None,
+        move_from: str = "command",
     ) -> None:
         if torque_limit is not None and not (
             _is_number(torque_limit) and np.isfinite(torque_limit) and torque_limit > 0
@@ -80,7 +87,12 @@ class RateGovernedMPCPolicy:
             raise ValueError(f"torque_limit must be None or a finite number > 0 [N m], got {torque_limit!r}")
         if not (_is_number(headroom) and np.isfinite(headroom) and 0 < headroom <= 10):
             raise ValueError(f"headroom must be a number in (0, 10], got {headroom!r}")
+        if move_from not in MOVE_FROM:
+            raise ValueError(f"move_from={move_from!r} is not known; valid choices: {list(MOVE_FROM)}")
+        if move_from == "velocity" and layout is None:
+            raise ValueError("move_from='velocity' reads the measured velocity from the observation: pass its layout")
         self.mpc, self.robot, self.control_dt, self.layout = mpc, robot, float(control_dt), layout
+        self.move_from = move_from
         #: Largest change of ``(v_c, w_c)`` a step; None without a torque limit.
         self.rate_limits = (
             None if torque_limit is None else command_rate_limits(float(torque_limit), robot, control_dt, headroom)
@@ -88,7 +100,9 @@ class RateGovernedMPCPolicy:
         self.last_command = np.zeros((0, 2))  # (n_envs, 2): (v_c, w_c) given last, per env
 
     @classmethod
-    def from_env(cls, env: Any, headroom: float = HEADROOM, **mpc_kwargs: Any) -> RateGovernedMPCPolicy:
+    def from_env(
+        cls, env: Any, headroom: float = HEADROOM, move_from: str = "command", **mpc_kwargs: Any
+    ) -> RateGovernedMPCPolicy:
         """Build for a ``WMRTrack-v0`` env (single or native vector): the MPC of :meth:`ADRCMPCPolicy.from_env`
         (``mpc_kwargs`` its settings) and the env's ``torque_limit``."""
         from baselines.mpc import ADRCMPCPolicy
@@ -101,6 +115,7 @@ class RateGovernedMPCPolicy:
             base.control_dt,
             headroom,
             base.observation_layout,
+            move_from,
         )
 
     @property
@@ -110,8 +125,8 @@ class RateGovernedMPCPolicy:
     @property
     def history_needed(self) -> int:
         """The ``command_history`` an observation needs for this policy to label states another controller drove
-        into: the last command given (1), with a torque limit."""
-        return 0 if self.rate_limits is None else 1
+        into: the last command given (1), with a torque limit and ``move_from="command"``."""
+        return 0 if self.rate_limits is None or self.move_from == "velocity" else 1
 
     def reset(self, n_envs: int | None = None) -> None:
         """Forget the MPC's warm starts; the next command starts from the stop command."""
@@ -129,7 +144,10 @@ class RateGovernedMPCPolicy:
         planned = np.atleast_2d(np.asarray(action, dtype=np.float64))
         n = len(planned)
         starts = check_episode_start(episode_start, n)
-        if self.layout is not None and self.layout.command_history > 0:
+        if self.move_from == "velocity":
+            assert self.layout is not None
+            self.last_command = np.atleast_2d(np.asarray(observation, dtype=np.float64))[:, self.layout.velocity]
+        elif self.layout is not None and self.layout.command_history > 0:
             given = np.atleast_2d(np.asarray(observation, dtype=np.float64))[:, self.layout.commands][:, -2:]
             self.last_command = np.column_stack(diamond_to_velocity(given[:, 0], given[:, 1], self.robot))
         else:

@@ -573,3 +573,49 @@ def test_the_training_scenarios_draw_what_their_descriptions_say() -> None:
         assert not np.any(v) and not np.any(w)
     with pytest.raises(ValueError, match="mean_speed"):
         sample_random_profile(rng, mean_speed=(0.5, 2.0))
+
+
+def test_a_hidden_input_stays_unseen_through_the_fit_and_only_there() -> None:
+    import torch
+    from gymnasium import spaces
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    from agents.distill import fit, hidden_columns
+    from wmr_gym.observation import ObservationLayout
+
+    layout = ObservationLayout(preview_steps=2, preview_dt=0.1, command_history=1)
+    hidden = hidden_columns(layout, ["commands"])
+    assert hidden.tolist() == [12, 13]
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(256, layout.size)).astype(np.float32)
+    y = np.tanh(x[:, hidden] + x[:, :2]).astype(np.float32)  # the target leans on the hidden inputs
+    w = np.ones(len(x), np.float32)
+    other = x.copy()
+    other[:, hidden] = rng.normal(size=(len(x), 2))
+
+    def actions(policy: ActorCriticPolicy, obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return policy.get_distribution(torch.as_tensor(obs)).distribution.mean.numpy()
+
+    for cols, unseen in ((hidden, True), (None, False)):
+        torch.manual_seed(0)
+        policy = ActorCriticPolicy(
+            spaces.Box(-10, 10, (layout.size,), np.float32),
+            spaces.Box(-1, 1, (2,), np.float32),
+            lambda _: 1e-3,
+            net_arch=[16],
+        )
+        fit(policy, x, y, w, 3, 64, 1e-2, np.random.default_rng(1), progress=False, hidden=cols)
+        assert np.array_equal(actions(policy, x), actions(policy, other)) is unseen
+
+
+def test_hidden_inputs_are_checked_against_the_fields_and_the_observation() -> None:
+    from agents.distill import hidden_columns
+    from wmr_gym.observation import ObservationLayout
+
+    with pytest.raises(ValueError, match=r"hidden_inputs\[0\].*commands"):
+        DistillConfig.from_table({"hidden_inputs": ["velocity"]}, "dagger")
+    with pytest.raises(ValueError, match="must be a list"):
+        DistillConfig.from_table({"hidden_inputs": "commands"}, "dagger")
+    with pytest.raises(ValueError, match="command_history > 0"):
+        hidden_columns(ObservationLayout(preview_steps=2, preview_dt=0.1), ["commands"])

@@ -477,3 +477,32 @@ def test_command_history_appends_the_last_commands_given() -> None:
     np.testing.assert_allclose(diamond_to_velocity(*obs[-2:], robot), (v, w), atol=1e-5)
     with pytest.raises(ValueError, match="command_history"):
         gym.make("WMRTrack-v0", command_history=-1)
+
+
+def test_observe_torque_limit_appends_the_inverse_of_the_smaller_wheels_limit() -> None:
+    """The observation option observe_torque_limit: the observation (with any command history), then 1 / tau_max
+    of the smaller wheel's limit, 0 without one, every step; off it is the paper's observation."""
+    import gymnasium as gym
+
+    kwargs = dict(scenario="random", disturbance="random", torque_limit=(4.0, 2.5), command_history=2)
+    plain = gym.make("WMRTrack-v0", **kwargs)
+    env = gym.make("WMRTrack-v0", observe_torque_limit=True, **kwargs)
+    layout = env.unwrapped.observation_layout
+    assert layout.size == plain.unwrapped.observation_layout.size + 1 == env.observation_space.shape[0]
+    assert layout.field_names()[-3:] == ["s1[-1]", "s2[-1]", "1/tau_max"]
+    a, _ = plain.reset(seed=5)
+    b, _ = env.reset(seed=5)
+    for t in range(20):
+        np.testing.assert_array_equal(b[: a.size], a)
+        assert b[-1] == np.float32(1 / 2.5) and layout.unpack(b)["inverse_torque_limit"] == b[-1]
+        assert env.observation_space.contains(b)
+        action = np.float32([0.3, -0.8 + 0.1 * t])
+        a, *_ = plain.step(action)
+        b, *_ = env.step(action)
+    free = gym.make("WMRTrack-v0", observe_torque_limit=True)
+    obs, _ = free.reset(seed=0)
+    assert obs[-1] == 0.0 and free.observation_space.high[-1] == 1.0
+    weak = gym.make("WMRTrack-v0", observe_torque_limit=True, torque_limit=0.5)
+    assert weak.reset(seed=0)[0][-1] == 2.0 == weak.observation_space.high[-1]
+    with pytest.raises(ValueError, match="observe_torque_limit must be True or False"):
+        gym.make("WMRTrack-v0", observe_torque_limit="yes")

@@ -105,3 +105,28 @@ def test_without_a_command_history_the_aware_baseline_remembers_the_commands_it_
         obs, *_ = env.step(action)
     np.testing.assert_allclose(delayed.commands_in_flight[0], np.array(given[-3:]), atol=1e-6)
     assert delayed.history_needed == 3 and aware.history_needed == 3
+
+
+def test_moving_from_the_measured_velocity_reads_it_from_the_observation_alone() -> None:
+    """With move_from="velocity" the command is the plan clipped to the rate limits around the measured (v, w):
+    a function of the observation, whatever was given before, and no command history is needed."""
+    env = gym.make("WMRTrack-v0", scenario="regulation", torque_limit=2.0)
+    policy = RateGovernedMPCPolicy.from_env(env, headroom=1.0, move_from="velocity")
+    plain = make_baseline("adrc-mpc", env)
+    robot = env.unwrapped.robot
+    layout = env.unwrapped.observation_layout
+    assert policy.history_needed == 0
+    obs, _ = env.reset(seed=0)
+    for t in range(200):
+        action, _ = policy.predict(obs, episode_start=t == 0)
+        planned, _ = plain.predict(obs, episode_start=t == 0)
+        measured = obs[layout.velocity].astype(np.float64)
+        wanted = np.array(diamond_to_velocity(float(planned[0]), float(planned[1]), robot))
+        expected = measured + np.clip(wanted - measured, -policy.rate_limits, policy.rate_limits)
+        command = np.array(diamond_to_velocity(float(action[0]), float(action[1]), robot))
+        np.testing.assert_allclose(command, expected, atol=1e-5)
+        obs, *_ = env.step(action)
+    with pytest.raises(ValueError, match="move_from"):
+        RateGovernedMPCPolicy(None, 2.0, RobotParams(), 0.01, move_from="plan")
+    with pytest.raises(ValueError, match="layout"):
+        RateGovernedMPCPolicy(None, 2.0, RobotParams(), 0.01, move_from="velocity")

@@ -90,7 +90,10 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
     bounds widen by 6 standard deviations.) With ``command_history = K > 0`` (off by default) ``2 K`` entries
     follow, ``env.observation_layout.commands``: the last ``K`` commands given, oldest first, each as its
     normalized action ``(s1, s2)`` in ``[-1, 1]`` (after clipping, or of the projected command in
-    ``action_mode="velocity"``; the command given, before any ``action_delay``), zero at reset.
+    ``action_mode="velocity"``; the command given, before any ``action_delay``), zero at reset. With
+    ``observe_torque_limit=True`` (off by default) one entry ends it, ``env.observation_layout.inverse_torque_limit``:
+    ``1 / tau_max`` [1/(N m)] of the smaller wheel's ``torque_limit``, 0 without a limit, in ``[0, max(1, 1 /
+    tau_max)]``: the motors' data sheet, which the policy may know as a model-based one does.
 
     >>> import gymnasium as gym, wmr_gym
     >>> env = gym.make("WMRTrack-v0", scenario="circle")
@@ -138,6 +141,7 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
     | ``max_tracking_error`` | 10 | termination bound on ``||xi_e||`` [m] |
     | ``action_mode`` | ``"normalized"`` | ``normalized`` or ``velocity`` |
     | ``command_history`` | 0 | the last ``K`` commands given appended to the observation (see Observation Space); 0: off, the paper's observation |
+    | ``observe_torque_limit`` | False | the inverse wheel torque limit appended to the observation (see Observation Space); False: the paper's observation |
     | ``render_mode`` | None | ``human`` or ``rgb_array`` (``human`` without a display warns and draws nothing) |
 
     Robustness conditions, each off by default (and then the paper's plant, bit for bit). ``robot`` stays the
@@ -386,9 +390,11 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
             nx, ny, nth, nv, nw = self._observation_noise[self._step % NOISE_BLOCK].tolist()
             error = SCALAR_RULES.tracking_error(s.x + nx, s.y + ny, s.theta + nth, x_r, y_r, th_r)
             obs[:8] = observation_head(error, s.v + nv, s.w + nw, v_r, w_r, SCALAR_RULES)
-        if len(self._history):
-            obs[self.observation_layout.preview] = self._preview[self._step]
-            obs[self.observation_layout.commands] = self._history.ravel()
+        layout = self.observation_layout
+        if len(self._history) or layout.torque_limit_entries:
+            obs[layout.preview] = self._preview[self._step]
+            obs[layout.commands] = self._history.ravel()
+            obs[layout.inverse_torque_limit] = self.settings.inverse_torque_limit
         else:
             obs[8:] = self._preview[self._step]
         return obs

@@ -146,8 +146,9 @@ class EnvConfig:
     servo_noise: float | Sequence[float] = 0.0
     action_delay: int = 0
     torque_limit: float | Sequence[float] | None = None
-    # An observation option, off by default (and then the paper's observation, bit for bit).
+    # Observation options, off by default (and then the paper's observation, bit for bit).
     command_history: int = 0
+    observe_torque_limit: bool = False
 
 
 CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(EnvConfig))
@@ -262,8 +263,17 @@ class EnvSettings:
             error, speed, turn = error + math.hypot(sx, sy), speed + sv, turn + sw
         head = [error, error, 1.0, 1.0, speed, turn, a, b]
         layout = self.observation_layout
-        # The past commands are normalized actions, in [-1, 1] each.
-        return np.array(head + [a, b] * layout.preview_steps + [1.0, 1.0] * layout.command_history, dtype=np.float32)
+        # The past commands are normalized actions, in [-1, 1] each; the inverse torque limit is at most 1 / (1 N m)
+        # unless the limit is below 1 N m.
+        tail = [max(1.0, self.inverse_torque_limit)] * layout.torque_limit_entries
+        return np.array(
+            head + [a, b] * layout.preview_steps + [1.0, 1.0] * layout.command_history + tail, dtype=np.float32
+        )
+
+    @property
+    def inverse_torque_limit(self) -> float:
+        """``1 / tau_max`` [1/(N m)] of the smaller wheel's torque limit, 0 without one (``observe_torque_limit``)."""
+        return 0.0 if self.torque_limit is None else 1.0 / min(self.torque_limit)
 
     def observation_space(self) -> spaces.Box:
         """The observation space of one robot."""
@@ -394,6 +404,8 @@ def make_settings(render_modes: Sequence[str], config: EnvConfig | None = None, 
     )
     delay = check_whole("action_delay", c.action_delay, low=0, high=MAX_ACTION_DELAY)
     history = check_whole("command_history", c.command_history, low=0, high=MAX_COMMAND_HISTORY)
+    if not isinstance(c.observe_torque_limit, (bool, np.bool_)):
+        raise ValueError(f"observe_torque_limit must be True or False, got {c.observe_torque_limit!r}")
     torque_limit = None
     if c.torque_limit is not None:
         limits = check_vector(
@@ -430,7 +442,7 @@ def make_settings(render_modes: Sequence[str], config: EnvConfig | None = None, 
         max_tracking_error=max_error,
         action_mode=action_mode,
         render_mode=render_mode,
-        observation_layout=ObservationLayout(preview_steps, preview_dt, history),
+        observation_layout=ObservationLayout(preview_steps, preview_dt, history, int(bool(c.observe_torque_limit))),
         plant_robot=plant_robot,
         robot_randomization=spreads,
         observation_noise=observation_noise if np.any(observation_noise > 0) else None,

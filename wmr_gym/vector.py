@@ -543,9 +543,11 @@ class WMRTrackVectorEnv(VectorEnv):
             obs[:, :8] = np.array(head).T  # half the time of np.stack(axis=1) into the strided columns
         rows = self._slot * (self.max_steps + 1)
         rows += self._step
-        if self._history.shape[1]:
-            obs[:, self.observation_layout.preview] = np.take(self._preview, rows, axis=0)
-            obs[:, self.observation_layout.commands] = self._history.reshape(n, -1)
+        layout = self.observation_layout
+        if self._history.shape[1] or layout.torque_limit_entries:
+            obs[:, layout.preview] = np.take(self._preview, rows, axis=0)
+            obs[:, layout.commands] = self._history.reshape(n, -1)
+            obs[:, layout.inverse_torque_limit] = self.settings.inverse_torque_limit
         else:
             np.take(self._preview, rows, axis=0, out=obs[:, 8:])
         if terminated is not None and terminated.any():
