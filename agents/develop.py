@@ -5,12 +5,14 @@ random seeds 20000 on) nor the robustness suite (20000-20002) runs.
 
 ``python -m agents.develop runs/distill/dagger-mpc-v3/seed0 agents/models/dagger-mpc/seed0 --scenario
 double_lane_change --scenario parallel_parking`` prints, per policy and scenario, the mean cost ratio to
-ADRC+MPC on the same episodes and the largest sum of squared errors per component over the seeds.
+ADRC+MPC on the same episodes and the largest sum of squared errors per component over the seeds; ``--set
+torque_limit=2`` runs every episode under a robustness condition (JSON values).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 from collections import defaultdict
 from typing import Any, Sequence
 
@@ -25,14 +27,17 @@ DEVELOPMENT_SEEDS = (700, 701, 702)
 
 
 def develop_rows(
-    sources: Sequence[str], scenarios: Sequence[str], seeds: Sequence[int] = DEVELOPMENT_SEEDS
+    sources: Sequence[str],
+    scenarios: Sequence[str],
+    seeds: Sequence[int] = DEVELOPMENT_SEEDS,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
     """Per policy (ADRC+MPC first) and scenario: the mean cost ratio to ADRC+MPC and the largest SSE per error
-    component over the seeds."""
+    component over the seeds, every episode with ``env_kwargs`` (a robustness condition)."""
     specs = [s for s in expand_policies(list(sources)) if s.name != "feedforward"]
     cost: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
     for scenario in scenarios:
-        item = SuiteItem(scenario, scenario, "random", tuple(seeds))
+        item = SuiteItem(scenario, scenario, "random", tuple(seeds), dict(env_kwargs or {}))
         for spec in specs:
             cost[(spec.name, scenario)] = evaluate(spec, item)[0]
     out = []
@@ -63,10 +68,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="a paper scenario's reference (repeatable; default: every one)",
     )
     parser.add_argument("--seeds", type=int, nargs="+", default=list(DEVELOPMENT_SEEDS), help="development seeds")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="an env keyword for every episode (JSON value)"
+    )
     args = parser.parse_args(argv)
+    env_kwargs: dict[str, Any] = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        try:
+            env_kwargs[key] = json.loads(value)
+        except json.JSONDecodeError:
+            sep = ""
+        if not sep:
+            parser.error(f"--set {item!r}: expected KEY=VALUE with a JSON value, e.g. torque_limit=2.0")
     if any(20_000 <= s for s in args.seeds):
         parser.error(f"--seeds {args.seeds}: seeds from 20000 on are the benchmark's held-out ones")
-    rows = develop_rows(args.policies, args.scenario or sorted(PAPER_SCENARIOS), args.seeds)
+    try:
+        rows = develop_rows(args.policies, args.scenario or sorted(PAPER_SCENARIOS), args.seeds, env_kwargs)
+    except ValueError as exc:
+        parser.error(str(exc))
     print("| policy | scenario | mean cost ratio | worst | max SSE x_e | max SSE y_e | max SSE theta_e | terminated |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
