@@ -6,7 +6,8 @@ A policy *recovers half* of a condition at a level when its summed cost over the
 off, on the same episodes. A learned family counts with its mean over seeds (its worst seed beside it); it must
 also stay within :data:`NOMINAL_GOAL` of ADRC+MPC's cost on the RL benchmark's held-out random references (IQM
 cost ratio over seeds x episodes, from ``benchmark-episodes.csv``). The goal beyond: below every model-based
-reference under that level (the baselines in the suite's files other than ADRC+MPC and the feed-forward).
+reference under that level (the baselines, :data:`baselines.policies.BASELINES`, in the suite's files other than
+ADRC+MPC and the feed-forward); every other policy is a learned one.
 
 ``python -m agents.recovery docs/figures/robustness-adrc-mpc-aware docs/figures/robustness-dagger-mpc-aware
 --out docs/tables/recovery.md`` reads each folder's ``robustness-episodes.csv``; the Robustness page includes the
@@ -24,6 +25,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from agents.report import BASELINE, MODELS_DIR, cost_ratio_intervals, read_csv
+from baselines.policies import BASELINES
 
 #: The severe levels the goal is set at: (condition, level index) of :func:`agents.robustness.make_conditions`.
 SEVERE_LEVELS = (("pose_noise", 3), ("torque_limit", 3), ("delay", 3), ("realistic", 1))
@@ -108,7 +110,7 @@ def recovery_rows(
                 sums.append(sum(episodes.values()))
             if sums:
                 per_family[family] = sums
-        references = {f: s[0] for f, s in per_family.items() if len(families[f]) == 1 and "/" not in families[f][0]}
+        references = {f: s[0] for f, s in per_family.items() if f in BASELINES}
         best_reference = min(references.values(), default=math.nan)
         for family, sums in per_family.items():
             cost = float(np.mean(sums))
