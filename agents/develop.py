@@ -33,7 +33,13 @@ def develop_rows(
     env_kwargs: dict[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
     """Per policy (ADRC+MPC first) and scenario: the mean cost ratio to ADRC+MPC and the largest SSE per error
-    component over the seeds, every episode with ``env_kwargs`` (a robustness condition)."""
+    component over the seeds.
+
+    :param sources: baselines by name, or saved agents' run or family directories (ADRC+MPC is added).
+    :param scenarios: paper scenarios whose references run (under the random disturbance).
+    :param seeds: the episodes' reset seeds.
+    :param env_kwargs: env keywords for every episode (a robustness condition).
+    """
     specs = [s for s in expand_policies(list(sources)) if s.name != "feedforward"]
     cost: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
     for scenario in scenarios:
@@ -81,11 +87,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             sep = ""
         if not sep:
             parser.error(f"--set {item!r}: expected KEY=VALUE with a JSON value, e.g. torque_limit=2.0")
-    if any(20_000 <= s for s in args.seeds):
-        parser.error(f"--seeds {args.seeds}: seeds from 20000 on are the benchmark's held-out ones")
+    for s in args.seeds:
+        if s >= 10_000:
+            parser.error(
+                f"--seeds {s}: seeds from 10000 on are the training's evaluation (10000-19999), the benchmark's "
+                "held-out episodes (20000 on) or the distillation's robots (100000 on); pick development seeds below "
+                "10000 (and not below 100, the training's)"
+            )
     try:
         rows = develop_rows(args.policies, args.scenario or sorted(PAPER_SCENARIOS), args.seeds, env_kwargs)
-    except ValueError as exc:
+    except (TypeError, ValueError) as exc:  # gym.make names an unknown keyword in a TypeError
         parser.error(str(exc))
     print("| policy | scenario | mean cost ratio | worst | max SSE x_e | max SSE y_e | max SSE theta_e | terminated |")
     print("|---|---|---|---|---|---|---|---|")

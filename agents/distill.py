@@ -70,8 +70,8 @@ from wmr_gym.validation import check_choice, check_nonnegative, check_positive, 
 COLLECTION_SEED = 100_000
 LOSS_WEIGHTS = ("uniform", "error")
 #: Observation fields (:class:`wmr_gym.observation.ObservationLayout`'s) a student can be kept from seeing while its
-#: env, and so its teacher, still has them (``[distill] hidden_inputs``).
-HIDEABLE_INPUTS = ("commands",)
+#: env, and so its teacher, still has them (``[distill] hidden_inputs``), each with the env option that adds it.
+HIDEABLE_INPUTS = {"commands": "command_history > 0", "inverse_torque_limit": "observe_torque_limit = true"}
 
 
 @dataclass
@@ -169,7 +169,7 @@ class DistillConfig:
                 f"{self.hidden_inputs!r}"
             )
         self.hidden_inputs = [
-            check_choice(f"[distill] hidden_inputs[{i}]", name, HIDEABLE_INPUTS)
+            check_choice(f"[distill] hidden_inputs[{i}]", name, list(HIDEABLE_INPUTS))
             for i, name in enumerate(self.hidden_inputs)
         ]
         self.max_labels = check_whole("[distill] max_labels", self.max_labels, low=1)
@@ -548,6 +548,8 @@ def loss_weights(obs: np.ndarray, kind: str, scale: float) -> np.ndarray:
 def hidden_columns(layout: Any, names: Sequence[str]) -> np.ndarray:
     """The observation's entries of the fields ``names`` (``[distill] hidden_inputs``).
 
+    :param layout: the env's :class:`wmr_gym.observation.ObservationLayout`.
+    :param names: keys of :data:`HIDEABLE_INPUTS`.
     :raises ValueError: a field the observation does not have (``commands`` with ``command_history = 0``).
     """
     columns: list[int] = []
@@ -556,14 +558,18 @@ def hidden_columns(layout: Any, names: Sequence[str]) -> np.ndarray:
         if part.stop <= part.start:
             raise ValueError(
                 f"[distill] hidden_inputs names {name!r}, which this observation does not have: set [env] "
-                f"command_history > 0 (the teacher reads the commands; the student is kept from them)"
+                f"{HIDEABLE_INPUTS[name]} (the teacher reads the field; the student is kept from it)"
             )
         columns += range(part.start, part.stop)
     return np.array(columns, dtype=np.int64)
 
 
 def hide_inputs(policy: Any, columns: np.ndarray) -> None:
-    """Zero the actor's first-layer weights on the input ``columns``: its action no longer depends on them."""
+    """Zero the actor's first-layer weights on the input ``columns``: its action no longer depends on them.
+
+    :param policy: an SB3 ``ActorCriticPolicy``.
+    :param columns: input entries (:func:`hidden_columns`).
+    """
     if len(columns) == 0:
         return
     first = next(m for m in [*policy.mlp_extractor.policy_net, policy.action_net] if isinstance(m, torch.nn.Linear))
@@ -589,6 +595,7 @@ def fit(
     cosine-annealed to a tenth of ``learning_rate``); the input columns ``hidden`` stay unseen (:func:`hide_inputs`
     after every step).
 
+    :param hidden: input columns the actor is kept from (:func:`hide_inputs`); None: none.
     :return: the last epoch's mean loss and the number of minibatch updates made.
     """
     from tqdm import tqdm

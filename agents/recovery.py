@@ -9,9 +9,9 @@ cost ratio over seeds x episodes, from ``benchmark-episodes.csv``). The goal bey
 reference under that level (the baselines, :data:`baselines.policies.BASELINES`, in the suite's files other than
 ADRC+MPC and the feed-forward); every other policy is a learned one.
 
-``python -m agents.recovery docs/figures/robustness-adrc-mpc-aware docs/figures/robustness-dagger-mpc-aware
---out docs/tables/recovery.md`` reads each folder's ``robustness-episodes.csv``; the Robustness page includes the
-table.
+``python -m agents.recovery docs/figures/robustness-adrc-mpc-aware docs/figures/robustness-adrc-mpc-delay
+docs/figures/robustness-dagger-mpc --out docs/tables/recovery.md`` reads each folder's
+``robustness-episodes.csv``; the Robustness page includes the table.
 """
 
 from __future__ import annotations
@@ -53,6 +53,8 @@ def read_suites(folders: Sequence[str | Path]) -> list[dict[str, Any]]:
     """Every episode row of the suites' ``robustness-episodes.csv`` files, ADRC+MPC's and the feed-forward's kept
     once (each suite runs them on the same episodes).
 
+    :param folders: directories written by ``python -m agents.robustness``.
+
     :raises FileNotFoundError: a folder without the file, naming it.
     """
     rows: list[dict[str, Any]] = []
@@ -69,9 +71,17 @@ def read_suites(folders: Sequence[str | Path]) -> list[dict[str, Any]]:
 
 
 def nominal_ratios(benchmark_episodes: str | Path | None) -> dict[str, tuple[float, float, float]]:
-    """Per family, the held-out random references' IQM cost ratio [95 % CI] of a ``wmr-benchmark`` run."""
-    if benchmark_episodes is None or not Path(benchmark_episodes).is_file():
+    """Per family, the held-out random references' IQM cost ratio [95 % CI] of a ``wmr-benchmark`` run.
+
+    :param benchmark_episodes: its episodes file (``benchmark-episodes.csv`` or ``episodes.csv``); None: none.
+    :raises FileNotFoundError: a file that does not exist, naming it.
+    """
+    if benchmark_episodes is None:
         return {}
+    if not Path(benchmark_episodes).is_file():
+        raise FileNotFoundError(
+            f"{str(benchmark_episodes)!r} not found: pass --benchmark a wmr-benchmark episodes file, or --no-benchmark"
+        )
     episodes = read_csv(benchmark_episodes)
     held_out = {str(e["scenario"]) for e in episodes} - PAPER_SCENARIOS
     return cost_ratio_intervals(episodes, held_out)
@@ -82,6 +92,8 @@ def recovery_rows(
 ) -> list[dict[str, Any]]:
     """One row per severe level and policy family: its summed cost, the share it recovers, the goals.
 
+    :param rows: the suites' episode rows (:func:`read_suites`).
+    :param nominal: per learned family, its held-out nominal IQM cost ratio [CI] (:func:`nominal_ratios`).
     :raises ValueError: a policy that ran other episodes than ADRC+MPC at a level.
     """
     costs = _summed_costs(rows)
@@ -120,6 +132,7 @@ def recovery_rows(
                 {
                     "condition": condition,
                     "level": level_name,
+                    "episodes": len(on_episodes),
                     "family": family,
                     "learned": learned,
                     "seeds": len(sums),
@@ -140,7 +153,8 @@ def recovery_rows(
 def recovery_markdown(rows: Sequence[dict[str, Any]]) -> str:
     """The table of :func:`recovery_rows`: costs are sums over the level's episodes."""
     lines = [
-        "Summed cost over the suite's 7 episodes at each severe level. Half line: ADRC+MPC's cost there minus half "
+        "Summed cost over the suite's episodes at each severe level (their number in the level's column). Half line: "
+        "ADRC+MPC's cost there minus half "
         "of what the condition costs it (its cost there less its cost with the condition off). A learned family's "
         "cost is its mean over seeds; nominal: its held-out random IQM cost ratio in the RL benchmark (goal "
         f"<= {NOMINAL_GOAL}); beyond: below every model-based reference at that level.",
@@ -160,6 +174,7 @@ def recovery_markdown(rows: Sequence[dict[str, Any]]) -> str:
             nominal = f"{r['nominal']:.4f} ({'yes' if nominal_ok else 'no'})" if math.isfinite(r["nominal"]) else "n/a"
             beyond = "yes" if r["beyond"] else "no"
         where = r["condition"] if r["level"] == r["condition"] else f"{r['condition']} {r['level']}"
+        where += f" ({r['episodes']} episodes)"
         lines.append(
             f"| {where} | `{r['family']}` | {r['seeds']} | {cost} | "
             f"{r['adrc_mpc_off']:.3f} -> {r['adrc_mpc_on']:.3f} | {r['half_line']:.3f} | {recovered} | {half} | "
@@ -176,10 +191,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=str(MODELS_DIR / "benchmark-episodes.csv"),
         help="a wmr-benchmark episodes file, for the learned families' nominal cost ratio",
     )
+    parser.add_argument("--no-benchmark", action="store_true", help="leave the nominal cost ratio out")
     parser.add_argument("--out", help="write the table here (default: print it)")
     args = parser.parse_args(argv)
     try:
-        table = recovery_markdown(recovery_rows(read_suites(args.folders), nominal_ratios(args.benchmark)))
+        table = recovery_markdown(
+            recovery_rows(read_suites(args.folders), nominal_ratios(None if args.no_benchmark else args.benchmark))
+        )
     except (FileNotFoundError, ValueError) as exc:
         parser.error(str(exc))
     if args.out:

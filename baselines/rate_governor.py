@@ -16,9 +16,9 @@ the rest of the torque left to the ESO's rejection of the disturbance. The torqu
 command. Where the observation carries the commands given (the env's ``command_history``), the last one is read
 from it, so the limit holds against the command the robot was given even where another controller drove (a DAgger
 student). With ``move_from="velocity"`` the command moves from the measured velocity ``(v, w)`` instead: a function
-of the observation alone, which a student without the command history can learn (its headroom of 1 was the
-cheapest of 0.5, 1 and 2 at 2 N m on the development references below). Without a torque limit it is the plain
-MPC, action for action.
+of the observation alone, with no memory of past commands, which a student without the command history can learn
+(its headroom of 1 was the cheapest of 0.5, 1 and 2 at 2 N m on the development references below). Without a
+torque limit it is the plain MPC, action for action.
 """
 
 from __future__ import annotations
@@ -35,8 +35,9 @@ from wmr_gym.observation import ObservationLayout
 #: disturbance's rejection. Of 0.3, 0.5, 1 and 2, the cheapest at 2 N m on development references (random seeds
 #: 700-702, never the benchmark's or the robustness suite's).
 HEADROOM = 0.5
-#: What the command moves from: the last command given, or the measured velocity.
-MOVE_FROM = ("command", "velocity")
+#: What the command moves from: the last command given, or the measured velocity; each with its default headroom
+#: (moving from the velocity, 1 was the cheapest of 0.5, 1 and 2 on the same development references).
+MOVE_FROM = {"command": HEADROOM, "velocity": 1.0}
 
 
 def command_rate_limits(torque_limit: float, robot: RobotParams, control_dt: float, headroom: float) -> np.ndarray:
@@ -66,7 +67,8 @@ class RateGovernedMPCPolicy:
     :param torque_limit: the wheels' torque limit [N m], or None (no governor: the plain MPC).
     :param robot: the nominal robot.
     :param control_dt: the control period ``h`` [s].
-    :param headroom: :data:`HEADROOM`.
+    :param headroom: the share of the torque's acceleration a step may ask for; None: :data:`MOVE_FROM`'s for
+        ``move_from``.
     :param layout: the env's observation layout, to read the last command from (None: the policy's own memory).
     :param move_from: ``command`` or ``velocity`` (:data:`MOVE_FROM`; ``velocity`` needs ``layout``).
     """
@@ -77,7 +79,7 @@ class RateGovernedMPCPolicy:
         torque_limit: float | None,
         robot: RobotParams,
         control_dt: float,
-        headroom: float = HEADROOM,
+        headroom: float | None = None,
         layout: ObservationLayout | None = None,
         move_from: str = "command",
     ) -> None:
@@ -85,10 +87,11 @@ class RateGovernedMPCPolicy:
             _is_number(torque_limit) and np.isfinite(torque_limit) and torque_limit > 0
         ):
             raise ValueError(f"torque_limit must be None or a finite number > 0 [N m], got {torque_limit!r}")
-        if not (_is_number(headroom) and np.isfinite(headroom) and 0 < headroom <= 10):
-            raise ValueError(f"headroom must be a number in (0, 10], got {headroom!r}")
         if move_from not in MOVE_FROM:
             raise ValueError(f"move_from={move_from!r} is not known; valid choices: {list(MOVE_FROM)}")
+        headroom = MOVE_FROM[move_from] if headroom is None else headroom
+        if not (_is_number(headroom) and np.isfinite(headroom) and 0 < headroom <= 10):
+            raise ValueError(f"headroom must be a number in (0, 10], got {headroom!r}")
         if move_from == "velocity" and layout is None:
             raise ValueError("move_from='velocity' reads the measured velocity from the observation: pass its layout")
         self.mpc, self.robot, self.control_dt, self.layout = mpc, robot, float(control_dt), layout
@@ -101,10 +104,15 @@ class RateGovernedMPCPolicy:
 
     @classmethod
     def from_env(
-        cls, env: Any, headroom: float = HEADROOM, move_from: str = "command", **mpc_kwargs: Any
+        cls, env: Any, headroom: float | None = None, move_from: str = "command", **mpc_kwargs: Any
     ) -> RateGovernedMPCPolicy:
         """Build for a ``WMRTrack-v0`` env (single or native vector): the MPC of :meth:`ADRCMPCPolicy.from_env`
-        (``mpc_kwargs`` its settings) and the env's ``torque_limit``."""
+        (``mpc_kwargs`` its settings) and the env's ``torque_limit``.
+
+        :param env: the env.
+        :param headroom: see the class; None: the default of ``move_from``.
+        :param move_from: ``command`` or ``velocity`` (:data:`MOVE_FROM`).
+        """
         from baselines.mpc import ADRCMPCPolicy
 
         base = check_normalized_actions(env, "RateGovernedMPCPolicy")

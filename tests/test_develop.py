@@ -19,12 +19,15 @@ def test_the_benchmarks_held_out_seeds_are_refused(capsys: pytest.CaptureFixture
     with pytest.raises(SystemExit):
         main(["terminal", "--seeds", "20000"])
     assert "held-out" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["terminal", "--seeds", "10003"])
+    assert "training's evaluation" in capsys.readouterr().err
 
 
 def test_a_condition_applies_to_every_episode_and_a_bad_one_is_named(capsys: pytest.CaptureFixture) -> None:
     limited = develop_rows(["adrc-mpc-governor"], ["regulation"], seeds=(700,), env_kwargs={"torque_limit": 2.0})
     assert {r["policy"]: r["cost_ratio"] for r in limited}["adrc-mpc-governor"] < 1.0  # the governor helps there
-    for bad, match in (("torque_limit", "KEY=VALUE"), ("torque_limit=-1", "torque_limit")):
+    for bad, match in (("torque_limit", "KEY=VALUE"), ("torque_limit=-1", "torque_limit"), ("torqe_limit=2", "torqe")):
         with pytest.raises(SystemExit):
             main(["terminal", "--scenario", "regulation", "--set", bad])
         assert match in capsys.readouterr().err

@@ -50,7 +50,9 @@ def test_half_recovery_is_measured_against_adrc_mpc_on_the_same_episodes(tmp_pat
     assert student["half_line"] == pytest.approx(4.0) and student["cost"] == pytest.approx(4.1)
     assert student["worst_seed"] == pytest.approx(4.4) and student["recovered"] == pytest.approx(0.475)
     assert not student["half"] and student["beyond"] is False
-    assert "| torque_limit 2 N m | `student` | 2 | 4.100 (4.400) |" in recovery_markdown(list(rows.values()))
+    assert "| torque_limit 2 N m (2 episodes) | `student` | 2 | 4.100 (4.400) |" in recovery_markdown(
+        list(rows.values())
+    )
 
 
 def test_a_family_on_other_episodes_or_a_missing_file_is_an_error(
@@ -59,8 +61,11 @@ def test_a_family_on_other_episodes_or_a_missing_file_is_an_error(
     base = {("adrc-mpc", 0): {"circle": 1.0}, ("adrc-mpc", 3): {"circle": 3.0}}
     odd = write_suite(tmp_path / "odd", {**base, ("student/seed0", 3): {"regulation": 1.0}})
     with pytest.raises(SystemExit):
-        main([str(odd), "--benchmark", str(tmp_path / "none.csv")])
+        main([str(odd), "--no-benchmark"])
     assert "ran other episodes" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([str(odd), "--benchmark", str(tmp_path / "none.csv")])
+    assert "none.csv" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main([str(tmp_path / "absent")])
     assert "robustness-episodes.csv" in capsys.readouterr().err

@@ -453,7 +453,7 @@ ROBUSTNESS_OPTIONS = {
     "action_delay": dict(action_delay=3),
     "torque_limit": dict(torque_limit=(4.0, 5.0)),
     "command_history": dict(command_history=4),  # an observation option, beside the conditions
-    "observe_torque_limit": dict(observe_torque_limit=True),
+    "observe_torque_limit": dict(observe_torque_limit=True, torque_limit=2.5),
 }
 EVERY_OPTION = {k: v for option in ROBUSTNESS_OPTIONS.values() for k, v in option.items() if k != "plant_robot"}
 

@@ -29,6 +29,10 @@ class ObservationLayout:
     command_history: int = 0
     torque_limit_entries: int = 0
 
+    def __post_init__(self) -> None:
+        if self.torque_limit_entries not in (0, 1):
+            raise ValueError(f"torque_limit_entries must be 0 or 1, got {self.torque_limit_entries!r}")
+
     tracking_error = slice(0, 2)  # x_e, y_e [m], robot frame (2)
     heading_error = slice(2, 4)  # sin theta_e, cos theta_e (3)
     velocity = slice(4, 6)  # measured v [m/s], w [rad/s]

@@ -263,8 +263,8 @@ class EnvSettings:
             error, speed, turn = error + math.hypot(sx, sy), speed + sv, turn + sw
         head = [error, error, 1.0, 1.0, speed, turn, a, b]
         layout = self.observation_layout
-        # The past commands are normalized actions, in [-1, 1] each; the inverse torque limit is at most 1 / (1 N m)
-        # unless the limit is below 1 N m.
+        # The past commands are normalized actions, in [-1, 1] each. The inverse torque limit's bound is 1 for every
+        # limit of 1 N m or more, so agents trained under different limits share one observation space.
         tail = [max(1.0, self.inverse_torque_limit)] * layout.torque_limit_entries
         return np.array(
             head + [a, b] * layout.preview_steps + [1.0, 1.0] * layout.command_history + tail, dtype=np.float32
