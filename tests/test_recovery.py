@@ -74,7 +74,8 @@ def test_a_family_on_other_episodes_or_a_missing_file_is_an_error(
 def test_the_published_table_is_what_its_command_writes(tmp_path: Path) -> None:
     root = Path(__file__).resolve().parents[1]
     folders = [
-        root / "docs" / "figures" / f"robustness-{name}" for name in ("adrc-mpc-aware", "adrc-mpc-delay", "dagger-mpc")
+        root / "docs" / "figures" / f"robustness-{name}"
+        for name in ("adrc-mpc-aware", "adrc-mpc-delay", "dagger-mpc", "ppo-residual-aware")
     ]
     out = tmp_path / "recovery.md"
     main([*map(str, folders), "--out", str(out)])
