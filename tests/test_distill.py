@@ -619,3 +619,22 @@ def test_hidden_inputs_are_checked_against_the_fields_and_the_observation() -> N
         DistillConfig.from_table({"hidden_inputs": "commands"}, "dagger")
     with pytest.raises(ValueError, match="command_history > 0"):
         hidden_columns(ObservationLayout(preview_steps=2, preview_dt=0.1), ["commands"])
+
+
+def test_a_distillation_run_keeps_its_hidden_inputs_unseen_in_the_saved_agent(tmp_path: Path) -> None:
+    text = tiny_config(tmp_path).read_text()
+    text = text.replace("[distill]\n", '[distill]\nhidden_inputs = ["commands"]\n', 1)
+    text = text.replace("[env]\n", "[env]\ncommand_history = 1\n", 1)
+    config = tmp_path / "hidden.toml"
+    config.write_text(text)
+    out = tmp_path / "run"
+    result = train_cli(
+        "--algo", "dagger", "--config", str(config), "--out", str(out), "--no-final-eval", "--no-progress"
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    agent = load_agent(out)
+    first = agent.model.policy.mlp_extractor.policy_net[0].weight.detach().numpy()
+    from wmr_gym.observation import ObservationLayout
+
+    columns = ObservationLayout(preview_steps=30, preview_dt=0.1, command_history=1).commands
+    assert first.shape[1] == 70 + 2 and not first[:, columns].any() and first[:, : columns.start].any()
