@@ -186,7 +186,12 @@ def test_terminated_beyond_the_error_bound_with_a_penalty_for_the_time_left():
         ({"control_dt": -0.01}, "control_dt must be a finite positive number"),
         ({"inner_dt": float("nan")}, "inner_dt must be a finite positive number"),
         ({"preview_dt": 0.015}, "control_dt=0.01 must divide preview_dt=0.015"),
-        ({"preview_dt": 0.001}, "preview_dt=0.001 must be at least control_dt"),
+        ({"preview_dt": 0.001}, "control_dt=0.01 > preview_dt=0.001: preview_dt must be at least control_dt"),
+        ({"control_dt": 1}, "control_dt=1 > preview_dt=0.1"),
+        (
+            {"control_dt": 2, "preview_dt": 2},
+            "control_dt=2 with inner_dt=0.001 would need 2000 inner steps per control",
+        ),
         ({"preview_steps": 0}, "preview_steps must be a whole number >= 1"),
         ({"preview_steps": 2.5}, "preview_steps must be a whole number >= 1"),
         ({"duration": 0}, "duration must be a finite positive number"),

@@ -318,17 +318,24 @@ def make_settings(render_modes: Sequence[str], config: EnvConfig | None = None, 
     control_dt = check_positive("control_dt", c.control_dt, high=MAX_CONTROL_DT, unit="s")
     inner_dt = check_positive("inner_dt", c.inner_dt, unit="s")
     substeps = whole_ratio("inner_dt", inner_dt, "control_dt", control_dt)
-    check_ceiling(
-        "inner_dt",
-        substeps,
-        MAX_SUBSTEPS,
-        "inner steps per control step",
-        f"about {4e-6 * substeps:.3g} s of servo integration per step of one robot",
-    )
+    if substeps > MAX_SUBSTEPS:
+        # Either argument may be the one set: the message leads with inner_dt where it is not the default, else
+        # with control_dt, and names the other beside it.
+        pair = [f"inner_dt={inner_dt:g}", f"control_dt={control_dt:g}"]
+        if c.inner_dt == EnvConfig.inner_dt:
+            pair.reverse()
+        raise ValueError(
+            f"{pair[0]} with {pair[1]} would need {substeps:.4g} inner steps per control step, above the limit of "
+            f"{MAX_SUBSTEPS:,} (about {4e-6 * substeps:.3g} s of servo integration per step of one robot); choose a "
+            "larger inner_dt or a smaller control_dt"
+        )
     preview_steps = check_whole("preview_steps", c.preview_steps, low=1, high=MAX_PREVIEW_STEPS)
     preview_dt = check_positive("preview_dt", c.preview_dt, unit="s")
     if preview_dt < control_dt * (1 - 2e-7):
-        raise ValueError(f"preview_dt={preview_dt:g} must be at least control_dt={control_dt:g}")
+        raise ValueError(
+            f"control_dt={control_dt:g} > preview_dt={preview_dt:g}: preview_dt must be at least control_dt (the "
+            "preview's points are whole control steps apart)"
+        )
     preview_stride = whole_ratio("control_dt", control_dt, "preview_dt", preview_dt)
     duration = check_positive("duration", c.duration, unit="s") if c.duration is not None else scenario.duration
     ratio = duration / control_dt
