@@ -58,6 +58,7 @@ from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from agents.algos import actor_parameters, make_model, mean_action
+from agents.anchor import AnchoredFeedback, anchored_policy_kwargs, reference_entries
 from agents.config import check_bool, json_default
 from agents.envs import ConcatVecEnv, make_native_env
 from agents.residual import combine_actions
@@ -105,6 +106,9 @@ class DistillConfig:
         actor's first-layer weights on them are zero and stay zero, so its action does not depend on them while
         the teacher, reading the same observation, does. ``["commands"]`` with ``[env] command_history`` teaches a
         student that sees no past command from a teacher that needs them, so it cannot learn to copy the last one.
+    :param anchored: the student's residual is ``f(o) - f(o on the reference)`` (:mod:`agents.anchor`): zero on the
+        reference by construction, as the MPC's feedback is, so no fitting error moves the student's equilibrium off
+        it. Residual mode only; the saved actor is twice ``[policy_kwargs]``'s widths (the two branches).
     :param max_labels: refuse a config that would label more states than this.
     :param save_data: write each round's rollouts to ``data/round<k>.npz``.
     """
@@ -130,6 +134,7 @@ class DistillConfig:
     loss_weight_scale: float = 0.2
     eval_episodes: int = 12
     hidden_inputs: list[str] = field(default_factory=list)
+    anchored: bool = False
     max_labels: int = 1_000_000
     save_data: bool = True
 
@@ -172,6 +177,7 @@ class DistillConfig:
             check_choice(f"[distill] hidden_inputs[{i}]", name, list(HIDEABLE_INPUTS))
             for i, name in enumerate(self.hidden_inputs)
         ]
+        self.anchored = check_bool("[distill] anchored", self.anchored)
         self.max_labels = check_whole("[distill] max_labels", self.max_labels, low=1)
         self.save_data = check_bool("[distill] save_data", self.save_data)
         if self.labels > self.max_labels:
@@ -567,12 +573,17 @@ def hidden_columns(layout: Any, names: Sequence[str]) -> np.ndarray:
 def hide_inputs(policy: Any, columns: np.ndarray) -> None:
     """Zero the actor's first-layer weights on the input ``columns``: its action no longer depends on them.
 
-    :param policy: an SB3 ``ActorCriticPolicy``.
+    :param policy: an SB3 ``ActorCriticPolicy`` or an anchored student's :class:`agents.anchor.AnchoredFeedback`.
     :param columns: input entries (:func:`hidden_columns`).
     """
     if len(columns) == 0:
         return
-    first = next(m for m in [*policy.mlp_extractor.policy_net, policy.action_net] if isinstance(m, torch.nn.Linear))
+    if isinstance(policy, AnchoredFeedback):
+        first = policy.first_layer
+    else:
+        first = next(
+            m for m in [*policy.mlp_extractor.policy_net, policy.action_net] if isinstance(m, torch.nn.Linear)
+        )
     with torch.no_grad():
         first.weight[:, torch.as_tensor(columns)] = 0.0
 
@@ -590,17 +601,21 @@ def fit(
     step0: int = 0,
     progress: bool = True,
     hidden: np.ndarray | None = None,
+    anchor: AnchoredFeedback | None = None,
 ) -> tuple[float, int]:
     """Fit the policy's mean action to ``targets`` on normalized ``inputs`` (weighted mean squared error, Adam,
     cosine-annealed to a tenth of ``learning_rate``); the input columns ``hidden`` stay unseen (:func:`hide_inputs`
     after every step).
 
     :param hidden: input columns the actor is kept from (:func:`hide_inputs`); None: none.
+    :param anchor: an anchored student's branch: it is fitted instead of the policy's actor, then written into it.
     :return: the last epoch's mean loss and the number of minibatch updates made.
     """
     from tqdm import tqdm
 
-    params = actor_parameters(policy)
+    actor = (lambda x: mean_action(policy, x)) if anchor is None else anchor
+    fitted = policy if anchor is None else anchor
+    params = actor_parameters(policy) if anchor is None else list(anchor.parameters())
     optimizer = torch.optim.Adam(params, lr=learning_rate)
     n = len(inputs)
     per_epoch = max(1, math.ceil(n / batch_size))
@@ -610,7 +625,7 @@ def fit(
     y_all = torch.as_tensor(targets)
     w_all = torch.as_tensor(weights)
     hidden = np.zeros(0, dtype=np.int64) if hidden is None else hidden
-    hide_inputs(policy, hidden)
+    hide_inputs(fitted, hidden)
     policy.set_training_mode(True)
     last = math.nan
     updates = 0
@@ -620,12 +635,12 @@ def fit(
         running = 0.0
         for k in range(per_epoch):
             idx = order[k * batch_size : (k + 1) * batch_size]
-            err = mean_action(policy, x_all[idx]) - y_all[idx]
+            err = actor(x_all[idx]) - y_all[idx]
             loss = (w_all[idx] * (err * err).sum(dim=1)).mean()
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
-            hide_inputs(policy, hidden)
+            hide_inputs(fitted, hidden)
             schedule.step()
             running += loss.item() * len(idx)
             updates += 1
@@ -635,6 +650,8 @@ def fit(
             writer.add_scalar("distill/loss", last, step0 + epoch)
     bar.close()
     policy.set_training_mode(False)
+    if anchor is not None:
+        anchor.write(policy)
     return last, updates
 
 
@@ -718,6 +735,13 @@ def train_distilled(config: dict[str, Any], out: str | Path, progress: bool = Tr
     probe = make_native_env(config, 1, COLLECTION_SEED, training=False, monitor=False)
     layout = _vector_env(probe).observation_layout
     space = student_space(config, layout.size)
+    if cfg.anchored and not space.residual:
+        raise ValueError(
+            "[distill] anchored = true needs --mode residual: the anchor makes the residual over the base zero on "
+            "the reference, and a command-mode student has no base"
+        )
+    if cfg.anchored:  # config.json then names the saved network's widths, the two branches side by side
+        config = {**config, "policy_kwargs": anchored_policy_kwargs(config["policy_kwargs"])}
     vecnormalize = normalize(probe, config, training=False)
     model = make_model(
         "ppo", vecnormalize, config["hyperparams"], config["policy_kwargs"], seed, config["device"], None
@@ -742,6 +766,7 @@ def train_distilled(config: dict[str, Any], out: str | Path, progress: bool = Tr
         },
     )
 
+    anchor: AnchoredFeedback | None = None  # set once round 0's normalization is known
     data: list[Rollouts] = []
     records: list[dict[str, Any]] = []
     steps, results, best = [], [], (math.inf, -1)
@@ -783,6 +808,13 @@ def train_distilled(config: dict[str, Any], out: str | Path, progress: bool = Tr
         labels = np.concatenate([r.label for r in data])
         if k == 0:  # the normalization is the first round's data's, kept after: a student's inputs do not drift
             vecnormalize.obs_rms = observation_statistics(inputs)
+            if cfg.anchored:
+                columns, values = reference_entries(layout)
+                row = inputs[:1].copy()
+                row[0, columns] = values
+                anchor = AnchoredFeedback.from_policy(
+                    policy, columns, vecnormalize.normalize_obs(row).astype(np.float32)[0, columns]
+                )
         x = vecnormalize.normalize_obs(inputs).astype(np.float32)
         y = space.from_env(inputs, labels)
         w = loss_weights(np.concatenate([r.obs for r in data]), cfg.loss_weight, cfg.loss_weight_scale)
@@ -800,6 +832,7 @@ def train_distilled(config: dict[str, Any], out: str | Path, progress: bool = Tr
             step0=1000 * k,
             progress=progress,
             hidden=hidden,
+            anchor=anchor,
         )
         fit_s = time.perf_counter() - t0
         returns = evaluate_student(config, student, seeds)
