@@ -13,7 +13,9 @@ suite, the videos), and what a user's loop can call::
     action = actor(observation)          # the model's deterministic action, as SB3's predict gives it
 
 It equals ``model.predict(vecnormalize.normalize_obs(obs), deterministic=True)`` to float32 rounding (tested for
-PPO, SAC, TD3 and TQC). :meth:`NumpyActor.save` writes it as one ``.npz`` file (the arrays and the layer list),
+PPO, SAC, TD3 and TQC). A network that is the difference of two equal branches (an anchored student's,
+:mod:`agents.anchor`: block-diagonal hidden layers of equal blocks, an output layer ``(C, -C)`` without bias) is
+recognized from its weights and runs as the two branches at once, a batch of two through one branch's layers. :meth:`NumpyActor.save` writes it as one ``.npz`` file (the arrays and the layer list),
 and :func:`load_actor` reads it back without torch.
 """
 
@@ -82,6 +84,14 @@ class NumpyActor:
         # W transposed and contiguous: a matrix-vector product over rows is a fifth faster than x @ W.
         self._transposed = [np.ascontiguousarray(layer[1].T) for layer in self.layers if layer[0] == "linear"]
         self._input = np.empty(self.input_size, np.float32)
+        #: The layers after the first of one branch, when the network is a difference of two (:func:`twin_branch`).
+        self.twin = twin_branch(self.layers) if squash == "none" else None
+        if self.twin is not None:
+            self._twin_first = self._transposed[0]
+            self._twin_transposed = [np.ascontiguousarray(layer[1].T) for layer in self.twin if layer[0] == "linear"]
+            self._twin_buffers = [
+                (np.empty(w.shape[0], np.float32), np.empty(w.shape[0], np.float32)) for w in self._twin_transposed
+            ]
 
     def __call__(self, observation: Any) -> np.ndarray:
         """The action(s) for one observation ``(dim,)`` or a batch ``(n, dim)``, float32 in ``[-1, 1]``."""
@@ -94,6 +104,8 @@ class NumpyActor:
             # Normalized in float64 and cast, as SB3's VecNormalize.normalize_obs and AgentPolicy do.
             x = np.clip((x - self.mean) * self.inv_std, -self.clip_obs, self.clip_obs)
         x = x.astype(np.float32)
+        if self.twin is not None:
+            return np.clip(self._twin_forward(x), -1.0, 1.0)
         for layer in self.layers:
             if layer[0] == "linear":
                 x = x @ layer[1]
@@ -116,6 +128,8 @@ class NumpyActor:
             np.multiply(x, self._inv32, out=x)
             np.minimum(x, self.clip_obs, out=x)
             np.maximum(x, -self.clip_obs, out=x)
+        if self.twin is not None:
+            return np.maximum(np.minimum(self._twin_one(x), 1.0), -1.0)
         k = 0
         for layer in self.layers:
             if layer[0] == "linear":
@@ -129,6 +143,51 @@ class NumpyActor:
         if self.squash == "tanh":
             x = np.tanh(x)
         return np.maximum(np.minimum(x, 1.0), -1.0)
+
+    def _twin_forward(self, x: np.ndarray) -> np.ndarray:
+        """The output of a twin network on normalized float32 ``x`` (``(dim,)`` or ``(n, dim)``): the first layer
+        whole, then each branch's rows through the branch's layers, and the first branch's output less the
+        second's."""
+        _, w, b = self.layers[0]
+        h = x @ w
+        h += b
+        h = h.reshape(h.shape[:-1] + (2, -1))
+        for layer in self.twin:
+            if layer[0] == "linear":
+                h = h @ layer[1]
+                h += layer[2]
+            else:
+                h = _activate(layer[1], h)
+        return h[..., 0, :] - h[..., 1, :]
+
+    def _twin_one(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`_twin_forward` of one observation: each branch's matrix-vector products apart (a batch of two is
+        no faster at these sizes), and one output product of the two branches' difference (the output layer is
+        linear, so ``C h - C h' = C (h - h')``)."""
+        assert self.twin is not None
+        first = self._buffers[0]
+        np.dot(self._twin_first, x, out=first)
+        np.add(first, self.layers[0][2], out=first)
+        half = first.shape[0] // 2
+        a, b = first[:half], first[half:]
+        k = 0
+        for layer in self.twin:
+            if layer[0] != "linear":
+                a, b = _activate(layer[1], a), _activate(layer[1], b)
+            elif k < len(self._twin_transposed) - 1:
+                out_a, out_b = self._twin_buffers[k]
+                np.dot(self._twin_transposed[k], a, out=out_a)
+                np.dot(self._twin_transposed[k], b, out=out_b)
+                np.add(out_a, layer[2], out=out_a)
+                np.add(out_b, layer[2], out=out_b)
+                a, b = out_a, out_b
+                k += 1
+            else:
+                out, _ = self._twin_buffers[k]
+                np.subtract(a, b, out=a)
+                np.dot(self._twin_transposed[k], a, out=out)
+                return out.copy()
+        raise AssertionError("a twin network ends with its output layer")
 
     # --- from SB3 ------------------------------------------------------------------------------------------------
 
@@ -182,6 +241,39 @@ def load_actor(path: str | Path) -> NumpyActor:
     except (OSError, KeyError, ValueError, json.JSONDecodeError) as exc:
         raise ValueError(f"{str(path)!r} is not an actor written by NumpyActor.save ({exc})") from None
     return NumpyActor(layers, mean, std, meta["clip_obs"], meta["squash"])
+
+
+def twin_branch(layers: list[tuple]) -> list[tuple] | None:
+    """One branch's layers after the first when ``layers`` compute ``g(x) = f(x) - f'(x)`` with ``f`` and ``f'`` equal
+    but for their first layer: every hidden linear layer block-diagonal with two equal blocks and equal biases,
+    the output layer ``(C, -C)`` with zero bias; None otherwise (any other network). Exact equality: a network that
+    merely comes close, such as an anchored student after PPO fine-tuning, runs as the dense network it is."""
+    linears = [k for k, layer in enumerate(layers) if layer[0] == "linear"]
+    if len(linears) < 2 or layers[0][0] != "linear" or layers[0][1].shape[1] % 2:
+        return None
+    branch: list[tuple] = []
+    for k in range(1, len(layers)):
+        layer = layers[k]
+        if layer[0] != "linear":
+            branch.append(layer)
+            continue
+        w, b = layer[1], layer[2]
+        n_in = w.shape[0] // 2
+        if w.shape[0] % 2:
+            return None
+        top, bottom = w[:n_in], w[n_in:]
+        if k == linears[-1]:
+            if b.any() or not np.array_equal(bottom, -top):
+                return None
+            branch.append(("linear", top, b))
+            continue
+        n_out = w.shape[1] // 2
+        if w.shape[1] % 2 or top[:, n_out:].any() or bottom[:, :n_out].any():
+            return None
+        if not (np.array_equal(top[:, :n_out], bottom[:, n_out:]) and np.array_equal(b[:n_out], b[n_out:])):
+            return None
+        branch.append(("linear", np.ascontiguousarray(top[:, :n_out]), b[:n_out].copy()))
+    return branch
 
 
 def _sequential_layers(module: Any) -> list[tuple]:

@@ -638,3 +638,38 @@ def test_a_distillation_run_keeps_its_hidden_inputs_unseen_in_the_saved_agent(tm
 
     columns = ObservationLayout(preview_steps=30, preview_dt=0.1, command_history=1).commands
     assert first.shape[1] == 70 + 2 and not first[:, columns].any() and first[:, : columns.start].any()
+
+
+def test_an_anchored_distillation_run_saves_a_student_that_commands_its_base_on_the_reference(tmp_path: Path) -> None:
+    import gymnasium as gym
+
+    text = tiny_config(tmp_path).read_text().replace("[distill]\n", "[distill]\nanchored = true\n", 1)
+    config = tmp_path / "anchored.toml"
+    config.write_text(text)
+    out = tmp_path / "run"
+    result = train_cli(
+        "--algo", "dagger", "--config", str(config), "--out", str(out), "--no-final-eval", "--no-progress"
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    agent = load_agent(out)
+    assert agent.config["distill"]["anchored"] and agent.config["policy_kwargs"]["net_arch"]["pi"] == [512, 512]
+    env = gym.make("WMRTrack-v0", scenario="random", disturbance="random", duration=1.0)
+    fast, slow = agent.build(env), agent.build(env, backend="sb3")
+    assert fast.actor is not None and fast.actor.twin is not None
+    obs, _ = env.reset(seed=4)
+    i = env.unwrapped.observation_layout.reference_velocity.start
+    for _ in range(20):
+        on_reference = obs.copy()
+        on_reference[:4] = (0.0, 0.0, 0.0, 1.0)
+        feedforward = fast.base.action_one(float(obs[i]), float(obs[i + 1]))
+        for policy in (fast, slow):
+            np.testing.assert_allclose(policy.predict(on_reference)[0], feedforward, atol=2e-6)
+        a, _ = fast.predict(obs)
+        np.testing.assert_allclose(a, slow.predict(obs)[0], atol=5e-6)
+        assert np.abs(a - feedforward).max() > 1e-4  # off the reference the student gives feedback
+        obs, *_ = env.step(a)
+    env.close()
+    command = tmp_path / "command.toml"
+    command.write_text(text.replace('mode = "residual"', 'mode = "command"'))
+    refused = train_cli("--algo", "dagger", "--config", str(command), "--out", str(tmp_path / "c"), "--no-progress")
+    assert refused.returncode == 2 and "anchored" in refused.stderr and "residual" in refused.stderr
