@@ -54,7 +54,8 @@ def anchored_policy_kwargs(policy_kwargs: dict[str, Any]) -> dict[str, Any]:
         pi, vf = arch, arch
     else:
         raise ValueError(
-            f"[policy_kwargs] net_arch={arch!r}: an anchored student needs a list of widths or {{pi = [...], vf = [...]}}"
+            f"[policy_kwargs] net_arch={arch!r}: an anchored student needs a list of widths or "
+            "{pi = [...], vf = [...]}"
         )
     if not pi:
         raise ValueError("[policy_kwargs] net_arch has no actor layer: an anchored student needs at least one")

@@ -581,9 +581,7 @@ def hide_inputs(policy: Any, columns: np.ndarray) -> None:
     if isinstance(policy, AnchoredFeedback):
         first = policy.first_layer
     else:
-        first = next(
-            m for m in [*policy.mlp_extractor.policy_net, policy.action_net] if isinstance(m, torch.nn.Linear)
-        )
+        first = next(m for m in [*policy.mlp_extractor.policy_net, policy.action_net] if isinstance(m, torch.nn.Linear))
     with torch.no_grad():
         first.weight[:, torch.as_tensor(columns)] = 0.0
 

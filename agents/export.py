@@ -15,8 +15,8 @@ suite, the videos), and what a user's loop can call::
 It equals ``model.predict(vecnormalize.normalize_obs(obs), deterministic=True)`` to float32 rounding (tested for
 PPO, SAC, TD3 and TQC). A network that is the difference of two equal branches (an anchored student's,
 :mod:`agents.anchor`: block-diagonal hidden layers of equal blocks, an output layer ``(C, -C)`` without bias) is
-recognized from its weights and runs as the two branches at once, a batch of two through one branch's layers. :meth:`NumpyActor.save` writes it as one ``.npz`` file (the arrays and the layer list),
-and :func:`load_actor` reads it back without torch.
+recognized from its weights and runs as its two branches. :meth:`NumpyActor.save` writes it as one ``.npz`` file
+(the arrays and the layer list), and :func:`load_actor` reads it back without torch.
 """
 
 from __future__ import annotations

@@ -212,10 +212,11 @@ class AgentPolicy:
     def last_stats(self) -> Any:
         return getattr(self.base, "last_stats", None)
 
-    def reset(self) -> None:
-        """Start an episode: forget the base's warm starts, zero the clip count."""
+    def reset(self, n_envs: int | None = None) -> None:
+        """Start an episode: forget the base's warm starts (and set its number of envs, if given, as the
+        baselines' ``reset`` does), zero the clip count."""
         if self.base is not None and hasattr(self.base, "reset"):
-            self.base.reset()
+            self.base.reset() if n_envs is None else self.base.reset(n_envs)
         self.clips = 0
 
     def _normalize(self, obs: np.ndarray) -> np.ndarray:

@@ -5,7 +5,8 @@
 - A policy is named by its *source*: a baseline's name (:data:`baselines.policies.BASELINES`) or a saved agent's
   directory. A directory of seed directories (``<family>/seed<k>/config.json``, as shipped in ``agents/models``)
   is a *family*, one run per seed (:func:`expand_sources`); a seed directory given alone is still that family's
-  run (:func:`seed_run`).
+  run (:func:`seed_run`). ``<agent>+aware`` (an agent's or a family's directory, then ``+aware``) is that agent's
+  command through adrc-mpc-aware's compensations (:data:`COMPENSATIONS`), a family ``<family>+aware``.
 - :func:`build_policy` builds a source's policy for an env, in the process that runs it (a worker of
   :func:`agents.parallel.run_tasks` gets the source, not the policy); :func:`rollouts` rolls it out once per seed
   with :func:`baselines.rollout.rollout`, so every tool measures every policy by the same code.
@@ -25,7 +26,7 @@ import gymnasium as gym
 import numpy as np
 
 import wmr_gym  # noqa: F401  (registers WMRTrack-v0)
-from baselines.policies import BASELINES, make_baseline
+from baselines.policies import BASELINES, aware_layers, make_baseline
 from baselines.rollout import Trajectory, rollout
 
 
@@ -52,6 +53,30 @@ class SuiteItem:
         return gym.make("WMRTrack-v0", **kwargs)
 
 
+#: Compensation layers a saved agent's command can pass through, by the suffix that names them in a source
+#: (``agents/models/dagger-mpc-anchored+aware``): ``aware`` is adrc-mpc-aware's pose filter, delay prediction and
+#: rate governor (:func:`baselines.policies.aware_layers`), each the identity where its condition is off.
+COMPENSATIONS = {"aware": aware_layers}
+
+
+def split_compensation(source: str | Path) -> tuple[str, str | None]:
+    """``(agent source, compensation)`` of a source: ``("x", "aware")`` for ``"x+aware"``, ``(source, None)``
+    without a suffix of :data:`COMPENSATIONS`.
+
+    :raises ValueError: a compensation on a baseline (``adrc-mpc-aware`` is the MPC in those layers).
+    """
+    text = str(source)
+    head, sep, tail = text.rpartition("+")
+    if not sep or tail not in COMPENSATIONS or not head:
+        return text, None
+    if head in BASELINES:
+        raise ValueError(
+            f"policy {text!r}: +{tail} composes a saved agent's directory with the compensations; for a baseline "
+            f"use its own name (adrc-mpc-aware is ADRC+MPC in them); baselines: {list(BASELINES)}"
+        )
+    return head, tail
+
+
 def seed_run(path: str | Path) -> tuple[str, str] | None:
     """``(family, run)`` of a seed directory ``<family>/seed<k>`` (or of a file in one), else None."""
     path = Path(path)
@@ -74,14 +99,16 @@ def expand_sources(policies: Sequence[Any]) -> list[tuple[Any, str | None, str |
         if not isinstance(p, (str, Path)) or str(p) in BASELINES:
             out.append((p, None, None))
             continue
-        path = Path(p)
+        head, compensation = split_compensation(p)
+        suffix = "" if compensation is None else f"+{compensation}"
+        path = Path(head)
         if path.is_dir() and not (path / "config.json").is_file():
             seeds = sorted((d for d in path.iterdir() if (d / "config.json").is_file()), key=lambda d: d.name)
             if not seeds:
                 raise ValueError(
                     f"policy {str(p)!r} is a directory without config.json and without seed directories holding one"
                 )
-            out += [(d, path.name, d.name) for d in seeds]
+            out += [(f"{d}{suffix}" if suffix else d, f"{path.name}{suffix}", d.name) for d in seeds]
         else:
             out.append((p, None, None))
     return out
@@ -104,39 +131,47 @@ def build_policy(source: str, env: Any) -> Any:
         return make_baseline(source, env)
     from agents.saved import load_agent  # torch and SB3 only when an agent is measured
 
-    return load_agent(source).build(env)
+    head, compensation = split_compensation(source)
+    policy = load_agent(head).build(env)
+    return policy if compensation is None else COMPENSATIONS[compensation](policy, env)
 
 
 class PolicySpec:
     """A policy of the benchmark: a name and a way to build the policy for an env.
 
-    :param spec: a baseline's name (:data:`BASELINES`) or the path of a saved agent (run or model directory).
+    :param spec: a baseline's name (:data:`BASELINES`) or the path of a saved agent (run or model directory),
+        optionally with a compensation's suffix (``+aware``, :data:`COMPENSATIONS`).
     :raises ValueError: neither a baseline nor a loadable agent.
     """
 
     def __init__(self, spec: str | Path, family: str | None = None, run: str | None = None) -> None:
         text = str(spec)
         self.agent: Any = None
+        #: The compensation the agent's command passes through (:data:`COMPENSATIONS`), or None.
+        self.compensation: str | None = None
         if text in BASELINES:
             self.name = text
         else:
-            if not Path(text).exists():
+            head, self.compensation = split_compensation(text)
+            suffix = "" if self.compensation is None else f"+{self.compensation}"
+            if not Path(head).exists():
                 raise ValueError(
                     f"policy {text!r} is neither a baseline {list(BASELINES)} nor an existing run or model directory"
+                    " (optionally with +aware)"
                 )
             from agents.saved import load_agent  # torch and SB3 only when an agent is benchmarked
 
-            self.agent = load_agent(text)
-            if family is None and (found := seed_run(text)) is not None:
+            self.agent = load_agent(head)
+            if family is None and (found := seed_run(head)) is not None:
                 # One seed of a family, given on its own: named and grouped like the family's expansion.
-                family, run = found
-            self.name = self.agent.name if family is None else f"{family}/{run}"
+                family, run = found[0] + suffix, found[1]
+            self.name = self.agent.name + suffix if family is None else f"{family}/{run}"
         #: The statistics' grouping: the family (an agent's seeds together) and this spec's run in it.
         self.family = family or self.name
         self.run = run or "0"
         #: Whether this spec is one seed of a family (its name is ``family/run``).
         self.grouped = family is not None
-        self.path = None if self.agent is None else Path(text)
+        self.path = None if self.agent is None else Path(split_compensation(text)[0])
         #: The env keywords every env it runs in needs (:func:`observation_kwargs`; none for a baseline).
         self.env_kwargs: dict[str, Any] = {} if self.agent is None else observation_kwargs(self.agent.config)
         #: What rebuilds this spec in another process (a worker of the local pool or a Ray task).
@@ -145,7 +180,8 @@ class PolicySpec:
     def build(self, env: gym.Env) -> Any:
         """The policy, bound to ``env`` (bases and baselines read the robot and layout from it)."""
         if self.agent is not None:
-            return self.agent.build(env)
+            policy = self.agent.build(env)
+            return policy if self.compensation is None else COMPENSATIONS[self.compensation](policy, env)
         return make_baseline(self.name, env)
 
     def learning_curve(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:

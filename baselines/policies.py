@@ -35,22 +35,33 @@ def _adrc_mpc_governor(env: Any, **kwargs: Any) -> Any:
     return RateGovernedMPCPolicy.from_env(env, **kwargs)
 
 
-def _adrc_mpc_aware(env: Any, **kwargs: Any) -> Any:
-    # The three compensations nested, each the identity where its condition is off: the MPC plans from the
-    # predicted (delay) state of the filtered (noise) observation, and the governor limits its command inside the
-    # delay's layer, so the commands that layer remembers in flight are the governed ones the robot is given.
+def aware_layers(core: Any, env: Any) -> Any:
+    """``core`` inside adrc-mpc-aware's three compensations, each the identity where its condition is off: ``core``
+    commands from the predicted (delay) state of the filtered (noise) observation, and the governor limits its
+    command inside the delay's layer, so the commands that layer remembers in flight are the governed ones the
+    robot is given.
+
+    :param core: a command policy with SB3's ``predict`` (and ``reset(n_envs)``) on ``env``'s observation:
+        :class:`baselines.mpc.ADRCMPCPolicy` for ``adrc-mpc-aware``, or a saved agent's policy (``<agent>+aware``
+        in the benchmark and the robustness suite, :mod:`agents.suite`).
+    :param env: the env (or a native vector env) it acts on: its robot, observation layout, control period and
+        conditions (``torque_limit``, ``action_delay``, ``observation_noise``).
+    """
     from baselines.delay_compensation import DelayCompensatedMPCPolicy, env_action_delay
-    from baselines.mpc import ADRCMPCPolicy
     from baselines.pose_filter import FilteredMPCPolicy, env_pose_noise
     from baselines.rate_governor import RateGovernedMPCPolicy, env_torque_limit
 
-    base = check_normalized_actions(env, "adrc-mpc-aware")
+    base = check_normalized_actions(env, "the aware compensation")
     robot, layout, h = base.robot, base.observation_layout, base.control_dt
-    governed = RateGovernedMPCPolicy(
-        ADRCMPCPolicy.from_env(env, **kwargs), env_torque_limit(base), robot, h, layout=layout
-    )
+    governed = RateGovernedMPCPolicy(core, env_torque_limit(base), robot, h, layout=layout)
     delayed = DelayCompensatedMPCPolicy(governed, env_action_delay(base), robot, layout, h)
     return FilteredMPCPolicy(delayed, env_pose_noise(base), robot, layout, h)
+
+
+def _adrc_mpc_aware(env: Any, **kwargs: Any) -> Any:
+    from baselines.mpc import ADRCMPCPolicy
+
+    return aware_layers(ADRCMPCPolicy.from_env(env, **kwargs), env)
 
 
 #: ``name -> (factory(env, **kwargs), one-line description)``; kwargs go to the policy's ``from_env``.

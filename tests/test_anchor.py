@@ -71,7 +71,9 @@ def test_the_anchor_refuses_a_network_it_cannot_hold() -> None:
         anchored_policy_kwargs({"net_arch": []})
     _, anchor = anchored_policy([16, 8])
     plain = ActorCriticPolicy(
-        spaces.Box(-10, 10, (LAYOUT.size,), np.float32), spaces.Box(-1, 1, (2,), np.float32), lambda _: 1e-3,
+        spaces.Box(-10, 10, (LAYOUT.size,), np.float32),
+        spaces.Box(-1, 1, (2,), np.float32),
+        lambda _: 1e-3,
         net_arch=[16, 8],
     )
     with pytest.raises(ValueError, match="anchored_policy_kwargs"):
@@ -82,8 +84,12 @@ def test_the_numpy_actor_runs_the_anchored_network_as_two_branches(tmp_path: Pat
     from agents.export import NumpyActor, load_actor, twin_branch
 
     policy, _ = anchored_policy([16, 8], seed=1)
-    layers = [("linear", m.weight.detach().numpy().T, m.bias.detach().numpy()) if isinstance(m, torch.nn.Linear)
-              else ("act", "tanh") for m in [*policy.mlp_extractor.policy_net, policy.action_net]]
+    layers = [
+        ("linear", m.weight.detach().numpy().T, m.bias.detach().numpy())
+        if isinstance(m, torch.nn.Linear)
+        else ("act", "tanh")
+        for m in [*policy.mlp_extractor.policy_net, policy.action_net]
+    ]
     rng = np.random.default_rng(2)
     mean, std = rng.normal(size=LAYOUT.size), rng.uniform(0.5, 2.0, size=LAYOUT.size)
     actor = NumpyActor(layers, mean, std)
@@ -101,6 +107,9 @@ def test_the_numpy_actor_runs_the_anchored_network_as_two_branches(tmp_path: Pat
     w[0, -1] = 1e-3
     broken[2] = ("linear", w, broken[2][2])
     assert twin_branch(broken) is None and NumpyActor(broken, mean, std).twin is None
-    plain = [("linear", rng.normal(size=(LAYOUT.size, 8)).astype(np.float32), np.zeros(8, np.float32)),
-             ("act", "tanh"), ("linear", rng.normal(size=(8, 2)).astype(np.float32), np.zeros(2, np.float32))]
+    plain = [
+        ("linear", rng.normal(size=(LAYOUT.size, 8)).astype(np.float32), np.zeros(8, np.float32)),
+        ("act", "tanh"),
+        ("linear", rng.normal(size=(8, 2)).astype(np.float32), np.zeros(2, np.float32)),
+    ]
     assert twin_branch(plain) is None

@@ -673,3 +673,38 @@ def test_an_anchored_distillation_run_saves_a_student_that_commands_its_base_on_
     command.write_text(text.replace('mode = "residual"', 'mode = "command"'))
     refused = train_cli("--algo", "dagger", "--config", str(command), "--out", str(tmp_path / "c"), "--no-progress")
     assert refused.returncode == 2 and "anchored" in refused.stderr and "residual" in refused.stderr
+
+
+def test_an_agent_plus_aware_runs_inside_the_aware_compensations(dagger_run: Path, tmp_path: Path) -> None:
+    import gymnasium as gym
+
+    from agents.suite import PolicySpec, build_policy, expand_sources
+    from baselines.rate_governor import HEADROOM, command_rate_limits
+    from baselines.rollout import rollout
+
+    family = tmp_path / "student"
+    family.mkdir()
+    (family / "seed0").symlink_to(dagger_run)
+    [(source, name, run)] = expand_sources([f"{family}+aware"])
+    assert (source, name, run) == (f"{family / 'seed0'}+aware", "student+aware", "seed0")
+    spec = PolicySpec(source, name, run)
+    assert spec.name == "student+aware/seed0" and spec.compensation == "aware" and spec.path == family / "seed0"
+    assert PolicySpec(source).name == "student+aware/seed0"  # a seed given alone is named as in its family
+    with pytest.raises(ValueError, match="adrc-mpc-aware"):
+        PolicySpec("adrc-mpc+aware")
+    # Where no condition is on, every layer is the identity: the agent's own trajectory, bit for bit.
+    env = gym.make("WMRTrack-v0", scenario="random", disturbance="random", duration=1.0)
+    plain = rollout(load_agent(dagger_run).build(env), env, seed=3)
+    composed = rollout(spec.build(env), env, seed=3)
+    np.testing.assert_array_equal(composed.command, plain.command)
+    # Under a torque limit the governor holds the command's rate to what the motors can follow.
+    env = gym.make("WMRTrack-v0", scenario="random", disturbance="random", duration=1.0, torque_limit=2.0)
+    unwrapped = env.unwrapped
+    limits = command_rate_limits(2.0, unwrapped.robot, unwrapped.control_dt, HEADROOM)
+    governed = rollout(build_policy(source, env), env, seed=3)
+
+    def steps(commands: np.ndarray) -> np.ndarray:  # from the episode's stop start
+        return np.abs(np.diff(np.vstack([np.zeros(2), commands]), axis=0))
+
+    assert (steps(governed.command) <= limits + 1e-6).all()  # the action is float32
+    assert (steps(rollout(load_agent(dagger_run).build(env), env, seed=3).command) > limits).any()
