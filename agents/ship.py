@@ -299,6 +299,16 @@ def _config_rows(config: dict[str, Any]) -> list[tuple[str, str]]:
                 f"loss weight {distill.get('loss_weight')} (e_0 {distill.get('loss_weight_scale')} m)",
             )
         )
+        if distill.get("hidden_inputs"):
+            rows.append(("inputs the student does not see", ", ".join(distill["hidden_inputs"])))
+        if distill.get("anchored"):
+            rows.append(
+                (
+                    "student",
+                    "anchored (agents.anchor): its residual is f(o) - f(o on the reference), zero on the reference; "
+                    "the saved actor holds both branches side by side",
+                )
+            )
         rows.append(
             (
                 "evaluation",

@@ -653,6 +653,9 @@ def test_an_anchored_distillation_run_saves_a_student_that_commands_its_base_on_
     assert result.returncode == 0, result.stderr[-3000:]
     agent = load_agent(out)
     assert agent.config["distill"]["anchored"] and agent.config["policy_kwargs"]["net_arch"]["pi"] == [512, 512]
+    from agents.ship import _config_rows
+
+    assert "anchored" in dict(_config_rows(json.loads((out / "config.json").read_text())))["student"]
     env = gym.make("WMRTrack-v0", scenario="random", disturbance="random", duration=1.0)
     fast, slow = agent.build(env), agent.build(env, backend="sb3")
     assert fast.actor is not None and fast.actor.twin is not None
