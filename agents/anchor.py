@@ -8,10 +8,11 @@ keeps none. The anchored student's residual is
     r(o) = f(o) - f(o on the reference),
 
 ``o on the reference`` being ``o`` with the pose error set to zero (:func:`reference_entries`). It is zero there
-exactly, whatever ``f`` learned, so the student's command on the reference is its base's; off it, ``r`` is as
-free as ``f``.
+whatever ``f`` learned (to float32 rounding, about 1e-7 of the normalized action), so the student's command on the
+reference is its base's; off it, ``r`` is as free as ``f``.
 
-It is saved as a plain MLP twice as wide, so SB3 loads it as any PPO policy and PPO can fine-tune it: the first
+It is saved as a plain MLP twice as wide, so SB3 loads it as any PPO policy (PPO can fine-tune it, but its
+gradients fill the zero blocks, so a fine-tuned student is no longer anchored): the first
 layer holds ``f``'s on the observation and ``f``'s on the observation on the reference (the pose error's columns
 zero, their normalized on-reference values folded into the bias), every hidden layer is the block-diagonal pair of
 ``f``'s, and the output layer is ``(C, -C)`` without bias. :mod:`agents.export` recognizes the pair and runs the
@@ -44,6 +45,8 @@ def anchored_policy_kwargs(policy_kwargs: dict[str, Any]) -> dict[str, Any]:
     """``[policy_kwargs]`` of the saved network: each of the actor's widths doubled (the two branches side by side),
     the critic's unchanged.
 
+    :param policy_kwargs: the config's ``[policy_kwargs]``, the widths of one branch.
+    :return: the saved network's, ``net_arch`` as ``{pi = [...], vf = [...]}``.
     :raises ValueError: a ``net_arch`` that is neither a list of widths nor ``{pi = [...], vf = [...]}``.
     """
     kwargs = dict(policy_kwargs)
@@ -93,8 +96,12 @@ class AnchoredFeedback(nn.Module):
     @classmethod
     def from_policy(cls, policy: Any, columns: np.ndarray, values: np.ndarray) -> AnchoredFeedback:
         """``f`` from the first half of an SB3 ``ActorCriticPolicy`` of doubled widths
-        (:func:`anchored_policy_kwargs`): a fresh policy gives ``f`` SB3's initialization, a saved anchored one its
-        fitted branch.
+        (:func:`anchored_policy_kwargs`): a fresh policy gives ``f`` the top-left blocks of SB3's orthogonal
+        initialization (their gain about 1/sqrt(2) of a fresh layer's), a saved anchored one its fitted branch.
+
+        :param policy: the policy.
+        :param columns: the pose error's entries (:func:`reference_entries`).
+        :param values: their normalized values on the reference.
         """
         layers: list[nn.Module] = []
         modules = [*policy.mlp_extractor.policy_net, policy.action_net]
@@ -115,11 +122,18 @@ class AnchoredFeedback(nn.Module):
 
     @torch.no_grad()
     def write(self, policy: Any) -> None:
-        """Set the policy's actor to ``r`` exactly: the block form of the module docstring."""
+        """Set the policy's actor to ``r``: the block form of the module docstring.
+
+        :param policy: an SB3 ``ActorCriticPolicy`` built with :func:`anchored_policy_kwargs` of this branch's widths.
+        :raises ValueError: a policy of other widths or depth, naming the layer.
+        """
         linears = [m for m in self.branch if isinstance(m, nn.Linear)]
         targets = [m for m in [*policy.mlp_extractor.policy_net, policy.action_net] if isinstance(m, nn.Linear)]
         if len(linears) != len(targets):
-            raise ValueError(f"the policy has {len(targets)} linear layers, the anchored branch {len(linears)}")
+            raise ValueError(
+                f"the policy has {len(targets)} linear layers, the anchored branch {len(linears)}: build the policy "
+                "with anchored_policy_kwargs of the branch's [policy_kwargs]"
+            )
         for k, (src, dst) in enumerate(zip(linears, targets)):
             w, b = src.weight, src.bias
             n_out, n_in = w.shape

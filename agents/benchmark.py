@@ -45,7 +45,7 @@ from agents.statistics import (
     per_scenario_scores,
     summarize_scores,
 )
-from agents.suite import PolicySpec, SuiteItem, expand_sources, rollouts, write_csv
+from agents.suite import PolicySpec, SuiteItem, expand_sources, rollouts, split_compensation, write_csv
 from baselines.metrics import episode_metrics, summarize
 from baselines.plots import plot_comparison
 from baselines.policies import BASELINES, CONDITION_BASELINES
@@ -366,7 +366,8 @@ def _job_key(job: tuple) -> str:
     import hashlib
 
     source, item, family, run = job
-    path = Path(source)
+    head, compensation = split_compensation(source) if isinstance(source, (str, Path)) else (source, None)
+    path = Path(head)
     if not path.exists():  # a baseline, known by its name
         return hashlib.sha256(
             repr(
@@ -392,7 +393,9 @@ def _job_key(job: tuple) -> str:
     digest = hashlib.sha256(_policy_weights_bytes(model))
     if stats.is_file() and stats != model:
         digest.update(stats.read_bytes())
-    name = ((family, run) if family is not None else directory.name, digest.hexdigest())
+    name: tuple[Any, ...] = ((family, run) if family is not None else directory.name, digest.hexdigest())
+    if compensation is not None:
+        name += (compensation,)
     text = repr((name, item.label, item.scenario, item.disturbance, item.seeds, sorted(item.env_kwargs.items())))
     return hashlib.sha256(text.encode()).hexdigest()[:24]
 

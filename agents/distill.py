@@ -721,10 +721,15 @@ def train_distilled(config: dict[str, Any], out: str | Path, progress: bool = Tr
     from agents.envs import normalize
     from agents.train import _versions
 
+    cfg = DistillConfig.from_table(config.get("distill", {}), config["algo"])
+    if cfg.anchored and config["mode"] != "residual":
+        raise ValueError(
+            "[distill] anchored = true needs --mode residual: the anchor makes the residual over the base zero on "
+            "the reference, and a command-mode student has no base"
+        )
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)  # the machine is shared: one core per training process
-    cfg = DistillConfig.from_table(config.get("distill", {}), config["algo"])
     seed = int(config["seed"])
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
@@ -733,11 +738,6 @@ def train_distilled(config: dict[str, Any], out: str | Path, progress: bool = Tr
     probe = make_native_env(config, 1, COLLECTION_SEED, training=False, monitor=False)
     layout = _vector_env(probe).observation_layout
     space = student_space(config, layout.size)
-    if cfg.anchored and not space.residual:
-        raise ValueError(
-            "[distill] anchored = true needs --mode residual: the anchor makes the residual over the base zero on "
-            "the reference, and a command-mode student has no base"
-        )
     if cfg.anchored:  # config.json then names the saved network's widths, the two branches side by side
         config = {**config, "policy_kwargs": anchored_policy_kwargs(config["policy_kwargs"])}
     vecnormalize = normalize(probe, config, training=False)

@@ -246,10 +246,16 @@ def load_actor(path: str | Path) -> NumpyActor:
 def twin_branch(layers: list[tuple]) -> list[tuple] | None:
     """One branch's layers after the first when ``layers`` compute ``g(x) = f(x) - f'(x)`` with ``f`` and ``f'`` equal
     but for their first layer: every hidden linear layer block-diagonal with two equal blocks and equal biases,
-    the output layer ``(C, -C)`` with zero bias; None otherwise (any other network). Exact equality: a network that
-    merely comes close, such as an anchored student after PPO fine-tuning, runs as the dense network it is."""
+    the output layer ``(C, -C)`` with zero bias and last; None otherwise (any other network). Exact equality: a
+    network that merely comes close, such as an anchored student after PPO fine-tuning, runs as the dense network
+    it is.
+
+    :param layers: a :class:`NumpyActor`'s layer list (``("linear", W, b)`` with ``x @ W + b``, and ``("act", name)``).
+    :return: the branch's layers after the first, or None.
+    """
     linears = [k for k, layer in enumerate(layers) if layer[0] == "linear"]
-    if len(linears) < 2 or layers[0][0] != "linear" or layers[0][1].shape[1] % 2:
+    # Nothing may follow the output layer: a last activation of each branch does not commute with the difference.
+    if len(linears) < 2 or layers[0][0] != "linear" or layers[0][1].shape[1] % 2 or linears[-1] != len(layers) - 1:
         return None
     branch: list[tuple] = []
     for k in range(1, len(layers)):

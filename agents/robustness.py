@@ -59,7 +59,16 @@ import gymnasium as gym
 import numpy as np
 
 from agents.parallel import BACKENDS, run_tasks
-from agents.suite import SuiteItem, build_policy, expand_sources, observation_kwargs, rollouts, seed_run, write_csv
+from agents.suite import (
+    SuiteItem,
+    build_policy,
+    expand_sources,
+    observation_kwargs,
+    rollouts,
+    seed_run,
+    split_compensation,
+    write_csv,
+)
 from wmr_gym.model import RobotParams
 from wmr_gym.references import PAPER_SCENARIOS
 from wmr_gym.rules import REALISTIC_CONDITIONS
@@ -240,7 +249,7 @@ def make_suite(
 def as_variant(policy: str | Path | PolicyVariant) -> PolicyVariant:
     """A :class:`PolicyVariant` from a baseline's name or one agent's directory: a seed directory of a family
     (``<family>/seed<k>``) is labelled ``<family>/seed<k>``, as ``wmr-benchmark`` names it; any other directory by
-    its name."""
+    its name; with ``+aware`` after it, ``<family>+aware/seed<k>`` (:func:`agents.suite.split_compensation`)."""
     if isinstance(policy, PolicyVariant):
         return policy
     text = str(policy)
@@ -248,9 +257,14 @@ def as_variant(policy: str | Path | PolicyVariant) -> PolicyVariant:
 
     if text in BASELINES:
         return PolicyVariant(text, text)
-    path = Path(text)
+    head, compensation = split_compensation(text)
+    suffix = "" if compensation is None else f"+{compensation}"
+    path = Path(head)
     if not path.exists():
-        raise ValueError(f"policy {text!r} is neither a baseline {list(BASELINES)} nor an existing agent directory")
+        raise ValueError(
+            f"policy {text!r} is neither a baseline {list(BASELINES)} nor an existing agent directory (optionally "
+            "with +aware)"
+        )
     directory = path if path.is_dir() else path.parent
     try:
         config = json.loads((directory / "config.json").read_text())
@@ -259,8 +273,8 @@ def as_variant(policy: str | Path | PolicyVariant) -> PolicyVariant:
     options = observation_kwargs(config) if isinstance(config, dict) else {}
     found = seed_run(path)
     if found is not None:
-        return PolicyVariant("/".join(found), text, options)
-    return PolicyVariant(directory.name, text, options)
+        return PolicyVariant(f"{found[0]}{suffix}/{found[1]}", text, options)
+    return PolicyVariant(directory.name + suffix, text, options)
 
 
 def expand_variants(policies: Sequence[str | Path | PolicyVariant]) -> list[PolicyVariant]:

@@ -216,7 +216,10 @@ class AgentPolicy:
         """Start an episode: forget the base's warm starts (and set its number of envs, if given, as the
         baselines' ``reset`` does), zero the clip count."""
         if self.base is not None and hasattr(self.base, "reset"):
-            self.base.reset() if n_envs is None else self.base.reset(n_envs)
+            if n_envs is None:
+                self.base.reset()
+            else:
+                self.base.reset(n_envs)
         self.clips = 0
 
     def _normalize(self, obs: np.ndarray) -> np.ndarray:

@@ -61,12 +61,16 @@ COMPENSATIONS = {"aware": aware_layers}
 
 def split_compensation(source: str | Path) -> tuple[str, str | None]:
     """``(agent source, compensation)`` of a source: ``("x", "aware")`` for ``"x+aware"``, ``(source, None)``
-    without a suffix of :data:`COMPENSATIONS`.
+    without a suffix of :data:`COMPENSATIONS` (or where a file or directory has the whole name).
 
+    :param source: a policy source (:func:`build_policy`).
+    :return: the agent's source and the compensation's name, or None.
     :raises ValueError: a compensation on a baseline (``adrc-mpc-aware`` is the MPC in those layers).
     """
     text = str(source)
-    head, sep, tail = text.rpartition("+")
+    if Path(text).exists():  # a directory of that very name
+        return text, None
+    head, sep, tail = text.rstrip("/").rpartition("+")
     if not sep or tail not in COMPENSATIONS or not head:
         return text, None
     if head in BASELINES:

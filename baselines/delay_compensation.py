@@ -136,6 +136,11 @@ class DelayCompensatedMPCPolicy:
         return self.mpc.last_stats
 
     @property
+    def clips(self) -> int:
+        """The policy inside's count of clipped commands (a saved agent's, under ``<agent>+aware``), else 0."""
+        return int(getattr(self.mpc, "clips", 0))
+
+    @property
     def history_needed(self) -> int:
         """The ``command_history`` an observation needs for this policy to label states another controller drove
         into (its own memory of the commands in flight is of its own commands)."""

@@ -46,6 +46,10 @@ def aware_layers(core: Any, env: Any) -> Any:
         in the benchmark and the robustness suite, :mod:`agents.suite`).
     :param env: the env (or a native vector env) it acts on: its robot, observation layout, control period and
         conditions (``torque_limit``, ``action_delay``, ``observation_noise``).
+    :return: the composed policy, SB3's ``predict`` on ``env``'s observation.
+
+    The delay's layer moves the pose, velocity and preview of the observation ahead, not its ``command_history``
+    entries: the MPC does not read them, but a core that does sees the commands of the observation's own time.
     """
     from baselines.delay_compensation import DelayCompensatedMPCPolicy, env_action_delay
     from baselines.pose_filter import FilteredMPCPolicy, env_pose_noise

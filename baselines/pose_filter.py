@@ -108,6 +108,11 @@ class FilteredMPCPolicy:
         return self.mpc.last_stats
 
     @property
+    def clips(self) -> int:
+        """The policy inside's count of clipped commands (a saved agent's, under ``<agent>+aware``), else 0."""
+        return int(getattr(self.mpc, "clips", 0))
+
+    @property
     def history_needed(self) -> int:
         """What the policy inside needs of the observation's ``command_history`` (the filter needs none)."""
         return int(getattr(self.mpc, "history_needed", 0))

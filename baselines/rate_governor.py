@@ -131,6 +131,11 @@ class RateGovernedMPCPolicy:
         return self.mpc.last_stats
 
     @property
+    def clips(self) -> int:
+        """The policy inside's count of clipped commands (a saved agent's, under ``<agent>+aware``), else 0."""
+        return int(getattr(self.mpc, "clips", 0))
+
+    @property
     def history_needed(self) -> int:
         """The ``command_history`` an observation needs for this policy to label states another controller drove
         into: the last command given (1), with a torque limit and ``move_from="command"``."""

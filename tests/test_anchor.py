@@ -107,6 +107,7 @@ def test_the_numpy_actor_runs_the_anchored_network_as_two_branches(tmp_path: Pat
     w[0, -1] = 1e-3
     broken[2] = ("linear", w, broken[2][2])
     assert twin_branch(broken) is None and NumpyActor(broken, mean, std).twin is None
+    assert twin_branch([*layers, ("act", "tanh")]) is None  # a last activation does not commute with the difference
     plain = [
         ("linear", rng.normal(size=(LAYOUT.size, 8)).astype(np.float32), np.zeros(8, np.float32)),
         ("act", "tanh"),

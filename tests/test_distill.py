@@ -695,6 +695,10 @@ def test_an_agent_plus_aware_runs_inside_the_aware_compensations(dagger_run: Pat
     assert PolicySpec(source).name == "student+aware/seed0"  # a seed given alone is named as in its family
     with pytest.raises(ValueError, match="adrc-mpc-aware"):
         PolicySpec("adrc-mpc+aware")
+    from agents.robustness import expand_variants
+
+    [variant] = expand_variants([f"{family}+aware"])  # the robustness suite names it as the benchmark does
+    assert (variant.label, variant.source) == ("student+aware/seed0", source)
     # Where no condition is on, every layer is the identity: the agent's own trajectory, bit for bit.
     env = gym.make("WMRTrack-v0", scenario="random", disturbance="random", duration=1.0)
     plain = rollout(load_agent(dagger_run).build(env), env, seed=3)

@@ -55,6 +55,19 @@ def test_half_recovery_is_measured_against_adrc_mpc_on_the_same_episodes(tmp_pat
     )
 
 
+def test_a_family_inside_the_aware_compensations_takes_its_agents_nominal_check(tmp_path: Path) -> None:
+    suite = write_suite(
+        tmp_path / "composed",
+        {
+            ("adrc-mpc", 0): {"circle": 1.0},
+            ("adrc-mpc", 3): {"circle": 3.0},
+            ("student+aware/seed0", 3): {"circle": 1.5},
+        },
+    )
+    [row] = [r for r in recovery_rows(read_suites([suite]), {"student": (1.004, 1.0, 1.01)}) if r["learned"]]
+    assert row["family"] == "student+aware" and row["nominal"] == 1.004 and row["half"]
+
+
 def test_a_family_on_other_episodes_or_a_missing_file_is_an_error(
     tmp_path: Path, capsys: pytest.CaptureFixture
 ) -> None:
