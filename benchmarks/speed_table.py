@@ -115,7 +115,7 @@ def _numpy_kernel(calls: int) -> Callable[[], float]:
 
 
 #: The distilled families whose first seed the table times.
-STUDENTS = ("dagger-mpc", "dagger-mpc-small", "dagger-mpc-anchored", "dagger-mpc-anchored-small")
+STUDENTS = ("dagger-mpc", "dagger-mpc-small", "dagger-mpc-anchored")
 
 
 def _student_predicts(calls: int, family: str = "dagger-mpc") -> Callable[[], float] | None:

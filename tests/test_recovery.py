@@ -88,7 +88,13 @@ def test_the_published_table_is_what_its_command_writes(tmp_path: Path) -> None:
     root = Path(__file__).resolve().parents[1]
     folders = [
         root / "docs" / "figures" / f"robustness-{name}"
-        for name in ("adrc-mpc-aware", "adrc-mpc-delay", "dagger-mpc", "ppo-residual-aware")
+        for name in (
+            "adrc-mpc-aware",
+            "adrc-mpc-delay",
+            "dagger-mpc",
+            "ppo-residual-aware",
+            "dagger-mpc-anchored-aware",
+        )
     ]
     out = tmp_path / "recovery.md"
     main([*map(str, folders), "--out", str(out)])
