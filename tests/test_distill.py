@@ -621,18 +621,23 @@ def test_hidden_inputs_are_checked_against_the_fields_and_the_observation() -> N
         hidden_columns(ObservationLayout(preview_steps=2, preview_dt=0.1), ["commands"])
 
 
-def test_a_distillation_run_keeps_its_hidden_inputs_unseen_in_the_saved_agent(tmp_path: Path) -> None:
-    text = tiny_config(tmp_path).read_text()
-    text = text.replace("[distill]\n", '[distill]\nhidden_inputs = ["commands"]\n', 1)
-    text = text.replace("[env]\n", "[env]\ncommand_history = 1\n", 1)
-    config = tmp_path / "hidden.toml"
+def distill_tiny(tmp_path: Path, text: str) -> Path:
+    """Run ``wmr-train --algo dagger`` on a config's ``text``; the run directory."""
+    config = tmp_path / "config.toml"
     config.write_text(text)
     out = tmp_path / "run"
     result = train_cli(
         "--algo", "dagger", "--config", str(config), "--out", str(out), "--no-final-eval", "--no-progress"
     )
     assert result.returncode == 0, result.stderr[-3000:]
-    agent = load_agent(out)
+    return out
+
+
+def test_a_distillation_run_keeps_its_hidden_inputs_unseen_in_the_saved_agent(tmp_path: Path) -> None:
+    text = tiny_config(tmp_path).read_text()
+    text = text.replace("[distill]\n", '[distill]\nhidden_inputs = ["commands"]\n', 1)
+    text = text.replace("[env]\n", "[env]\ncommand_history = 1\n", 1)
+    agent = load_agent(distill_tiny(tmp_path, text))
     first = agent.model.policy.mlp_extractor.policy_net[0].weight.detach().numpy()
     from wmr_gym.observation import ObservationLayout
 
@@ -644,13 +649,7 @@ def test_an_anchored_distillation_run_saves_a_student_that_commands_its_base_on_
     import gymnasium as gym
 
     text = tiny_config(tmp_path).read_text().replace("[distill]\n", "[distill]\nanchored = true\n", 1)
-    config = tmp_path / "anchored.toml"
-    config.write_text(text)
-    out = tmp_path / "run"
-    result = train_cli(
-        "--algo", "dagger", "--config", str(config), "--out", str(out), "--no-final-eval", "--no-progress"
-    )
-    assert result.returncode == 0, result.stderr[-3000:]
+    out = distill_tiny(tmp_path, text)
     agent = load_agent(out)
     assert agent.config["distill"]["anchored"] and agent.config["policy_kwargs"]["net_arch"]["pi"] == [512, 512]
     from agents.ship import _config_rows
