@@ -6,7 +6,8 @@ random seeds 20000 on) nor the robustness suite (20000-20002) runs.
 ``python -m agents.develop runs/distill/dagger-mpc-v3/seed0 agents/models/dagger-mpc/seed0 --scenario
 double_lane_change --scenario parallel_parking`` prints, per policy and scenario, the mean cost ratio to
 ADRC+MPC on the same episodes and the largest sum of squared errors per component over the seeds; ``--set
-torque_limit=2`` runs every episode under a robustness condition (JSON values).
+torque_limit=2`` runs every episode under a robustness condition (JSON values); ``--scenario random --seeds 700 701
+...`` runs the random scenario's references, one per seed.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ def develop_rows(
     component over the seeds.
 
     :param sources: baselines by name, or saved agents' run or family directories (ADRC+MPC is added).
-    :param scenarios: paper scenarios whose references run (under the random disturbance).
+    :param scenarios: paper scenarios whose references run, or ``random`` (under the random disturbance).
     :param seeds: the episodes' reset seeds.
     :param env_kwargs: env keywords for every episode (a robustness condition).
     """
@@ -70,8 +71,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--scenario",
         action="append",
-        choices=sorted(PAPER_SCENARIOS),
-        help="a paper scenario's reference (repeatable; default: every one)",
+        choices=[*sorted(PAPER_SCENARIOS), "random"],
+        help="a paper scenario's reference, or the random scenario's references (repeatable; default: every paper "
+        "scenario)",
     )
     parser.add_argument("--seeds", type=int, nargs="+", default=list(DEVELOPMENT_SEEDS), help="development seeds")
     parser.add_argument(

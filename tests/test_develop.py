@@ -31,3 +31,9 @@ def test_a_condition_applies_to_every_episode_and_a_bad_one_is_named(capsys: pyt
         with pytest.raises(SystemExit):
             main(["terminal", "--scenario", "regulation", "--set", bad])
         assert match in capsys.readouterr().err
+
+
+def test_the_random_scenario_runs_one_reference_per_seed(capsys: pytest.CaptureFixture) -> None:
+    assert main(["terminal", "--scenario", "random", "--seeds", "700", "701"]) == 0
+    table = capsys.readouterr().out
+    assert "| terminal | random |" in table and "| adrc-mpc | random | 1.0000 |" in table
