@@ -93,6 +93,7 @@ def test_the_published_table_is_what_its_command_writes(tmp_path: Path) -> None:
             "adrc-mpc-delay",
             "dagger-mpc",
             "ppo-residual-aware",
+            "dagger-mpc-aware",
             "dagger-mpc-anchored-aware",
         )
     ]
