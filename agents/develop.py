@@ -8,6 +8,10 @@ double_lane_change --scenario parallel_parking`` prints, per policy and scenario
 ADRC+MPC on the same episodes and the largest sum of squared errors per component over the seeds; ``--set
 torque_limit=2`` runs every episode under a robustness condition (JSON values); ``--scenario random --seeds 700 701
 ...`` runs the random scenario's references, one per seed.
+
+On the paper's references the disturbance moves a policy's cost ratio to ADRC+MPC little, so the development
+figures there come within a few ten-thousandths of the benchmark's paper episodes: a choice made on them is not
+blind to those. The random scenario's references (``--scenario random``) are the development set that is.
 """
 
 from __future__ import annotations
