@@ -87,7 +87,6 @@ class NumpyActor:
         #: The layers after the first of one branch, when the network is a difference of two (:func:`twin_branch`).
         self.twin = twin_branch(self.layers) if squash == "none" else None
         if self.twin is not None:
-            self._twin_first = self._transposed[0]
             self._twin_transposed = [np.ascontiguousarray(layer[1].T) for layer in self.twin if layer[0] == "linear"]
             self._twin_buffers = [
                 (np.empty(w.shape[0], np.float32), np.empty(w.shape[0], np.float32)) for w in self._twin_transposed
@@ -106,12 +105,7 @@ class NumpyActor:
         x = x.astype(np.float32)
         if self.twin is not None:
             return np.clip(self._twin_forward(x), -1.0, 1.0)
-        for layer in self.layers:
-            if layer[0] == "linear":
-                x = x @ layer[1]
-                x += layer[2]
-            else:
-                x = _activate(layer[1], x)
+        x = _forward(self.layers, x)
         if self.squash == "tanh":
             x = np.tanh(x)
         return np.clip(x, -1.0, 1.0)
@@ -148,16 +142,9 @@ class NumpyActor:
         """The output of a twin network on normalized float32 ``x`` (``(dim,)`` or ``(n, dim)``): the first layer
         whole, then each branch's rows through the branch's layers, and the first branch's output less the
         second's."""
-        _, w, b = self.layers[0]
-        h = x @ w
-        h += b
-        h = h.reshape(h.shape[:-1] + (2, -1))
-        for layer in self.twin:
-            if layer[0] == "linear":
-                h = h @ layer[1]
-                h += layer[2]
-            else:
-                h = _activate(layer[1], h)
+        assert self.twin is not None
+        h = _forward(self.layers[:1], x)
+        h = _forward(self.twin, h.reshape(h.shape[:-1] + (2, -1)))
         return h[..., 0, :] - h[..., 1, :]
 
     def _twin_one(self, x: np.ndarray) -> np.ndarray:
@@ -166,7 +153,7 @@ class NumpyActor:
         linear, so ``C h - C h' = C (h - h')``)."""
         assert self.twin is not None
         first = self._buffers[0]
-        np.dot(self._twin_first, x, out=first)
+        np.dot(self._transposed[0], x, out=first)
         np.add(first, self.layers[0][2], out=first)
         half = first.shape[0] // 2
         a, b = first[:half], first[half:]
@@ -186,7 +173,7 @@ class NumpyActor:
                 out, _ = self._twin_buffers[k]
                 np.subtract(a, b, out=a)
                 np.dot(self._twin_transposed[k], a, out=out)
-                return out.copy()
+                return out  # the caller's clip makes the array it returns
         raise AssertionError("a twin network ends with its output layer")
 
     # --- from SB3 ------------------------------------------------------------------------------------------------
@@ -241,6 +228,17 @@ def load_actor(path: str | Path) -> NumpyActor:
     except (OSError, KeyError, ValueError, json.JSONDecodeError) as exc:
         raise ValueError(f"{str(path)!r} is not an actor written by NumpyActor.save ({exc})") from None
     return NumpyActor(layers, mean, std, meta["clip_obs"], meta["squash"])
+
+
+def _forward(layers: list[tuple], x: np.ndarray) -> np.ndarray:
+    """``layers`` on float32 ``x``, batched on the leading axes."""
+    for layer in layers:
+        if layer[0] == "linear":
+            x = x @ layer[1]
+            x += layer[2]
+        else:
+            x = _activate(layer[1], x)
+    return x
 
 
 def twin_branch(layers: list[tuple]) -> list[tuple] | None:

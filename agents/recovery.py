@@ -26,7 +26,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from agents.report import BASELINE, MODELS_DIR, cost_ratio_intervals, read_csv
-from agents.suite import COMPENSATIONS
+from agents.suite import split_compensation
 from baselines.policies import BASELINES
 
 #: The severe levels the goal is set at: (condition, level index) of :func:`agents.robustness.make_conditions`.
@@ -131,8 +131,7 @@ def recovery_rows(
             learned = family not in references
             # A family inside the aware compensations is its agents' own with every condition off (each layer is
             # the identity there), so its nominal check is theirs.
-            agents = next((family.removesuffix(f"+{c}") for c in COMPENSATIONS if family.endswith(f"+{c}")), family)
-            point = nominal.get(agents, (math.nan,) * 3)[0] if learned else math.nan
+            point = nominal.get(split_compensation(family)[0], (math.nan,) * 3)[0] if learned else math.nan
             out.append(
                 {
                     "condition": condition,
