@@ -17,6 +17,9 @@ PPO, SAC, TD3 and TQC). A network that is the difference of two equal branches (
 :mod:`agents.anchor`: block-diagonal hidden layers of equal blocks, an output layer ``(C, -C)`` without bias) is
 recognized from its weights and runs as its two branches. :meth:`NumpyActor.save` writes it as one ``.npz`` file
 (the arrays and the layer list), and :func:`load_actor` reads it back without torch.
+
+:meth:`NumpyActor.one`, a control loop's single observation, is one compiled call where numba is installed
+(:mod:`agents.fused`: about half numpy's time at a student's sizes); ``actor.backend`` says which path runs.
 """
 
 from __future__ import annotations
@@ -53,6 +56,9 @@ class NumpyActor:
     :param clip_obs: the normalized observation's bound.
     :param squash: ``"none"`` (PPO: the Gaussian's mean) or ``"tanh"`` (SAC, TQC; TD3's last layer is a tanh
         activation of its own).
+    :param compiled: :meth:`one` as one compiled call (:mod:`agents.fused`); None (default): where numba is
+        installed and not turned off, for the layers it knows (tanh and relu). ``backend`` says which runs.
+    :raises ValueError: an unknown squash or activation, or ``compiled=True`` without numba.
     """
 
     def __init__(
@@ -62,7 +68,12 @@ class NumpyActor:
         std: np.ndarray | None = None,
         clip_obs: float = 10.0,
         squash: str = "none",
+        compiled: bool | None = None,
     ) -> None:
+        from agents import fused
+
+        if compiled and not fused.available():
+            raise ValueError("compiled=True needs numba (pip install 'wmrtrack[fast]') and WMR_GYM_NUMBA not 0")
         if squash not in ("none", "tanh"):
             raise ValueError(f"squash={squash!r} is not known; valid choices: ['none', 'tanh']")
         for layer in layers:
@@ -91,6 +102,24 @@ class NumpyActor:
             self._twin_buffers = [
                 (np.empty(w.shape[0], np.float32), np.empty(w.shape[0], np.float32)) for w in self._twin_transposed
             ]
+        self._fused: Any = None
+        if compiled or (compiled is None and fused.available()):
+            own = self.layers if self.twin is None else self.layers[:1] + self.twin
+            packed = fused.pack(
+                own + ([("act", "tanh")] if squash == "tanh" else []),
+                self._mean32,
+                self._inv32,
+                self.clip_obs,
+                twin=self.twin is not None,
+            )
+            if packed is None and compiled:
+                raise ValueError("compiled=True: the compiled path runs tanh and relu layers only")
+            if packed is not None:
+                self._fused = fused.forward_one()
+                self._params, self._table, self._dropped = packed
+                self._work = fused.work_buffer(self._table)
+        #: ``"numba"`` where :meth:`one` is one compiled call, ``"numpy"`` otherwise.
+        self.backend = "numpy" if self._fused is None else "numba"
 
     def __call__(self, observation: Any) -> np.ndarray:
         """The action(s) for one observation ``(dim,)`` or a batch ``(n, dim)``, float32 in ``[-1, 1]``."""
@@ -112,8 +141,11 @@ class NumpyActor:
 
     def one(self, observation: np.ndarray) -> np.ndarray:
         """The action for one float32 observation ``(dim,)``, unchecked and four times faster than :meth:`__call__`
-        (the normalization in float32, no new arrays but the result): what a control loop calls every step. Equal
-        to :meth:`__call__` to float32 rounding."""
+        (the normalization in float32, no new arrays but the result): what a control loop calls every step. One
+        compiled call where ``backend`` is ``"numba"`` (:mod:`agents.fused`), numpy's calls otherwise. Equal to
+        :meth:`__call__` to float32 rounding."""
+        if self._fused is not None:
+            return self._fused(observation, self._params, self._table, self._dropped, self.twin is not None, self._work)
         x = self._input
         x[:] = observation
         if self._mean32 is not None:
@@ -179,8 +211,10 @@ class NumpyActor:
     # --- from SB3 ------------------------------------------------------------------------------------------------
 
     @classmethod
-    def from_agent(cls, agent: Any) -> NumpyActor:
+    def from_agent(cls, agent: Any, compiled: bool | None = None) -> NumpyActor:
         """The actor of a loaded :class:`agents.saved.SavedAgent` (PPO, SAC, TD3 or TQC with an ``MlpPolicy``).
+
+        :param compiled: as :class:`NumpyActor`'s.
 
         :raises ValueError: a policy that is not an MLP of known layers.
         """
@@ -189,7 +223,7 @@ class NumpyActor:
         vn = agent.vecnormalize
         if vn is not None and getattr(vn, "norm_obs", True):
             mean, std, clip_obs = vn.obs_rms.mean, np.sqrt(vn.obs_rms.var + vn.epsilon), vn.clip_obs
-        return cls(_sb3_layers(agent.model), mean=mean, std=std, clip_obs=clip_obs)
+        return cls(_sb3_layers(agent.model), mean=mean, std=std, clip_obs=clip_obs, compiled=compiled)
 
     # --- to and from a file --------------------------------------------------------------------------------------
 

@@ -207,6 +207,9 @@ class AgentPolicy:
         # The reference's feed-forward as a base is a few float operations (FeedForwardPolicy's, for one
         # observation): a distilled student's step is then the network's alone.
         self._feedforward = isinstance(self.base, FeedForwardPolicy)
+        self._one_input = np.empty(self.layout.size + 2, np.float32)
+        self._size = self.layout.size  # a property: computed on each read, which a control step pays for
+        self._v_r = self.layout.reference_velocity.start
 
     @property
     def last_stats(self) -> Any:
@@ -236,7 +239,7 @@ class AgentPolicy:
     ) -> tuple[np.ndarray, Any]:
         """SB3-style ``predict`` on the plain env's observation(s); returns the env's normalized action(s)."""
         obs = np.asarray(observation, dtype=np.float32)
-        if obs.ndim == 1 and self.actor is not None and deterministic and obs.shape == (self.layout.size,):
+        if obs.ndim == 1 and self.actor is not None and deterministic and obs.shape[0] == self._size:
             return self._predict_one(obs, episode_start), state
         if not self.residual:
             action, state = self._model_action(obs, state, episode_start, deterministic)
@@ -253,23 +256,25 @@ class AgentPolicy:
         same rules: the feed-forward projected onto the diamond, the gate, the residual clipped, then the sum)."""
         assert self.actor is not None
         if not self.residual:
-            return self.actor.one(obs).astype(np.float32)
+            return self.actor.one(obs)
+        x = self._one_input  # the residual's observation: the env's, then the base's action
+        n = self._size
+        x[:n] = obs
         if self._feedforward:
-            i = self.layout.reference_velocity.start
-            base = self.base.action_one(float(obs[i]), float(obs[i + 1]))
+            x[n], x[n + 1] = self.base.action_floats(float(obs[self._v_r]), float(obs[self._v_r + 1]))
         else:
-            base = np.asarray(
-                self.base.predict(obs, episode_start=episode_start, deterministic=True)[0], dtype=np.float32
-            )
-        residual = self.actor.one(np.concatenate((obs, base)))
+            x[n:] = self.base.predict(obs, episode_start=episode_start, deterministic=True)[0]
+        base = x[n:].tolist()  # the base's action as float32 gives it, as the batched path's
+        residual = self.actor.one(x)
         g = 1.0
         if self.residual_gate > 0.0:
             e0 = self.layout.tracking_error.start
             x_e, y_e = float(obs[e0]), float(obs[e0 + 1])
             g = min(1.0, (x_e * x_e + y_e * y_e) / (self.residual_gate * self.residual_gate))
         k = self.residual_scale * g
-        a1 = float(base[0]) + k * float(residual[0])
-        a2 = float(base[1]) + k * float(residual[1])
+        r = residual.tolist()
+        a1 = base[0] + k * r[0]
+        a2 = base[1] + k * r[1]
         if abs(a1) > 1.0 or abs(a2) > 1.0:
             self.clips += 1
         return np.array((min(1.0, max(-1.0, a1)), min(1.0, max(-1.0, a2))), dtype=np.float32)

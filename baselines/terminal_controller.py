@@ -235,13 +235,18 @@ class FeedForwardPolicy:
         return cls(base.robot, base.observation_layout)
 
     def action_one(self, v_r: float, w_r: float) -> np.ndarray:
-        """:meth:`predict`'s action for one ``(v_r, w_r)`` on Python floats, the unchecked step of a control loop
-        (:class:`agents.saved.AgentPolicy` over this base); equal to :meth:`predict` (tested)."""
+        """:meth:`predict`'s action for one ``(v_r, w_r)`` on Python floats, the unchecked step of a control loop;
+        equal to :meth:`predict` (tested)."""
+        return np.array(self.action_floats(v_r, w_r), dtype=np.float32)
+
+    def action_floats(self, v_r: float, w_r: float) -> tuple[float, float]:
+        """:meth:`action_one` as two Python floats (not yet rounded to float32), for a loop that writes them into an
+        array of its own (:class:`agents.saved.AgentPolicy` over this base)."""
         robot = self.robot
         if abs(v_r) / robot.a + abs(w_r) / robot.b > 1.0:  # inside, the projection is the identity
             v_r, w_r = project_onto_diamond(v_r, w_r, robot)
         s1, s2 = velocity_to_diamond(v_r, w_r, robot)
-        return np.array((min(1.0, max(-1.0, s1)), min(1.0, max(-1.0, s2))), dtype=np.float32)
+        return min(1.0, max(-1.0, s1)), min(1.0, max(-1.0, s2))
 
     def predict(
         self,

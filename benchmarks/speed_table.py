@@ -116,20 +116,30 @@ def _numpy_kernel(calls: int) -> Callable[[], float]:
 
 #: The distilled families whose first seed the table times.
 STUDENTS = ("dagger-mpc", "dagger-mpc-small", "dagger-mpc-anchored")
+STUDENT_ROW = "a distilled student's `predict`"
+MPC_ROW = "ADRC+MPC `predict`, 30 stages (default)"
 
 
-def _student_predicts(calls: int, family: str = "dagger-mpc") -> Callable[[], float] | None:
+def _student_predicts(calls: int, family: str = "dagger-mpc", compiled: bool = True) -> Callable[[], float] | None:
     """A distilled student's ``predict`` on one observation (``agents/models/<family>/seed0``: its numpy actor
-    over the feed-forward), on the circle's recorded observations; None without the agents extra or the model."""
+    over the feed-forward), on the circle's recorded observations; None without the agents extra or the model, or
+    without numba for the compiled path.
+
+    :param compiled: the actor's single-observation step as one compiled call (:mod:`agents.fused`, the default
+        where numba is installed), or numpy's calls."""
     model = ROOT / "agents" / "models" / family / "seed0"
     try:
+        from agents import fused
+        from agents.export import NumpyActor
         from agents.saved import load_agent
     except ImportError:
         return None
-    if not (model / "config.json").is_file():
+    if not (model / "config.json").is_file() or (compiled and not fused.available()):
         return None
     env = gym.make("WMRTrack-v0", scenario="circle", disturbance="paper")
-    policy = load_agent(model).build(env)
+    agent = load_agent(model)
+    policy = agent.build(env)
+    policy.actor = NumpyActor.from_agent(agent, compiled=compiled)
     obs, _ = env.reset(seed=0)
     observations = []
     for _ in range(calls):
@@ -213,11 +223,12 @@ def workloads(tiny: bool = False, num_envs: int = 256) -> list[Workload]:
     kwargs = dict(scenario="circle", disturbance="paper", inner_loop="adrc", duration=900.0, max_tracking_error=1e6)
     vec = dict(num_envs=lanes, vectorization_mode="vector_entry_point")
     extra = []
-    for family in STUDENTS:
-        student = _student_predicts(predicts, family)
-        if student is not None:
-            name = f"a distilled student's `predict` (`{family}/seed0`, one observation)"
-            extra.append(Workload(name, "predicts/s", predicts, student))
+    for compiled in (True, False):
+        for family in STUDENTS:
+            student = _student_predicts(predicts, family, compiled)
+            if student is not None:
+                name = f"{STUDENT_ROW} (`{family}/seed0`, one observation{'' if compiled else ', numpy path'})"
+                extra.append(Workload(name, "predicts/s", predicts, student))
     return [
         Workload(REFERENCE, "steps/s", steps, _env_steps(gym.make("Pendulum-v1", max_episode_steps=10**9), steps)),
         Workload(NUMPY_REFERENCE, "kernels/s", steps, _numpy_kernel(steps)),
@@ -246,7 +257,7 @@ def workloads(tiny: bool = False, num_envs: int = 256) -> list[Workload]:
             _env_steps(gym.make_vec("WMRTrack-v0", **vec, **kwargs, **ALL_OPTIONS), vector_steps),
         ),
         Workload("`rgb_array` frame (with its env step)", "frames/s", frames, _frames(frames)),
-        Workload("ADRC+MPC `predict`, 30 stages (default)", "predicts/s", predicts, _predicts(predicts, False)),
+        Workload(MPC_ROW, "predicts/s", predicts, _predicts(predicts, False)),
         Workload(
             "ADRC+MPC `predict`, 300 stages (the paper's grid)",
             "predicts/s",
@@ -301,6 +312,24 @@ def markdown(items: list[Workload], rates: dict[str, np.ndarray], command: str, 
         "takes 0.25 ms; ADRC+MPC's rate (30 stages) over the distilled student's is the student's share of the MPC's "
         "compute per step.",
     ]
+    students = [w.name for w in items if w.name.startswith(STUDENT_ROW)]
+    if students and MPC_ROW in rates:
+        lines += [
+            "",
+            "| student's `predict` | share of ADRC+MPC's `predict` (30 stages), median | quartiles |",
+            "|---|---|---|",
+        ]
+        for name in students:
+            # Per round, so the two were timed side by side: the share moves less than either rate.
+            share = rates[MPC_ROW] / rates[name]
+            q1, med, q3 = np.percentile(share, [25, 50, 75])
+            label = name.removeprefix(STUDENT_ROW + " (").removesuffix(")")
+            lines.append(f"| {label} | {med:.3f} | {q1:.3f}-{q3:.3f} |")
+        lines += [
+            "",
+            "The compiled path (one numba call for the whole network, `agents.fused`) is the default where numba "
+            "is installed (the `fast` extra); the numpy path is what runs without it, or with `WMR_GYM_NUMBA=0`.",
+        ]
     return "\n".join(lines) + "\n"
 
 

@@ -80,24 +80,34 @@ def test_the_anchor_refuses_a_network_it_cannot_hold() -> None:
         anchor.write(plain)  # a policy of the branch's own widths, not doubled
 
 
-def test_the_numpy_actor_runs_the_anchored_network_as_two_branches(tmp_path: Path) -> None:
-    from agents.export import NumpyActor, load_actor, twin_branch
-
-    policy, _ = anchored_policy([16, 8], seed=1)
-    layers = [
+def actor_layers(policy: ActorCriticPolicy) -> list[tuple]:
+    """A PPO policy's actor as a NumpyActor layer list (its hidden activations tanh)."""
+    return [
         ("linear", m.weight.detach().numpy().T, m.bias.detach().numpy())
         if isinstance(m, torch.nn.Linear)
         else ("act", "tanh")
         for m in [*policy.mlp_extractor.policy_net, policy.action_net]
     ]
-    rng = np.random.default_rng(2)
-    mean, std = rng.normal(size=LAYOUT.size), rng.uniform(0.5, 2.0, size=LAYOUT.size)
-    actor = NumpyActor(layers, mean, std)
-    assert actor.twin is not None
-    obs = (rng.normal(size=(100, LAYOUT.size)) * 2).astype(np.float32)
+
+
+def torch_action(policy: ActorCriticPolicy, obs: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """The policy's clipped mean action on ``obs`` normalized as VecNormalize does (clip 10)."""
     x = np.clip((obs - mean) / std, -10, 10).astype(np.float32)
     with torch.no_grad():
-        expected = np.clip(mean_action(policy, torch.as_tensor(x)).numpy(), -1, 1)
+        return np.clip(mean_action(policy, torch.as_tensor(x)).numpy(), -1, 1)
+
+
+def test_the_numpy_actor_runs_the_anchored_network_as_two_branches(tmp_path: Path) -> None:
+    from agents.export import NumpyActor, load_actor, twin_branch
+
+    policy, _ = anchored_policy([16, 8], seed=1)
+    layers = actor_layers(policy)
+    rng = np.random.default_rng(2)
+    mean, std = rng.normal(size=LAYOUT.size), rng.uniform(0.5, 2.0, size=LAYOUT.size)
+    actor = NumpyActor(layers, mean, std, compiled=False)
+    assert actor.twin is not None
+    obs = (rng.normal(size=(100, LAYOUT.size)) * 2).astype(np.float32)
+    expected = torch_action(policy, obs, mean, std)
     np.testing.assert_allclose(actor(obs), expected, atol=2e-6)
     np.testing.assert_allclose(np.stack([actor.one(o) for o in obs]), expected, atol=2e-6)
     assert load_actor(actor.save(tmp_path / "actor.npz")).twin is not None
