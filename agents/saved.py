@@ -128,6 +128,11 @@ def load_agent(path: str | Path, which: str = "best", device: str = "cpu") -> Sa
         if not isinstance(vecnormalize, VecNormalize):
             raise ValueError(f"{str(stats)!r} holds a {type(vecnormalize).__name__}, not VecNormalize statistics")
         vecnormalize.training = False
+        # VecNormalize.load sets these through set_venv; statistics read without an env lack them, and pickling
+        # them again (a policy sent to a worker process, vecnormalize.save) deletes all three.
+        for name, value in (("venv", None), ("class_attributes", {}), ("returns", np.zeros(1))):
+            if name not in vars(vecnormalize):
+                setattr(vecnormalize, name, value)
     return SavedAgent(name=directory.name, model=model, config=config, vecnormalize=vecnormalize, path=model_file)
 
 

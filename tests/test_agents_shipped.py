@@ -44,6 +44,28 @@ def test_a_shipped_agent_reproduces_its_recorded_returns(run: Path) -> None:
     assert (run / "eval" / "evaluations.npz").is_file() and (run / "tensorboard.json").is_file()
 
 
+def test_a_loaded_agent_and_its_policy_pickle(tmp_path: Path) -> None:
+    """A policy built from a loaded agent goes to a worker process and back; its statistics save again."""
+    import pickle
+
+    import gymnasium as gym
+
+    from agents.saved import load_agent
+
+    agent = load_agent(MODELS_DIR / "dagger-mpc-anchored" / "seed0")
+    env = gym.make("WMRTrack-v0", scenario="random", disturbance="random", duration=1.0)
+    policy = agent.build(env)
+    again = pickle.loads(pickle.dumps(policy))
+    obs, _ = env.reset(seed=3)
+    for _ in range(5):
+        np.testing.assert_array_equal(again.predict(obs)[0], policy.predict(obs)[0])
+        obs, *_ = env.step(policy.predict(obs)[0])
+    assert again.actor is not None and again.actor.backend == policy.actor.backend
+    agent.vecnormalize.save(str(tmp_path / "vecnormalize.pkl"))
+    with open(tmp_path / "vecnormalize.pkl", "rb") as f:
+        np.testing.assert_array_equal(pickle.load(f).obs_rms.mean, agent.vecnormalize.obs_rms.mean)
+
+
 def _fake_seed_run(root: Path, seed: int, curve: list[float], first_step: int = 0) -> Path:
     run = root / f"seed{seed}"
     (run / "eval").mkdir(parents=True)
