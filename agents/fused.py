@@ -20,6 +20,11 @@ import numpy as np
 
 from wmr_gym import kernel
 
+try:  # optional dependency: the ``fast`` extra
+    import numba
+except ImportError:  # pragma: no cover - exercised only where numba is absent
+    numba = None
+
 #: Activation codes of the compiled layers (a layer list's ``("act", name)`` after a linear layer).
 ACTIVATION_CODES = {"none": 0, "tanh": 1, "relu": 2}
 
@@ -32,8 +37,8 @@ def available() -> bool:
 def pack(
     layers: list[tuple], mean: np.ndarray | None, inv_std: np.ndarray | None, clip_obs: float, twin: bool = False
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """The compiled function's ``params`` and ``table`` for a layer list, or None where it cannot run it (an
-    activation other than tanh and relu, two in a row, or one before the first linear layer).
+    """The compiled function's ``params``, ``table`` and ``dropped`` for a layer list, or None where it cannot run
+    it (an activation other than tanh and relu, two in a row, or one before the first linear layer).
 
     :param layers: ``("linear", W, b)`` (``x @ W + b``) and ``("act", name)`` entries, in order.
     :param mean: the normalization's mean, or None (no normalization).
@@ -54,8 +59,9 @@ def pack(
     if not layers or layers[0][0] != "linear":
         return None
     n = int(layers[0][1].shape[0])
-    mean = np.zeros(n) if mean is None else mean
-    inv_std = np.ones(n) if inv_std is None else inv_std
+    if mean is None:  # no normalization, and so no clip (the numpy path clips only what it normalizes)
+        mean, inv_std, clip_obs = np.zeros(n), np.ones(n), np.inf
+    assert inv_std is not None
     parts = [np.asarray(mean, np.float32), np.asarray(inv_std, np.float32), np.array([clip_obs], np.float32)]
     offset = 2 * n + 1
     rows: list[list[int]] = []
@@ -89,35 +95,38 @@ def pack(
 
 
 def work_buffer(table: np.ndarray) -> np.ndarray:
-    """Scratch rows for the compiled function: the input, and two rows for each branch's layers."""
+    """Scratch rows for the compiled function: the input, and two rows for each branch's layers.
+
+    :param table: :func:`pack`'s table (its widths).
+    """
     return np.empty((5, int(max(table[:, 1].max(), table[:, 2].max()))), np.float32)
 
 
-_FORWARD: Any = None
-
-
 def forward_one() -> Any:
-    """The compiled ``forward(observation, params, table, dropped, twin, work) -> action`` (compiled, or loaded
-    from numba's cache, on the first call), on :func:`pack`'s arrays.
+    """The compiled ``forward(observation, params, table, dropped, twin, work) -> action`` on :func:`pack`'s arrays
+    (compiled, or loaded from numba's cache, on the first call).
 
     ``twin``: the table's first layer is a twin network's first layer (its two branches side by side, or shared),
     the rows after it one branch's layers (:func:`agents.export.twin_branch`); the output is the first branch's
-    less the second's, through the output layer once (it is linear: ``C h - C h' = C (h - h')``).
+    less the second's, through the output layer once (it is linear: ``C h - C h' = C (h - h')``). An observation
+    whose size is not the first layer's raises ``ValueError`` (the loops do not check their bounds).
+
+    :raises RuntimeError: numba is not installed.
     """
-    global _FORWARD
-    if _FORWARD is None:
-        if not kernel.AVAILABLE:
-            raise RuntimeError("agents.fused needs numba: pip install 'wmrtrack[fast]'")
-        _FORWARD = _make_forward()
-    return _FORWARD
+    if numba is None:
+        raise RuntimeError("agents.fused needs numba: pip install 'wmrtrack[fast]'")
+    return _forward
 
 
-def _make_forward() -> Any:
-    import numba
+if numba is not None:
+    # Module-level functions, so numba's cache finds the compiled kernel again in a new process (a closure's key
+    # changes with every process). error_model="numpy": a NaN observation gives NaN, as numpy's path does, where
+    # fastmath's division would raise ZeroDivisionError.
+    _JIT = {"fastmath": True, "error_model": "numpy"}
 
-    @numba.njit(inline="always", fastmath=True)
-    def tanh32(x):  # pragma: no cover - compiled
-        # Eigen's generic_fast_tanh_float: a 13/6 rational fit, exact to 1 at |x| >= 7.9053.
+    @numba.njit(inline="always", **_JIT)
+    def _tanh32(x):  # pragma: no cover - compiled
+        # Eigen's generic_fast_tanh_float: a 13/6 rational fit; beyond |x| = 7.9053 it holds 0.99999976.
         c = np.float32(7.90531110763549805)
         x = min(max(x, -c), c)
         x2 = x * x
@@ -132,18 +141,20 @@ def _make_forward() -> Any:
         q = q * x2 + np.float32(4.89352518554385e-03)
         return p * x / q
 
-    @numba.njit(inline="always", fastmath=True)
-    def activate(y, code):  # pragma: no cover - compiled
+    @numba.njit(inline="always", **_JIT)
+    def _activate(y, code):  # pragma: no cover - compiled
         if code == 1:
             for i in range(y.shape[0]):
-                y[i] = tanh32(y[i])
+                y[i] = _tanh32(y[i])
         elif code == 2:
             for i in range(y.shape[0]):
                 y[i] = max(y[i], np.float32(0.0))
 
-    @numba.njit(fastmath=True, cache=True)
-    def forward(observation, params, table, dropped, twin, work):  # pragma: no cover - compiled
+    @numba.njit(cache=True, **_JIT)
+    def _forward(observation, params, table, dropped, twin, work):  # pragma: no cover - compiled
         n = observation.shape[0]
+        if n != table[0, 1]:
+            raise ValueError("the observation's size is not the actor's input size")
         x = work[0, :n]
         clip = params[2 * n]
         for j in range(n):
@@ -176,7 +187,7 @@ def _make_forward() -> Any:
                     for i in range(n_out):
                         ya[i] += w[n_in - 1, i] * aj
                         yb[i] += w[n_in - 1, i] * bj
-                activate(yb, code)
+                _activate(yb, code)
                 b = yb
             else:
                 # Four rows of W a pass: a quarter of the loads and stores of y.
@@ -197,8 +208,8 @@ def _make_forward() -> Any:
                     xd = x[d]
                     for i in range(n_out):
                         b[i] -= w[d, i] * xd
-                activate(b, code)
-            activate(ya, code)
+                _activate(b, code)
+            _activate(ya, code)
             a = ya
             if twin and k == 0 and table[0, 5] < 0:
                 half = n_out // 2
@@ -210,5 +221,3 @@ def _make_forward() -> Any:
         for i in range(a.shape[0]):
             out[i] = min(max(a[i], np.float32(-1.0)), np.float32(1.0))
         return out
-
-    return forward

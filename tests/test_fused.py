@@ -91,6 +91,23 @@ def test_layers_the_compiled_path_does_not_know_run_in_numpy() -> None:
     np.testing.assert_allclose(np.stack([squashed.one(o) for o in obs]), squashed(obs), atol=2e-6)
 
 
+def test_the_compiled_path_keeps_the_numpy_paths_rules_at_the_edges() -> None:
+    rng = np.random.default_rng(7)
+    layers = _dense(rng, [3, 8, 2], "tanh")
+    # Without normalization nothing is clipped, on either path.
+    bare, bare_numpy = NumpyActor(layers), NumpyActor(layers, compiled=False)
+    big = np.array([50.0, -30.0, 12.0], np.float32)
+    np.testing.assert_allclose(bare.one(big), bare_numpy.one(big), atol=2e-6)
+    # A NaN observation gives the action numpy gives (no ZeroDivisionError from the compiled tanh).
+    mean, std = rng.normal(size=3), np.ones(3)
+    compiled, plain = NumpyActor(layers, mean, std), NumpyActor(layers, mean, std, compiled=False)
+    nan = np.array([np.nan, 0.0, 0.0], np.float32)
+    np.testing.assert_array_equal(np.isnan(compiled.one(nan)), np.isnan(plain.one(nan)))
+    # An observation of another size is refused, not read past its end.
+    with pytest.raises(ValueError, match="input size"):
+        compiled.one(np.zeros(4, np.float32))
+
+
 def test_compiled_true_without_numba_says_what_to_install(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(fused, "available", lambda: False)
     layers = _dense(np.random.default_rng(6), [4, 8, 2], "tanh")
