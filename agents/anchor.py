@@ -15,8 +15,9 @@ It is saved as a plain MLP twice as wide, so SB3 loads it as any PPO policy (PPO
 gradients fill the zero blocks, so a fine-tuned student is no longer anchored): the first
 layer holds ``f``'s on the observation and ``f``'s on the observation on the reference (the pose error's columns
 zero, their normalized on-reference values folded into the bias), every hidden layer is the block-diagonal pair of
-``f``'s, and the output layer is ``(C, -C)`` without bias. :mod:`agents.export` recognizes the pair and runs the
-two branches as a batch of two, so a step costs about one branch's time.
+``f``'s, and the output layer is ``(C, -C)`` without bias. :mod:`agents.export` recognizes the pair and runs it as
+its two branches; its compiled step (:mod:`agents.fused`) shares each pass over the weights between them and stores
+the first layer once.
 """
 
 from __future__ import annotations

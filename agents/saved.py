@@ -181,7 +181,8 @@ class AgentPolicy:
     :meth:`reset` whose sum was clipped; ``last_stats`` is the base's (so MPC fallbacks are counted).
 
     The model's deterministic action comes from its numpy forward pass (:class:`agents.export.NumpyActor`, equal
-    to SB3's ``predict`` to float32 rounding and a tenth of its time or less); ``backend="sb3"``, a stochastic
+    to SB3's ``predict`` to float32 rounding and a tenth of its time or less; a single observation's is one
+    compiled call where numba is installed, :mod:`agents.fused`); ``backend="sb3"``, a stochastic
     ``predict`` (``deterministic=False``) or a policy the export does not know go through SB3's ``predict``.
 
     :param agent: the loaded agent.
