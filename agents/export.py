@@ -19,7 +19,7 @@ recognized from its weights and runs as its two branches. :meth:`NumpyActor.save
 (the arrays and the layer list), and :func:`load_actor` reads it back without torch.
 
 :meth:`NumpyActor.one`, a control loop's single observation, is one compiled call where numba is installed
-(:mod:`agents.fused`: 0.5-0.6 of numpy's time at a student's sizes); ``actor.backend`` says which path runs.
+(:mod:`agents.fused`: 0.45-0.6 of numpy's time at a student's sizes); ``actor.backend`` says which path runs.
 """
 
 from __future__ import annotations
