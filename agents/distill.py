@@ -34,11 +34,11 @@ reference a small error of the action costs as much, relative to the teacher's c
 
 The run directory has the saved-agent layout of :mod:`agents.train` (``model.zip`` + ``vecnormalize.pkl``, the
 last round; ``best_model.zip`` + ``best_vecnormalize.pkl``, the round of the lowest mean cost ratio to the
-teacher on the evaluation seeds, 10000 on, never the benchmark's; ``config.json``; ``eval/evaluations.npz`` with
-the labelled states as its steps; ``eval/baselines.json``; ``tb/``), so :mod:`agents.saved`, ``wmr-benchmark``,
-the robustness suite, the videos and ``wmr-train --init-from`` take it like any PPO agent. ``data/round<k>.npz``
-holds each round's rollouts (:func:`load_rollouts`; :func:`agents.dataset.export_minari` turns them into a
-Minari dataset).
+teacher (or its IQM, ``[distill] select``) on the evaluation seeds, 10000 on, never the benchmark's;
+``config.json``; ``eval/evaluations.npz`` with the labelled states as its steps; ``eval/baselines.json``;
+``tb/``), so :mod:`agents.saved`, ``wmr-benchmark``, the robustness suite, the videos and ``wmr-train
+--init-from`` take it like any PPO agent. ``data/round<k>.npz`` holds each round's rollouts (:func:`load_rollouts`;
+:func:`agents.dataset.export_minari` turns them into a Minari dataset).
 """
 
 from __future__ import annotations
@@ -62,6 +62,7 @@ from agents.anchor import AnchoredFeedback, anchored_policy_kwargs, reference_en
 from agents.config import check_bool, json_default
 from agents.envs import ConcatVecEnv, make_native_env
 from agents.residual import combine_actions
+from agents.statistics import iqm
 from baselines.policies import BASELINES, make_baseline
 from wmr_gym.validation import check_choice, check_nonnegative, check_positive, check_whole
 
@@ -70,6 +71,8 @@ from wmr_gym.validation import check_choice, check_nonnegative, check_positive, 
 #: ``COLLECTION_SEED + 10000 s + 1000 k + i``.
 COLLECTION_SEED = 100_000
 LOSS_WEIGHTS = ("uniform", "error")
+#: Statistics of the evaluation's per-episode cost ratios that can choose a run's best round (``[distill] select``).
+SELECTIONS = ("mean", "iqm")
 #: Observation fields (:class:`wmr_gym.observation.ObservationLayout`'s) a student can be kept from seeing while its
 #: env, and so its teacher, still has them (``[distill] hidden_inputs``), each with the env option that adds it.
 HIDEABLE_INPUTS = {"commands": "command_history > 0", "inverse_torque_limit": "observe_torque_limit = true"}
@@ -102,6 +105,9 @@ class DistillConfig:
     :param loss_weight: ``uniform`` or ``error`` (see the module docstring).
     :param loss_weight_scale: ``e_0`` [m] of the ``error`` weight ``1 / (e + e_0)``.
     :param eval_episodes: evaluation episodes after each round (seeds 10000 on), beside the teacher's.
+    :param select: the statistic of the per-episode cost ratios that chooses the saved best round: ``mean`` or
+        ``iqm`` (the mean of the middle half, the benchmark's headline statistic). A mean is pulled by one episode
+        whose teacher's cost is near zero (a ratio far below 1 on a cost of 0.0003); the IQM is not.
     :param hidden_inputs: observation fields the student does not see (a subset of :data:`HIDEABLE_INPUTS`): the
         actor's first-layer weights on them are zero and stay zero, so its action does not depend on them while
         the teacher, reading the same observation, does. ``["commands"]`` with ``[env] command_history`` teaches a
@@ -133,6 +139,7 @@ class DistillConfig:
     loss_weight: str = "error"
     loss_weight_scale: float = 0.2
     eval_episodes: int = 12
+    select: str = "mean"
     hidden_inputs: list[str] = field(default_factory=list)
     anchored: bool = False
     max_labels: int = 1_000_000
@@ -164,6 +171,7 @@ class DistillConfig:
         self.batch_size = check_whole("[distill] batch_size", self.batch_size, low=1, high=1 << 20)
         self.learning_rate = check_positive("[distill] learning_rate", self.learning_rate, high=1.0)
         self.loss_weight = check_choice("[distill] loss_weight", self.loss_weight, LOSS_WEIGHTS)
+        self.select = check_choice("[distill] select", self.select, SELECTIONS)
         self.loss_weight_scale = check_positive(
             "[distill] loss_weight_scale", self.loss_weight_scale, high=100.0, unit="m"
         )
@@ -672,6 +680,16 @@ def episode_returns(venv: VecEnv, act: Any) -> np.ndarray:
     return returns
 
 
+def round_statistic(ratios: np.ndarray, select: str) -> float:
+    """A round's evaluation: the mean or the IQM (:func:`agents.statistics.iqm`) of its per-episode cost ratios.
+
+    :param ratios: the student's cost over the teacher's on each evaluation episode.
+    :param select: one of :data:`SELECTIONS`.
+    """
+    select = check_choice("select", select, SELECTIONS)
+    return float(np.mean(ratios)) if select == "mean" else iqm(ratios)
+
+
 def evaluation_seeds(count: int) -> list[int]:
     """The training evaluation's seeds (10000 on; the benchmark's held-out ones are 20000 on)."""
     from agents.envs import EVAL_SEEDS
@@ -835,6 +853,7 @@ def train_distilled(config: dict[str, Any], out: str | Path, progress: bool = Tr
         fit_s = time.perf_counter() - t0
         returns = evaluate_student(config, student, seeds)
         ratio = (-returns) / (-expert_returns)
+        statistic = {name: round_statistic(ratio, name) for name in SELECTIONS}
         labelled = int(sum(len(r.label) for r in data))
         record = {
             "round": k,
@@ -847,18 +866,20 @@ def train_distilled(config: dict[str, Any], out: str | Path, progress: bool = Tr
             "collect_s": round(collect_s, 1),
             "fit_s": round(fit_s, 1),
             "eval_mean_return": float(returns.mean()),
-            "eval_mean_cost_ratio": float(ratio.mean()),
+            "eval_mean_cost_ratio": statistic["mean"],
+            "eval_iqm_cost_ratio": statistic["iqm"],
             "eval_max_cost_ratio": float(ratio.max()),
             "driver_mean_return": float(rollouts.reward.sum() / max(1, n_envs)),
         }
         records.append(record)
-        for key in ("eval_mean_cost_ratio", "eval_max_cost_ratio", "relabelled", "loss"):
+        for key in ("eval_mean_cost_ratio", "eval_iqm_cost_ratio", "eval_max_cost_ratio", "relabelled", "loss"):
             writer.add_scalar(f"distill/{key}", record[key], labelled)
         writer.add_scalar("eval/mean_reward", record["eval_mean_return"], labelled)
         writer.flush()
         print(
             f"{config['algo']} seed {seed} round {k}: {labelled:,} states, loss {loss:.3g}, evaluation cost ratio "
-            f"mean {ratio.mean():.4f} max {ratio.max():.4f}, relabelled {rollouts.relabelled}/{rollouts.checked}",
+            f"mean {ratio.mean():.4f} IQM {statistic['iqm']:.4f} max {ratio.max():.4f}, relabelled "
+            f"{rollouts.relabelled}/{rollouts.checked}",
             flush=True,
         )
         steps.append(labelled)
@@ -871,8 +892,8 @@ def train_distilled(config: dict[str, Any], out: str | Path, progress: bool = Tr
         )
         model.save(out / "model.zip")
         vecnormalize.save(str(out / "vecnormalize.pkl"))
-        if ratio.mean() < best[0]:
-            best = (float(ratio.mean()), k)
+        if statistic[cfg.select] < best[0]:
+            best = (statistic[cfg.select], k)
             shutil.copy2(out / "model.zip", out / "best_model.zip")
             shutil.copy2(out / "vecnormalize.pkl", out / "best_vecnormalize.pkl")
     writer.close()

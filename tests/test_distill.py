@@ -645,6 +645,22 @@ def test_a_distillation_run_keeps_its_hidden_inputs_unseen_in_the_saved_agent(tm
     assert first.shape[1] == 70 + 2 and not first[:, columns].any() and first[:, : columns.start].any()
 
 
+def test_select_iqm_keeps_the_round_of_the_lowest_iqm(tmp_path: Path) -> None:
+    text = tiny_config(tmp_path).read_text().replace("[distill]\n", '[distill]\nselect = "iqm"\n', 1)
+    config = json.loads((distill_tiny(tmp_path, text) / "config.json").read_text())
+    records = config["distill"]["rounds_record"]
+    assert len(records) >= 2 and all("eval_iqm_cost_ratio" in r for r in records)
+    iqms = [r["eval_iqm_cost_ratio"] for r in records]
+    assert config["distill"]["best_round"] == int(np.argmin(iqms))
+    with pytest.raises(ValueError, match=r"select.*'mean', 'iqm'"):
+        DistillConfig.from_table({"select": "median"}, "dagger")
+    # One episode whose teacher's cost is near zero moves the mean below 1, not the IQM.
+    from agents.distill import round_statistic
+
+    ratios = np.array([0.37, *np.linspace(1.001, 1.006, 11)])
+    assert round_statistic(ratios, "mean") < 1.0 < round_statistic(ratios, "iqm")
+
+
 def test_an_anchored_distillation_run_saves_a_student_that_commands_its_base_on_the_reference(tmp_path: Path) -> None:
     import gymnasium as gym
 
