@@ -24,6 +24,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from agents.benchmark import evaluate, expand_policies
+from agents.statistics import iqm
 from agents.suite import SuiteItem
 from wmr_gym.references import PAPER_SCENARIOS
 
@@ -37,8 +38,9 @@ def develop_rows(
     seeds: Sequence[int] = DEVELOPMENT_SEEDS,
     env_kwargs: dict[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
-    """Per policy (ADRC+MPC first) and scenario: the mean cost ratio to ADRC+MPC and the largest SSE per error
-    component over the seeds.
+    """Per policy (ADRC+MPC first) and scenario: the mean and the IQM (the benchmark's headline statistic, which a
+    heavy tail of single episodes moves less) of the cost ratio to ADRC+MPC, and the largest SSE per error component
+    over the seeds.
 
     :param sources: baselines by name, or saved agents' run or family directories (ADRC+MPC is added).
     :param scenarios: paper scenarios whose references run, or ``random`` (under the random disturbance).
@@ -61,6 +63,7 @@ def develop_rows(
                     "policy": spec.name,
                     "scenario": scenario,
                     "cost_ratio": float(np.mean(ratio)),
+                    "iqm_cost_ratio": iqm(np.asarray(ratio)),
                     "worst": float(np.max(ratio)),
                     **{f"sse_{c}": max(float(r[f"sse_{c}"]) for r in rows) for c in ("x_e", "y_e", "theta_e")},
                     "terminations": int(sum(r["terminated"] for r in rows)),
@@ -104,12 +107,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         rows = develop_rows(args.policies, args.scenario or sorted(PAPER_SCENARIOS), args.seeds, env_kwargs)
     except (TypeError, ValueError) as exc:  # gym.make names an unknown keyword in a TypeError
         parser.error(str(exc))
-    print("| policy | scenario | mean cost ratio | worst | max SSE x_e | max SSE y_e | max SSE theta_e | terminated |")
-    print("|---|---|---|---|---|---|---|---|")
+    print(
+        "| policy | scenario | mean cost ratio | IQM cost ratio | worst | max SSE x_e | max SSE y_e | max SSE theta_e "
+        "| terminated |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['policy']} | {r['scenario']} | {r['cost_ratio']:.4f} | {r['worst']:.4f} | {r['sse_x_e']:.3g} | "
-            f"{r['sse_y_e']:.3g} | {r['sse_theta_e']:.3g} | {r['terminations']} |"
+            f"| {r['policy']} | {r['scenario']} | {r['cost_ratio']:.4f} | {r['iqm_cost_ratio']:.4f} | "
+            f"{r['worst']:.4f} | {r['sse_x_e']:.3g} | {r['sse_y_e']:.3g} | {r['sse_theta_e']:.3g} | "
+            f"{r['terminations']} |"
         )
     return 0
 

@@ -11,8 +11,9 @@ from agents.develop import develop_rows, main
 def test_development_rows_measure_each_policy_against_adrc_mpc_on_the_same_episodes() -> None:
     rows = {r["policy"]: r for r in develop_rows(["terminal"], ["regulation"], seeds=(700,))}
     assert set(rows) == {"adrc-mpc", "terminal"}
-    assert rows["adrc-mpc"]["cost_ratio"] == 1.0
+    assert rows["adrc-mpc"]["cost_ratio"] == 1.0 and rows["adrc-mpc"]["iqm_cost_ratio"] == 1.0
     assert rows["terminal"]["cost_ratio"] > 1.0 and rows["terminal"]["terminations"] == 0
+    assert rows["terminal"]["iqm_cost_ratio"] == pytest.approx(rows["terminal"]["cost_ratio"])  # one episode
 
 
 def test_the_benchmarks_held_out_seeds_are_refused(capsys: pytest.CaptureFixture) -> None:
