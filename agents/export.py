@@ -72,6 +72,8 @@ class NumpyActor:
     ) -> None:
         from agents import fused
 
+        if compiled not in (None, True, False):
+            raise ValueError(f"compiled={compiled!r} is not known; valid choices: [None, True, False]")
         if compiled and not fused.available():
             raise ValueError("compiled=True needs numba (pip install 'wmrtrack[fast]') and WMR_GYM_NUMBA not 0")
         if squash not in ("none", "tanh"):

@@ -81,6 +81,8 @@ def test_layers_the_compiled_path_does_not_know_run_in_numpy() -> None:
     assert fused.pack(elu, None, None, 10.0) is None and NumpyActor(elu).backend == "numpy"
     with pytest.raises(ValueError, match="tanh and relu"):
         NumpyActor(elu, compiled=True)
+    with pytest.raises(ValueError, match=r"compiled='yes'.*None, True, False"):
+        NumpyActor(elu, compiled="yes")  # type: ignore[arg-type]
     twice = [*_dense(rng, [4, 8, 2], "tanh"), ("act", "tanh")]
     assert NumpyActor(twice, squash="tanh").backend == "numpy"  # two activations in a row
     # SAC's squash is one more tanh after the output layer, compiled with it.
