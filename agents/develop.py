@@ -40,7 +40,8 @@ def develop_rows(
 ) -> list[dict[str, Any]]:
     """Per policy (ADRC+MPC first) and scenario: the mean and the IQM (the benchmark's headline statistic, which a
     heavy tail of single episodes moves less) of the cost ratio to ADRC+MPC, and the largest SSE per error component
-    over the seeds.
+    over the seeds. A family given as its directory also gets a row of its own, pooled over seed x episode, as the
+    benchmark counts it: ``<family> (<n> seeds)``.
 
     :param sources: baselines by name, or saved agents' run or family directories (ADRC+MPC is added).
     :param scenarios: paper scenarios whose references run, or ``random`` (under the random disturbance).
@@ -53,14 +54,23 @@ def develop_rows(
         item = SuiteItem(scenario, scenario, "random", tuple(seeds), dict(env_kwargs or {}))
         for spec in specs:
             cost[(spec.name, scenario)] = evaluate(spec, item)[0]
-    out = []
+    families: dict[str, list[Any]] = defaultdict(list)
     for spec in specs:
+        if spec.grouped:
+            families[spec.family].append(spec)
+    out = []
+    for name, members in [(s.name, [s]) for s in specs] + [
+        (f"{family} ({len(members)} seeds)", members) for family, members in families.items() if len(members) > 1
+    ]:
         for scenario in scenarios:
-            rows, base = cost[(spec.name, scenario)], cost[("adrc-mpc", scenario)]
-            ratio = [-r["return"] / -b["return"] for r, b in zip(rows, base)]
+            base = cost[("adrc-mpc", scenario)]
+            rows = [r for spec in members for r in cost[(spec.name, scenario)]]
+            ratio = [
+                -r["return"] / -b["return"] for spec in members for r, b in zip(cost[(spec.name, scenario)], base)
+            ]
             out.append(
                 {
-                    "policy": spec.name,
+                    "policy": name,
                     "scenario": scenario,
                     "cost_ratio": float(np.mean(ratio)),
                     "iqm_cost_ratio": iqm(np.asarray(ratio)),

@@ -38,3 +38,18 @@ def test_the_random_scenario_runs_one_reference_per_seed(capsys: pytest.CaptureF
     assert main(["terminal", "--scenario", "random", "--seeds", "700", "701"]) == 0
     table = capsys.readouterr().out
     assert "| terminal | random |" in table and "| adrc-mpc | random | 1.0000 |" in table
+
+
+def test_a_family_directory_gets_a_row_pooled_over_its_seeds(tmp_path) -> None:
+    from agents.benchmark import MODELS_DIR
+
+    family = tmp_path / "small"
+    family.mkdir()
+    for seed in ("seed0", "seed1"):
+        (family / seed).symlink_to(MODELS_DIR / "dagger-mpc-small" / seed, target_is_directory=True)
+    rows = {r["policy"]: r for r in develop_rows([str(family)], ["regulation"], seeds=(700, 701))}
+    assert set(rows) == {"adrc-mpc", "small/seed0", "small/seed1", "small (2 seeds)"}
+    pooled, seeds = rows["small (2 seeds)"], [rows["small/seed0"], rows["small/seed1"]]
+    assert pooled["cost_ratio"] == pytest.approx(sum(r["cost_ratio"] for r in seeds) / 2)  # two episodes each
+    assert pooled["worst"] == max(r["worst"] for r in seeds)
+    assert pooled["sse_x_e"] == max(r["sse_x_e"] for r in seeds) and pooled["terminations"] == 0
