@@ -240,6 +240,16 @@ def test_shipped_configs_are_all_loadable() -> None:
             copy.deepcopy(config)
 
 
+def test_every_config_file_in_the_repository_loads() -> None:
+    import tomllib
+
+    files = sorted((Path(__file__).resolve().parents[1] / "agents" / "configs").glob("*.toml"))
+    assert len(files) > 20
+    for file in files:
+        table = tomllib.loads(file.read_text())
+        load_config(table["algo"], table["mode"], file)  # raises, naming the file, on an unknown key or bad value
+
+
 def test_critic_warmup_keeps_the_actor_at_the_base() -> None:
     from agents.train import CriticWarmupCallback
 
