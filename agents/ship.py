@@ -246,6 +246,11 @@ SCORES_PLACEHOLDER = "Not benchmarked yet: run `wmr-benchmark` and `python -m ag
 HISTORY_HEADING = "## Version history"
 
 
+def _selection(distill: dict[str, Any]) -> str:
+    """How a distillation run chose its shipped round, in the card's words (``[distill] select``)."""
+    return "IQM of the per-episode" if distill.get("select", "mean") == "iqm" else "mean"
+
+
 def _config_rows(config: dict[str, Any]) -> list[tuple[str, str]]:
     """The settings a reader compares families by, from a seed's resolved ``config.json``."""
     run, env, hyper = config.get("run", {}), config.get("env", {}), config.get("hyperparams", {})
@@ -313,7 +318,8 @@ def _config_rows(config: dict[str, Any]) -> list[tuple[str, str]]:
             (
                 "evaluation",
                 f"after each round on {distill.get('eval_episodes')} episodes (seeds 10000 on, "
-                "never the benchmark's); the round of the lowest mean cost ratio to the teacher is shipped",
+                f"never the benchmark's); the round of the lowest {_selection(distill)} cost ratio to the teacher "
+                "is shipped",
             )
         )
         if config.get("policy_kwargs"):
@@ -410,22 +416,25 @@ def family_readme(
             "mean and the largest per-episode cost ratio to the teacher, `relabelled` the labels replaced by a "
             "cold solve of the `checked` ones):",
             "",
-            "| run | round | labelled states | relabelled / checked | loss | mean cost ratio | max cost ratio | "
-            "shipped |",
-            "|---|---|---|---|---|---|---|---|",
+            "| run | round | labelled states | relabelled / checked | loss | mean cost ratio | IQM cost ratio | "
+            "max cost ratio | shipped |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         for run in runs:
             d = configs[run]["distill"]
             for r in d.get("rounds_record", []):
+                # Runs recorded before the IQM was kept have no IQM of their rounds.
+                iqm = f"{r['eval_iqm_cost_ratio']:.4f}" if "eval_iqm_cost_ratio" in r else "-"
                 lines.append(
                     f"| {run.name} | {r['round']} | {r['labelled_states']:,} | {r['relabelled']} / "
-                    f"{r['checked']} | {r['loss']:.3g} | {r['eval_mean_cost_ratio']:.4f} | "
+                    f"{r['checked']} | {r['loss']:.3g} | {r['eval_mean_cost_ratio']:.4f} | {iqm} | "
                     f"{r['eval_max_cost_ratio']:.4f} | {'yes' if r['round'] == d.get('best_round') else ''} |"
                 )
         lines += [
             "",
             "Round 0 is behaviour cloning (the teacher drives, with DART noise); the model shipped is each "
-            "seed's round of the lowest mean cost ratio on the training's evaluation episodes.",
+            f"seed's round of the lowest {_selection(first['distill'])} cost ratio on the training's evaluation "
+            "episodes.",
         ]
     else:
         lines += [

@@ -181,3 +181,19 @@ def test_a_shipped_config_names_no_local_path(tmp_path: Path) -> None:
     )
     assert shipped["shipped_from"]["run"] == "ppo-residual" and shipped["init_from"] is None
     assert shipped["command_line"] == ["--base", "agents/models/dagger-mpc/seed0"]
+
+
+def test_a_distilled_familys_card_names_how_its_rounds_were_chosen(tmp_path: Path) -> None:
+    config = json.loads((MODELS_DIR / "dagger-mpc-anchored" / "seed0" / "config.json").read_text())
+    (tmp_path / "seed0").mkdir()
+    (tmp_path / "seed0" / "config.json").write_text(json.dumps(config))
+    card = family_readme(tmp_path)
+    assert "the round of the lowest mean cost ratio" in card and "| 0 | 192,000 |" in card
+    assert card.count(" - |") == len(config["distill"]["rounds_record"])  # recorded before the IQM was kept
+    config["distill"]["select"] = "iqm"
+    for record in config["distill"]["rounds_record"]:
+        record["eval_iqm_cost_ratio"] = 1.0123
+    (tmp_path / "seed0" / "config.json").write_text(json.dumps(config))
+    card = family_readme(tmp_path)
+    assert "lowest IQM of the per-episode cost ratio" in card and "lowest mean" not in card
+    assert card.count("| 1.0123 |") == len(config["distill"]["rounds_record"])
