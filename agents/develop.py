@@ -65,9 +65,7 @@ def develop_rows(
         for scenario in scenarios:
             base = cost[("adrc-mpc", scenario)]
             rows = [r for spec in members for r in cost[(spec.name, scenario)]]
-            ratio = [
-                -r["return"] / -b["return"] for spec in members for r, b in zip(cost[(spec.name, scenario)], base)
-            ]
+            ratio = [-r["return"] / -b["return"] for spec in members for r, b in zip(cost[(spec.name, scenario)], base)]
             out.append(
                 {
                     "policy": name,
