@@ -85,18 +85,16 @@ def test_a_family_on_other_episodes_or_a_missing_file_is_an_error(
 
 
 def test_the_published_table_is_what_its_command_writes(tmp_path: Path) -> None:
+    """The Robustness page's `python -m agents.recovery ...` command, run again, writes the table it includes."""
+    import re
+    import shlex
+
     root = Path(__file__).resolve().parents[1]
-    folders = [
-        root / "docs" / "figures" / f"robustness-{name}"
-        for name in (
-            "adrc-mpc-aware",
-            "adrc-mpc-delay",
-            "dagger-mpc",
-            "ppo-residual-aware",
-            "dagger-mpc-aware",
-            "dagger-mpc-anchored-aware",
-        )
-    ]
+    page = (root / "docs" / "robustness.md").read_text()
+    command = re.search(r"`python -m agents\.recovery ([^`]+)`", page)
+    assert command, "the Robustness page names the command that writes docs/tables/recovery.md"
+    args = shlex.split(command.group(1))
+    assert args[-2:] == ["--out", "docs/tables/recovery.md"]
     out = tmp_path / "recovery.md"
-    main([*map(str, folders), "--out", str(out)])
+    main([*(str(root / a) for a in args[:-2]), "--out", str(out)])
     assert out.read_text() == (root / "docs" / "tables" / "recovery.md").read_text()
