@@ -25,7 +25,7 @@ import numpy as np
 
 from agents.benchmark import evaluate, expand_policies
 from agents.statistics import iqm
-from agents.suite import SuiteItem
+from agents.suite import PolicySpec, SuiteItem
 from wmr_gym.references import PAPER_SCENARIOS
 
 #: Reset seeds of the development episodes (the random disturbance's draw).
@@ -54,7 +54,11 @@ def develop_rows(
         item = SuiteItem(scenario, scenario, "random", tuple(seeds), dict(env_kwargs or {}))
         for spec in specs:
             cost[(spec.name, scenario)] = evaluate(spec, item)[0]
-    families: dict[str, list[Any]] = defaultdict(list)
+    ratios = {
+        (name, scenario): [-r["return"] / -b["return"] for r, b in zip(rows, cost[("adrc-mpc", scenario)])]
+        for (name, scenario), rows in cost.items()
+    }
+    families: dict[str, list[PolicySpec]] = defaultdict(list)
     for spec in specs:
         if spec.grouped:
             families[spec.family].append(spec)
@@ -63,9 +67,8 @@ def develop_rows(
         (f"{family} ({len(members)} seeds)", members) for family, members in families.items() if len(members) > 1
     ]:
         for scenario in scenarios:
-            base = cost[("adrc-mpc", scenario)]
             rows = [r for spec in members for r in cost[(spec.name, scenario)]]
-            ratio = [-r["return"] / -b["return"] for spec in members for r, b in zip(cost[(spec.name, scenario)], base)]
+            ratio = [x for spec in members for x in ratios[(spec.name, scenario)]]
             out.append(
                 {
                     "policy": name,
