@@ -1,0 +1,143 @@
+"""RL from a taught policy by random search over its output layer (agents.search)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("stable_baselines3")
+
+from agents.benchmark import HELD_OUT_SEEDS  # noqa: E402
+from agents.distill import evaluation_seeds  # noqa: E402
+from agents.export import NumpyActor  # noqa: E402
+from agents.residual import make_base  # noqa: E402
+from agents.saved import load_agent  # noqa: E402
+from agents.search import (  # noqa: E402
+    OutputLayerSearch,
+    SearchConfig,
+    _make_env,
+    load_search_config,
+    run_episodes,
+    search,
+    training_seeds,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+STUDENT = ROOT / "agents" / "models" / "dagger-mpc-anchored-moving" / "seed4"
+SHORT = {"scenario": "random", "disturbance": "random", "duration": 0.3}
+
+
+@pytest.fixture(scope="module")
+def student() -> OutputLayerSearch:
+    return OutputLayerSearch(load_agent(STUDENT))
+
+
+def test_unperturbed_policy_is_the_students(student: OutputLayerSearch) -> None:
+    env = _make_env(SHORT, 5)
+    base = make_base(student.agent.config["run"].base, env)
+    reference = student.agent.build(env)
+    obs, _ = env.reset(seed=[3, 4, 5, 6, 7])
+    for _ in range(5):
+        action = student.act(env, base, obs, None)
+        np.testing.assert_allclose(action, reference.predict(obs)[0], atol=2e-6)
+        obs = env.step(action)[0]
+
+
+def test_each_robot_gets_its_own_output_layer(student: OutputLayerSearch) -> None:
+    env = _make_env(SHORT, 3)
+    base = make_base(student.agent.config["run"].base, env)
+    rng = np.random.default_rng(0)
+    student.fit_basis(rng.standard_normal((200, student.c0.shape[0])), 4)
+    obs, _ = env.reset(seed=[1, 1, 2])
+    m = np.stack([np.zeros((4, 2)), 0.01 * rng.standard_normal((4, 2)), np.zeros((4, 2))])
+    action = student.act(env, base, obs, m)
+    unperturbed = student.act(env, base, obs, None)
+    np.testing.assert_array_equal(action[[0, 2]], unperturbed[[0, 2]])
+    h = student.features(student.network_input(base, obs[1:2]))
+    out = np.clip(h @ student.output_layer(m[1]), -1, 1)
+    expected = np.clip(obs[1:2, -2:] * 0 + base.predict(obs[1:2])[0] + student.scale * out, -1, 1)
+    np.testing.assert_allclose(action[1:2], expected, atol=2e-6)
+    assert not np.allclose(action[1], unperturbed[1])
+
+
+def test_basis_is_whitened(student: OutputLayerSearch) -> None:
+    rng = np.random.default_rng(1)
+    rows = rng.standard_normal((5000, student.c0.shape[0])) * np.linspace(0.1, 3.0, student.c0.shape[0])
+    p = student.fit_basis(rows, 6)
+    z = rows @ p
+    np.testing.assert_allclose(z.T @ z / len(z), np.eye(6), atol=1e-8)
+
+
+def test_saved_policy_acts_as_searched_and_stays_anchored(student: OutputLayerSearch, tmp_path: Path) -> None:
+    rng = np.random.default_rng(2)
+    student.fit_basis(rng.standard_normal((300, student.c0.shape[0])), 5)
+    m = 0.02 * rng.standard_normal((5, 2))
+    student.save(m, tmp_path, "best_model")
+    (tmp_path / "config.json").write_text((STUDENT / "config.json").read_text())
+    saved = load_agent(tmp_path)
+    assert NumpyActor.from_agent(saved).twin is not None  # still the difference of two equal branches
+    env = _make_env(SHORT, 4)
+    base = make_base(student.agent.config["run"].base, env)
+    obs, _ = env.reset(seed=[8, 9, 10, 11])
+    np.testing.assert_allclose(
+        saved.build(env).predict(obs)[0], student.act(env, base, obs, np.broadcast_to(m, (4, 5, 2))), atol=2e-6
+    )
+    # the student's own model object is left as it was
+    np.testing.assert_allclose(student.agent.build(env).predict(obs)[0], student.act(env, base, obs, None), atol=2e-6)
+
+
+def test_training_seeds_are_their_own() -> None:
+    used = {s for run in range(8) for it in range(200) for s in training_seeds(run, it, 16)}
+    assert len(used) == 8 * 200 * 16
+    assert not used & (set(HELD_OUT_SEEDS) | set(evaluation_seeds(64)) | set(range(700, 740)))
+
+
+def test_run_episodes_counts_each_robot_to_its_end() -> None:
+    env = _make_env({**SHORT, "duration": 0.05}, 3)
+    cost, length = run_episodes(env, [0, 1, 2], lambda obs: np.zeros((3, 2), np.float32))
+    assert (length == 5).all() and (cost > 0).all()
+
+
+def test_config_errors_name_the_key(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[search]\nnoize = 0.1\n")
+    with pytest.raises(ValueError, match="noize"):
+        load_search_config(bad)
+    with pytest.raises(ValueError, match="line_steps"):
+        SearchConfig(line_steps=[])
+    with pytest.raises(ValueError, match="select"):
+        SearchConfig(select="median")
+
+
+def test_every_search_config_loads() -> None:
+    configs = sorted((ROOT / "agents" / "configs").glob("ars-*.toml"))
+    assert configs
+    for path in configs:
+        config = load_search_config(path)
+        assert (ROOT / config.base / "config.json").is_file()
+
+
+def test_tiny_search_writes_a_loadable_run(tmp_path: Path) -> None:
+    config = SearchConfig(
+        base=str(STUDENT),
+        directions=2,
+        episodes=1,
+        iterations=2,
+        components=3,
+        basis_episodes=2,
+        eval_every=1,
+        eval_episodes=2,
+        env=SHORT,
+    )
+    record = search(config, 0, tmp_path, progress=False)
+    assert [h["iteration"] for h in record["history"]] == [0, 1, 2]
+    written = json.loads((tmp_path / "config.json").read_text())
+    assert written["training"]["best_iteration"] == record["best_iteration"]
+    with np.load(tmp_path / "eval" / "evaluations.npz") as data:
+        assert data["results"].shape == (3, 2) and data["timesteps"][0] == 0
+    for which in ("best", "final"):
+        load_agent(tmp_path, which=which)
