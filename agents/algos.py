@@ -19,7 +19,7 @@ def algo_class(algo: str) -> type[BaseAlgorithm]:
 
     :raises ValueError: unknown algorithm.
     """
-    if algo in ("bc", "dagger"):  # a distilled student is a PPO policy (agents.distill)
+    if algo in ("bc", "dagger", "ars"):  # a distilled student, and one moved by agents.search: PPO policies
         return PPO
     if algo == "tqc":
         from sb3_contrib import TQC
@@ -28,7 +28,7 @@ def algo_class(algo: str) -> type[BaseAlgorithm]:
     classes = {"ppo": PPO, "sac": SAC, "td3": TD3}
     if algo not in classes:
         # The names built here, in agents.config.ALGOS's order: agents.config imports this module, not back.
-        raise ValueError(f"algo={algo!r} is not known; valid choices: {[*classes, 'tqc', 'bc', 'dagger']}")
+        raise ValueError(f"algo={algo!r} is not known; valid choices: {[*classes, 'tqc', 'bc', 'dagger', 'ars']}")
     return classes[algo]
 
 

@@ -242,12 +242,21 @@ def run_episodes(env: Any, seeds: Sequence[int], act: Any) -> tuple[np.ndarray, 
     return cost, length
 
 
-def search(config: SearchConfig, seed: int, out: str | Path, progress: bool = True) -> dict[str, Any]:
+def search(
+    config: SearchConfig,
+    seed: int,
+    out: str | Path,
+    progress: bool = True,
+    config_file: str | None = None,
+    command_line: Sequence[str] | None = None,
+) -> dict[str, Any]:
     """Run the search and write its run directory: ``best_model.zip`` (the best evaluation, the student's at
     iteration 0 included) and ``model.zip`` (the last iterate) with their statistics, ``config.json`` (the
     student's, with ``search``, ``seed`` and the ``training`` record), ``eval/evaluations.npz`` (the evaluations'
     returns, SB3's layout) and ``search.npz`` (``M`` of both, and ``P``).
 
+    :param config_file: the search config's path, for the record.
+    :param command_line: the command that ran it, for the record.
     :return: the training record written into ``config.json``.
     """
     from agents.distill import evaluation_seeds
@@ -356,16 +365,40 @@ def search(config: SearchConfig, seed: int, out: str | Path, progress: bool = Tr
     policy.save(best["m"], out, "best_model")
     policy.save(m, out, "model")
     np.savez(out / "search.npz", best=best["m"], final=m, basis=policy.basis)
+    wall = round(time.time() - started, 1)
+    student = json.loads((Path(agent.path).parent / "config.json").read_text())
+    taught = student.get("training", {})
+    evaluated = [h["iteration"] for h in history]
     record = {
-        "seconds": time.time() - started,
-        "env_steps": steps,
+        "timesteps": steps,
+        "wall_time_s": wall,
+        "steps_per_s": round(steps / wall, 1) if wall else None,
+        "best_eval_mean_return": float(np.mean(evaluations["results"][evaluated.index(best["iteration"])])),
+        "last_eval_mean_return": float(np.mean(evaluations["results"][-1])),
         "best_iteration": best["iteration"],
         "best_score": best["score"],
         "history": history,
+        # The policy's whole cost: the student's labels and fit, then the search.
+        "total_timesteps": int(taught.get("timesteps", 0)) + steps,
+        "total_wall_time_s": round(float(taught.get("wall_time_s", 0.0)) + wall, 1),
     }
-    run_config = json.loads((Path(agent.path).parent / "config.json").read_text())
-    run_config.update({"search": asdict(config), "seed": seed, "training": record, "initialised_from": config.base})
+    run_config = {key: value for key, value in student.items() if key not in ("distill", "shipped_from", "training")}
+    run_config.update(
+        {
+            "algo": "ars",
+            "search": asdict(config),
+            "seed": seed,
+            "init_from": config.base,
+            "student": {"distill": student.get("distill"), "training": taught},
+            "config_file": config_file,
+            "command_line": list(command_line) if command_line is not None else None,
+            "training": record,
+        }
+    )
     (out / "config.json").write_text(json.dumps(run_config, indent=2, sort_keys=True, default=json_default) + "\n")
+    (out / "eval" / "baselines.json").write_text(
+        json.dumps({"mean_return": {"adrc-mpc": float(-np.mean(mpc_cost))}, "seeds": eval_seeds}, indent=2) + "\n"
+    )
     return record
 
 
@@ -380,7 +413,14 @@ def main(argv: Sequence[str] | None = None) -> None:
         config = load_search_config(args.config)
     except ValueError as exc:
         sys.exit(f"error: {exc}")
-    search(config, args.seed, args.out, progress=not args.no_progress)
+    search(
+        config,
+        args.seed,
+        args.out,
+        progress=not args.no_progress,
+        config_file=args.config,
+        command_line=["python", "-m", "agents.search", *(sys.argv[1:] if argv is None else argv)],
+    )
 
 
 if __name__ == "__main__":

@@ -272,6 +272,30 @@ def _config_rows(config: dict[str, Any]) -> list[tuple[str, str]]:
                 f"({json.dumps(run['eval_conditions'])})",
             )
         )
+    search = config.get("search")
+    if search:  # agents.search: the student's output layer moved by random search
+        rows += [
+            ("initialised from", f"`{config.get('init_from')}` (a taught policy; its network but the output layer)"),
+            (
+                "what moves",
+                f"the output layer within the {search['components']} leading whitened directions of the last "
+                "hidden layer (agents.search)",
+            ),
+            (
+                "an iteration",
+                f"{search['directions']} antithetic pairs of perturbations of size {search['noise']}, each driving "
+                f"the same {search['episodes']} episodes; a line search of {list(search['line_steps'])} trust "
+                f"radii (the first {search['step_size']}) on {search['episodes']} other episodes",
+            ),
+            ("iterations", str(search["iterations"])),
+            (
+                "evaluation",
+                f"every {search['eval_every']} iterations on {search['eval_episodes']} episodes (seeds 10000 on, "
+                f"never the benchmark's) against ADRC+MPC; the lowest {search['select']} cost ratio is shipped, "
+                "the student (iteration 0) included",
+            ),
+        ]
+        return rows
     distill = config.get("distill")
     if distill:  # agents.distill: the teacher's labels, not env steps of RL
         rows.append(
@@ -436,6 +460,24 @@ def family_readme(
             f"seed's round of the lowest {_selection(first['distill'])} cost ratio on the training's evaluation "
             "episodes.",
         ]
+    elif first.get("search"):
+        lines += [
+            "",
+            "Env steps are the search's own; `config.json` has the student's under `student` and the sum as "
+            "`total_timesteps`. Each seed's evaluations (the training's evaluation episodes; the "
+            f"{first['search']['select']} and the mean of the per-episode cost ratios to ADRC+MPC):",
+            "",
+            "| run | iteration | env steps | cost ratio | mean cost ratio | shipped |",
+            "|---|---|---|---|---|---|",
+        ]
+        for run in runs:
+            t = configs[run].get("training", {})
+            for h in t.get("history", []):
+                shipped = "yes" if h["iteration"] == t.get("best_iteration") else ""
+                lines.append(
+                    f"| {run.name} | {h['iteration']} | {h['env_steps']:,} | {h['score']:.5f} | "
+                    f"{h['mean_ratio']:.5f} | {shipped} |"
+                )
     else:
         lines += [
             "",

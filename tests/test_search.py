@@ -121,7 +121,9 @@ def test_every_search_config_loads() -> None:
         assert (ROOT / config.base / "config.json").is_file()
 
 
-def test_tiny_search_writes_a_loadable_run(tmp_path: Path) -> None:
+def test_tiny_search_writes_a_loadable_run_that_ships(tmp_path: Path) -> None:
+    from agents.ship import ship_family
+
     config = SearchConfig(
         base=str(STUDENT),
         directions=2,
@@ -133,11 +135,18 @@ def test_tiny_search_writes_a_loadable_run(tmp_path: Path) -> None:
         eval_episodes=2,
         env=SHORT,
     )
-    record = search(config, 0, tmp_path, progress=False)
+    run = tmp_path / "runs" / "seed0"
+    record = search(config, 0, run, progress=False, config_file="agents/configs/ars-x.toml")
     assert [h["iteration"] for h in record["history"]] == [0, 1, 2]
-    written = json.loads((tmp_path / "config.json").read_text())
+    written = json.loads((run / "config.json").read_text())
+    assert written["algo"] == "ars" and "distill" not in written and written["student"]["distill"]["anchored"]
     assert written["training"]["best_iteration"] == record["best_iteration"]
-    with np.load(tmp_path / "eval" / "evaluations.npz") as data:
+    assert written["training"]["total_timesteps"] == written["student"]["training"]["timesteps"] + record["timesteps"]
+    with np.load(run / "eval" / "evaluations.npz") as data:
         assert data["results"].shape == (3, 2) and data["timesteps"][0] == 0
     for which in ("best", "final"):
-        load_agent(tmp_path, which=which)
+        load_agent(run, which=which)
+    family = ship_family(tmp_path / "runs", "ars-x", models_dir=tmp_path / "models")
+    card = (family / "README.md").read_text()
+    assert "agents/configs/ars-x.toml" in card and "leading whitened directions" in card
+    assert load_agent(family / "seed0").config["algo"] == "ars"
