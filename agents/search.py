@@ -72,7 +72,12 @@ class SearchConfig:
     :param eval_episodes: evaluation episodes (training evaluation seeds, 10000 on).
     :param select: the evaluation statistic of the per-episode cost ratios to ADRC+MPC that picks the best model
         (``"mean"`` or ``"iqm"``).
-    :param env: the episodes' env kwargs (the benchmark's task by default).
+    :param env: the episodes' env kwargs (the benchmark's task by default; a robustness condition's keywords,
+        such as ``action_delay``, train under it).
+    :param compensation: the compensation the policy's command passes through (``"aware"``: adrc-mpc-aware's
+        pose filter, delay prediction and rate governor, :data:`agents.suite.COMPENSATIONS`), or None.
+    :param reference: the baseline the evaluation's cost ratios are to (``adrc-mpc``; under a condition, the
+        model-based reference to beat, such as ``adrc-mpc-aware``).
     """
 
     base: str = "agents/models/dagger-mpc-anchored-moving/seed4"
@@ -88,8 +93,16 @@ class SearchConfig:
     eval_episodes: int = 32
     select: str = "iqm"
     env: dict[str, Any] | None = None
+    compensation: str | None = None
+    reference: str = "adrc-mpc"
 
     def __post_init__(self) -> None:
+        from agents.suite import COMPENSATIONS
+        from baselines.policies import BASELINES
+
+        if self.compensation is not None:
+            self.compensation = check_choice("compensation", self.compensation, tuple(COMPENSATIONS))
+        self.reference = check_choice("reference", self.reference, tuple(BASELINES))
         for name in ("directions", "episodes", "iterations", "components", "basis_episodes", "eval_every"):
             setattr(self, name, check_whole(name, getattr(self, name)))
             check_positive(name, getattr(self, name))
@@ -218,6 +231,50 @@ class OutputLayerSearch:
         shutil.copy2(Path(self.agent.path).parent / "vecnormalize.pkl", out / stats)
 
 
+class SearchedPolicy:
+    """An :class:`OutputLayerSearch` acting on one batch of robots, through a compensation where one is named: what
+    :func:`run_episodes` drives.
+
+    :param policy: the searched policy.
+    :param env: the robots' native vector env (the base and the compensation are built for it).
+    :param compensation: a key of :data:`agents.suite.COMPENSATIONS`, or None.
+    """
+
+    def __init__(self, policy: OutputLayerSearch, env: Any, compensation: str | None = None) -> None:
+        from agents.residual import make_base
+        from agents.suite import COMPENSATIONS
+
+        self.policy, self.env = policy, env
+        self.base = make_base(policy.agent.config["run"].base, env) if policy.residual else None
+        self.m: np.ndarray | None = None
+        #: Where each step's hidden layer is appended, if set (the basis's rows).
+        self.seen: list[np.ndarray] | None = None
+        self.outer = None if compensation is None else COMPENSATIONS[compensation](self, env)
+
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[np.ndarray, Any]:
+        """SB3's ``predict``: the searched policy's command on the (compensated) observations."""
+        obs = np.asarray(observation, dtype=np.float32)
+        if self.seen is not None:
+            self.seen.append(self.policy.features(self.policy.network_input(self.base, obs)))
+        return self.policy.act(self.env, self.base, obs, self.m), state
+
+    def reset(self, n_envs: int | None = None) -> None:
+        """Nothing to forget: the policy has no state of its own (the compensation's is reset by its layers)."""
+
+    def bind(self, m: np.ndarray | None) -> Any:
+        """``act(obs, starts)`` for :func:`run_episodes`, robot ``i`` with ``m[i]`` (None: the student)."""
+
+        def act(obs: np.ndarray, starts: np.ndarray) -> np.ndarray:
+            self.m = m
+            if self.outer is None:
+                return self.predict(obs)[0]
+            return np.asarray(self.outer.predict(obs, episode_start=starts)[0], dtype=np.float32)
+
+        return act
+
+
 def _make_env(env_kwargs: dict[str, Any], n: int) -> Any:
     from wmr_gym.vector import WMRTrackVectorEnv
 
@@ -226,17 +283,20 @@ def _make_env(env_kwargs: dict[str, Any], n: int) -> Any:
 
 def run_episodes(env: Any, seeds: Sequence[int], act: Any) -> tuple[np.ndarray, np.ndarray]:
     """Each robot's cost (minus its return) over one episode from ``reset(seed=seeds)``, and its length in steps;
-    ``act(obs) -> actions``. A robot whose episode has ended is held on a reset until every robot's has."""
+    ``act(obs, starts) -> actions`` (``starts``: whether each robot's episode starts at this step). A robot whose
+    episode has ended is held on a reset until every robot's has."""
     obs, _ = env.reset(seed=list(seeds))
+    starts = np.ones(env.num_envs, dtype=bool)
     cost = np.zeros(env.num_envs)
     length = np.zeros(env.num_envs, dtype=np.int64)
     running = np.ones(env.num_envs, dtype=bool)
     while running.any():
-        obs, reward, terminated, truncated, _ = env.step(act(obs))
+        obs, reward, terminated, truncated, _ = env.step(act(obs, starts))
         cost[running] -= np.asarray(reward, dtype=np.float64)[running]
         length += running
         ended = np.asarray(terminated) | np.asarray(truncated)
         running &= ~ended
+        starts = ended
         if running.any() and ended.any():
             env.reset(options={"reset_mask": ended})
     return cost, length
@@ -260,7 +320,6 @@ def search(
     :return: the training record written into ``config.json``.
     """
     from agents.distill import evaluation_seeds
-    from agents.residual import make_base
     from baselines.policies import make_baseline
 
     started = time.time()
@@ -272,34 +331,30 @@ def search(
     k, n_dir, n_ep = config.components, config.directions, config.episodes
     say = print if progress else (lambda *a, **kw: None)
 
-    def robots(n: int) -> tuple[Any, Any]:
+    def robots(n: int) -> tuple[Any, SearchedPolicy]:
         env = _make_env(dict(config.env or {}), n)
-        return env, (make_base(agent.config["run"].base, env) if policy.residual else None)
+        return env, SearchedPolicy(policy, env, config.compensation)
 
     # P: the student's own hidden states, on episodes of their own.
-    env, base = robots(config.basis_episodes)
+    env, actor = robots(config.basis_episodes)
     seen: list[np.ndarray] = []
-
-    def student_recording(obs: np.ndarray) -> np.ndarray:
-        seen.append(policy.features(policy.network_input(base, obs)))
-        return policy.act(env, base, obs, None)
-
-    run_episodes(env, training_seeds(seed, 0, config.basis_episodes), student_recording)
+    actor.seen = seen
+    run_episodes(env, training_seeds(seed, 0, config.basis_episodes), actor.bind(None))
     policy.fit_basis(np.concatenate(seen), k)
 
     # ADRC+MPC on the evaluation episodes, once: the scale of every evaluation's cost ratios.
     eval_seeds = evaluation_seeds(config.eval_episodes)
-    eval_env, eval_base = robots(config.eval_episodes)
-    mpc = make_baseline("adrc-mpc", eval_env)
-    mpc_cost, _ = run_episodes(eval_env, eval_seeds, lambda o: mpc.predict(o, deterministic=True)[0])
+    eval_env, eval_actor = robots(config.eval_episodes)
+    mpc = make_baseline(config.reference, eval_env)
+    mpc_cost, _ = run_episodes(eval_env, eval_seeds, lambda o, s: mpc.predict(o, episode_start=s)[0])
 
     def evaluate(m: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         ms = np.broadcast_to(m, (config.eval_episodes, k, 2))
-        cost, length = run_episodes(eval_env, eval_seeds, lambda o: policy.act(eval_env, eval_base, o, ms))
+        cost, length = run_episodes(eval_env, eval_seeds, eval_actor.bind(ms))
         return round_statistic(cost / mpc_cost, config.select), cost, length
 
-    train_env, train_base = robots(2 * n_dir * n_ep)
-    line_env, line_base = robots((1 + len(config.line_steps)) * n_ep)
+    train_env, train_actor = robots(2 * n_dir * n_ep)
+    line_env, line_actor = robots((1 + len(config.line_steps)) * n_ep)
     m = np.zeros((k, 2))
     radius = config.step_size
     score, cost, length = evaluate(m)
@@ -315,9 +370,7 @@ def search(
         signed = np.stack([m + config.noise * deltas, m - config.noise * deltas], axis=1)
         lane_m = np.broadcast_to(signed[None], (n_ep, n_dir, 2, k, 2)).reshape(-1, k, 2)
         seeds = np.repeat(training_seeds(seed, 2 * it - 1, n_ep), 2 * n_dir).tolist()
-        cost, length = run_episodes(
-            train_env, seeds, lambda o, lane_m=lane_m: policy.act(train_env, train_base, o, lane_m)
-        )
+        cost, length = run_episodes(train_env, seeds, train_actor.bind(lane_m))
         steps += int(length.sum())
         per_episode = cost.reshape(n_ep, n_dir, 2)
         # Each episode's costs over their mean on it: every reference weighs alike, as in the benchmark's ratio.
@@ -328,9 +381,7 @@ def search(
         candidates = [m] + [m + radius * t * direction for t in config.line_steps]
         lane_m = np.broadcast_to(np.stack(candidates)[None], (n_ep, len(candidates), k, 2)).reshape(-1, k, 2)
         seeds = np.repeat(training_seeds(seed, 2 * it, n_ep), len(candidates)).tolist()
-        cost, length = run_episodes(
-            line_env, seeds, lambda o, lane_m=lane_m: policy.act(line_env, line_base, o, lane_m)
-        )
+        cost, length = run_episodes(line_env, seeds, line_actor.bind(lane_m))
         steps += int(length.sum())
         per_episode = cost.reshape(n_ep, len(candidates))
         line = (per_episode / per_episode[:, :1]).mean(axis=0)
@@ -397,7 +448,7 @@ def search(
     )
     (out / "config.json").write_text(json.dumps(run_config, indent=2, sort_keys=True, default=json_default) + "\n")
     (out / "eval" / "baselines.json").write_text(
-        json.dumps({"mean_return": {"adrc-mpc": float(-np.mean(mpc_cost))}, "seeds": eval_seeds}, indent=2) + "\n"
+        json.dumps({"mean_return": {config.reference: float(-np.mean(mpc_cost))}, "seeds": eval_seeds}, indent=2) + "\n"
     )
     return record
 

@@ -19,6 +19,7 @@ from agents.saved import load_agent  # noqa: E402
 from agents.search import (  # noqa: E402
     OutputLayerSearch,
     SearchConfig,
+    SearchedPolicy,
     _make_env,
     load_search_config,
     run_episodes,
@@ -90,6 +91,26 @@ def test_saved_policy_acts_as_searched_and_stays_anchored(student: OutputLayerSe
     np.testing.assert_allclose(student.agent.build(env).predict(obs)[0], student.act(env, base, obs, None), atol=2e-6)
 
 
+@pytest.mark.parametrize("condition", [{}, {"action_delay": 3, "observation_noise": [0.02, 0.02, 0.02, 0, 0]}])
+def test_compensated_student_is_the_suites(student: OutputLayerSearch, condition: dict) -> None:
+    """Through adrc-mpc-aware's compensations the unperturbed policy is what the robustness suite runs as
+    ``<student>+aware``, step by step under the condition."""
+    from agents.suite import build_policy
+
+    env = _make_env({**SHORT, **condition}, 3)
+    suite_env = _make_env({**SHORT, **condition}, 3)
+    searched = SearchedPolicy(student, env, "aware").bind(None)
+    suite = build_policy(f"{STUDENT}+aware", suite_env)
+    obs, _ = env.reset(seed=[4, 5, 6])
+    suite_obs, _ = suite_env.reset(seed=[4, 5, 6])
+    starts = np.ones(3, dtype=bool)
+    for _ in range(8):
+        action = searched(obs, starts)
+        np.testing.assert_allclose(action, suite.predict(suite_obs, episode_start=starts)[0], atol=2e-6)
+        obs, suite_obs = env.step(action)[0], suite_env.step(action)[0]
+        starts = np.zeros(3, dtype=bool)
+
+
 def test_training_seeds_are_their_own() -> None:
     used = {s for run in range(8) for it in range(200) for s in training_seeds(run, it, 16)}
     assert len(used) == 8 * 200 * 16
@@ -98,7 +119,7 @@ def test_training_seeds_are_their_own() -> None:
 
 def test_run_episodes_counts_each_robot_to_its_end() -> None:
     env = _make_env({**SHORT, "duration": 0.05}, 3)
-    cost, length = run_episodes(env, [0, 1, 2], lambda obs: np.zeros((3, 2), np.float32))
+    cost, length = run_episodes(env, [0, 1, 2], lambda obs, starts: np.zeros((3, 2), np.float32))
     assert (length == 5).all() and (cost > 0).all()
 
 
@@ -111,6 +132,10 @@ def test_config_errors_name_the_key(tmp_path: Path) -> None:
         SearchConfig(line_steps=[])
     with pytest.raises(ValueError, match="select"):
         SearchConfig(select="median")
+    with pytest.raises(ValueError, match="compensation"):
+        SearchConfig(compensation="psychic")
+    with pytest.raises(ValueError, match="reference"):
+        SearchConfig(reference="adrc-mpc-oracle")
 
 
 def test_every_search_config_loads() -> None:
