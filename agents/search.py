@@ -44,7 +44,7 @@ import numpy as np
 from agents.config import json_default
 from agents.distill import SELECTIONS, round_statistic
 from agents.export import NumpyActor, _forward
-from agents.residual import augment_observation, combine_actions, residual_gate
+from agents.residual import augment_observation, combine_actions, residual_gate, saved_agent_dir
 from agents.saved import SavedAgent, load_agent
 from wmr_gym.validation import check_choice, check_positive, check_whole
 
@@ -416,22 +416,60 @@ def search(
     policy.save(best["m"], out, "best_model")
     policy.save(m, out, "model")
     np.savez(out / "search.npz", best=best["m"], final=m, basis=policy.basis)
-    wall = round(time.time() - started, 1)
-    student = json.loads((Path(agent.path).parent / "config.json").read_text())
+    return write_run_record(
+        out,
+        config,
+        seed,
+        history,
+        best["iteration"],
+        round(time.time() - started, 1),
+        {config.reference: float(-np.mean(mpc_cost))},
+        eval_seeds,
+        config_file,
+        command_line,
+    )
+
+
+def write_run_record(
+    out: Path,
+    config: SearchConfig,
+    seed: int,
+    history: list[dict[str, Any]],
+    best_iteration: int,
+    wall_time_s: float,
+    reference_returns: dict[str, float],
+    eval_seeds: Sequence[int],
+    config_file: str | None = None,
+    command_line: Sequence[str] | None = None,
+) -> dict[str, Any]:
+    """Write a search run's ``config.json`` (the student's, with ``algo = "ars"``, ``search``, ``seed``,
+    ``init_from``, the student's recipe and cost under ``student``, and the ``training`` record) and
+    ``eval/baselines.json`` (the reference's mean return on the evaluation episodes), from the run's
+    ``eval/evaluations.npz`` and its evaluations' ``history``.
+
+    :return: the training record.
+    """
+    with np.load(out / "eval" / "evaluations.npz") as data:
+        returns = data["results"].mean(axis=1)
+    directory = saved_agent_dir(config.base)
+    if directory is None:
+        raise ValueError(f"base={config.base!r} is not a saved agent's directory (with its config.json)")
+    steps = int(history[-1]["env_steps"])
+    student = json.loads((directory / "config.json").read_text())
     taught = student.get("training", {})
     evaluated = [h["iteration"] for h in history]
     record = {
         "timesteps": steps,
-        "wall_time_s": wall,
-        "steps_per_s": round(steps / wall, 1) if wall else None,
-        "best_eval_mean_return": float(np.mean(evaluations["results"][evaluated.index(best["iteration"])])),
-        "last_eval_mean_return": float(np.mean(evaluations["results"][-1])),
-        "best_iteration": best["iteration"],
-        "best_score": best["score"],
+        "wall_time_s": wall_time_s,
+        "steps_per_s": round(steps / wall_time_s, 1) if wall_time_s else None,
+        "best_eval_mean_return": float(returns[evaluated.index(best_iteration)]),
+        "last_eval_mean_return": float(returns[-1]),
+        "best_iteration": best_iteration,
+        "best_score": float(history[evaluated.index(best_iteration)]["score"]),
         "history": history,
         # The policy's whole cost: the student's labels and fit, then the search.
         "total_timesteps": int(taught.get("timesteps", 0)) + steps,
-        "total_wall_time_s": round(float(taught.get("wall_time_s", 0.0)) + wall, 1),
+        "total_wall_time_s": round(float(taught.get("wall_time_s", 0.0)) + wall_time_s, 1),
     }
     run_config = {key: value for key, value in student.items() if key not in ("distill", "shipped_from", "training")}
     run_config.update(
@@ -448,7 +486,7 @@ def search(
     )
     (out / "config.json").write_text(json.dumps(run_config, indent=2, sort_keys=True, default=json_default) + "\n")
     (out / "eval" / "baselines.json").write_text(
-        json.dumps({"mean_return": {config.reference: float(-np.mean(mpc_cost))}, "seeds": eval_seeds}, indent=2) + "\n"
+        json.dumps({"mean_return": reference_returns, "seeds": list(eval_seeds)}, indent=2) + "\n"
     )
     return record
 
