@@ -3,11 +3,17 @@ agents.search``).
 
 PPO's gradient from a distilled student drifts at the benchmark's ``h = 0.01`` s (the Distillation page): with the
 student within a few thousandths of its teacher's action, the advantage of a small Gaussian step is buried in the
-return's noise from one reference to the next. Augmented Random Search (ARS V1-t, Mania, Guy and Recht 2018) needs
-no critic and no action noise: it perturbs the policy's parameters in ``N`` random directions, runs each ``+`` and
-``-`` perturbation, and steps along the directions whose pair of returns differs most. Here every perturbation of
-an iteration drives the **same** episodes (the same references, disturbances and starts: common random numbers),
-so the difference of a pair is the perturbation's effect alone, not the episodes'.
+return's noise from one reference to the next. Random search over the policy's parameters (Mania, Guy and Recht
+2018, "Simple random search provides a competitive approach to reinforcement learning"; the evolution strategies of
+Salimans et al. 2017) needs no critic and no action noise. Each iteration here:
+
+1. draws ``N`` random directions of the parameters and runs each ``+`` and ``-`` perturbation of size ``noise``
+   on the **same** ``episodes`` episodes (the same references, disturbances and starts: common random numbers),
+   so the difference of a pair is the perturbation's effect alone, not the episodes'; the pairs' differences of
+   the mean per-episode cost ratio give the gradient's estimate;
+2. runs the current policy and steps of ``line_steps`` trust radii along the descent on ``episodes`` other
+   episodes, and takes the cheapest (the current policy, where no step is cheaper); the radius halves where no
+   step helped and doubles where the longest did.
 
 What moves is the output layer ``C`` of the student (``out = C h``, ``h`` its last hidden layer; for an anchored
 student, :mod:`agents.anchor`, ``h`` is the difference of its two branches, so the policy stays zero on the
@@ -23,8 +29,10 @@ still recognizes as anchored.
 
 The search's episodes are the benchmark's task (its ``[env]``: the random references and disturbances at
 ``h = 0.01`` s) on seeds of their own (:func:`training_seeds`, from ``1_000_000``), and every ``eval_every``
-iterations the policy is scored on the training evaluation's seeds (10000 on) against ADRC+MPC on the same
-episodes; the best score, the student itself (iteration 0) included, is ``best_model.zip``.
+iterations the policy is scored on the training evaluation's seeds (10000 on) against ``reference`` (ADRC+MPC) on
+the same episodes; the best score, the student itself (iteration 0) included, is ``best_model.zip``. Under a
+robustness condition (``[env]`` with its keywords) the policy can act through adrc-mpc-aware's compensations
+(``compensation = "aware"``), as the robustness suite runs ``<student>+aware``.
 """
 
 from __future__ import annotations
