@@ -247,6 +247,11 @@ def test_every_config_file_in_the_repository_loads() -> None:
     assert len(files) > 20
     for file in files:
         table = tomllib.loads(file.read_text())
+        if "search" in table:  # agents.search's own configs
+            from agents.search import load_search_config
+
+            load_search_config(file)
+            continue
         load_config(table["algo"], table["mode"], file)  # raises, naming the file, on an unknown key or bad value
 
 
