@@ -370,7 +370,7 @@ def search(
     history = [{"iteration": 0, "env_steps": 0, "score": score, "mean_ratio": float(np.mean(cost / mpc_cost))}]
     evaluations: dict[str, list[Any]] = {"timesteps": [0], "results": [-cost], "ep_lengths": [length]}
     steps = 0
-    say(f"[search] iteration 0 (the student): {config.select} cost ratio to ADRC+MPC {score:.5f}", flush=True)
+    say(f"[search] iteration 0 (the student): {config.select} cost ratio to {config.reference} {score:.5f}", flush=True)
     for it in range(1, config.iterations + 1):
         # The gradient of the mean per-episode cost ratio in M, from antithetic pairs on common episodes: robots
         # episode-major, then direction, then sign (+, -).
