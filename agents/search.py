@@ -53,7 +53,7 @@ from agents.config import json_default
 from agents.distill import SELECTIONS, round_statistic
 from agents.export import NumpyActor, _forward
 from agents.residual import augment_observation, combine_actions, residual_gate, saved_agent_dir
-from agents.saved import SavedAgent, load_agent
+from agents.saved import SavedAgent, _model_files, load_agent
 from wmr_gym.validation import check_choice, check_positive, check_whole
 
 #: The first training episode's seed: far from the development (700-739), evaluation (10000 on) and held-out
@@ -73,7 +73,8 @@ class SearchConfig:
     :param step_size: the first trust radius: the length in ``M`` of the line search's unit step.
     :param line_steps: the line search's steps along the estimated descent, in trust radii; the step of the
         lowest cost on the line search's own episodes is taken (none, where none is below the current policy's).
-    :param noise: ``nu``, the perturbation's size in ``M``.
+    :param noise: ``nu``, the standard deviation of each entry of a perturbation of ``M`` (its norm is about
+        ``nu sqrt(2 k)``).
     :param components: ``k``, leading directions of the last hidden layer that ``C`` moves in.
     :param basis_episodes: the student's episodes that the directions are computed from.
     :param eval_every: iterations between evaluations.
@@ -122,9 +123,17 @@ class SearchConfig:
         self.line_steps = tuple(float(x) for x in steps)
         for name in ("step_size", "noise"):
             check_positive(name, getattr(self, name))
+        # Ascending: the trust radius doubles when the longest step wins.
+        self.line_steps = tuple(sorted(self.line_steps))
         self.select = check_choice("select", self.select, SELECTIONS)
-        if self.env is None:
-            self.env = {"scenario": "random", "disturbance": "random"}
+        if not isinstance(self.env, (dict, type(None))):
+            raise ValueError(f"env must be a table of the env's keyword arguments, got {self.env!r}")
+        # The benchmark's task unless [env] says otherwise: a condition's keywords add to it.
+        self.env = {"scenario": "random", "disturbance": "random", **(self.env or {})}
+        from agents.residual import saved_agent_dir
+
+        if saved_agent_dir(self.base) is None:
+            raise ValueError(f"base={self.base!r} is not a saved agent's directory (with its config.json)")
 
 
 def load_search_config(path: str | Path) -> SearchConfig:
@@ -138,7 +147,7 @@ def load_search_config(path: str | Path) -> SearchConfig:
         raise ValueError(f"{str(path)!r} is not a readable search config: {exc}") from None
     known = {f.name for f in fields(SearchConfig)}
     table = dict(raw.get("search", {}))
-    unknown = sorted(set(table) - known) + sorted(set(raw) - {"search", "env"})
+    unknown = sorted(set(table) - (known - {"env"})) + sorted(set(raw) - {"search", "env"})
     if unknown:
         raise ValueError(f"{str(path)!r}: unknown keys {unknown}; valid: [search] {sorted(known - {'env'})}, [env]")
     if "env" in raw:
@@ -147,8 +156,23 @@ def load_search_config(path: str | Path) -> SearchConfig:
 
 
 def training_seeds(run_seed: int, iteration: int, episodes: int) -> list[int]:
-    """The episodes' seeds of one iteration of the run of seed ``run_seed``: none shared between runs,
-    iterations, or with the evaluation and held-out seeds."""
+    """The seeds of the ``episodes`` episodes at ``iteration`` of the run of seed ``run_seed``: block
+    ``episodes * iteration`` on of the run's own 100,000 seeds, none shared with another run (while a run stays
+    within its block) or with the development, evaluation and held-out seeds. The search's basis takes iteration 0
+    with ``basis_episodes`` episodes, each iteration ``2 it - 1`` (the gradient) and ``2 it`` (the line search)
+    with ``episodes``; so with more basis episodes than ``episodes`` the basis shares some with the first gradient
+    (harmless: the basis only picks directions).
+
+    :raises ValueError: a negative ``run_seed``, or a block past the run's 100,000 seeds.
+    """
+    run_seed = check_whole("seed", run_seed)
+    if run_seed < 0:
+        raise ValueError(f"seed must be >= 0 (a search run's seeds start at {TRAINING_SEED_START}), got {run_seed}")
+    if episodes * (iteration + 1) > 100_000:
+        raise ValueError(
+            f"iteration {iteration} of {episodes} episodes goes past the run's 100,000 seeds: fewer iterations "
+            "or episodes"
+        )
     start = TRAINING_SEED_START + 100_000 * run_seed + episodes * iteration
     return list(range(start, start + episodes))
 
@@ -175,6 +199,8 @@ class OutputLayerSearch:
         run = agent.config["run"]
         self.scale, self.gate = run.residual_scale, run.residual_gate
         self.basis = np.zeros((self.c0.shape[0], 0))
+        #: The last hidden layer's width, the most directions the search can move in.
+        self.width = int(self.c0.shape[0])
 
     def features(self, obs_in: np.ndarray) -> np.ndarray:
         """``h``, the last hidden layer (an anchored student's branch difference), float64 ``(n, H)``."""
@@ -187,17 +213,28 @@ class OutputLayerSearch:
             return (h[:, 0] - h[:, 1]).astype(np.float64)
         return _forward(self.hidden, x).astype(np.float64)
 
-    def network_input(self, base: Any, obs: np.ndarray) -> np.ndarray:
+    def network_input(self, base: Any, obs: np.ndarray, starts: np.ndarray | None = None) -> np.ndarray:
         """The network's input on the env's observations: in residual mode with the base's action appended."""
         if not self.residual:
             return obs
-        return augment_observation(obs, base.predict(obs, deterministic=True)[0])
+        return augment_observation(obs, base.predict(obs, episode_start=starts, deterministic=True)[0])
 
-    def act(self, env: Any, base: Any, obs: np.ndarray, m: np.ndarray | None) -> np.ndarray:
+    def act(
+        self,
+        env: Any,
+        base: Any,
+        obs: np.ndarray,
+        m: np.ndarray | None,
+        starts: np.ndarray | None = None,
+        record: list[np.ndarray] | None = None,
+    ) -> np.ndarray:
         """The env actions of the robots on ``obs``, robot ``i`` with output layer ``C_0 + P m[i]`` (``m``
-        ``(n, k, 2)``; None: ``C_0``)."""
-        obs_in = self.network_input(base, obs)
+        ``(n, k, 2)``; None: ``C_0``); ``starts`` tells the base which episodes start, and ``record`` collects the
+        step's hidden layer ``h``."""
+        obs_in = self.network_input(base, obs, starts)
         h = self.features(obs_in)
+        if record is not None:
+            record.append(h)
         out = h @ self.c0 + self.b0
         if m is not None:
             out += np.einsum("nk,nko->no", h @ self.basis, m)
@@ -208,11 +245,23 @@ class OutputLayerSearch:
         return combine_actions(obs_in[:, -2:], out, self.scale, gate)[0]
 
     def fit_basis(self, rows: np.ndarray, components: int) -> np.ndarray:
-        """The whitened leading directions ``P`` of ``E[h h^T]`` over ``rows`` (``(n, H)``); sets and returns it."""
+        """The whitened leading directions ``P`` of ``E[h h^T]`` over ``rows`` (``(n, H)``); sets and returns it.
+
+        :raises ValueError: more ``components`` than the layer's width, or a direction the rows do not span (its
+            whitening would blow a perturbation up).
+        """
+        if not 1 <= components <= self.width:
+            raise ValueError(
+                f"components must be in [1, {self.width}] (the last hidden layer's width), got {components}"
+            )
         second = rows.T @ rows / len(rows)
         values, vectors = np.linalg.eigh(second)
         order = np.argsort(values)[::-1][:components]
-        self.basis = vectors[:, order] / np.sqrt(np.maximum(values[order], 1e-12))
+        if values[order[-1]] <= 1e-10 * max(values[order[0]], 1e-300):
+            raise ValueError(
+                f"components={components}: the student's hidden states span fewer directions; take fewer components"
+            )
+        self.basis = vectors[:, order] / np.sqrt(values[order])
         return self.basis
 
     def output_layer(self, m: np.ndarray) -> np.ndarray:
@@ -235,8 +284,10 @@ class OutputLayerSearch:
                 net.weight.copy_(c)
             model.save(out / f"{stem}.zip")
             net.weight.copy_(original)
-        stats = "vecnormalize.pkl" if stem == "model" else "best_vecnormalize.pkl"
-        shutil.copy2(Path(self.agent.path).parent / "vecnormalize.pkl", out / stats)
+        # The statistics the student was loaded with (load_agent's "best" choice), beside the model they belong to.
+        source = _model_files(Path(self.agent.path).parent, "best")[1]
+        if source.is_file():
+            shutil.copy2(source, out / ("vecnormalize.pkl" if stem == "model" else "best_vecnormalize.pkl"))
 
 
 class SearchedPolicy:
@@ -264,9 +315,7 @@ class SearchedPolicy:
     ) -> tuple[np.ndarray, Any]:
         """SB3's ``predict``: the searched policy's command on the (compensated) observations."""
         obs = np.asarray(observation, dtype=np.float32)
-        if self.seen is not None:
-            self.seen.append(self.policy.features(self.policy.network_input(self.base, obs)))
-        return self.policy.act(self.env, self.base, obs, self.m), state
+        return self.policy.act(self.env, self.base, obs, self.m, episode_start, self.seen), state
 
     def reset(self, n_envs: int | None = None) -> None:
         """Nothing to forget: the policy has no state of its own (the compensation's is reset by its layers)."""
@@ -277,7 +326,7 @@ class SearchedPolicy:
         def act(obs: np.ndarray, starts: np.ndarray) -> np.ndarray:
             self.m = m
             if self.outer is None:
-                return self.predict(obs)[0]
+                return self.predict(obs, episode_start=starts)[0]
             return np.asarray(self.outer.predict(obs, episode_start=starts)[0], dtype=np.float32)
 
         return act
@@ -292,7 +341,8 @@ def _make_env(env_kwargs: dict[str, Any], n: int) -> Any:
 def run_episodes(env: Any, seeds: Sequence[int], act: Any) -> tuple[np.ndarray, np.ndarray]:
     """Each robot's cost (minus its return) over one episode from ``reset(seed=seeds)``, and its length in steps;
     ``act(obs, starts) -> actions`` (``starts``: whether each robot's episode starts at this step). A robot whose
-    episode has ended is held on a reset until every robot's has."""
+    episode has ended is reset and driven on, unseeded and uncounted, until every robot's has ended (its first step
+    after the reset acts on the ended episode's last observation: it is not counted either)."""
     obs, _ = env.reset(seed=list(seeds))
     starts = np.ones(env.num_envs, dtype=bool)
     cost = np.zeros(env.num_envs)
@@ -475,7 +525,8 @@ def write_run_record(
         "best_iteration": best_iteration,
         "best_score": float(history[evaluated.index(best_iteration)]["score"]),
         "history": history,
-        # The policy's whole cost: the student's labels and fit, then the search.
+        # The student's labels and fit, then the search's episodes (its basis episodes, a few tenths of a percent
+        # of them, left out).
         "total_timesteps": int(taught.get("timesteps", 0)) + steps,
         "total_wall_time_s": round(float(taught.get("wall_time_s", 0.0)) + wall_time_s, 1),
     }

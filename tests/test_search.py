@@ -60,17 +60,26 @@ def test_each_robot_gets_its_own_output_layer(student: OutputLayerSearch) -> Non
     np.testing.assert_array_equal(action[[0, 2]], unperturbed[[0, 2]])
     h = student.features(student.network_input(base, obs[1:2]))
     out = np.clip(h @ student.output_layer(m[1]), -1, 1)
-    expected = np.clip(obs[1:2, -2:] * 0 + base.predict(obs[1:2])[0] + student.scale * out, -1, 1)
+    expected = np.clip(base.predict(obs[1:2])[0] + student.scale * out, -1, 1)  # the student's gate is 0
     np.testing.assert_allclose(action[1:2], expected, atol=2e-6)
     assert not np.allclose(action[1], unperturbed[1])
 
 
 def test_basis_is_whitened(student: OutputLayerSearch) -> None:
     rng = np.random.default_rng(1)
-    rows = rng.standard_normal((5000, student.c0.shape[0])) * np.linspace(0.1, 3.0, student.c0.shape[0])
+    spread = np.full(student.width, 0.5)
+    spread[-6:] = [4.0, 5.0, 6.0, 7.0, 8.0, 9.0]
+    rows = rng.standard_normal((5000, student.width)) * spread
     p = student.fit_basis(rows, 6)
     z = rows @ p
     np.testing.assert_allclose(z.T @ z / len(z), np.eye(6), atol=1e-8)
+    # the leading directions: the six columns of the largest spread, largest first
+    assert set(np.abs(p).argmax(axis=0)) == set(range(student.width - 6, student.width))
+    assert np.abs(p).argmax(axis=0)[0] == student.width - 1
+    with pytest.raises(ValueError, match="components"):
+        student.fit_basis(rows, student.width + 1)
+    with pytest.raises(ValueError, match="fewer components"):
+        student.fit_basis(np.outer(rng.standard_normal(50), np.ones(student.width)), 2)
 
 
 def test_saved_policy_acts_as_searched_and_stays_anchored(student: OutputLayerSearch, tmp_path: Path) -> None:
@@ -115,6 +124,10 @@ def test_training_seeds_are_their_own() -> None:
     used = {s for run in range(8) for it in range(200) for s in training_seeds(run, it, 16)}
     assert len(used) == 8 * 200 * 16
     assert not used & (set(HELD_OUT_SEEDS) | set(evaluation_seeds(64)) | set(range(700, 740)))
+    with pytest.raises(ValueError, match="seed must be"):
+        training_seeds(-1, 0, 8)
+    with pytest.raises(ValueError, match="100,000"):
+        training_seeds(0, 12_500, 8)
 
 
 def test_run_episodes_counts_each_robot_to_its_end() -> None:
@@ -136,6 +149,15 @@ def test_config_errors_name_the_key(tmp_path: Path) -> None:
         SearchConfig(compensation="psychic")
     with pytest.raises(ValueError, match="reference"):
         SearchConfig(reference="adrc-mpc-oracle")
+    with pytest.raises(ValueError, match="base="):
+        SearchConfig(base="agents/models/no-such-family/seed0")
+    nested = tmp_path / "nested.toml"
+    nested.write_text("[search]\nenv = { action_delay = 2 }\n")
+    with pytest.raises(ValueError, match="env"):
+        load_search_config(nested)
+    config = SearchConfig(line_steps=[2.0, 0.5], env={"action_delay": 3})
+    assert config.line_steps == (0.5, 2.0)  # the radius doubles when the longest wins
+    assert config.env == {"scenario": "random", "disturbance": "random", "action_delay": 3}
 
 
 def test_every_search_config_loads() -> None:
