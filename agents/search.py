@@ -430,10 +430,7 @@ def search(
         seeds = np.repeat(training_seeds(seed, 2 * it - 1, n_ep), 2 * n_dir).tolist()
         cost, length = run_episodes(train_env, seeds, train_actor.bind(lane_m))
         steps += int(length.sum())
-        per_episode = cost.reshape(n_ep, n_dir, 2)
-        # Each episode's costs over their mean on it: every reference weighs alike, as in the benchmark's ratio.
-        ratio = (per_episode / per_episode.mean(axis=(1, 2), keepdims=True)).mean(axis=0)
-        gradient = np.einsum("j,jko->ko", ratio[:, 0] - ratio[:, 1], deltas) / (2 * config.noise * n_dir)
+        gradient = pair_gradient(cost.reshape(n_ep, n_dir, 2), deltas, config.noise)
         direction = -gradient / (np.linalg.norm(gradient) or 1.0)
         # The line search, on episodes of its own: the current policy and each step along the descent.
         candidates = [m] + [m + radius * t * direction for t in config.line_steps]
@@ -486,6 +483,20 @@ def search(
         config_file,
         command_line,
     )
+
+
+def pair_gradient(costs: np.ndarray, deltas: np.ndarray, noise: float) -> np.ndarray:
+    """The gradient in ``M`` of the mean per-episode cost ratio, from antithetic pairs on common episodes.
+
+    :param costs: ``(episodes, N, 2)``: each episode's cost under ``M + noise * deltas[j]`` (``[..., 0]``) and
+        ``M - noise * deltas[j]`` (``[..., 1]``).
+    :param deltas: ``(N, k, 2)``, the directions.
+    :param noise: their scale.
+    :return: ``(k, 2)``, the central-difference estimate ``mean_j (r+_j - r-_j) / (2 noise) delta_j``.
+    """
+    # Each episode's costs over their mean on it: every reference weighs alike, as in the benchmark's ratio.
+    ratio = (costs / costs.mean(axis=(1, 2), keepdims=True)).mean(axis=0)
+    return np.einsum("j,jko->ko", ratio[:, 0] - ratio[:, 1], deltas) / (2 * noise * len(deltas))
 
 
 def write_run_record(

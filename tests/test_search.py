@@ -22,6 +22,7 @@ from agents.search import (  # noqa: E402
     SearchedPolicy,
     _make_env,
     load_search_config,
+    pair_gradient,
     run_episodes,
     search,
     training_seeds,
@@ -118,6 +119,26 @@ def test_compensated_student_is_the_suites(student: OutputLayerSearch, condition
         np.testing.assert_allclose(action, suite.predict(suite_obs, episode_start=starts)[0], atol=2e-6)
         obs, suite_obs = env.step(action)[0], suite_env.step(action)[0]
         starts = np.zeros(3, dtype=bool)
+
+
+def test_pair_gradient_points_uphill_on_a_known_cost() -> None:
+    """On costs c_e(M) = s_e (1 + |M - T|^2), episodes of different scales s_e, the estimate is the gradient of the
+    mean ratio, 2 (M - T) / (1 + |M - T|^2) at the pairs' mean, to a small relative error."""
+    rng = np.random.default_rng(3)
+    m, target = rng.standard_normal((4, 2)) * 0.1, rng.standard_normal((4, 2)) * 0.1
+    deltas = rng.standard_normal((4000, 4, 2))
+    noise = 1e-3
+    scales = np.array([0.2, 1.0, 7.0])
+
+    def cost(mm: np.ndarray) -> float:
+        return 1.0 + float(((mm - target) ** 2).sum())
+
+    costs = np.array([[[s * cost(m + noise * d), s * cost(m - noise * d)] for d in deltas] for s in scales])
+    estimate = pair_gradient(costs, deltas, noise)
+    exact = 2 * (m - target) / cost(m)
+    cosine = (estimate * exact).sum() / np.linalg.norm(estimate) / np.linalg.norm(exact)
+    assert cosine > 0.99
+    np.testing.assert_allclose(np.linalg.norm(estimate), np.linalg.norm(exact), rtol=0.05)
 
 
 def test_training_seeds_are_their_own() -> None:
