@@ -43,7 +43,7 @@ import shutil
 import sys
 import time
 import tomllib
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -526,7 +526,10 @@ def write_run_record(
     steps = int(history[-1]["env_steps"])
     student = json.loads((directory / "config.json").read_text())
     taught = student.get("training", {})
+    # A search from a searched policy: its student stays the student, the earlier search is kept beside it.
+    earlier = student if student.get("algo") == "ars" else None
     evaluated = [h["iteration"] for h in history]
+    earlier_wall = float(taught.get("total_wall_time_s", taught.get("wall_time_s", 0.0)))
     record = {
         "timesteps": steps,
         "wall_time_s": wall_time_s,
@@ -538,22 +541,30 @@ def write_run_record(
         "history": history,
         # The student's labels and fit, then the search's episodes (its basis episodes, a few tenths of a percent
         # of them, left out).
-        "total_timesteps": int(taught.get("timesteps", 0)) + steps,
-        "total_wall_time_s": round(float(taught.get("wall_time_s", 0.0)) + wall_time_s, 1),
+        "total_timesteps": int(taught.get("total_timesteps", taught.get("timesteps", 0))) + steps,
+        "total_wall_time_s": round(earlier_wall + wall_time_s, 1),
     }
-    run_config = {key: value for key, value in student.items() if key not in ("distill", "shipped_from", "training")}
+    hidden = ("distill", "shipped_from", "training", "student", "searched_from")
+    run_config = {key: value for key, value in student.items() if key not in hidden}
     run_config.update(
         {
             "algo": "ars",
             "search": asdict(config),
             "seed": seed,
             "init_from": config.base,
-            "student": {"distill": student.get("distill"), "training": taught},
+            "student": earlier["student"] if earlier else {"distill": student.get("distill"), "training": taught},
             "config_file": config_file,
             "command_line": list(command_line) if command_line is not None else None,
             "training": record,
         }
     )
+    if earlier:
+        run_config["searched_from"] = {
+            "init_from": earlier.get("init_from"),
+            "search": earlier.get("search"),
+            "seed": earlier.get("seed"),
+            "training": {key: value for key, value in taught.items() if key != "history"},
+        }
     (out / "config.json").write_text(json.dumps(run_config, indent=2, sort_keys=True, default=json_default) + "\n")
     (out / "eval" / "baselines.json").write_text(
         json.dumps({"mean_return": reference_returns, "seeds": list(eval_seeds)}, indent=2) + "\n"
@@ -566,10 +577,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--config", required=True, help="a search config (agents/configs/ars-*.toml)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", required=True, help="the run directory to write")
+    parser.add_argument(
+        "--base", help="the taught policy to start from, in place of the config's base (one family seed's per run)"
+    )
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     try:
         config = load_search_config(args.config)
+        if args.base is not None:
+            config = replace(config, base=args.base)
     except ValueError as exc:
         sys.exit(f"error: {exc}")
     search(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -218,3 +219,12 @@ def test_tiny_search_writes_a_loadable_run_that_ships(tmp_path: Path) -> None:
     card = (family / "README.md").read_text()
     assert "agents/configs/ars-x.toml" in card and "leading whitened directions" in card
     assert load_agent(family / "seed0").config["algo"] == "ars"
+
+    # A search from the searched policy: the student stays the student, the first search is kept beside it, and
+    # the env steps add up over the chain.
+    again = search(replace(config, base=str(family / "seed0")), 1, tmp_path / "again", progress=False)
+    chained = json.loads((tmp_path / "again" / "config.json").read_text())
+    assert chained["student"] == written["student"] and chained["init_from"] == str(family / "seed0")
+    assert chained["searched_from"]["search"]["base"] == str(STUDENT) and chained["searched_from"]["seed"] == 0
+    assert "history" not in chained["searched_from"]["training"]
+    assert chained["training"]["total_timesteps"] == written["training"]["total_timesteps"] + again["timesteps"]
