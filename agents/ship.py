@@ -274,6 +274,7 @@ def _config_rows(config: dict[str, Any]) -> list[tuple[str, str]]:
         )
     search = config.get("search")
     if search:  # agents.search: the student's output layer moved by random search
+        reference = "ADRC+MPC" if search.get("reference", "adrc-mpc") == "adrc-mpc" else f"`{search['reference']}`"
         rows += [
             ("initialised from", f"`{config.get('init_from')}` (a taught policy; its network but the output layer)"),
             (
@@ -291,10 +292,32 @@ def _config_rows(config: dict[str, Any]) -> list[tuple[str, str]]:
             (
                 "evaluation",
                 f"every {search['eval_every']} iterations on {search['eval_episodes']} episodes (seeds 10000 on, "
-                f"never the benchmark's) against ADRC+MPC; the lowest {search['select']} cost ratio is shipped, "
-                "the student (iteration 0) included",
+                f"never the benchmark's) against {reference}; the lowest {search['select']} cost ratio is "
+                "shipped, the starting policy (iteration 0) included",
             ),
         ]
+        conditions = {k: v for k, v in (search.get("env") or {}).items() if k not in ("scenario", "disturbance")}
+        if conditions:
+            rows.append(
+                ("episodes' env (besides the benchmark's task)", ", ".join(f"{k}={v!r}" for k, v in conditions.items()))
+            )
+        if search.get("compensation"):
+            rows.append(
+                (
+                    "compensation",
+                    f"the command passes through {search['compensation']} (adrc-mpc-aware's layers), as the "
+                    f"suite runs `<family>+{search['compensation']}`",
+                )
+            )
+        earlier = config.get("searched_from")
+        if earlier:
+            rows.append(
+                (
+                    "searched before",
+                    f"from `{earlier.get('init_from')}`, {earlier['search']['iterations']} iterations "
+                    f"(`{earlier['search']['base']}`'s output layer, seed {earlier.get('seed')})",
+                )
+            )
         return rows
     distill = config.get("distill")
     if distill:  # agents.distill: the teacher's labels, not env steps of RL
@@ -465,7 +488,8 @@ def family_readme(
             "",
             "Env steps are the search's own; `config.json` has the student's under `student` and the sum as "
             "`total_timesteps`. Each seed's evaluations (the training's evaluation episodes; the "
-            f"{first['search']['select']} and the mean of the per-episode cost ratios to ADRC+MPC):",
+            f"{first['search']['select']} and the mean of the per-episode cost ratios to "
+            f"{first['search'].get('reference', 'adrc-mpc')}):",
             "",
             "| run | iteration | env steps | cost ratio | mean cost ratio | shipped |",
             "|---|---|---|---|---|---|",
