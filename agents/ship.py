@@ -254,6 +254,8 @@ def _selection(distill: dict[str, Any]) -> str:
 def _config_rows(config: dict[str, Any]) -> list[tuple[str, str]]:
     """The settings a reader compares families by, from a seed's resolved ``config.json``."""
     run, env, hyper = config.get("run", {}), config.get("env", {}), config.get("hyperparams", {})
+    if config.get("search"):  # the search's episodes: the student's env with the search's [env] on it
+        env = {**env, **(config["search"].get("env") or {})}
     rows = [("algorithm, mode", f"{config.get('algo', '?')}, {config.get('mode', '?')}")]
     if config.get("mode") == "residual":
         rows.append(
@@ -296,11 +298,6 @@ def _config_rows(config: dict[str, Any]) -> list[tuple[str, str]]:
                 "shipped, the starting policy (iteration 0) included",
             ),
         ]
-        conditions = {k: v for k, v in (search.get("env") or {}).items() if k not in ("scenario", "disturbance")}
-        if conditions:
-            rows.append(
-                ("episodes' env (besides the benchmark's task)", ", ".join(f"{k}={v!r}" for k, v in conditions.items()))
-            )
         if search.get("compensation"):
             rows.append(
                 (
@@ -437,12 +434,14 @@ def family_readme(
         "|---|---|",
     ]
     lines += [f"| {k} | {v} |" for k, v in _config_rows(first)]
+    # The baseline the training's evaluations are scored against: a search may name its own.
+    reference = (first.get("search") or {}).get("reference", "adrc-mpc")
     lines += [
         "",
         "## Training",
         "",
         "| run | seed | env steps | wall time [s] | steps/s | best eval return | "
-        "adrc-mpc on the same episodes | config |",
+        f"{reference} on the same episodes | config |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for run in runs:
@@ -454,7 +453,7 @@ def family_readme(
         lines.append(
             f"| {run.name} | {c.get('seed')} | {t.get('timesteps')} | {t.get('wall_time_s')} | "
             f"{t.get('steps_per_s')} | {t.get('best_eval_mean_return', float('nan')):.4f} | "
-            f"{levels.get('adrc-mpc', float('nan')):.4f} | {Path(c.get('config_file', '?')).name} |"
+            f"{levels.get(reference, float('nan')):.4f} | {Path(c.get('config_file', '?')).name} |"
         )
     if first.get("distill"):
         lines += [
