@@ -41,7 +41,11 @@ def test_a_shipped_agent_reproduces_its_recorded_returns(run: Path) -> None:
         assert got[label] == pytest.approx(value, rel=1e-6, abs=1e-9), label
     config = json.loads((run / "config.json").read_text())
     assert config["training"]["timesteps"] > 0 and config["training"]["wall_time_s"] > 0
-    assert (run / "eval" / "evaluations.npz").is_file() and (run / "tensorboard.json").is_file()
+    assert (run / "eval" / "evaluations.npz").is_file()
+    if config["algo"] == "ars":  # the search logs no TensorBoard: its evaluations are the record's history
+        assert [h["iteration"] for h in config["training"]["history"]][0] == 0
+    else:
+        assert (run / "tensorboard.json").is_file()
 
 
 def test_a_loaded_agent_and_its_policy_pickle(tmp_path: Path) -> None:
