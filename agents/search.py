@@ -130,8 +130,6 @@ class SearchConfig:
             raise ValueError(f"env must be a table of the env's keyword arguments, got {self.env!r}")
         # The benchmark's task unless [env] says otherwise: a condition's keywords add to it.
         self.env = {"scenario": "random", "disturbance": "random", **(self.env or {})}
-        from agents.residual import saved_agent_dir
-
         if saved_agent_dir(self.base) is None:
             raise ValueError(f"base={self.base!r} is not a saved agent's directory (with its config.json)")
 
