@@ -180,6 +180,20 @@ def test_config_errors_name_the_key(tmp_path: Path) -> None:
     config = SearchConfig(line_steps=[2.0, 0.5], env={"action_delay": 3})
     assert config.line_steps == (0.5, 2.0)  # the radius doubles when the longest wins
     assert config.env == {"scenario": "random", "disturbance": "random", "action_delay": 3}
+    # The command line's --base is checked as the config's base is, before any episode runs.
+    from agents.search import main
+
+    with pytest.raises(SystemExit, match="base='nowhere'"):
+        main(
+            [
+                "--config",
+                str(ROOT / "agents/configs/ars-anchored-moving.toml"),
+                "--base",
+                "nowhere",
+                "--out",
+                str(tmp_path),
+            ]
+        )
 
 
 def test_every_search_config_loads() -> None:
