@@ -575,6 +575,23 @@ def test_the_training_scenarios_draw_what_their_descriptions_say() -> None:
         sample_random_profile(rng, mean_speed=(0.5, 2.0))
 
 
+def test_random_mixed_draws_a_stationary_reference_for_a_quarter_and_random_s_otherwise() -> None:
+    from wmr_gym.references import MIXED_STOP_SHARE, SCENARIOS
+
+    t = np.linspace(0.0, 20.0, 401)
+    stationary = 0
+    for seed in range(400):
+        rng, again = np.random.default_rng(seed), np.random.default_rng(seed)
+        episode = SCENARIOS["random_mixed"].draw(rng)
+        kind = "random_stop" if again.uniform() < MIXED_STOP_SHARE else "random"
+        expected = SCENARIOS[kind].draw(again)
+        # The same generator after the pick gives the picked scenario's own episode: start and reference alike.
+        assert episode.robot_pose == expected.robot_pose and episode.reference_start == expected.reference_start
+        np.testing.assert_array_equal(np.asarray(episode.profile(t)), np.asarray(expected.profile(t)))
+        stationary += kind == "random_stop"
+    assert 0.15 < stationary / 400 < 0.35  # 25 % within 4 standard deviations of 400 draws
+
+
 def test_a_hidden_input_stays_unseen_through_the_fit_and_only_there() -> None:
     import torch
     from gymnasium import spaces

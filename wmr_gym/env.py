@@ -126,7 +126,7 @@ class WMRTrackEnv(gym.Env[np.ndarray, np.ndarray]):
 
     | argument | default | meaning |
     |---|---|---|
-    | ``scenario`` | ``"circle"`` | ``circle``, ``double_lane_change``, ``parallel_parking``, ``regulation`` (section 5), ``figure_eight``, ``random``, ``random_slow``, ``random_stop`` (training distributions for slow and stationary references), or a :class:`~wmr_gym.references.Scenario` |
+    | ``scenario`` | ``"circle"`` | ``circle``, ``double_lane_change``, ``parallel_parking``, ``regulation`` (section 5), ``figure_eight``, ``random``, ``random_slow``, ``random_stop``, ``random_mixed`` (training distributions for slow and stationary references, and random's with a quarter stationary), or a :class:`~wmr_gym.references.Scenario` |
     | ``disturbance`` | ``"paper"`` | ``paper`` (section 5), ``none``, ``random``, or an object (see :mod:`wmr_gym.disturbances`) |
     | ``inner_loop`` | ``"adrc"`` | ``adrc`` (ESO (12)-(13) + NLSEF (20)), ``pi``, ``ideal`` (``eta = u_c``) |
     | ``control_dt`` | 0.01 | outer-loop period ``h`` [s] |

@@ -300,6 +300,17 @@ def _draw_random_stop(np_random: np.random.Generator, robot: RobotParams | None 
     return _random_start(np_random, RandomProfile(0.0, *(np.zeros(3) for _ in range(6))))
 
 
+#: The share of ``random_mixed``'s episodes on a stationary reference (``random_stop``'s), the rest ``random``'s.
+MIXED_STOP_SHARE = 0.25
+
+
+def _draw_random_mixed(np_random: np.random.Generator, robot: RobotParams | None = None) -> Episode:
+    # One draw picks the kind, so a single env (or one lane) sees both and a seed still gives one episode.
+    if np_random.uniform() < MIXED_STOP_SHARE:
+        return _draw_random_stop(np_random, robot)
+    return _draw_random(np_random, robot)
+
+
 _parking_start = tuple(float(c[0]) for c in parking_path(np.zeros(1)))
 
 SCENARIOS: dict[str, Scenario] = {
@@ -365,6 +376,12 @@ SCENARIOS: dict[str, Scenario] = {
             20.0,
             _draw_random_stop,
             "a stationary reference, random's start (up to 2 m, pi/2 off): a training scenario for regulation",
+        ),
+        Scenario(
+            "random_mixed",
+            20.0,
+            _draw_random_mixed,
+            "random's references, a quarter of them stationary (random_stop's): one training scenario for both",
         ),
     )
 }
