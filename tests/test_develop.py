@@ -38,6 +38,8 @@ def test_the_random_scenario_runs_one_reference_per_seed(capsys: pytest.CaptureF
     assert main(["terminal", "--scenario", "random", "--seeds", "700", "701"]) == 0
     table = capsys.readouterr().out
     assert "| terminal | random |" in table and "| adrc-mpc | random | 1.0000 |" in table
+    assert main(["terminal", "--scenario", "random_mixed", "--seeds", "700"]) == 0
+    assert "| terminal | random_mixed |" in capsys.readouterr().out
 
 
 def test_a_family_directory_gets_a_row_pooled_over_its_seeds(tmp_path) -> None:
