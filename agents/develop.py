@@ -7,8 +7,8 @@ random seeds 20000 on) nor the robustness suite (20000-20002) runs.
 double_lane_change --scenario parallel_parking`` prints, per policy and scenario, the mean cost ratio to
 ADRC+MPC on the same episodes and the largest sum of squared errors per component over the seeds; ``--set
 torque_limit=2`` runs every episode under a robustness condition (JSON values); ``--scenario random --seeds 700 701
-...`` runs the random scenario's references, one per seed (``--scenario random_mixed``: the training scenario
-with a quarter of them stationary).
+...`` runs the random scenario's references, one per seed (``random_mixed``, ``random_slow`` and ``random_stop``,
+the training scenarios with stationary or slow references, likewise).
 
 On the paper's references the disturbance moves a policy's cost ratio to ADRC+MPC little, so the development
 figures there come within a few ten-thousandths of the benchmark's paper episodes: a choice made on them is not
@@ -29,6 +29,9 @@ from agents.statistics import iqm
 from agents.suite import PolicySpec, SuiteItem
 from wmr_gym.references import PAPER_SCENARIOS
 
+#: The scenarios that draw a new reference each seed: the random one and its training variants.
+RANDOM_SCENARIOS = ("random", "random_mixed", "random_slow", "random_stop")
+
 #: Reset seeds of the development episodes (the random disturbance's draw).
 DEVELOPMENT_SEEDS = (700, 701, 702)
 
@@ -45,8 +48,8 @@ def develop_rows(
     benchmark counts it: ``<family> (<n> seeds)``.
 
     :param sources: baselines by name, or saved agents' run or family directories (ADRC+MPC is added).
-    :param scenarios: paper scenarios whose references run, or ``random`` / ``random_mixed`` (the random
-        disturbance throughout).
+    :param scenarios: paper scenarios whose references run, or :data:`RANDOM_SCENARIOS` (the random disturbance
+        throughout).
     :param seeds: the episodes' reset seeds.
     :param env_kwargs: env keywords for every episode (a robustness condition).
     """
@@ -91,9 +94,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--scenario",
         action="append",
-        choices=[*sorted(PAPER_SCENARIOS), "random", "random_mixed"],
-        help="a paper scenario's reference, or the random (or random_mixed) scenario's references (repeatable; "
-        "default: every paper scenario)",
+        choices=[*sorted(PAPER_SCENARIOS), *RANDOM_SCENARIOS],
+        help="a paper scenario's reference, or a random scenario's references (one per seed; repeatable; default: "
+        "every paper scenario)",
     )
     parser.add_argument("--seeds", type=int, nargs="+", default=list(DEVELOPMENT_SEEDS), help="development seeds")
     parser.add_argument(
