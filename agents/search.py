@@ -84,7 +84,8 @@ class SearchConfig:
     :param env: the episodes' env kwargs (the benchmark's task by default; a robustness condition's keywords,
         such as ``action_delay``, train under it).
     :param compensation: the compensation the policy's command passes through (``"aware"``: adrc-mpc-aware's
-        pose filter, delay prediction and rate governor, :data:`agents.suite.COMPENSATIONS`), or None.
+        pose filter, delay prediction and rate governor; ``"handoff"``: the same after ADRC+MPC's approach;
+        :data:`agents.suite.COMPENSATIONS`), or None.
     :param reference: the baseline the evaluation's cost ratios are to (``adrc-mpc``; under a condition, the
         model-based reference to beat, such as ``adrc-mpc-aware``).
     """

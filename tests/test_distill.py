@@ -589,6 +589,7 @@ def test_random_mixed_draws_a_stationary_reference_for_a_quarter_and_random_s_ot
         assert episode.robot_pose == expected.robot_pose and episode.reference_start == expected.reference_start
         np.testing.assert_array_equal(np.asarray(episode.profile(t)), np.asarray(expected.profile(t)))
         stationary += kind == "random_stop"
+    assert MIXED_STOP_SHARE == 0.25  # "a quarter", as the scenario's description says
     assert 0.15 < stationary / 400 < 0.35  # 25 % within 4 standard deviations of 400 draws
 
 

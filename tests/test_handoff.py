@@ -15,60 +15,91 @@ LAYOUT = ObservationLayout(preview_steps=30, preview_dt=0.1)
 
 
 class Constant:
-    """A policy commanding ``value`` on every robot, counting its calls."""
+    """A policy commanding ``value`` on every robot, recording the starts it was given and its resets."""
 
     def __init__(self, value: float) -> None:
-        self.value, self.calls = value, 0
+        self.value = value
+        self.starts: list[list[bool] | None] = []
+        self.resets: list[int | None] = []
 
     def predict(self, obs: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True) -> Any:
-        self.calls += 1
+        self.starts.append(None if episode_start is None else np.asarray(episode_start, dtype=bool).tolist())
         obs = np.asarray(obs)
         return np.full(obs.shape[:-1] + (2,), self.value, dtype=np.float32), state
 
+    def reset(self, n_envs: int | None = None) -> None:
+        self.resets.append(n_envs)
 
-def observations(*errors: float) -> np.ndarray:
-    layout = LAYOUT
-    obs = np.zeros((len(errors), layout.size), dtype=np.float32)
-    obs[:, 0] = errors  # x_e: the distance, y_e = 0
+
+def observations(*errors: tuple[float, float]) -> np.ndarray:
+    obs = np.zeros((len(errors), LAYOUT.size), dtype=np.float32)
+    obs[:, :2] = errors
     return obs
 
 
 def test_each_robot_switches_once_when_it_first_comes_within_the_distance() -> None:
     mpc, net = Constant(-1.0), Constant(1.0)
     policy = HandoffPolicy(mpc, net, HANDOFF_DISTANCE, LAYOUT)
-    start = np.array([True, True])
-    assert policy.predict(observations(2.0, 0.5), episode_start=start)[0][:, 0].tolist() == [-1.0, 1.0]
-    assert policy.predict(observations(0.99, 3.0))[0][:, 0].tolist() == [1.0, 1.0]  # robot 1 does not go back
-    calls = mpc.calls
-    assert policy.predict(observations(2.0, 2.0))[0][:, 0].tolist() == [1.0, 1.0]
-    assert mpc.calls == calls  # every robot handed off: the MPC is not run
-    # A new episode on robot 0 gives it back to the MPC until it comes within the distance again.
-    actions = policy.predict(observations(2.0, 2.0), episode_start=np.array([True, False]))[0]
-    assert actions[:, 0].tolist() == [-1.0, 1.0] and mpc.calls == calls + 1
+    start = np.array([True, True, True])
+    # The distance is the norm of (x_e, y_e), whatever their signs: 1.13 m off is still the MPC's, 1 m is not.
+    actions = policy.predict(observations((-0.8, 0.8), (0.0, -1.0), (-2.0, 0.0)), episode_start=start)[0]
+    assert actions[:, 0].tolist() == [-1.0, 1.0, -1.0]
+    assert mpc.starts[-1] == net.starts[-1] == [True, True, True]  # both see the episode's start
+    actions = policy.predict(observations((0.5, 0.5), (3.0, 0.0), (2.0, 0.0)), episode_start=np.zeros(3, bool))[0]
+    assert actions[:, 0].tolist() == [1.0, 1.0, -1.0]  # robot 1 does not go back
+    policy.predict(observations((0.0, 0.2), (3.0, 0.0), (2.0, 0.0)))
+    calls = len(mpc.starts)
+    assert policy.predict(observations((2.0, 0.0), (2.0, 0.0), (0.5, 0.0)))[0][:, 0].tolist() == [1.0, 1.0, 1.0]
+    assert len(mpc.starts) == calls  # every robot handed off: the MPC is not run
+    assert policy.last_stats == [None, None, None]
+    # A new episode on robot 0 gives it back to the MPC, which starts every robot afresh after the step it missed.
+    actions = policy.predict(observations((2.0, 0.0), (2.0, 0.0), (2.0, 0.0)), episode_start=np.array([1, 0, 0]))[0]
+    assert actions[:, 0].tolist() == [-1.0, 1.0, 1.0] and mpc.starts[-1] == [True, True, True]
+    assert net.starts[-1] == [True, False, False]
+    policy.predict(observations((2.0, 0.0), (2.0, 0.0), (2.0, 0.0)), episode_start=np.zeros(3, bool))
+    assert mpc.starts[-1] == [False, False, False]
 
 
-def test_a_single_robot_gets_an_action_of_its_own_shape_and_a_bad_distance_is_named() -> None:
+def test_reset_gives_every_robot_back_to_the_mpc_and_resets_both_policies() -> None:
+    mpc, net = Constant(-1.0), Constant(1.0)
+    policy = HandoffPolicy(mpc, net, 1.0, LAYOUT)
+    policy.predict(observations((0.1, 0.0), (0.1, 0.0)), episode_start=np.ones(2, bool))
+    policy.reset(2)
+    assert mpc.resets == net.resets == [2]
+    assert policy.predict(observations((2.0, 0.0), (0.1, 0.0)))[0][:, 0].tolist() == [-1.0, 1.0]
+
+
+def test_a_single_robot_gets_an_action_of_its_own_shape_and_bad_arguments_are_named() -> None:
     policy = HandoffPolicy(Constant(-1.0), Constant(1.0), 1.0, LAYOUT)
-    action, _ = policy.predict(observations(3.0)[0], episode_start=True)
+    action, _ = policy.predict(observations((3.0, 0.0))[0], episode_start=True)
     assert action.shape == (2,) and action.tolist() == [-1.0, -1.0]
+    action, _ = policy.predict(observations((0.5, 0.0))[0], episode_start=False)
+    assert action.shape == (2,) and action.tolist() == [1.0, 1.0]
+    with pytest.raises(ValueError, match="episode_start"):
+        policy.predict(observations((3.0, 0.0), (3.0, 0.0)), episode_start=[True])
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="distance"):
             HandoffPolicy(Constant(0.0), Constant(0.0), bad, LAYOUT)
 
 
-def test_a_shipped_agent_after_the_handoff_drives_as_the_mpc_far_off_and_as_itself_near() -> None:
+def test_a_shipped_agent_after_the_handoff_is_the_aware_mpc_far_off_and_the_aware_agent_near() -> None:
     import gymnasium as gym
 
     from agents.benchmark import MODELS_DIR
     from agents.suite import build_policy
-    from baselines.policies import make_baseline
 
     agent = MODELS_DIR / "dagger-mpc-anchored-moving" / "seed4"
-    env = gym.make("WMRTrack-v0", scenario="regulation", disturbance="none", duration=0.2)  # starts 3 m off
-    obs, _ = env.reset(seed=0)
-    handoff = build_policy(f"{agent}+handoff", env)
-    mpc, net = make_baseline("adrc-mpc", env), build_policy(str(agent), env)
-    np.testing.assert_array_equal(handoff.predict(obs, episode_start=True)[0], mpc.predict(obs, episode_start=True)[0])
+    # Conditions on, so the compensations are not the identity: the MPC must sit inside them, as in adrc-mpc-aware.
+    env = gym.make("WMRTrack-v0", scenario="regulation", disturbance="none", torque_limit=4.0, action_delay=2)
+    obs, _ = env.reset(seed=0)  # 3 m off
+    handoff, aware = build_policy(f"{agent}+handoff", env), build_policy("adrc-mpc-aware", env)
+    for _ in range(3):
+        expected = aware.predict(obs, episode_start=False)[0]
+        np.testing.assert_array_equal(handoff.predict(obs, episode_start=False)[0], expected)
+        obs = env.step(expected)[0]
     near = obs.copy()
     near[:2] = [0.3, -0.2]
-    np.testing.assert_array_equal(handoff.predict(near)[0], net.predict(near)[0])
+    handoff, agent_aware = build_policy(f"{agent}+handoff", env), build_policy(f"{agent}+aware", env)
+    np.testing.assert_array_equal(
+        handoff.predict(near, episode_start=True)[0], agent_aware.predict(near, episode_start=True)[0]
+    )
