@@ -3,11 +3,11 @@ suite, :data:`agents.suite.COMPENSATIONS`).
 
 On development episodes under the realistic mix the aware MPC is ahead of every learned policy on starts farther
 off than the random scenario's (1-2 % on moving references, more on stationary ones) and behind the searched
-families on random's own (the Robustness page, "Far starts and stationary references"). The hand-off runs ADRC+MPC until
-the robot first comes within :data:`HANDOFF_DISTANCE` of the reference, then the learned policy for the rest of
-the episode: one switch an episode, so the two never chatter at the boundary. Both sit inside adrc-mpc-aware's
-compensations (:func:`baselines.policies.aware_layers`), which see one command stream and keep their state
-across the switch.
+families on random's own (the Robustness page, "Far starts and stationary references"). The hand-off runs
+ADRC+MPC until the robot first comes within :data:`HANDOFF_DISTANCE` of the reference, then the learned policy
+for the rest of the episode: one switch an episode, so the two never chatter at the boundary. Both sit inside
+adrc-mpc-aware's compensations (:func:`baselines.policies.aware_layers`), which see one command stream and keep
+their state across the switch.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from baselines.terminal_controller import check_episode_start
+from wmr_gym.validation import check_positive
 
 #: Distance [m] of the tracking error (x_e, y_e) within which the learned policy takes over; fixed before any
 #: episode of it was run, not tuned.
@@ -34,9 +35,8 @@ class HandoffPolicy:
     """
 
     def __init__(self, approach: Any, learned: Any, distance: float, layout: Any) -> None:
-        if not distance > 0:
-            raise ValueError(f"distance must be a positive number of metres, got {distance!r}")
-        self.approach, self.learned, self.distance, self.layout = approach, learned, float(distance), layout
+        self.approach, self.learned, self.layout = approach, learned, layout
+        self.distance = check_positive("distance", distance, unit="m")
         #: Per robot: whether the learned policy has taken over in its episode (None until the first batch).
         self.handed: np.ndarray | None = None
         # Whether the approach missed the last step (every robot had handed off): its warm starts are stale then.

@@ -77,7 +77,7 @@ def test_a_single_robot_gets_an_action_of_its_own_shape_and_bad_arguments_are_na
     assert action.shape == (2,) and action.tolist() == [1.0, 1.0]
     with pytest.raises(ValueError, match="episode_start"):
         policy.predict(observations((3.0, 0.0), (3.0, 0.0)), episode_start=[True])
-    for bad in (0.0, -1.0, float("nan")):
+    for bad in (0.0, -1.0, float("nan"), "1"):
         with pytest.raises(ValueError, match="distance"):
             HandoffPolicy(Constant(0.0), Constant(0.0), bad, LAYOUT)
 
