@@ -78,6 +78,7 @@ nav:
   - Baseline: baseline.md
   - Results: results.md
   - Robustness: robustness.md
+  - Hard conditions: hard-conditions.md
   - Agents: agents.md
   - Distillation: distillation.md
   - Scale-out: scale-out.md

@@ -12,7 +12,7 @@ ADRC+MPC and the feed-forward); every other policy is a learned one.
 ``python -m agents.recovery docs/figures/robustness-adrc-mpc-aware docs/figures/robustness-adrc-mpc-delay
 docs/figures/robustness-dagger-mpc docs/figures/robustness-ppo-residual-aware docs/figures/robustness-dagger-mpc-aware
 docs/figures/robustness-dagger-mpc-anchored-aware --out docs/tables/recovery.md`` reads each
-folder's ``robustness-episodes.csv``; the Robustness page includes the table.
+folder's ``robustness-episodes.csv``; the Hard conditions page (docs/hard-conditions.md) includes the table.
 """
 
 from __future__ import annotations

@@ -85,14 +85,14 @@ def test_a_family_on_other_episodes_or_a_missing_file_is_an_error(
 
 
 def test_the_published_table_is_what_its_command_writes(tmp_path: Path) -> None:
-    """The Robustness page's `python -m agents.recovery ...` command, run again, writes the table it includes."""
+    """The Hard conditions page's `python -m agents.recovery ...` command, run again, writes the table it includes."""
     import re
     import shlex
 
     root = Path(__file__).resolve().parents[1]
-    page = (root / "docs" / "robustness.md").read_text()
+    page = (root / "docs" / "hard-conditions.md").read_text()
     command = re.search(r"`python -m agents\.recovery ([^`]+)`", page)
-    assert command, "the Robustness page names the command that writes docs/tables/recovery.md"
+    assert command, "the Hard conditions page names the command that writes docs/tables/recovery.md"
     args = shlex.split(command.group(1))
     assert args[-2:] == ["--out", "docs/tables/recovery.md"]
     out = tmp_path / "recovery.md"
