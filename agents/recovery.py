@@ -11,8 +11,9 @@ ADRC+MPC and the feed-forward); every other policy is a learned one.
 
 ``python -m agents.recovery docs/figures/robustness-adrc-mpc-aware docs/figures/robustness-adrc-mpc-delay
 docs/figures/robustness-dagger-mpc docs/figures/robustness-ppo-residual-aware docs/figures/robustness-dagger-mpc-aware
-docs/figures/robustness-dagger-mpc-anchored-aware --out docs/tables/recovery.md`` reads each
-folder's ``robustness-episodes.csv``; the Hard conditions page (docs/hard-conditions.md) includes the table.
+docs/figures/robustness-dagger-mpc-anchored-aware --figure docs/figures/recovery.png --out docs/tables/recovery.md``
+reads each folder's ``robustness-episodes.csv``; the Hard conditions page (docs/hard-conditions.md) includes the
+table and shows the figure (:func:`plot_recovery`).
 """
 
 from __future__ import annotations
@@ -142,6 +143,7 @@ def recovery_rows(
                     "seeds": len(sums),
                     "cost": cost,
                     "worst_seed": float(max(sums)),
+                    "best_seed": float(min(sums)),
                     "adrc_mpc_off": off,
                     "adrc_mpc_on": on,
                     "half_line": line,
@@ -187,6 +189,59 @@ def recovery_markdown(rows: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def plot_recovery(rows: Sequence[dict[str, Any]], path: str | Path) -> Path:
+    """The goal table as a figure: one panel per severe level, a bar per policy of the share of the condition's cost
+    it takes back (a learned family's mean over seeds, a line across its seeds' range), the goal's 50 % and the best
+    model-based reference's share as vertical lines.
+
+    :param rows: :func:`recovery_rows`'s.
+    :param path: the PNG to write.
+    """
+    from agents.robustness import _pyplot
+
+    plt = _pyplot()
+    levels = list(dict.fromkeys((r["condition"], r["level"]) for r in rows))
+    cols = min(2, len(levels))
+    nrows = math.ceil(len(levels) / cols)
+    families = list(dict.fromkeys(r["family"] for r in rows))
+    fig, axes = plt.subplots(
+        nrows, cols, figsize=(6.4 * cols, 0.32 * len(families) * nrows + 1.2 * nrows), squeeze=False
+    )
+    for ax, (condition, level) in zip(axes.flat, levels):
+        here = [r for r in rows if (r["condition"], r["level"]) == (condition, level)]
+        span = here[0]["adrc_mpc_on"] - here[0]["adrc_mpc_off"]
+        share = [100 * r["recovered"] for r in here]
+        # A higher cost is a smaller share, so the worst seed is the range's low end.
+        low = [100 * (r["adrc_mpc_on"] - r["worst_seed"]) / span for r in here]
+        high = [100 * (r["adrc_mpc_on"] - r["best_seed"]) / span for r in here]
+        y = np.arange(len(here))
+        ax.barh(y, share, color=["tab:blue" if r["learned"] else "tab:gray" for r in here], height=0.6)
+        for k, r in enumerate(here):
+            if r["seeds"] > 1:
+                ax.plot([low[k], high[k]], [k, k], color="black", linewidth=1)
+        ax.axvline(50, color="tab:red", linestyle="--", linewidth=1, label="the goal: half")
+        references = [100 * r["recovered"] for r in here if not r["learned"]]
+        if references:
+            ax.axvline(max(references), color="tab:gray", linestyle=":", linewidth=1, label="best reference")
+        ax.set_yticks(y, [f"{r['family']} ({r['seeds']})" if r["learned"] else r["family"] for r in here], fontsize=7)
+        ax.invert_yaxis()
+        where = condition if level == condition else f"{condition} {level}"
+        ax.set_title(f"{where}: ADRC+MPC {here[0]['adrc_mpc_off']:.3f} -> {here[0]['adrc_mpc_on']:.3f}", fontsize=9)
+        ax.set_xlabel("share of the condition's cost taken back [%] (seeds' range)", fontsize=8)
+        ax.grid(True, axis="x", alpha=0.3)
+    for ax in list(axes.flat)[len(levels) :]:
+        ax.axis("off")
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8)
+    fig.suptitle("Severe levels: what each policy takes back of what the condition costs ADRC+MPC (grey: references)")
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m agents.recovery", description=__doc__.split("\n\n")[0])
     parser.add_argument("folders", nargs="+", help="folders written by python -m agents.robustness")
@@ -197,13 +252,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--no-benchmark", action="store_true", help="leave the nominal cost ratio out")
     parser.add_argument("--out", help="write the table here (default: print it)")
+    parser.add_argument("--figure", help="also draw the table as a figure, a PNG written here")
     args = parser.parse_args(argv)
     try:
-        table = recovery_markdown(
-            recovery_rows(read_suites(args.folders), nominal_ratios(None if args.no_benchmark else args.benchmark))
-        )
+        rows = recovery_rows(read_suites(args.folders), nominal_ratios(None if args.no_benchmark else args.benchmark))
     except (FileNotFoundError, ValueError) as exc:
         parser.error(str(exc))
+    table = recovery_markdown(rows)
+    if args.figure:
+        print(f"wrote {plot_recovery(rows, args.figure)}")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(table)

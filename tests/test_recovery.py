@@ -94,7 +94,9 @@ def test_the_published_table_is_what_its_command_writes(tmp_path: Path) -> None:
     command = re.search(r"`python -m agents\.recovery ([^`]+)`", page)
     assert command, "the Hard conditions page names the command that writes docs/tables/recovery.md"
     args = shlex.split(command.group(1))
-    assert args[-2:] == ["--out", "docs/tables/recovery.md"]
-    out = tmp_path / "recovery.md"
-    main([*(str(root / a) for a in args[:-2]), "--out", str(out)])
+    assert args[-4:] == ["--figure", "docs/figures/recovery.png", "--out", "docs/tables/recovery.md"]
+    assert "figures/recovery.png" in page, "the page shows the figure its command draws"
+    out, figure = tmp_path / "recovery.md", tmp_path / "recovery.png"
+    main([*(str(root / a) for a in args[:-4]), "--figure", str(figure), "--out", str(out)])
     assert out.read_text() == (root / "docs" / "tables" / "recovery.md").read_text()
+    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
