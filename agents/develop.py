@@ -41,6 +41,7 @@ def develop_rows(
     scenarios: Sequence[str],
     seeds: Sequence[int] = DEVELOPMENT_SEEDS,
     env_kwargs: dict[str, Any] | None = None,
+    against: str | None = None,
 ) -> list[dict[str, Any]]:
     """Per policy (ADRC+MPC first) and scenario: the mean and the IQM (the benchmark's headline statistic, which a
     heavy tail of single episodes moves less) of the cost ratio to ADRC+MPC, and the largest SSE per error component
@@ -52,6 +53,12 @@ def develop_rows(
         throughout).
     :param seeds: the episodes' reset seeds.
     :param env_kwargs: env keywords for every episode (a robustness condition).
+    :param against: a policy of the output (a single one, or a family's pooled row by its name); every row then gets
+        the mean over episodes of its cost ratio less that policy's on the same episode (a family's averaged over its
+        seeds first, so the episodes are the independent draws) and the standard error of that mean. On far starts
+        the per-episode differences have heavy tails, so two policies whose means differ by less than a couple of
+        standard errors are not told apart by these episodes.
+    :raises ValueError: ``against`` not among the output's policies, naming them.
     """
     specs = [s for s in expand_policies(list(sources)) if s.name != "feedforward"]
     cost: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
@@ -67,10 +74,18 @@ def develop_rows(
     for spec in specs:
         if spec.grouped:
             families[spec.family].append(spec)
-    out = []
-    for name, members in [(s.name, [s]) for s in specs] + [
+    groups = [(s.name, [s]) for s in specs] + [
         (f"{family} ({len(members)} seeds)", members) for family, members in families.items() if len(members) > 1
-    ]:
+    ]
+
+    def per_episode(members: Sequence[PolicySpec], scenario: str) -> np.ndarray:
+        return np.mean([ratios[(spec.name, scenario)] for spec in members], axis=0)
+
+    reference = dict(groups).get(against) if against is not None else None
+    if against is not None and reference is None:
+        raise ValueError(f"against={against!r} is not among the policies: choose one of {[n for n, _ in groups]}")
+    out = []
+    for name, members in groups:
         for scenario in scenarios:
             rows = [r for spec in members for r in cost[(spec.name, scenario)]]
             ratio = [x for spec in members for x in ratios[(spec.name, scenario)]]
@@ -85,6 +100,10 @@ def develop_rows(
                     "terminations": int(sum(r["terminated"] for r in rows)),
                 }
             )
+            if reference is not None:
+                diff = per_episode(members, scenario) - per_episode(reference, scenario)
+                se = float(np.std(diff, ddof=1) / np.sqrt(len(diff))) if len(diff) > 1 else float("nan")
+                out[-1].update(difference=float(np.mean(diff)), difference_se=se)
     return out
 
 
@@ -101,6 +120,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=list(DEVELOPMENT_SEEDS), help="development seeds")
     parser.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="an env keyword for every episode (JSON value)"
+    )
+    parser.add_argument(
+        "--against",
+        metavar="POLICY",
+        help="add each policy's mean per-episode difference of cost ratio to this one's, with its standard error (a "
+        "policy of the table, e.g. adrc-mpc-aware)",
     )
     args = parser.parse_args(argv)
     env_kwargs: dict[str, Any] = {}
@@ -120,19 +145,23 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "10000 (and not below 100, the training's)"
             )
     try:
-        rows = develop_rows(args.policies, args.scenario or sorted(PAPER_SCENARIOS), args.seeds, env_kwargs)
+        rows = develop_rows(
+            args.policies, args.scenario or sorted(PAPER_SCENARIOS), args.seeds, env_kwargs, against=args.against
+        )
     except (TypeError, ValueError) as exc:  # gym.make names an unknown keyword in a TypeError
         parser.error(str(exc))
+    extra = f" difference to {args.against} +- SE |" if args.against else ""
     print(
         "| policy | scenario | mean cost ratio | IQM cost ratio | worst | max SSE x_e | max SSE y_e | max SSE theta_e "
-        "| terminated |"
+        f"| terminated |{extra}"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|" + ("---|" if args.against else ""))
     for r in rows:
+        paired = f" {r['difference']:+.4f} +- {r['difference_se']:.4f} |" if args.against else ""
         print(
             f"| {r['policy']} | {r['scenario']} | {r['cost_ratio']:.4f} | {r['iqm_cost_ratio']:.4f} | "
             f"{r['worst']:.4f} | {r['sse_x_e']:.3g} | {r['sse_y_e']:.3g} | {r['sse_theta_e']:.3g} | "
-            f"{r['terminations']} |"
+            f"{r['terminations']} |{paired}"
         )
     return 0
 

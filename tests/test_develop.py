@@ -55,3 +55,19 @@ def test_a_family_directory_gets_a_row_pooled_over_its_seeds(tmp_path) -> None:
     assert pooled["cost_ratio"] == pytest.approx(sum(r["cost_ratio"] for r in seeds) / 2)  # two episodes each
     assert pooled["worst"] == max(r["worst"] for r in seeds)
     assert pooled["sse_x_e"] == max(r["sse_x_e"] for r in seeds) and pooled["terminations"] == 0
+
+
+def test_against_pairs_each_episode_with_the_named_policys(capsys: pytest.CaptureFixture) -> None:
+    rows = {r["policy"]: r for r in develop_rows(["terminal"], ["random"], seeds=(700, 701, 702), against="adrc-mpc")}
+    terminal, mpc = rows["terminal"], rows["adrc-mpc"]
+    assert terminal["difference"] == pytest.approx(terminal["cost_ratio"] - 1.0)  # ADRC+MPC's ratio is 1 throughout
+    assert terminal["difference_se"] > 0.0
+    assert mpc["difference"] == 0.0 and mpc["difference_se"] == 0.0
+    assert main(["terminal", "--scenario", "regulation", "--seeds", "700", "701", "--against", "terminal"]) == 0
+    table = capsys.readouterr().out
+    assert "difference to terminal +- SE" in table and "| terminal | regulation |" in table
+    assert "+0.0000 +- 0.0000 |" in table
+    with pytest.raises(SystemExit):
+        main(["terminal", "--scenario", "regulation", "--against", "adrc-mpc-aware"])
+    err = capsys.readouterr().err
+    assert "adrc-mpc-aware" in err and "'terminal'" in err and "'adrc-mpc'" in err
