@@ -61,6 +61,22 @@ def develop_rows(
     :raises ValueError: ``against`` not among the output's policies, naming them.
     """
     specs = [s for s in expand_policies(list(sources)) if s.name != "feedforward"]
+    families: dict[str, list[PolicySpec]] = defaultdict(list)
+    for spec in specs:
+        if spec.grouped:
+            families[spec.family].append(spec)
+    pooled = {family: members for family, members in families.items() if len(members) > 1}
+    groups = [(s.name, [s]) for s in specs] + [
+        (f"{family} ({len(members)} seeds)", members) for family, members in pooled.items()
+    ]
+    # Checked before any episode runs, so a misspelt name costs nothing; a family is named with or without its
+    # pooled row's "(n seeds)".
+    reference = {**pooled, **dict(groups)}.get(against) if against is not None else None
+    if against is not None and reference is None:
+        raise ValueError(
+            f"--against {against!r}: not a policy of the table; choose one of {[n for n, _ in groups]} (a family by "
+            "its directory's name or its pooled row's)"
+        )
     cost: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
     for scenario in scenarios:
         item = SuiteItem(scenario, scenario, "random", tuple(seeds), dict(env_kwargs or {}))
@@ -70,20 +86,10 @@ def develop_rows(
         (name, scenario): [-r["return"] / -b["return"] for r, b in zip(rows, cost[("adrc-mpc", scenario)])]
         for (name, scenario), rows in cost.items()
     }
-    families: dict[str, list[PolicySpec]] = defaultdict(list)
-    for spec in specs:
-        if spec.grouped:
-            families[spec.family].append(spec)
-    groups = [(s.name, [s]) for s in specs] + [
-        (f"{family} ({len(members)} seeds)", members) for family, members in families.items() if len(members) > 1
-    ]
 
     def per_episode(members: Sequence[PolicySpec], scenario: str) -> np.ndarray:
         return np.mean([ratios[(spec.name, scenario)] for spec in members], axis=0)
 
-    reference = dict(groups).get(against) if against is not None else None
-    if against is not None and reference is None:
-        raise ValueError(f"against={against!r} is not among the policies: choose one of {[n for n, _ in groups]}")
     out = []
     for name, members in groups:
         for scenario in scenarios:

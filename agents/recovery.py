@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from collections import defaultdict
 from pathlib import Path
 from typing import Any, Sequence
@@ -196,9 +197,13 @@ def plot_recovery(rows: Sequence[dict[str, Any]], path: str | Path) -> Path:
 
     :param rows: :func:`recovery_rows`'s.
     :param path: the PNG to write.
+    :returns: ``path``.
+    :raises ValueError: no rows (no severe level in the suites' files).
     """
     from agents.robustness import _pyplot
 
+    if not rows:
+        raise ValueError("no severe level in the suites' files to draw: pass folders that ran the severe levels")
     plt = _pyplot()
     levels = list(dict.fromkeys((r["condition"], r["level"]) for r in rows))
     cols = min(2, len(levels))
@@ -211,14 +216,13 @@ def plot_recovery(rows: Sequence[dict[str, Any]], path: str | Path) -> Path:
         here = [r for r in rows if (r["condition"], r["level"]) == (condition, level)]
         span = here[0]["adrc_mpc_on"] - here[0]["adrc_mpc_off"]
         share = [100 * r["recovered"] for r in here]
-        # A higher cost is a smaller share, so the worst seed is the range's low end.
-        low = [100 * (r["adrc_mpc_on"] - r["worst_seed"]) / span for r in here]
-        high = [100 * (r["adrc_mpc_on"] - r["best_seed"]) / span for r in here]
         y = np.arange(len(here))
         ax.barh(y, share, color=["tab:blue" if r["learned"] else "tab:gray" for r in here], height=0.6)
         for k, r in enumerate(here):
-            if r["seeds"] > 1:
-                ax.plot([low[k], high[k]], [k, k], color="black", linewidth=1)
+            if r["seeds"] > 1 and span != 0:  # a condition that costs nothing has no share to take back (n/a)
+                # A higher cost is a smaller share, so the worst seed is the range's low end.
+                low, high = (100 * (r["adrc_mpc_on"] - r[seed]) / span for seed in ("worst_seed", "best_seed"))
+                ax.plot([low, high], [k, k], color="black", linewidth=1)
         ax.axvline(50, color="tab:red", linestyle="--", linewidth=1, label="the goal: half")
         references = [100 * r["recovered"] for r in here if not r["learned"]]
         if references:
@@ -260,7 +264,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(str(exc))
     table = recovery_markdown(rows)
     if args.figure:
-        print(f"wrote {plot_recovery(rows, args.figure)}")
+        try:
+            figure = plot_recovery(rows, args.figure)
+        except ValueError as exc:
+            parser.error(str(exc))
+        # stderr, so that without --out the table alone goes to stdout
+        print(f"wrote {figure}", file=sys.stderr)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(table)

@@ -57,17 +57,55 @@ def test_a_family_directory_gets_a_row_pooled_over_its_seeds(tmp_path) -> None:
     assert pooled["sse_x_e"] == max(r["sse_x_e"] for r in seeds) and pooled["terminations"] == 0
 
 
-def test_against_pairs_each_episode_with_the_named_policys(capsys: pytest.CaptureFixture) -> None:
-    rows = {r["policy"]: r for r in develop_rows(["terminal"], ["random"], seeds=(700, 701, 702), against="adrc-mpc")}
-    terminal, mpc = rows["terminal"], rows["adrc-mpc"]
-    assert terminal["difference"] == pytest.approx(terminal["cost_ratio"] - 1.0)  # ADRC+MPC's ratio is 1 throughout
-    assert terminal["difference_se"] > 0.0
-    assert mpc["difference"] == 0.0 and mpc["difference_se"] == 0.0
+def test_against_pairs_each_episode_with_the_named_policys(tmp_path, monkeypatch, capsys) -> None:
+    """Differences are taken episode by episode (a family's seeds averaged first), with the standard error of their
+    mean over episodes; a name not in the table is refused before any episode runs."""
+    import numpy as np
+
+    import agents.develop as develop
+    from agents.benchmark import MODELS_DIR
+
+    family = tmp_path / "small"
+    family.mkdir()
+    for seed in ("seed0", "seed1"):
+        (family / seed).symlink_to(MODELS_DIR / "dagger-mpc-small" / seed, target_is_directory=True)
+    costs = {
+        "adrc-mpc": [1.0, 2.0, 4.0, 1.0],
+        "terminal": [1.2, 1.8, 6.0, 1.0],
+        "small/seed0": [1.0, 2.2, 5.6, 0.8],
+        "small/seed1": [1.2, 1.8, 4.0, 1.0],
+    }
+
+    def fake_evaluate(spec, item):
+        row = {"sse_x_e": 0.0, "sse_y_e": 0.0, "sse_theta_e": 0.0, "terminated": False}
+        return [{**row, "return": -c} for c in costs[spec.name][: len(item.seeds)]], None
+
+    monkeypatch.setattr(develop, "evaluate", fake_evaluate)
+    mpc = np.array(costs["adrc-mpc"])
+    terminal = np.array(costs["terminal"]) / mpc
+    small = (np.array(costs["small/seed0"]) + np.array(costs["small/seed1"])) / 2 / mpc
+    for name in ("terminal", "small", "small (2 seeds)"):
+        rows = {r["policy"]: r for r in develop_rows(["terminal", str(family)], ["random"], (1, 2, 3, 4), against=name)}
+        reference = terminal if name == "terminal" else small
+        for policy, ratio in (("terminal", terminal), ("small (2 seeds)", small), ("adrc-mpc", np.ones(4))):
+            diff = ratio - reference
+            assert rows[policy]["difference"] == pytest.approx(diff.mean()), (name, policy)
+            assert rows[policy]["difference_se"] == pytest.approx(diff.std(ddof=1) / 2), (name, policy)
+    # Unpaired, the seeds' standard error would differ: the pairing is what is measured.
+    assert rows["terminal"]["difference_se"] != pytest.approx(np.sqrt(terminal.var(ddof=1) / 4 + small.var(ddof=1) / 4))
+
+    def no_rollouts(spec, item):
+        raise AssertionError("an episode ran before --against was checked")
+
+    monkeypatch.setattr(develop, "evaluate", no_rollouts)
+    with pytest.raises(SystemExit):
+        main(["terminal", "--scenario", "regulation", "--against", "adrc-mpc-awre"])
+    err = capsys.readouterr().err
+    assert "--against 'adrc-mpc-awre'" in err and "'terminal'" in err and "'adrc-mpc'" in err
+
+
+def test_against_adds_a_column_to_the_table(capsys: pytest.CaptureFixture) -> None:
     assert main(["terminal", "--scenario", "regulation", "--seeds", "700", "701", "--against", "terminal"]) == 0
     table = capsys.readouterr().out
-    assert "difference to terminal +- SE" in table and "| terminal | regulation |" in table
-    assert "+0.0000 +- 0.0000 |" in table
-    with pytest.raises(SystemExit):
-        main(["terminal", "--scenario", "regulation", "--against", "adrc-mpc-aware"])
-    err = capsys.readouterr().err
-    assert "adrc-mpc-aware" in err and "'terminal'" in err and "'adrc-mpc'" in err
+    assert "difference to terminal +- SE |" in table
+    assert "| terminal | regulation |" in table and "+0.0000 +- 0.0000 |" in table

@@ -100,3 +100,20 @@ def test_the_published_table_is_what_its_command_writes(tmp_path: Path) -> None:
     main([*(str(root / a) for a in args[:-4]), "--figure", str(figure), "--out", str(out)])
     assert out.read_text() == (root / "docs" / "tables" / "recovery.md").read_text()
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_figure_draws_every_level_and_refuses_nothing_to_draw(tmp_path: Path, capsys) -> None:
+    from agents.recovery import plot_recovery
+
+    # The condition costs ADRC+MPC nothing here (on == off): no share to take back, and still a figure.
+    free = {("adrc-mpc", 0): {"circle": 1.0}, ("adrc-mpc", 3): {"circle": 1.0}}
+    folder = write_suite(tmp_path / "free", {**free, ("s/seed0", 3): {"circle": 0.9}, ("s/seed1", 3): {"circle": 1.2}})
+    rows = recovery_rows(read_suites([folder]), {})
+    assert {r["family"]: r["best_seed"] for r in rows}["s"] == pytest.approx(0.9)
+    figure = plot_recovery(rows, tmp_path / "out" / "recovery.png")
+    assert figure.read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(ValueError, match="severe level"):
+        plot_recovery([], tmp_path / "none.png")
+    assert main([str(folder), "--no-benchmark", "--figure", str(tmp_path / "cli.png")]) == 0
+    out, err = capsys.readouterr()
+    assert out.startswith("Summed cost") and "cli.png" in err and (tmp_path / "cli.png").is_file()
