@@ -53,11 +53,11 @@ def develop_rows(
         throughout).
     :param seeds: the episodes' reset seeds.
     :param env_kwargs: env keywords for every episode (a robustness condition).
-    :param against: a policy of the output (a single one, or a family's pooled row by its name); every row then gets
-        the mean over episodes of its cost ratio less that policy's on the same episode (a family's averaged over its
-        seeds first, so the episodes are the independent draws) and the standard error of that mean. On far starts
-        the per-episode differences have heavy tails, so two policies whose means differ by less than a couple of
-        standard errors are not told apart by these episodes.
+    :param against: a policy of the output (a single one, or a family by its directory's name or its pooled
+        row's); every row then gets the mean over episodes of its cost ratio less that policy's on the same episode
+        (a family's averaged over its seeds first, so the episodes are the independent draws) and the standard error
+        of that mean. On far starts the per-episode differences have heavy tails, so two policies whose means differ
+        by less than a couple of standard errors are not told apart by these episodes.
     :raises ValueError: ``against`` not among the output's policies, naming them.
     """
     specs = [s for s in expand_policies(list(sources)) if s.name != "feedforward"]
