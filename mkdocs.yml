@@ -79,6 +79,7 @@ nav:
   - Results: results.md
   - Robustness: robustness.md
   - Hard conditions: hard-conditions.md
+  - "Hard conditions: what did not ship": hard-conditions-attempts.md
   - Agents: agents.md
   - Distillation: distillation.md
   - Scale-out: scale-out.md

@@ -3,7 +3,7 @@ suite, :data:`agents.suite.COMPENSATIONS`).
 
 On development episodes under the realistic mix the aware MPC is ahead of every learned policy on starts farther
 off than the random scenario's (1-2 % on moving references, more on stationary ones) and behind the searched
-families on random's own (the Hard conditions page, "Far starts and stationary references"). The hand-off runs
+families on random's own (the What did not ship page, "Far starts and stationary references"). The hand-off runs
 ADRC+MPC until the robot first comes within :data:`HANDOFF_DISTANCE` of the reference, then the learned policy
 for the rest of the episode: one switch an episode, so the two never chatter at the boundary. Both sit inside
 adrc-mpc-aware's compensations (:func:`baselines.policies.aware_layers`), which see one command stream and keep
