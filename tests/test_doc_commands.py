@@ -23,6 +23,8 @@ SCRIPTS = {
     "wmr-sweep": "agents.cli:sweep",
     "wmr-bench": "baselines.reproduce:main",
 }
+#: What a ``<name>`` of the docs becomes; a path with it in is not looked for.
+PLACEHOLDER = "placeholder"
 COMMAND = re.compile(r"(python -m (?:agents|baselines)\.\w+|wmr-benchmark|wmr-train|wmr-sweep|wmr-bench)(?![\w-])")
 
 
@@ -59,7 +61,9 @@ def _config_commands(text: str) -> list[str]:
 
 def _documented_commands() -> list[tuple[str, str]]:
     """``(where, command)`` for every command with at least one argument (a bare name is prose about the tool)."""
-    sources = [(p, _markdown_commands(p.read_text())) for p in [ROOT / "README.md", *sorted(ROOT.glob("docs/*.md"))]]
+    pages = [ROOT / "README.md", ROOT / "agents" / "README.md", *sorted(ROOT.glob("docs/*.md"))]
+    pages += sorted(ROOT.glob("agents/models/*/README.md"))
+    sources = [(p, _markdown_commands(p.read_text())) for p in pages]
     sources += [(p, _config_commands(p.read_text())) for p in sorted(ROOT.glob("agents/configs/*.toml"))]
     out = []
     for path, spans in sources:
@@ -75,7 +79,7 @@ def _argv(command: str) -> tuple[str, list[str]]:
     a seed, ``$(seq a b)`` its ends, ``<name>`` a name, and an elision ``...`` dropped."""
     command = re.sub(r"\$\(seq (\d+) (\d+)\)", r"\1 \2", command)
     command = re.sub(r"<(k|seed)>|\$s\b|\$k\b", "0", command)
-    command = re.sub(r"<[^<>]+>", "name", command)
+    command = re.sub(r"<[^<>]+>", PLACEHOLDER, command)
     match = COMMAND.match(command)
     assert match is not None
     head = match.group(1)
@@ -89,12 +93,17 @@ class _Parsed(Exception):
 
 
 COMMANDS = _documented_commands()
+#: The families a documented ``agents.ship`` command writes: the commands after it may name them.
+SHIPPED_BY_DOCS = {
+    shlex.split(c)[4] for _, c in COMMANDS if c.startswith("python -m agents.ship ") and len(shlex.split(c)) > 4
+}
 
 
 def test_the_docs_have_commands_to_check() -> None:
     # Guards the extraction itself: the pages print dozens of commands, each family's among them.
     assert len(COMMANDS) > 50
     assert any("agents.search" in c and "ars-delay.toml" in c for _, c in COMMANDS)
+    assert any(c.startswith("python -m agents.develop runs/mine+aware") for _, c in COMMANDS)  # a shell block's
 
 
 def _problem(command: str, monkeypatch: pytest.MonkeyPatch) -> str | None:
@@ -103,13 +112,18 @@ def _problem(command: str, monkeypatch: pytest.MonkeyPatch) -> str | None:
     target, argv = _argv(command)
     module, function = target.split(":")
     entry: Callable[[list[str]], Any] = getattr(importlib.import_module(module), function)
-    parse = argparse.ArgumentParser.parse_args
+    parse = argparse.ArgumentParser.parse_known_args
 
+    # parse_known_args is what parse_args calls, so an entry point using either stops here; none of ours takes
+    # unknown arguments, so they are refused as parse_args would.
     def parse_only(self: argparse.ArgumentParser, args: Any = None, namespace: Any = None) -> Any:
-        raise _Parsed(parse(self, args, namespace))
+        namespace, extras = parse(self, args, namespace)
+        if extras:
+            self.error(f"unrecognized arguments: {' '.join(extras)}")
+        raise _Parsed(namespace)
 
     with monkeypatch.context() as patch:
-        patch.setattr(argparse.ArgumentParser, "parse_args", parse_only)
+        patch.setattr(argparse.ArgumentParser, "parse_known_args", parse_only)
         try:
             entry(argv)
         except SystemExit as exc:  # argparse's error (2), its message on stderr
@@ -120,7 +134,10 @@ def _problem(command: str, monkeypatch: pytest.MonkeyPatch) -> str | None:
             return "ran without parsing its arguments"
     for token in argv:
         path = token.split("=")[-1].removesuffix("+aware").removesuffix("+handoff")
-        if re.match(r"agents/(configs|models)/", path) and "name" not in path and not (ROOT / path).exists():
+        shipped = re.match(r"agents/models/([^/]+)", path)
+        if shipped and shipped.group(1) in SHIPPED_BY_DOCS:
+            continue
+        if re.match(r"(agents|docs)/", path) and PLACEHOLDER not in path and not (ROOT / path).exists():
             return f"names {path}, which does not exist"
     return None
 
@@ -132,6 +149,7 @@ def _problem(command: str, monkeypatch: pytest.MonkeyPatch) -> str | None:
         ("wmr-train --algo dagger --config agents/configs/no-such.toml --out runs/x", "names agents/configs/no-such"),
         ("python -m agents.develop agents/models/ars-delay+aware --scenario random", "names agents/models/ars-delay"),
         ("wmr-benchmark --suite nominal", "does not parse"),
+        ("python -m agents.recovery docs/figures/robustness-adrc-mpc-aware --nominal", "does not parse"),
     ],
 )
 def test_a_wrong_command_is_caught(command: str, problem: str, monkeypatch: pytest.MonkeyPatch) -> None:
