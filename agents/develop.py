@@ -18,8 +18,10 @@ blind to those. The random scenario's references (``--scenario random``) are the
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 from collections import defaultdict
+from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
@@ -27,6 +29,7 @@ import numpy as np
 from agents.benchmark import evaluate, expand_policies
 from agents.statistics import iqm
 from agents.suite import PolicySpec, SuiteItem
+from baselines.rollout import Trajectory
 from wmr_gym.references import PAPER_SCENARIOS
 
 #: The scenarios that draw a new reference each seed: the random one and its training variants.
@@ -36,12 +39,58 @@ RANDOM_SCENARIOS = ("random", "random_mixed", "random_slow", "random_stop")
 DEVELOPMENT_SEEDS = (700, 701, 702)
 
 
+#: The columns of :func:`develop_rows`' episodes file: the start's distance and heading error (``|theta_e|``) and the
+#: reference's mean speed (0 for a stationary one) say what kind of episode a row is.
+EPISODE_COLUMNS = (
+    "policy",
+    "scenario",
+    "seed",
+    "cost",
+    "cost_ratio",
+    "terminated",
+    "start_distance",
+    "start_heading",
+    "reference_speed",
+)
+
+
+def _write_episodes(
+    path: str | Path,
+    cost: dict[tuple[str, str], list[dict[str, Any]]],
+    ratios: dict[tuple[str, str], list[float]],
+    starts: dict[str, list[Trajectory]],
+) -> None:
+    rows = []
+    for (name, scenario), metrics in cost.items():
+        for row, ratio, start in zip(metrics, ratios[(name, scenario)], starts[scenario]):
+            travelled = np.sum(np.hypot(*np.diff(start.reference_pose[:, :2], axis=0).T))
+            rows.append(
+                {
+                    "policy": name,
+                    "scenario": scenario,
+                    "seed": row["seed"],
+                    "cost": -row["return"],
+                    "cost_ratio": ratio,
+                    "terminated": row["terminated"],
+                    "start_distance": float(np.hypot(*start.tracking_error[0, :2])),
+                    "start_heading": float(abs(start.tracking_error[0, 2])),
+                    "reference_speed": float(travelled / max(start.t[-1] - start.t[0], 1e-12)),
+                }
+            )
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=EPISODE_COLUMNS)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
 def develop_rows(
     sources: Sequence[str],
     scenarios: Sequence[str],
     seeds: Sequence[int] = DEVELOPMENT_SEEDS,
     env_kwargs: dict[str, Any] | None = None,
     against: str | None = None,
+    episodes: str | Path | None = None,
 ) -> list[dict[str, Any]]:
     """Per policy (ADRC+MPC first) and scenario: the mean and the IQM (the benchmark's headline statistic, which a
     heavy tail of single episodes moves less) of the cost ratio to ADRC+MPC, and the largest SSE per error component
@@ -58,6 +107,8 @@ def develop_rows(
         (a family's averaged over its seeds first, so the episodes are the independent draws) and the standard error
         of that mean. On far starts the per-episode differences have heavy tails, so two policies whose means differ
         by less than a couple of standard errors are not told apart by these episodes.
+    :param episodes: also write every episode here, a CSV row each (:data:`EPISODE_COLUMNS`), to see which
+        episodes make a tail.
     :raises ValueError: ``against`` not among the output's policies, naming them.
     """
     specs = [s for s in expand_policies(list(sources)) if s.name != "feedforward"]
@@ -78,14 +129,18 @@ def develop_rows(
             "its directory's name or its pooled row's)"
         )
     cost: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    starts: dict[str, list[Trajectory]] = {}
     for scenario in scenarios:
         item = SuiteItem(scenario, scenario, "random", tuple(seeds), dict(env_kwargs or {}))
         for spec in specs:
-            cost[(spec.name, scenario)] = evaluate(spec, item)[0]
+            cost[(spec.name, scenario)], trajectories = evaluate(spec, item)
+            starts.setdefault(scenario, trajectories)
     ratios = {
         (name, scenario): [-r["return"] / -b["return"] for r, b in zip(rows, cost[("adrc-mpc", scenario)])]
         for (name, scenario), rows in cost.items()
     }
+    if episodes is not None:
+        _write_episodes(episodes, cost, ratios, starts)
 
     def per_episode(members: Sequence[PolicySpec], scenario: str) -> np.ndarray:
         return np.mean([ratios[(spec.name, scenario)] for spec in members], axis=0)
@@ -133,6 +188,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="add each policy's mean per-episode difference of cost ratio to this one's, with its standard error (a "
         "policy of the table, e.g. adrc-mpc-aware)",
     )
+    parser.add_argument(
+        "--episodes", metavar="CSV", help="also write every episode's cost, cost ratio and kind (start, reference) here"
+    )
     args = parser.parse_args(argv)
     env_kwargs: dict[str, Any] = {}
     for item in args.set:
@@ -152,7 +210,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
     try:
         rows = develop_rows(
-            args.policies, args.scenario or sorted(PAPER_SCENARIOS), args.seeds, env_kwargs, against=args.against
+            args.policies,
+            args.scenario or sorted(PAPER_SCENARIOS),
+            args.seeds,
+            env_kwargs,
+            against=args.against,
+            episodes=args.episodes,
         )
     except (TypeError, ValueError) as exc:  # gym.make names an unknown keyword in a TypeError
         parser.error(str(exc))

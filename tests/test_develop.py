@@ -3,6 +3,7 @@ and the benchmark's held-out seeds are refused."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from agents.develop import develop_rows, main
@@ -109,3 +110,34 @@ def test_against_adds_a_column_to_the_table(capsys: pytest.CaptureFixture) -> No
     table = capsys.readouterr().out
     assert "difference to terminal +- SE |" in table
     assert "| terminal | regulation |" in table and "+0.0000 +- 0.0000 |" in table
+
+
+def test_episodes_are_written_with_their_kind(tmp_path, capsys) -> None:
+    import csv
+
+    import gymnasium as gym
+
+    import wmr_gym  # noqa: F401  (registers the env)
+    from agents.develop import EPISODE_COLUMNS
+
+    out = tmp_path / "episodes.csv"
+    assert (
+        main(["terminal", "--scenario", "regulation", "--scenario", "random", "--seeds", "700", "--episodes", str(out)])
+        == 0
+    )
+    table = capsys.readouterr().out
+    rows = {(r["policy"], r["scenario"]): r for r in csv.DictReader(out.open())}
+    assert list(next(csv.DictReader(out.open())).keys()) == list(EPISODE_COLUMNS)
+    assert set(rows) == {(p, s) for p in ("adrc-mpc", "terminal") for s in ("regulation", "random")}
+    for scenario in ("regulation", "random"):
+        mpc, terminal = rows[("adrc-mpc", scenario)], rows[("terminal", scenario)]
+        assert float(mpc["cost_ratio"]) == 1.0
+        assert float(terminal["cost_ratio"]) == pytest.approx(float(terminal["cost"]) / float(mpc["cost"]))
+        assert f"| terminal | {scenario} | {float(terminal['cost_ratio']):.4f} |" in table
+        _, info = gym.make("WMRTrack-v0", scenario=scenario, disturbance="random").reset(seed=700)
+        x_e, y_e, theta_e = info["tracking_error"]
+        for row in (mpc, terminal):  # the same episode for both
+            assert float(row["start_distance"]) == pytest.approx(float(np.hypot(x_e, y_e)))
+            assert float(row["start_heading"]) == pytest.approx(abs(float(theta_e)))
+    assert float(rows[("adrc-mpc", "regulation")]["reference_speed"]) == pytest.approx(0.0, abs=1e-9)  # stands still
+    assert float(rows[("adrc-mpc", "random")]["reference_speed"]) > 0.05
