@@ -18,7 +18,6 @@ blind to those. The random scenario's references (``--scenario random``) are the
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -28,7 +27,7 @@ import numpy as np
 
 from agents.benchmark import evaluate, expand_policies
 from agents.statistics import iqm
-from agents.suite import PolicySpec, SuiteItem
+from agents.suite import PolicySpec, SuiteItem, write_csv
 from baselines.rollout import Trajectory
 from wmr_gym.references import PAPER_SCENARIOS
 
@@ -58,12 +57,20 @@ def _write_episodes(
     path: str | Path,
     cost: dict[tuple[str, str], list[dict[str, Any]]],
     ratios: dict[tuple[str, str], list[float]],
-    starts: dict[str, list[Trajectory]],
+    kinds: dict[str, list[Trajectory]],
 ) -> None:
+    """Every episode as a row of :data:`EPISODE_COLUMNS`.
+
+    :param path: the CSV file to write.
+    :param cost: per (policy, scenario), the metrics rows of its episodes, in seed order.
+    :param ratios: per (policy, scenario), the episodes' cost ratios to ADRC+MPC, in the same order.
+    :param kinds: per scenario, ADRC+MPC's trajectories of the same episodes: the start and the reference are the
+        seed's, whoever drives, and ADRC+MPC's run is the one every ratio divides by.
+    """
     rows = []
     for (name, scenario), metrics in cost.items():
-        for row, ratio, start in zip(metrics, ratios[(name, scenario)], starts[scenario]):
-            travelled = np.sum(np.hypot(*np.diff(start.reference_pose[:, :2], axis=0).T))
+        for row, ratio, kind in zip(metrics, ratios[(name, scenario)], kinds[scenario], strict=True):
+            travelled = np.sum(np.hypot(*np.diff(kind.reference_pose[:, :2], axis=0).T))
             rows.append(
                 {
                     "policy": name,
@@ -72,16 +79,13 @@ def _write_episodes(
                     "cost": -row["return"],
                     "cost_ratio": ratio,
                     "terminated": row["terminated"],
-                    "start_distance": float(np.hypot(*start.tracking_error[0, :2])),
-                    "start_heading": float(abs(start.tracking_error[0, 2])),
-                    "reference_speed": float(travelled / max(start.t[-1] - start.t[0], 1e-12)),
+                    "start_distance": float(np.hypot(*kind.tracking_error[0, :2])),
+                    "start_heading": float(abs(kind.tracking_error[0, 2])),
+                    "reference_speed": float(travelled / max(kind.t[-1] - kind.t[0], 1e-12)),
                 }
             )
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=EPISODE_COLUMNS)
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv(Path(path), rows)
 
 
 def develop_rows(
@@ -129,18 +133,19 @@ def develop_rows(
             "its directory's name or its pooled row's)"
         )
     cost: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
-    starts: dict[str, list[Trajectory]] = {}
+    kinds: dict[str, list[Trajectory]] = {}
     for scenario in scenarios:
         item = SuiteItem(scenario, scenario, "random", tuple(seeds), dict(env_kwargs or {}))
         for spec in specs:
             cost[(spec.name, scenario)], trajectories = evaluate(spec, item)
-            starts.setdefault(scenario, trajectories)
+            if spec.name == "adrc-mpc":
+                kinds[scenario] = trajectories
     ratios = {
         (name, scenario): [-r["return"] / -b["return"] for r, b in zip(rows, cost[("adrc-mpc", scenario)])]
         for (name, scenario), rows in cost.items()
     }
     if episodes is not None:
-        _write_episodes(episodes, cost, ratios, starts)
+        _write_episodes(episodes, cost, ratios, kinds)
 
     def per_episode(members: Sequence[PolicySpec], scenario: str) -> np.ndarray:
         return np.mean([ratios[(spec.name, scenario)] for spec in members], axis=0)
@@ -201,6 +206,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             sep = ""
         if not sep:
             parser.error(f"--set {item!r}: expected KEY=VALUE with a JSON value, e.g. torque_limit=2.0")
+    if args.episodes is not None:
+        target = Path(args.episodes)
+        # Checked before any episode runs: the file is written at the end, after what may be hours of rollouts.
+        if target.is_dir() or any(p.exists() and not p.is_dir() for p in target.parents):
+            parser.error(f"--episodes {args.episodes!r}: not a file path in a directory; give a CSV file's path")
     for s in args.seeds:
         if s >= 10_000:
             parser.error(

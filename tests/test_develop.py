@@ -120,24 +120,42 @@ def test_episodes_are_written_with_their_kind(tmp_path, capsys) -> None:
     import wmr_gym  # noqa: F401  (registers the env)
     from agents.develop import EPISODE_COLUMNS
 
-    out = tmp_path / "episodes.csv"
-    assert (
-        main(["terminal", "--scenario", "regulation", "--scenario", "random", "--seeds", "700", "--episodes", str(out)])
-        == 0
-    )
+    out = tmp_path / "new" / "episodes.csv"
+    argv = ["terminal", "--scenario", "regulation", "--scenario", "random", "--seeds", "700", "701"]
+    assert main([*argv, "--set", "duration=3.0", "--episodes", str(out)]) == 0  # 3 s episodes: the kind is the start's
     table = capsys.readouterr().out
-    rows = {(r["policy"], r["scenario"]): r for r in csv.DictReader(out.open())}
-    assert list(next(csv.DictReader(out.open())).keys()) == list(EPISODE_COLUMNS)
-    assert set(rows) == {(p, s) for p in ("adrc-mpc", "terminal") for s in ("regulation", "random")}
+    with out.open() as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0]) == list(EPISODE_COLUMNS)
+    by = {(r["policy"], r["scenario"], int(r["seed"])): r for r in rows}
+    assert len(rows) == len(by) == 8  # 2 policies x 2 scenarios x 2 seeds
     for scenario in ("regulation", "random"):
-        mpc, terminal = rows[("adrc-mpc", scenario)], rows[("terminal", scenario)]
-        assert float(mpc["cost_ratio"]) == 1.0
-        assert float(terminal["cost_ratio"]) == pytest.approx(float(terminal["cost"]) / float(mpc["cost"]))
-        assert f"| terminal | {scenario} | {float(terminal['cost_ratio']):.4f} |" in table
-        _, info = gym.make("WMRTrack-v0", scenario=scenario, disturbance="random").reset(seed=700)
-        x_e, y_e, theta_e = info["tracking_error"]
-        for row in (mpc, terminal):  # the same episode for both
-            assert float(row["start_distance"]) == pytest.approx(float(np.hypot(x_e, y_e)))
-            assert float(row["start_heading"]) == pytest.approx(abs(float(theta_e)))
-    assert float(rows[("adrc-mpc", "regulation")]["reference_speed"]) == pytest.approx(0.0, abs=1e-9)  # stands still
-    assert float(rows[("adrc-mpc", "random")]["reference_speed"]) > 0.05
+        for seed in (700, 701):
+            mpc, terminal = by[("adrc-mpc", scenario, seed)], by[("terminal", scenario, seed)]
+            assert float(mpc["cost_ratio"]) == 1.0 and terminal["terminated"] == "False"
+            assert float(terminal["cost_ratio"]) == pytest.approx(float(terminal["cost"]) / float(mpc["cost"]))
+            env = gym.make("WMRTrack-v0", scenario=scenario, disturbance="random")
+            _, info = env.reset(seed=seed)
+            env.close()
+            x_e, y_e, theta_e = info["tracking_error"]
+            for row in (mpc, terminal):  # each row its own seed's episode
+                assert float(row["start_distance"]) == pytest.approx(float(np.hypot(x_e, y_e)))
+                assert float(row["start_heading"]) == pytest.approx(abs(float(theta_e)))
+        ratios = [float(by[("terminal", scenario, s)]["cost_ratio"]) for s in (700, 701)]
+        assert f"| terminal | {scenario} | {np.mean(ratios):.4f} |" in table
+    random_starts = {by[("adrc-mpc", "random", s)]["start_distance"] for s in (700, 701)}
+    assert len(random_starts) == 2  # the seeds draw different starts, so the rows cannot be swapped unseen
+    for seed in (700, 701):
+        assert float(by[("adrc-mpc", "regulation", seed)]["reference_speed"]) == pytest.approx(0.0, abs=1e-9)
+        assert float(by[("adrc-mpc", "random", seed)]["reference_speed"]) > 0.05
+
+
+def test_an_episodes_path_that_cannot_be_written_is_refused_before_any_episode(tmp_path, monkeypatch, capsys) -> None:
+    import agents.develop as develop
+
+    monkeypatch.setattr(develop, "develop_rows", lambda *a, **k: pytest.fail("an episode ran"))
+    (tmp_path / "file").write_text("")
+    for bad in (tmp_path, tmp_path / "file" / "episodes.csv"):
+        with pytest.raises(SystemExit):
+            main(["terminal", "--seeds", "700", "--episodes", str(bad)])
+        assert "--episodes" in capsys.readouterr().err

@@ -1,5 +1,8 @@
 """Every command the docs and the configs print parses with the command's own parser, and the configs and models it
-names exist: a renamed flag, a required argument left out or a config renamed fails here, not for a reader."""
+names exist: a renamed flag, a required argument left out or a config renamed fails here, not for a reader.
+
+Only the parsing is checked: what an entry point validates after it (develop's refusal of held-out seeds, a config's
+contents) is its own tests' business."""
 
 from __future__ import annotations
 
@@ -7,25 +10,26 @@ import argparse
 import importlib
 import re
 import shlex
+import tomllib
 from pathlib import Path
 from typing import Any, Callable
 
 import pytest
 
-pytest.importorskip("stable_baselines3")
+from agents.cli import AGENT_MODULES
+
+for _module in AGENT_MODULES:  # without the agents extra the wmr-* commands refuse to start
+    pytest.importorskip(_module)
 
 ROOT = Path(__file__).resolve().parents[1]
 
 #: The console scripts of pyproject.toml, by the function each runs.
-SCRIPTS = {
-    "wmr-train": "agents.cli:train",
-    "wmr-benchmark": "agents.cli:benchmark",
-    "wmr-sweep": "agents.cli:sweep",
-    "wmr-bench": "baselines.reproduce:main",
-}
+SCRIPTS: dict[str, str] = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
 #: What a ``<name>`` of the docs becomes; a path with it in is not looked for.
 PLACEHOLDER = "placeholder"
-COMMAND = re.compile(r"(python -m (?:agents|baselines)\.\w+|wmr-benchmark|wmr-train|wmr-sweep|wmr-bench)(?![\w-])")
+COMMAND = re.compile(
+    r"(python -m (?:agents|baselines)\.\w+|" + "|".join(sorted(SCRIPTS, key=len, reverse=True)) + r")(?![\w-])"
+)
 
 
 def _markdown_commands(text: str) -> list[str]:
@@ -93,10 +97,6 @@ class _Parsed(Exception):
 
 
 COMMANDS = _documented_commands()
-#: The families a documented ``agents.ship`` command writes: the commands after it may name them.
-SHIPPED_BY_DOCS = {
-    shlex.split(c)[4] for _, c in COMMANDS if c.startswith("python -m agents.ship ") and len(shlex.split(c)) > 4
-}
 
 
 def test_the_docs_have_commands_to_check() -> None:
@@ -104,6 +104,16 @@ def test_the_docs_have_commands_to_check() -> None:
     assert len(COMMANDS) > 50
     assert any("agents.search" in c and "ars-delay.toml" in c for _, c in COMMANDS)
     assert any(c.startswith("python -m agents.develop runs/mine+aware") for _, c in COMMANDS)  # a shell block's
+
+
+def _shipped_by_docs(family: str) -> bool:
+    """Whether a documented ``agents.ship`` command writes ``agents/models/<family>`` (its second positional)."""
+    for _, command in COMMANDS:
+        if command.startswith("python -m agents.ship "):
+            positional = [t for t in _argv(command)[1] if not t.startswith("-")]
+            if len(positional) > 1 and positional[1] == family:
+                return True
+    return False
 
 
 def _problem(command: str, monkeypatch: pytest.MonkeyPatch) -> str | None:
@@ -135,8 +145,12 @@ def _problem(command: str, monkeypatch: pytest.MonkeyPatch) -> str | None:
     for token in argv:
         path = token.split("=")[-1].removesuffix("+aware").removesuffix("+handoff")
         shipped = re.match(r"agents/models/([^/]+)", path)
-        if shipped and shipped.group(1) in SHIPPED_BY_DOCS:
-            continue
+        if (
+            shipped
+            and not (ROOT / "agents" / "models" / shipped.group(1)).exists()
+            and _shipped_by_docs(shipped.group(1))
+        ):
+            continue  # a family the docs' own commands ship first (`runs/mine` as `mine`)
         if re.match(r"(agents|docs)/", path) and PLACEHOLDER not in path and not (ROOT / path).exists():
             return f"names {path}, which does not exist"
     return None
@@ -149,6 +163,7 @@ def _problem(command: str, monkeypatch: pytest.MonkeyPatch) -> str | None:
         ("wmr-train --algo dagger --config agents/configs/no-such.toml --out runs/x", "names agents/configs/no-such"),
         ("python -m agents.develop agents/models/ars-delay+aware --scenario random", "names agents/models/ars-delay"),
         ("wmr-benchmark --suite nominal", "does not parse"),
+        ("wmr-benchmark --policy agents/models/dagger-mpc/seed9", "names agents/models/dagger-mpc/seed9"),
         ("python -m agents.recovery docs/figures/robustness-adrc-mpc-aware --nominal", "does not parse"),
     ],
 )
