@@ -7,7 +7,8 @@
   is a *family*, one run per seed (:func:`expand_sources`); a seed directory given alone is still that family's
   run (:func:`seed_run`). ``<agent>+aware`` (an agent's or a family's directory, then ``+aware``) is that agent's
   command through adrc-mpc-aware's compensations (:data:`COMPENSATIONS`), a family ``<family>+aware``;
-  ``<agent>+handoff`` is the same after ADRC+MPC's approach (:mod:`agents.handoff`).
+  ``<agent>+handoff`` is the same after ADRC+MPC's approach, ``<agent>+park`` with ADRC+MPC parking at a reference
+  that stands still (:mod:`agents.handoff`).
 - :func:`build_policy` builds a source's policy for an env, in the process that runs it (a worker of
   :func:`agents.parallel.run_tasks` gets the source, not the policy); :func:`rollouts` rolls it out once per seed
   with :func:`baselines.rollout.rollout`, so every tool measures every policy by the same code.
@@ -27,7 +28,7 @@ import gymnasium as gym
 import numpy as np
 
 import wmr_gym  # noqa: F401  (registers WMRTrack-v0)
-from agents.handoff import handoff_layers
+from agents.handoff import handoff_layers, park_layers
 from baselines.policies import BASELINES, aware_layers, make_baseline
 from baselines.rollout import Trajectory, rollout
 
@@ -59,8 +60,9 @@ class SuiteItem:
 #: (``agents/models/dagger-mpc-anchored+aware``): ``aware`` is adrc-mpc-aware's pose filter, delay prediction and
 #: rate governor (:func:`baselines.policies.aware_layers`), each the identity where its condition is off;
 #: ``handoff`` is the same with ADRC+MPC driving until the robot first comes within 1 m of the reference
-#: (:func:`agents.handoff.handoff_layers`).
-COMPENSATIONS = {"aware": aware_layers, "handoff": handoff_layers}
+#: (:func:`agents.handoff.handoff_layers`); ``park`` the same with ADRC+MPC parking the robot within 2 m of a
+#: reference that stands still (:func:`agents.handoff.park_layers`).
+COMPENSATIONS = {"aware": aware_layers, "handoff": handoff_layers, "park": park_layers}
 
 
 def split_compensation(source: str | Path) -> tuple[str, str | None]:

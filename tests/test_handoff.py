@@ -103,3 +103,60 @@ def test_a_shipped_agent_after_the_handoff_is_the_aware_mpc_far_off_and_the_awar
     np.testing.assert_array_equal(
         handoff.predict(near, episode_start=True)[0], agent_aware.predict(near, episode_start=True)[0]
     )
+
+
+def standing(*errors: tuple[float, float], moving: tuple[bool, ...] = ()) -> np.ndarray:
+    """Observations at these errors of a reference that stands still, or (``moving[i]``) one that moves on late in
+    the preview only."""
+    obs = observations(*errors)
+    for i, moves in enumerate(moving):
+        if moves:
+            obs[i, LAYOUT.preview.stop - 2] = 0.3  # v_r at the preview's last point
+    return obs
+
+
+def test_the_park_takes_a_robot_near_a_standing_reference_and_keeps_it_while_it_stands() -> None:
+    from agents.handoff import PARK_DISTANCE, ParkPolicy
+
+    net, mpc = Constant(1.0), Constant(-1.0)
+    policy = ParkPolicy(net, mpc, PARK_DISTANCE, LAYOUT)
+    start = np.ones(3, dtype=bool)
+    # 2.5 m off: the network; 1.9 m off a standing reference: the MPC; 1.9 m off one that moves later: the network.
+    obs = standing((2.5, 0.0), (1.9, 0.0), (1.9, 0.0), moving=(False, False, True))
+    assert policy.predict(obs, episode_start=start)[0][:, 0].tolist() == [1.0, -1.0, 1.0]
+    assert mpc.starts[-1] == net.starts[-1] == [True, True, True]  # both run, both see the start
+    # Robot 1 swings out to 2.5 m: still parking while its reference stands; robot 0 comes within 2 m.
+    obs = standing((1.0, 1.0), (2.5, 0.0), (0.5, 0.0), moving=(False, False, True))
+    assert policy.predict(obs, episode_start=np.zeros(3, bool))[0][:, 0].tolist() == [-1.0, -1.0, 1.0]
+    # Robot 1's reference moves on: the network again; a new episode gives robot 0 back to the network too.
+    obs = standing((3.0, 0.0), (0.1, 0.0), (0.5, 0.0), moving=(False, True, True))
+    assert policy.predict(obs, episode_start=np.array([1, 0, 0]))[0][:, 0].tolist() == [1.0, 1.0, 1.0]
+    assert policy.last_stats == [None, None, None]  # no robot parked this step
+    policy.reset(3)
+    assert mpc.resets[-1] == net.resets[-1] == 3 and policy.parking is None
+
+
+def test_a_reference_stands_still_only_if_it_does_over_the_whole_preview() -> None:
+    from agents.handoff import reference_stands_still
+
+    obs = standing((0.5, 0.0), (0.5, 0.0), (0.5, 0.0), moving=(False, True, False))
+    obs[2, LAYOUT.reference_velocity.start + 1] = 0.01  # w_r now: turning on the spot is not standing still
+    assert reference_stands_still(obs.astype(np.float64), LAYOUT).tolist() == [True, False, False]
+
+
+def test_an_agent_with_the_park_runs_an_episode_through_the_suite() -> None:
+    from agents.benchmark import MODELS_DIR, evaluate
+    from agents.suite import PolicySpec, SuiteItem
+
+    item = SuiteItem("regulation", "regulation", "random", (700,), {"duration": 3.0, "action_delay": 1})
+    rows, _ = evaluate(PolicySpec(f"{MODELS_DIR}/dagger-mpc-small/seed0+park"), item)
+    aware, _ = evaluate(PolicySpec(f"{MODELS_DIR}/dagger-mpc-small/seed0+aware"), item)
+    assert rows[0]["steps"] == 300 and not rows[0]["terminated"]
+    # The regulation starts 3 m off a standing reference: the network drives at first, then the MPC parks, so the
+    # episode is neither the network's own nor the plain MPC's.
+    assert rows[0]["return"] != aware[0]["return"]
+    # A reference that moves throughout: the network drives every step, as it does inside the compensations alone.
+    moving = SuiteItem("random", "random", "random", (700,), {"duration": 3.0, "action_delay": 1})
+    rows, _ = evaluate(PolicySpec(f"{MODELS_DIR}/dagger-mpc-small/seed0+park"), moving)
+    aware, _ = evaluate(PolicySpec(f"{MODELS_DIR}/dagger-mpc-small/seed0+aware"), moving)
+    assert rows[0]["return"] == aware[0]["return"]
