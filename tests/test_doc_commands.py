@@ -21,6 +21,8 @@ from agents.cli import AGENT_MODULES
 for _module in AGENT_MODULES:  # without the agents extra the wmr-* commands refuse to start
     pytest.importorskip(_module)
 
+from agents.suite import COMPENSATIONS  # noqa: E402  (needs the agents extra)
+
 ROOT = Path(__file__).resolve().parents[1]
 
 #: The console scripts of pyproject.toml, by the function each runs.
@@ -143,7 +145,7 @@ def _problem(command: str, monkeypatch: pytest.MonkeyPatch) -> str | None:
         else:
             return "ran without parsing its arguments"
     for token in argv:
-        path = token.split("=")[-1].removesuffix("+aware").removesuffix("+handoff")
+        path = re.sub(rf"\+({'|'.join(COMPENSATIONS)})$", "", token.split("=")[-1])
         shipped = re.match(r"agents/models/([^/]+)", path)
         if (
             shipped
