@@ -43,10 +43,13 @@ class _SwitchedPolicy:
 
     :param learned: the learned policy, SB3's ``predict``.
     :param mpc: ADRC+MPC, SB3's ``predict`` and ``reset(n_envs)``.
+    :param distance: the switching distance [m], ``sqrt(x_e^2 + y_e^2)`` of the observation it receives.
+    :param layout: the observation's layout (:class:`wmr_gym.observation.ObservationLayout`).
     """
 
-    def __init__(self, learned: Any, mpc: Any) -> None:
-        self.learned = learned
+    def __init__(self, learned: Any, mpc: Any, distance: float, layout: Any) -> None:
+        self.learned, self.layout = learned, layout
+        self.distance = check_positive("distance", distance, unit="m")
         self._policies = (mpc, learned)
         self._stats: list[Any] = []
 
@@ -84,9 +87,8 @@ class HandoffPolicy(_SwitchedPolicy):
     """
 
     def __init__(self, approach: Any, learned: Any, distance: float, layout: Any) -> None:
-        super().__init__(learned, approach)
-        self.approach, self.layout = approach, layout
-        self.distance = check_positive("distance", distance, unit="m")
+        super().__init__(learned, approach, distance, layout)
+        self.approach = approach
         #: Per robot: whether the learned policy has taken over in its episode (None until the first batch).
         self.handed: np.ndarray | None = None
         # Whether the approach missed the last step (every robot had handed off): its warm starts are stale then.
@@ -164,9 +166,8 @@ class ParkPolicy(_SwitchedPolicy):
     """
 
     def __init__(self, learned: Any, park: Any, distance: float, layout: Any) -> None:
-        super().__init__(learned, park)
-        self.park, self.layout = park, layout
-        self.distance = check_positive("distance", distance, unit="m")
+        super().__init__(learned, park, distance, layout)
+        self.park = park
         #: Per robot: whether ``park`` commands it (None until the first batch).
         self.parking: np.ndarray | None = None
 
